@@ -1,0 +1,179 @@
+"""Voxel grids: a shape and the affine that maps voxel-centre indices to world millimetres.
+
+Convention: `world_from_index` (4x4, column vectors) maps the index (i, j, k) of a voxel *centre* to
+world LPS mm; volumes are tensors indexed `[i, j, k]` (as nibabel). Voxel (i, j, k) covers the
+parallelepiped of index coordinates [i - 1/2, i + 1/2] x [j - 1/2, j + 1/2] x [k - 1/2, k + 1/2].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .geometry._checks import as_tensor, check_finite, check_shape
+
+
+def _check_shape3(shape: object) -> tuple[int, int, int]:
+    try:
+        values = tuple(shape)  # type: ignore[arg-type]
+    except TypeError as error:
+        raise TypeError(f"shape: expected three positive integers (I, J, K), got {shape!r}") from error
+    if len(values) != 3 or any(
+        isinstance(v, bool) or not float(v).is_integer() or int(v) <= 0 for v in values
+    ):
+        raise ValueError(f"shape: expected three positive integers (I, J, K), got {shape!r}")
+    return int(values[0]), int(values[1]), int(values[2])
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelGrid:
+    """A regular grid of voxels in the world.
+
+    Parameters
+    ----------
+    shape : (I, J, K) int
+        Number of voxels along each index axis.
+    world_from_index : (4, 4) float
+        Affine from voxel-centre index (i, j, k) to world LPS mm; its 3x3 block must be invertible
+        (oblique and anisotropic grids are allowed).
+    """
+
+    shape: tuple[int, int, int]
+    world_from_index: torch.Tensor
+
+    def __post_init__(self) -> None:
+        shape = _check_shape3(self.shape)
+        affine = as_tensor(self.world_from_index, "world_from_index")
+        check_shape(affine, "world_from_index", (4, 4), "(a 4x4 affine)")
+        if affine.ndim != 2:
+            raise ValueError(f"world_from_index: expected one (4, 4) affine, got shape {tuple(affine.shape)}")
+        check_finite(affine, "world_from_index")
+        affine = affine.to(torch.float64)
+        if not torch.allclose(affine[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+            raise ValueError(f"world_from_index: expected last row (0, 0, 0, 1), got {affine[3].tolist()}")
+        block = affine[:3, :3]
+        scale = float(torch.linalg.matrix_norm(block))
+        if scale == 0 or abs(float(torch.linalg.det(block))) <= 1e-12 * scale**3:
+            raise ValueError("world_from_index: expected an invertible 3x3 block (a singular grid affine)")
+        object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "world_from_index", affine)
+
+    @classmethod
+    def around(
+        cls,
+        center: object,
+        extent_mm: float | Sequence[float],
+        spacing_mm: float | Sequence[float] = 3.0,
+    ) -> VoxelGrid:
+        """An axis-aligned (LPS) grid centred on `center`.
+
+        Parameters
+        ----------
+        center : (3,) float, mm, world (LPS)
+        extent_mm : float or (3,) float, mm
+            Side lengths to cover; the voxel count per axis is ceil(extent / spacing), so the grid
+            covers at least the extent.
+        spacing_mm : float or (3,) float, mm
+            Voxel size (3 mm, the paper's isocentric grid, by default).
+        """
+        c = as_tensor(center, "center")
+        check_shape(c, "center", (3,), "(a world point in mm)")
+        check_finite(c, "center")
+        extent = _positive3(extent_mm, "extent_mm")
+        spacing = _positive3(spacing_mm, "spacing_mm")
+        shape = tuple(max(1, math.ceil(e / s - 1e-9)) for e, s in zip(extent, spacing))
+        affine = torch.eye(4, dtype=torch.float64)
+        affine[:3, :3] = torch.diag(torch.tensor(spacing, dtype=torch.float64))
+        offset = torch.tensor([(n - 1) / 2.0 * s for n, s in zip(shape, spacing)], dtype=torch.float64)
+        affine[:3, 3] = c.to(torch.float64) - offset
+        return cls(shape, affine)
+
+    @classmethod
+    def covering(cls, lo: object, hi: object, spacing_mm: float | Sequence[float] = 3.0) -> VoxelGrid:
+        """An axis-aligned grid whose voxels cover the box [lo, hi] (mm, world LPS)."""
+        a = as_tensor(lo, "lo").to(torch.float64)
+        b = as_tensor(hi, "hi").to(torch.float64)
+        check_shape(a, "lo", (3,), "(a world point in mm)")
+        check_shape(b, "hi", (3,), "(a world point in mm)")
+        if not bool((b > a).all()):
+            raise ValueError(f"hi: expected every coordinate above lo = {a.tolist()}, got {b.tolist()}")
+        return cls.around((a + b) / 2, (b - a).tolist(), spacing_mm)
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def num_voxels(self) -> int:
+        return self.shape[0] * self.shape[1] * self.shape[2]
+
+    @property
+    def spacing(self) -> torch.Tensor:
+        """(3,) mm: length of each index axis step in world."""
+        return torch.linalg.norm(self.world_from_index[:3, :3], dim=0)
+
+    @property
+    def voxel_volume(self) -> float:
+        """mm^3 of one voxel."""
+        return abs(float(torch.linalg.det(self.world_from_index[:3, :3])))
+
+    @property
+    def index_from_world(self) -> torch.Tensor:
+        """(4, 4) affine, world LPS mm -> continuous voxel index."""
+        return torch.linalg.inv(self.world_from_index)
+
+    @property
+    def center(self) -> torch.Tensor:
+        """(3,) mm, world: the centre of the grid."""
+        mid = torch.tensor([(n - 1) / 2.0 for n in self.shape], dtype=torch.float64)
+        return self.world_from_index[:3, :3] @ mid + self.world_from_index[:3, 3]
+
+    def corners(self) -> torch.Tensor:
+        """(8, 3) mm, world: the corners of the region the voxels cover (their outer faces)."""
+        lo = torch.full((3,), -0.5, dtype=torch.float64)
+        hi = torch.tensor(self.shape, dtype=torch.float64) - 0.5
+        idx = torch.stack(torch.meshgrid(*[torch.stack([lo[d], hi[d]]) for d in range(3)], indexing="ij"), -1)
+        return self.index_to_world(idx.reshape(8, 3))
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """World axis-aligned bounds (lo (3,), hi (3,)) mm of the region the voxels cover."""
+        c = self.corners()
+        return c.min(0).values, c.max(0).values
+
+    def index_to_world(self, index: object) -> torch.Tensor:
+        """(..., 3) world mm of continuous indices (..., 3)."""
+        idx = as_tensor(index, "index")
+        check_shape(idx, "index", (3,), "(voxel indices (i, j, k))")
+        a = self.world_from_index.to(device=idx.device, dtype=torch.promote_types(idx.dtype, torch.float32))
+        return idx.to(a.dtype) @ a[:3, :3].T + a[:3, 3]
+
+    def world_to_index(self, points: object) -> torch.Tensor:
+        """(..., 3) continuous voxel indices of world points (..., 3) mm."""
+        x = as_tensor(points, "points")
+        check_shape(x, "points", (3,), "(world points in mm)")
+        a = self.index_from_world.to(device=x.device, dtype=torch.promote_types(x.dtype, torch.float32))
+        return x.to(a.dtype) @ a[:3, :3].T + a[:3, 3]
+
+    def centers(self, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> torch.Tensor:
+        """(I, J, K, 3) world coordinates (LPS mm) of every voxel centre.
+
+        This materializes 3 floats per voxel: kernels should derive centres from the affine instead.
+        """
+        axes = [torch.arange(n, dtype=torch.float64, device=device) for n in self.shape]
+        idx = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+        a = self.world_from_index.to(device)
+        return (idx @ a[:3, :3].T + a[:3, 3]).to(dtype)
+
+    def to_dict(self) -> dict:
+        return {"shape": list(self.shape), "world_from_index": self.world_from_index.tolist()}
+
+    def __repr__(self) -> str:
+        sp = ", ".join(f"{s:.3g}" for s in self.spacing.tolist())
+        return f"VoxelGrid(shape={self.shape}, spacing_mm=({sp}), center={[round(c, 2) for c in self.center.tolist()]})"
+
+
+def _positive3(value: float | Sequence[float], name: str) -> tuple[float, float, float]:
+    values = [float(value)] * 3 if isinstance(value, int | float) else [float(v) for v in value]
+    if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"{name}: expected a positive length or three positive lengths in mm, got {value!r}")
+    return values[0], values[1], values[2]
