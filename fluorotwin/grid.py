@@ -8,6 +8,7 @@ parallelepiped of index coordinates [i - 1/2, i + 1/2] x [j - 1/2, j + 1/2] x [k
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -51,7 +52,8 @@ class VoxelGrid:
         if affine.ndim != 2:
             raise ValueError(f"world_from_index: expected one (4, 4) affine, got shape {tuple(affine.shape)}")
         check_finite(affine, "world_from_index")
-        affine = affine.to(torch.float64)
+        # Grids are small metadata: keep them in float64 on the CPU; kernels move what they need.
+        affine = affine.to(device="cpu", dtype=torch.float64)
         if not torch.allclose(affine[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
             raise ValueError(f"world_from_index: expected last row (0, 0, 0, 1), got {affine[3].tolist()}")
         block = affine[:3, :3]
@@ -98,6 +100,8 @@ class VoxelGrid:
         b = as_tensor(hi, "hi").to(torch.float64)
         check_shape(a, "lo", (3,), "(a world point in mm)")
         check_shape(b, "hi", (3,), "(a world point in mm)")
+        check_finite(a, "lo")
+        check_finite(b, "hi")
         if not bool((b > a).all()):
             raise ValueError(f"hi: expected every coordinate above lo = {a.tolist()}, got {b.tolist()}")
         return cls.around((a + b) / 2, (b - a).tolist(), spacing_mm)
@@ -105,6 +109,7 @@ class VoxelGrid:
     # ------------------------------------------------------------------ derived
     @property
     def num_voxels(self) -> int:
+        """I * J * K."""
         return self.shape[0] * self.shape[1] * self.shape[2]
 
     @property
@@ -154,7 +159,9 @@ class VoxelGrid:
         a = self.index_from_world.to(device=x.device, dtype=torch.promote_types(x.dtype, torch.float32))
         return x.to(a.dtype) @ a[:3, :3].T + a[:3, 3]
 
-    def centers(self, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> torch.Tensor:
+    def centers(
+        self, *, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+    ) -> torch.Tensor:
         """(I, J, K, 3) world coordinates (LPS mm) of every voxel centre.
 
         This materializes 3 floats per voxel: kernels should derive centres from the affine instead.
@@ -165,15 +172,23 @@ class VoxelGrid:
         return (idx @ a[:3, :3].T + a[:3, 3]).to(dtype)
 
     def to_dict(self) -> dict:
+        """Plain JSON-ready form: {"shape": [I, J, K], "world_from_index": 4x4 nested lists (mm)}."""
         return {"shape": list(self.shape), "world_from_index": self.world_from_index.tolist()}
 
     def __repr__(self) -> str:
         sp = ", ".join(f"{s:.3g}" for s in self.spacing.tolist())
-        return f"VoxelGrid(shape={self.shape}, spacing_mm=({sp}), center={[round(c, 2) for c in self.center.tolist()]})"
+        center = [round(c, 2) for c in self.center.tolist()]
+        return f"VoxelGrid(shape={self.shape}, spacing_mm=({sp}), center={center})"
 
 
 def _positive3(value: float | Sequence[float], name: str) -> tuple[float, float, float]:
-    values = [float(value)] * 3 if isinstance(value, int | float) else [float(v) for v in value]
+    if isinstance(value, numbers.Real):
+        values = [float(value)] * 3
+    else:
+        try:
+            values = [float(v) for v in value]
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"{name}: expected a length or three lengths in mm, got {value!r}") from error
     if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
         raise ValueError(f"{name}: expected a positive length or three positive lengths in mm, got {value!r}")
     return values[0], values[1], values[2]

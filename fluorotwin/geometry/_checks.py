@@ -6,6 +6,7 @@ it, the expectation and what came, instead of deep inside a torch kernel.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
@@ -31,7 +32,8 @@ def as_tensor(
         except (TypeError, ValueError) as error:
             raise TypeError(f"{name}: expected an array of numbers, got {value!r}") from error
     else:
-        raise TypeError(f"{name}: expected a tensor, array or sequence of numbers, got {type(value).__name__}")
+        raise TypeError(f"{name}: expected a tensor, array or sequence of numbers, "
+                        f"got {type(value).__name__}")
     if tensor.dtype == torch.bool or tensor.is_complex():
         raise TypeError(f"{name}: expected a real floating tensor, got dtype {tensor.dtype}")
     if not tensor.is_floating_point():
@@ -50,21 +52,53 @@ def check_shape(tensor: torch.Tensor, name: str, trailing: tuple[int, ...], what
 
 
 def check_finite(tensor: torch.Tensor, name: str) -> None:
+    """Raise unless every entry of `tensor` is finite."""
     if not bool(torch.isfinite(tensor).all()):
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
 
 
 def check_image_size(image_size: object, name: str = "image_size") -> tuple[int, int]:
-    """Validate an (H, W) pair of positive integers."""
+    """Validate an (H, W) pair of positive integers (integral floats such as 256.0 are accepted)."""
+    message = f"{name}: expected a pair (H, W) of positive integers, got {image_size!r}"
+    if isinstance(image_size, str | bytes):
+        raise TypeError(message)
     try:
         values = tuple(image_size)  # type: ignore[arg-type]
     except TypeError as error:
-        raise TypeError(f"{name}: expected a pair (H, W) of positive integers, got {image_size!r}") from error
+        raise TypeError(message) from error
     if len(values) != 2:
-        raise ValueError(f"{name}: expected a pair (H, W) of positive integers, got {image_size!r}")
+        raise ValueError(message)
     out = []
     for v in values:
-        if isinstance(v, bool) or not float(v).is_integer() or int(v) <= 0:
-            raise ValueError(f"{name}: expected a pair (H, W) of positive integers, got {image_size!r}")
+        if isinstance(v, torch.Tensor) and v.numel() == 1:
+            v = v.item()
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise TypeError(message)
+        if not float(v).is_integer() or int(v) <= 0:
+            raise ValueError(message)
         out.append(int(v))
     return out[0], out[1]
+
+
+# Tolerances of the rotation check: float64 inputs built from angles are orthonormal to ~1e-15;
+# float32 ones to ~1e-7, and users often round-trip through float32 files.
+_ORTHO_TOL = {torch.float64: 1e-6, torch.float32: 1e-4, torch.float16: 1e-2, torch.bfloat16: 1e-2}
+
+
+def orthonormality_tol(dtype: torch.dtype) -> float:
+    """Absolute tolerance on R R^T - I (and on the last row of a 4x4) for tensors of `dtype`."""
+    return _ORTHO_TOL.get(dtype, 1e-4)
+
+
+def check_rigid(transform: torch.Tensor, name: str) -> None:
+    """Raise unless every (..., 4, 4) `transform` is rigid: a proper rotation, a translation, (0, 0, 0, 1)."""
+    tol = orthonormality_tol(transform.dtype)
+    rotation = transform[..., :3, :3]
+    eye = torch.eye(3, dtype=transform.dtype, device=transform.device)
+    if not bool(((rotation @ rotation.transpose(-1, -2) - eye).abs() < tol).all()):
+        raise ValueError(f"{name}: expected a rotation in the upper-left 3x3 (R R^T = I)")
+    if not bool((torch.linalg.det(rotation) > 0).all()):
+        raise ValueError(f"{name}: expected a proper rotation (det R = +1), got a reflection")
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=transform.dtype, device=transform.device)
+    if not bool(((transform[..., 3, :] - bottom).abs() < tol).all()):
+        raise ValueError(f"{name}: expected last row (0, 0, 0, 1), got {transform[..., 3, :].tolist()}")

@@ -23,18 +23,9 @@ from typing import Literal
 
 import torch
 
-from ._checks import as_tensor, check_finite, check_image_size, check_shape
+from ._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape, orthonormality_tol
 
 Direction = Literal["center", "principal"]
-
-# Tolerances of the rotation check: float64 inputs built from angles are orthonormal to ~1e-15;
-# float32 ones to ~1e-7, and users often round-trip through float32 files.
-_ORTHO_TOL = {torch.float64: 1e-6, torch.float32: 1e-4, torch.float16: 1e-2, torch.bfloat16: 1e-2}
-
-
-def _orthonormality_tol(dtype: torch.dtype) -> float:
-    return _ORTHO_TOL.get(dtype, 1e-4)
-
 
 def rq(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """RQ decomposition of (..., 3, 3) matrices: `matrix = upper @ orthogonal`.
@@ -87,7 +78,8 @@ def intrinsic_matrix(
         raise ValueError(f"sdd: expected a positive finite distance in mm, got {sdd!r}")
     spacing = [float(pixel_spacing)] * 2 if isinstance(pixel_spacing, int | float) else list(pixel_spacing)
     if len(spacing) != 2 or not all(math.isfinite(s) and s > 0 for s in spacing):
-        raise ValueError(f"pixel_spacing: expected a positive spacing or (dv, du) in mm, got {pixel_spacing!r}")
+        raise ValueError(f"pixel_spacing: expected a positive spacing or (dv, du) in mm, "
+                         f"got {pixel_spacing!r}")
     dv, du = spacing
     if principal_point is None:
         cu, cv = w / 2.0, h / 2.0
@@ -95,7 +87,8 @@ def intrinsic_matrix(
         cu, cv = (float(x) for x in principal_point)
         if not (math.isfinite(cu) and math.isfinite(cv)):
             raise ValueError(f"principal_point: expected finite (cu, cv) in pixels, got {principal_point!r}")
-    return torch.tensor([[sdd / du, 0.0, cu], [0.0, sdd / dv, cv], [0.0, 0.0, 1.0]], dtype=dtype, device=device)
+    rows = [[sdd / du, 0.0, cu], [0.0, sdd / dv, cv], [0.0, 0.0, 1.0]]
+    return torch.tensor(rows, dtype=dtype, device=device)
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,7 +121,8 @@ class Camera:
         check_shape(e, "camera_from_world", (4, 4), "(a 4x4 rigid transform)")
         dtype = torch.promote_types(k.dtype, e.dtype)
         if k.device != e.device:
-            raise ValueError(f"intrinsic and camera_from_world: expected one device, got {k.device} and {e.device}")
+            raise ValueError(f"intrinsic and camera_from_world: expected one device, "
+                             f"got {k.device} and {e.device}")
         k, e = k.to(dtype), e.to(dtype)
         check_finite(k, "intrinsic")
         check_finite(e, "camera_from_world")
@@ -139,7 +133,7 @@ class Camera:
                              f"{tuple(e.shape[:-2])} do not broadcast") from error
         k = k.expand(*batch, 3, 3)
         e = e.expand(*batch, 4, 4)
-        tol = _orthonormality_tol(dtype)
+        tol = orthonormality_tol(dtype)
         last = k[..., 2, :]
         scale = k[..., :2, :2].abs().amax(dim=(-2, -1), keepdim=False).clamp_min(1.0)
         if not bool(((last[..., :2].abs() / scale.unsqueeze(-1)) < tol).all()) or not bool(
@@ -151,15 +145,7 @@ class Camera:
         focal = torch.stack([k[..., 0, 0], k[..., 1, 1]], dim=-1).abs()
         if not bool((focal > tol * scale.unsqueeze(-1)).all()):
             raise ValueError(f"intrinsic: singular K (a zero focal length), got diagonal {focal.tolist()}")
-        rotation = e[..., :3, :3]
-        eye = torch.eye(3, dtype=dtype, device=e.device)
-        if not bool(((rotation @ rotation.transpose(-1, -2) - eye).abs() < tol).all()):
-            raise ValueError("camera_from_world: expected a rotation in the upper-left 3x3 (R R^T = I)")
-        if not bool((torch.linalg.det(rotation) > 0).all()):
-            raise ValueError("camera_from_world: expected a proper rotation (det R = +1), got a reflection")
-        bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=e.device)
-        if not bool(((e[..., 3, :] - bottom).abs() < tol).all()):
-            raise ValueError(f"camera_from_world: expected last row (0, 0, 0, 1), got {e[..., 3, :].tolist()}")
+        check_rigid(e, "camera_from_world")
         object.__setattr__(self, "intrinsic", k)
         object.__setattr__(self, "camera_from_world", e)
         object.__setattr__(self, "image_size", check_image_size(self.image_size))
@@ -190,7 +176,8 @@ class Camera:
         det = torch.linalg.det(m)
         norm = torch.linalg.matrix_norm(m)
         if not bool((det.abs() > 1e-12 * norm**3).all()):
-            raise ValueError("projection: expected a full-rank left 3x3 block (a finite centre of projection)")
+            raise ValueError("projection: expected a full-rank left 3x3 block "
+                             "(a finite centre of projection)")
         upper, rotation = rq(m)
         scale = upper[..., 2, 2]
         translation = torch.linalg.solve(upper, p[..., 3:]).squeeze(-1)
@@ -446,9 +433,8 @@ class Camera:
         k_inv = torch.linalg.inv(self.intrinsic.to(q.dtype))
         camera_points = torch.einsum("...ij,...j->...i", k_inv, homogeneous)
         world_from_camera = self.world_from_camera.to(q.dtype)
-        return torch.einsum("...ij,...j->...i", world_from_camera[..., :3, :3], camera_points) + world_from_camera[
-            ..., :3, 3
-        ]
+        rotation, origin = world_from_camera[..., :3, :3], world_from_camera[..., :3, 3]
+        return torch.einsum("...ij,...j->...i", rotation, camera_points) + origin
 
     # ------------------------------------------------------------------ image operations
     def _pixel_transform(self, image_from_image: torch.Tensor, image_size: tuple[int, int]) -> Camera:
@@ -536,7 +522,13 @@ class Camera:
         t = as_tensor(new_from_world, "new_from_world").to(device=self.device, dtype=self.dtype)
         check_shape(t, "new_from_world", (4, 4), "(a 4x4 rigid transform)")
         check_finite(t, "new_from_world")
-        return Camera(self.intrinsic, self.camera_from_world @ torch.linalg.inv(t), self.image_size)
+        check_rigid(t, "new_from_world")
+        rt = t[..., :3, :3].transpose(-1, -2)
+        world_from_new = torch.zeros_like(t)
+        world_from_new[..., :3, :3] = rt
+        world_from_new[..., :3, 3] = -(rt @ t[..., :3, 3:]).squeeze(-1)
+        world_from_new[..., 3, 3] = 1.0
+        return Camera(self.intrinsic, self.camera_from_world @ world_from_new, self.image_size)
 
     def allclose(self, other: Camera, *, rtol: float = 1e-7, atol: float = 1e-9) -> bool:
         """True when both cameras have the same image size and numerically equal K and camera_from_world."""
@@ -544,9 +536,8 @@ class Camera:
             self.image_size == other.image_size
             and self.batch_shape == other.batch_shape
             and torch.allclose(self.intrinsic, other.intrinsic.to(self.intrinsic), rtol=rtol, atol=atol)
-            and torch.allclose(
-                self.camera_from_world, other.camera_from_world.to(self.camera_from_world), rtol=rtol, atol=atol
-            )
+            and torch.allclose(self.camera_from_world, other.camera_from_world.to(self.camera_from_world),
+                               rtol=rtol, atol=atol)
         )
 
 

@@ -85,7 +85,8 @@ class CArmPose(BaseModel):
     @model_validator(mode="after")
     def _source_inside_detector(self) -> CArmPose:
         if self.sid >= self.sdd:
-            raise ValueError(f"sid: expected a source-isocentre distance below sdd = {self.sdd} mm, got {self.sid}")
+            raise ValueError(f"sid: expected a source-isocentre distance below sdd = {self.sdd} mm, "
+                             f"got {self.sid}")
         return self
 
     def replace(self, **changes: object) -> CArmPose:
@@ -120,8 +121,14 @@ class CArmPose(BaseModel):
             raise ValueError(f"factor: {factor} does not divide the pixel count {self.pixels}")
         return self.replace(pixels=(self.pixels[0] // factor, self.pixels[1] // factor))
 
-    def camera(self, *, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> Camera:
-        """The pinhole camera of this pose (world = LPS, mm; image as seen from the source)."""
+    def camera(
+        self, *, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None
+    ) -> Camera:
+        """The pinhole camera of this pose (world = LPS, mm; image as seen from the source).
+
+        Its principal ray runs from the source through the isocentre; K has focal lengths SDD / spacing
+        and the principal point (W/2, H/2) shifted by `-detector_offset / spacing`.
+        """
         a = math.radians(self.alpha)
         z = torch.tensor(self.direction, dtype=torch.float64)
         x = torch.tensor([-math.cos(a), -math.sin(a), 0.0], dtype=torch.float64)
@@ -138,30 +145,50 @@ class CArmPose(BaseModel):
         return Camera(k, camera_from_world, (h, w)).to(device=device, dtype=dtype)
 
     @classmethod
-    def from_camera(cls, camera: Camera, *, sid: float, detector_size: tuple[float, float] | None = None) -> CArmPose:
-        """The C-arm pose nearest to an unbatched camera (in-plane detector rotation is not represented).
+    def from_camera(
+        cls,
+        camera: Camera,
+        *,
+        sid: float,
+        detector_size: tuple[float, float] | None = None,
+        sdd: float | None = None,
+    ) -> CArmPose:
+        """The C-arm pose of an unbatched camera, up to the in-plane rotation of the detector.
 
         Parameters
         ----------
         camera : Camera, unbatched, with a non-mirrored K.
         sid : float, mm
-            Source-isocentre distance: the isocentre is placed at `sid` along the principal axis.
+            Source-isocentre distance: the isocentre is placed `sid` along the principal axis.
         detector_size : (rows, columns) mm, optional
-            Default: pixels x spacing implied by K and the SDD read from the focal length.
+            Physical detector size; the SDD is then K[0, 0] times the column spacing.
+        sdd : float, mm, optional
+            Source-detector distance, instead of `detector_size`; the spacing is then SDD / focal length.
+            K alone fixes only their ratio, so exactly one of the two must be given.
+
+        The pose keeps the source, the principal axis, the focal lengths and the principal point; a
+        camera rolled about its principal axis (or with skew) has no exact pose: compare
+        `pose.camera().projection_matrix` with the camera's when that matters.
         """
         if not isinstance(camera, Camera) or camera.batch_shape:
             raise TypeError("camera: expected one unbatched Camera")
+        if (detector_size is None) == (sdd is None):
+            raise ValueError("detector_size, sdd: expected exactly one of the physical detector size (mm) "
+                             "or the source-detector distance (mm)")
         k = camera.intrinsic.to(torch.float64)
-        if float(k[0, 0]) <= 0 or float(k[1, 1]) <= 0:
+        fu, fv = float(k[0, 0]), float(k[1, 1])
+        if fu <= 0 or fv <= 0:
             raise ValueError("camera: expected a non-mirrored intrinsic (flip the image back first)")
-        alpha, beta = angles_from_direction(camera.principal_axis)
-        center = camera.center.to(torch.float64)
-        isocenter = center + sid * camera.principal_axis.to(torch.float64)
         h, w = camera.image_size
         if detector_size is None:
-            raise ValueError("detector_size: expected the physical (rows, columns) size in mm of the detector")
-        dv, du = detector_size[0] / h, detector_size[1] / w
-        sdd = float(k[0, 0]) * du
+            du, dv = sdd / fu, sdd / fv
+            detector_size = (dv * h, du * w)
+        else:
+            dv, du = detector_size[0] / h, detector_size[1] / w
+            sdd = fu * du
+        alpha, beta = angles_from_direction(camera.principal_axis)
+        axis = camera.principal_axis.to(torch.float64)
+        isocenter = camera.center.to(torch.float64) + sid * axis
         offset = ((w / 2.0 - float(k[0, 2])) * du, (h / 2.0 - float(k[1, 2])) * dv)
         return cls(alpha=alpha, beta=beta, isocenter=tuple(isocenter.tolist()), sid=sid, sdd=sdd,
                    detector_size=detector_size, pixels=(h, w), detector_offset=offset)

@@ -1,0 +1,590 @@
+"""Anatomy vocabulary: TotalSegmentator structure names and the prompts that name them.
+
+A *structure* is one TotalSegmentator v2 class name (``vertebrae_L3``, ``femur_left``,
+``lung_upper_lobe_right``, ...). A *prompt* is free text naming one structure or a group of them
+("lower lumbar vertebrae", "the left thigh bone", "L4", "rib 5", "kidneys"). `resolve` turns a prompt
+into the frozenset of structure names it denotes.
+
+Matching
+--------
+A prompt is normalized before lookup: lower case; punctuation dropped; ordinals and number words become
+digits ("fifth", "5th" -> "5"); a level letter followed by a number is joined ("L-4", "l 4" -> "l4");
+plurals become singular ("vertebrae" -> "vertebra", "ribs" -> "rib"); a few word synonyms are mapped
+("clavicula" -> "clavicle", "thighbone" -> "femur"); noise words are dropped ("the", "a", "of", "bone",
+"muscle", "all", "both", ...). The normalized phrase is looked up as is, then as an unordered bag of
+words ("femur left" = "left femur") when that bag names one set only. Failing that, a prompt joined by
+"and" resolves to the union of its parts, and a level range ("L3-L5", "T1 to T6") to its levels.
+An unsided name of a paired structure means both sides ("femur" = "femurs" = both femurs).
+
+Group decisions (the paper's tables do not define them)
+-------------------------------------------------------
+- "vertebrae" = C1..L5, the 24 presacral vertebrae; ``vertebrae_S1`` belongs to the sacrum.
+- "sacrum" = ``sacrum`` + ``vertebrae_S1`` (TotalSegmentator labels the first sacral segment apart).
+- "upper thoracic vertebrae" = T1..T6, "lower thoracic vertebrae" = T7..T12 (the two halves);
+  "upper lumbar vertebrae" = L1..L2, "lower lumbar vertebrae" = L3..L5.
+- "pelvis" = both hip bones + sacrum (+ S1); "left half of the pelvis" = ``hip_left`` (the sacrum is
+  a midline bone and belongs to neither half).
+- "lungs" = the five lobes; "right lung" = its three lobes, "left lung" = its two.
+- "rib 5" = both fifth ribs; "ribs" = all 24.
+
+State
+-----
+The vocabulary lives in a `Vocabulary` object. The module functions (`resolve`, `register`, ...) act on
+one default instance (`default_vocabulary()`); code that wants private groups, or tests that must not
+leak registrations, build their own ``Vocabulary()`` or take ``default_vocabulary().copy()``.
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from collections.abc import Iterable, Mapping
+
+__all__ = [
+    "LATERAL_PAIRS",
+    "STRUCTURES",
+    "TOTALSEGMENTATOR_V2_LABELS",
+    "UnknownPromptError",
+    "Vocabulary",
+    "canonical",
+    "default_vocabulary",
+    "known_prompts",
+    "normalize",
+    "register",
+    "resolve",
+    "suggest",
+    "unregister",
+]
+
+# ----------------------------------------------------------------------------------------- structures
+_LEVELS: dict[str, int] = {"c": 7, "t": 12, "l": 5}
+_REGION_WORD = {"c": "cervical", "t": "thoracic", "l": "lumbar", "s": "sacral"}
+
+
+def _v(level: str) -> str:
+    return f"vertebrae_{level}"
+
+
+def _totalsegmentator_v2() -> dict[int, str]:
+    # The label order of TotalSegmentator v2's "total" task (its multi-label output): ids 1..117.
+    names = [
+        "spleen", "kidney_right", "kidney_left", "gallbladder", "liver", "stomach", "pancreas",
+        "adrenal_gland_right", "adrenal_gland_left", "lung_upper_lobe_left", "lung_lower_lobe_left",
+        "lung_upper_lobe_right", "lung_middle_lobe_right", "lung_lower_lobe_right", "esophagus", "trachea",
+        "thyroid_gland", "small_bowel", "duodenum", "colon", "urinary_bladder", "prostate",
+        "kidney_cyst_left", "kidney_cyst_right", "sacrum", "vertebrae_S1",
+    ]
+    names += [_v(f"L{n}") for n in range(5, 0, -1)]
+    names += [_v(f"T{n}") for n in range(12, 0, -1)]
+    names += [_v(f"C{n}") for n in range(7, 0, -1)]
+    names += [
+        "heart", "aorta", "pulmonary_vein", "brachiocephalic_trunk", "subclavian_artery_right",
+        "subclavian_artery_left", "common_carotid_artery_right", "common_carotid_artery_left",
+        "brachiocephalic_vein_left", "brachiocephalic_vein_right", "atrial_appendage_left",
+        "superior_vena_cava", "inferior_vena_cava", "portal_vein_and_splenic_vein", "iliac_artery_left",
+        "iliac_artery_right", "iliac_vena_left", "iliac_vena_right", "humerus_left", "humerus_right",
+        "scapula_left", "scapula_right", "clavicula_left", "clavicula_right", "femur_left", "femur_right",
+        "hip_left", "hip_right", "spinal_cord", "gluteus_maximus_left", "gluteus_maximus_right",
+        "gluteus_medius_left", "gluteus_medius_right", "gluteus_minimus_left", "gluteus_minimus_right",
+        "autochthon_left", "autochthon_right", "iliopsoas_left", "iliopsoas_right", "brain", "skull",
+    ]
+    names += [f"rib_left_{n}" for n in range(1, 13)]
+    names += [f"rib_right_{n}" for n in range(1, 13)]
+    names += ["sternum", "costal_cartilages"]
+    return {i + 1: name for i, name in enumerate(names)}
+
+
+TOTALSEGMENTATOR_V2_LABELS: Mapping[int, str] = _totalsegmentator_v2()
+"""Label id -> structure name of TotalSegmentator v2's multi-label "total" output (ids 1..117)."""
+
+STRUCTURES: frozenset[str] = frozenset(TOTALSEGMENTATOR_V2_LABELS.values())
+"""Every structure name the vocabulary knows: the 117 TotalSegmentator v2 "total" classes."""
+
+LATERAL_PAIRS: Mapping[str, str] = {
+    name: name[: -len(side)] + other
+    for name in STRUCTURES
+    for side, other in (("_left", "_right"), ("_right", "_left"))
+    if name.endswith(side) and name[: -len(side)] + other in STRUCTURES
+} | {
+    f"rib_{side}_{n}": f"rib_{other}_{n}"
+    for side, other in (("left", "right"), ("right", "left"))
+    for n in range(1, 13)
+}
+"""Structure name -> its mirror image across the midsagittal plane (``femur_left`` <-> ``femur_right``)."""
+
+# ----------------------------------------------------------------------------------------- normalizing
+_ORDINALS = {
+    "first": "1", "second": "2", "third": "3", "fourth": "4", "fifth": "5", "sixth": "6",
+    "seventh": "7", "eighth": "8", "ninth": "9", "tenth": "10", "eleventh": "11", "twelfth": "12",
+    "one": "1", "two": "2", "three": "3", "four": "4", "five": "5", "six": "6", "seven": "7",
+    "eight": "8", "nine": "9", "ten": "10", "eleven": "11", "twelve": "12",
+}
+_PLURALS = {
+    "vertebrae": "vertebra", "vertebras": "vertebra", "scapulae": "scapula", "scapulas": "scapula",
+    "femora": "femur", "humeri": "humerus", "glutei": "gluteus", "arteries": "artery", "halves": "half",
+    "ribs": "rib", "lungs": "lung", "kidneys": "kidney", "femurs": "femur", "clavicles": "clavicle",
+    "claviculae": "clavicle", "hips": "hip", "lobes": "lobe", "bones": "bone", "muscles": "muscle",
+    "glutes": "glute", "cartilages": "cartilage", "veins": "vein", "glands": "gland", "bowels": "bowel",
+    "intestines": "intestine", "autochthons": "autochthon", "cysts": "cyst", "sides": "side",
+    "iliopsoases": "iliopsoas", "psoases": "psoas", "thighs": "thigh", "blades": "blade",
+}
+# Words ending in "s" that are singular already: the generic "strip a final s" rule must not touch them.
+_SINGULAR_ENDINGS = ("us", "is", "ss", "as", "os")
+_WORD_SYNONYMS = {
+    "clavicula": "clavicle", "collarbone": "clavicle", "thighbone": "femur", "femoral": "femur",
+    "breastbone": "sternum", "oesophagus": "esophagus", "windpipe": "trachea", "glute": "gluteal",
+    "backbone": "spine", "lt": "left", "rt": "right", "sinister": "left",
+    "dexter": "right", "lumbal": "lumbar", "dorsal": "thoracic",
+}
+_NOISE = frozenset({
+    "the", "a", "an", "of", "bone", "muscle", "all", "both", "whole", "entire", "patient", "s", "my",
+    "structure", "organ", "please",
+})
+_LEVEL_LETTERS = frozenset({"c", "t", "l", "s"})
+
+
+def normalize(prompt: str) -> str:
+    """The normalized form of a prompt (see the module docstring): lower case, singular, noise dropped.
+
+    Parameters
+    ----------
+    prompt : str
+
+    Returns
+    -------
+    str
+        Space-separated normalized words, e.g. ``normalize("The Left Thigh-Bone!") == "left thigh"``.
+    """
+    if not isinstance(prompt, str):
+        raise TypeError(f"prompt: expected a str, got {type(prompt).__name__}")
+    return " ".join(_tokens(prompt))
+
+
+def _tokens(text: str) -> list[str]:
+    raw = re.findall(r"[a-z0-9]+", text.lower().replace("'s", ""))
+    words: list[str] = []
+    for word in raw:
+        ordinal = re.fullmatch(r"(\d+)(?:st|nd|rd|th)", word)
+        word = ordinal.group(1) if ordinal else _ORDINALS.get(word, word)
+        if words and words[-1] in _LEVEL_LETTERS and word.isdigit():
+            words[-1] = words[-1] + word  # "l 4" / "L-4" -> "l4"
+            continue
+        words.append(word)
+    out = []
+    for word in words:
+        if word in _PLURALS:
+            word = _PLURALS[word]
+        elif len(word) > 3 and word.endswith("s") and not word.endswith(_SINGULAR_ENDINGS):
+            word = word[:-1]
+        word = _WORD_SYNONYMS.get(word, word)
+        if word not in _NOISE:
+            out.append(word)
+    return out
+
+
+def _bag(key: str) -> tuple[str, ...]:
+    return tuple(sorted(key.split()))
+
+
+# ----------------------------------------------------------------------------------------- built-ins
+def _builtin_groups() -> tuple[dict[str, frozenset[str]], dict[str, str]]:
+    """(canonical phrase -> structures, alias phrase -> canonical phrase) of the built-in vocabulary."""
+    groups: dict[str, frozenset[str]] = {}
+    aliases: dict[str, str] = {}
+
+    def add(phrase: str, structures: Iterable[str], *alias: str) -> None:
+        groups[phrase] = frozenset(structures)
+        for a in alias:
+            aliases[a] = phrase
+
+    # Vertebrae: single levels, regions, halves of regions.
+    for letter, count in _LEVELS.items():
+        region = _REGION_WORD[letter]
+        for n in range(1, count + 1):
+            level = f"{letter}{n}"
+            add(f"{level} vertebra", [_v(level.upper())], level, f"vertebra {level}",
+                f"{region} vertebra {n}", f"{n} {region} vertebra", f"{level} vertebral body")
+    add("s1 vertebra", [_v("S1")], "s1", "1 sacral vertebra", "sacral vertebra 1")
+
+    def levels(letter: str, lo: int, hi: int) -> list[str]:
+        return [_v(f"{letter.upper()}{n}") for n in range(lo, hi + 1)]
+
+    add("cervical vertebrae", levels("c", 1, 7), "cervical spine", "c spine", "neck vertebrae")
+    add("thoracic vertebrae", levels("t", 1, 12), "thoracic spine", "t spine", "dorsal spine")
+    add("lumbar vertebrae", levels("l", 1, 5), "lumbar spine", "l spine", "lumbar")
+    add("upper thoracic vertebrae", levels("t", 1, 6), "upper thoracic", "upper thoracic spine")
+    add("lower thoracic vertebrae", levels("t", 7, 12), "lower thoracic", "lower thoracic spine")
+    add("upper lumbar vertebrae", levels("l", 1, 2), "upper lumbar", "upper lumbar spine")
+    add("lower lumbar vertebrae", levels("l", 3, 5), "lower lumbar", "lower lumbar spine")
+    add("vertebrae", levels("c", 1, 7) + levels("t", 1, 12) + levels("l", 1, 5),
+        "spine", "spinal column", "vertebral column")
+    add("sacrum", ["sacrum", _v("S1")], "sacral", "os sacrum")
+
+    # Pelvis.
+    add("pelvis", ["hip_left", "hip_right", "sacrum", _v("S1")], "bony pelvis", "pelvic ring")
+    for side in ("left", "right"):
+        add(f"{side} half of the pelvis", [f"hip_{side}"], f"{side} hip", f"{side} hemipelvis",
+            f"{side} pelvis", f"{side} innominate", f"{side} os coxae", f"{side} coxal",
+            f"{side} pelvic half", f"{side} half pelvis")
+    add("hip bones", ["hip_left", "hip_right"], "hip", "innominate", "os coxae", "coxal")
+
+    # Paired structures: left, right, both.
+    paired = {
+        "femur": ("femurs", "femur", ("thigh",)),
+        "scapula": ("scapulae", "scapula", ("shoulder blade",)),
+        "clavicula": ("clavicles", "clavicle", ("collar",)),
+        "humerus": ("humeri", "humerus", ("upper arm",)),
+        "kidney": ("kidneys", "kidney", ("renal",)),
+        "autochthon": ("autochthons", "autochthon",
+                       ("erector spinae", "paraspinal", "paravertebral", "back")),
+        "iliopsoas": ("iliopsoas", "iliopsoas", ("psoas", "iliopsoas muscle")),
+        "gluteus_maximus": ("gluteus maximus", "gluteus maximus", ()),
+        "gluteus_medius": ("gluteus medius", "gluteus medius", ()),
+        "gluteus_minimus": ("gluteus minimus", "gluteus minimus", ()),
+        "adrenal_gland": ("adrenal glands", "adrenal gland", ("adrenal", "suprarenal gland")),
+        "kidney_cyst": ("kidney cysts", "kidney cyst", ("renal cyst",)),
+        "iliac_artery": ("iliac arteries", "iliac artery", ()),
+        "iliac_vena": ("iliac veins", "iliac vein", ("iliac vena",)),
+        "common_carotid_artery": ("common carotid arteries", "common carotid artery", ("carotid",)),
+        "subclavian_artery": ("subclavian arteries", "subclavian artery", ()),
+        "brachiocephalic_vein": ("brachiocephalic veins", "brachiocephalic vein", ()),
+    }
+    for base, (both, single, synonyms) in paired.items():
+        add(both, [f"{base}_left", f"{base}_right"], single, *synonyms)
+        for side in ("left", "right"):
+            add(f"{side} {single}", [f"{base}_{side}"], *(f"{side} {s}" for s in synonyms))
+    for side in ("left", "right"):
+        add(f"{side} gluteal muscles", [f"gluteus_{m}_{side}" for m in ("maximus", "medius", "minimus")],
+            f"{side} gluteal", f"{side} gluteus", f"{side} buttock")
+    add("gluteal muscles", [f"gluteus_{m}_{s}" for m in ("maximus", "medius", "minimus")
+                            for s in ("left", "right")], "gluteal", "gluteus", "buttock")
+
+    # Ribs.
+    add("ribs", [f"rib_{s}_{n}" for s in ("left", "right") for n in range(1, 13)],
+        "rib cage", "ribcage", "thoracic cage")
+    for side in ("left", "right"):
+        add(f"{side} ribs", [f"rib_{side}_{n}" for n in range(1, 13)], f"{side} rib cage")
+        for n in range(1, 13):
+            add(f"{side} rib {n}", [f"rib_{side}_{n}"], f"{side} {n} rib")
+    for n in range(1, 13):
+        add(f"rib {n}", [f"rib_left_{n}", f"rib_right_{n}"], f"{n} rib")
+    add("costal cartilages", ["costal_cartilages"], "costal cartilage", "rib cartilage")
+
+    # Lungs.
+    lobes = {
+        ("left", "upper"): "lung_upper_lobe_left", ("left", "lower"): "lung_lower_lobe_left",
+        ("right", "upper"): "lung_upper_lobe_right", ("right", "middle"): "lung_middle_lobe_right",
+        ("right", "lower"): "lung_lower_lobe_right",
+    }
+    add("lungs", lobes.values(), "pulmonary")
+    for side in ("left", "right"):
+        add(f"{side} lung", [s for (sd, _), s in lobes.items() if sd == side])
+    for part in ("upper", "lower"):
+        add(f"{part} lobes", [lobes["left", part], lobes["right", part]], f"{part} lobe", f"{part} lung lobe")
+    for (side, part), name in lobes.items():
+        abbreviation = f"{side[0]}{part[0]}l"
+        add(f"{side} {part} lobe", [name], f"{side} lung {part} lobe", f"{part} lobe {side} lung",
+            abbreviation)
+
+    # Single structures with synonyms.
+    singles = {
+        "heart": ("heart", "cardiac"), "aorta": ("aorta", "aortic"), "liver": ("liver", "hepatic"),
+        "spleen": ("spleen", "splenic"), "stomach": ("stomach", "gastric"), "pancreas": ("pancreas",),
+        "gallbladder": ("gallbladder", "gall bladder"), "duodenum": ("duodenum",),
+        "small_bowel": ("small bowel", "small intestine", "ileum", "jejunum"),
+        "colon": ("colon", "large bowel", "large intestine"),
+        "urinary_bladder": ("urinary bladder", "bladder"), "prostate": ("prostate", "prostate gland"),
+        "esophagus": ("esophagus", "gullet"), "trachea": ("trachea", "airway"),
+        "thyroid_gland": ("thyroid gland", "thyroid"), "spinal_cord": ("spinal cord", "cord"),
+        "sternum": ("sternum",), "brain": ("brain",), "skull": ("skull", "cranium"),
+        "pulmonary_vein": ("pulmonary vein",), "brachiocephalic_trunk": ("brachiocephalic trunk",),
+        "atrial_appendage_left": ("left atrial appendage", "atrial appendage"),
+        "superior_vena_cava": ("superior vena cava", "svc"),
+        "inferior_vena_cava": ("inferior vena cava", "ivc"),
+        "portal_vein_and_splenic_vein": ("portal and splenic veins", "portal vein", "portal vein and "
+                                         "splenic vein"),
+    }
+    for name, (phrase, *alias) in singles.items():
+        add(phrase, [name], *alias)
+    add("bowel", ["small_bowel", "duodenum", "colon"], "intestine", "gut")
+    return groups, aliases
+
+
+# ----------------------------------------------------------------------------------------- vocabulary
+class UnknownPromptError(ValueError):
+    """A prompt that names no known structure or group.
+
+    Attributes
+    ----------
+    prompt : str
+        The prompt as given.
+    suggestions : list of str
+        The closest known canonical prompts, best first.
+    """
+
+    def __init__(self, prompt: str, suggestions: list[str], reason: str = "unknown anatomy") -> None:
+        self.prompt = prompt
+        self.suggestions = list(suggestions)
+        closest = ", ".join(repr(s) for s in self.suggestions) or "none"
+        super().__init__(f"prompt: {reason} {prompt!r}; closest known prompts: {closest}")
+
+
+class Vocabulary:
+    """Prompts -> TotalSegmentator structure sets, with user-registered groups.
+
+    ``Vocabulary()`` holds the built-in prompts (see the module docstring). Instances are independent:
+    `register` on one never changes another; `copy` snapshots one.
+    """
+
+    def __init__(self) -> None:
+        groups, aliases = _builtin_groups()
+        self._groups: dict[str, frozenset[str]] = {}
+        self._keys: dict[str, str] = {}  # normalized phrase -> canonical phrase
+        self._builtin: frozenset[str] = frozenset(groups)
+        self._registered: set[str] = set()
+        for phrase, structures in groups.items():
+            unknown = structures - STRUCTURES
+            if unknown:  # a bug in the tables above, not a user error
+                raise RuntimeError(f"built-in prompt {phrase!r} names unknown structures {sorted(unknown)}")
+            self._groups[phrase] = structures
+            self._keys[normalize(phrase)] = phrase
+        for alias, phrase in aliases.items():
+            self._keys.setdefault(normalize(alias), phrase)
+        # Every structure name is a prompt for itself ("vertebrae_L3", "femur_left"), unless a phrase
+        # with the same words already means a group (e.g. "sacrum" = sacrum + S1).
+        by_set: dict[frozenset[str], str] = {}
+        for phrase, structures in self._groups.items():
+            by_set.setdefault(structures, phrase)
+        for name in sorted(STRUCTURES):
+            key = normalize(name.replace("_", " "))
+            if key in self._keys:
+                continue
+            phrase = by_set.get(frozenset({name}))
+            if phrase is None:
+                phrase = name.replace("_", " ")
+                self._groups[phrase] = frozenset({name})
+            self._keys[key] = phrase
+        self._bags = self._build_bags()
+
+    def copy(self) -> Vocabulary:
+        """An independent copy (same built-ins and registrations)."""
+        new = Vocabulary.__new__(Vocabulary)
+        new._groups = dict(self._groups)
+        new._keys = dict(self._keys)
+        new._builtin = self._builtin
+        new._registered = set(self._registered)
+        new._bags = dict(self._bags)
+        return new
+
+    def _build_bags(self) -> dict[tuple[str, ...], str | None]:
+        bags: dict[tuple[str, ...], str | None] = {}
+        for key, phrase in self._keys.items():
+            bag = _bag(key)
+            if bag in bags and bags[bag] is not None and self._groups[bags[bag]] != self._groups[phrase]:
+                bags[bag] = None  # two different sets share these words: word order matters here
+            else:
+                bags.setdefault(bag, phrase)
+        return bags
+
+    # ------------------------------------------------------------------ lookup
+    def _lookup(self, key: str) -> str | None:
+        if key in self._keys:
+            return self._keys[key]
+        return self._bags.get(_bag(key))
+
+    def _canonical_parts(self, prompt: str) -> list[str]:
+        key = normalize(prompt)
+        if not key:
+            raise UnknownPromptError(prompt, self.suggest(prompt), "no anatomical words in")
+        phrase = self._lookup(key)
+        if phrase is not None:
+            return [phrase]
+        words = key.split()
+        level_range = self._level_range(words)
+        if level_range is not None:
+            return level_range
+        if "and" in words:
+            parts, current = [], []
+            for word in [*words, "and"]:
+                if word == "and":
+                    if current:
+                        parts.append(" ".join(current))
+                    current = []
+                else:
+                    current.append(word)
+            found = [self._lookup(p) for p in parts]
+            if parts and all(f is not None for f in found):
+                return [f for f in found if f is not None]
+        raise UnknownPromptError(prompt, self.suggest(prompt))
+
+    def _level_range(self, words: list[str]) -> list[str] | None:
+        # "l3 l5", "l3 to l5", "l3 through l5" -> L3, L4, L5 (same region, ascending).
+        words = [w for w in words if w not in ("to", "through", "thru", "until", "vertebra")]
+        if len(words) != 2:
+            return None
+        a, b = (re.fullmatch(r"([ctl])(\d+)", w) for w in words)
+        if not a or not b or a.group(1) != b.group(1):
+            return None
+        letter, lo, hi = a.group(1), int(a.group(2)), int(b.group(2))
+        if not 1 <= lo < hi <= _LEVELS[letter]:
+            return None
+        return [f"{letter}{n} vertebra" for n in range(lo, hi + 1)]
+
+    def resolve(self, prompt: str) -> frozenset[str]:
+        """The structures a prompt names.
+
+        Parameters
+        ----------
+        prompt : str
+            Free text, case- and punctuation-insensitive ("Lower lumbar vertebrae", "the left thigh bone",
+            "L4 vertebra bone", "rib 5", "liver and spleen", "L3-L5").
+
+        Returns
+        -------
+        frozenset of str
+            TotalSegmentator v2 structure names (a subset of `STRUCTURES`), never empty.
+
+        Raises
+        ------
+        UnknownPromptError
+            (a ValueError) when nothing matches; its message lists the closest known prompts.
+        """
+        out: frozenset[str] = frozenset()
+        for phrase in self._canonical_parts(prompt):
+            out |= self._groups[phrase]
+        return out
+
+    def canonical(self, prompt: str) -> str:
+        """The canonical (lower-case) phrase of a prompt.
+
+        ``canonical("The left thigh bone") == "left femur"``.
+
+        A conjunction or level range gives its parts joined by " and ". Raises `UnknownPromptError` like
+        `resolve`.
+        """
+        return " and ".join(self._canonical_parts(prompt))
+
+    def suggest(self, prompt: str, n: int = 5) -> list[str]:
+        """Up to `n` canonical prompts closest to `prompt` (difflib ratio on normalized words), best first."""
+        if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"n: expected a positive int, got {n!r}")
+        key = normalize(prompt)
+        matches = difflib.get_close_matches(key, list(self._keys), n=max(4 * n, 20), cutoff=0.3)
+        out: list[str] = []
+        for match in matches:
+            phrase = self._keys[match]
+            if phrase not in out:
+                out.append(phrase)
+        return out[:n]
+
+    def known_prompts(self) -> list[str]:
+        """Every canonical phrase (built-in and registered), sorted."""
+        return sorted(self._groups)
+
+    # ------------------------------------------------------------------ user groups
+    def register(self, name: str, structures: Iterable[str], *, replace: bool = False) -> None:
+        """Add a user group: prompt `name` will resolve to `structures`.
+
+        Parameters
+        ----------
+        name : str
+            The prompt; matched after normalization like the built-ins. It may not shadow a built-in
+            prompt or alias; an earlier registration under the same normalized name needs ``replace=True``.
+        structures : iterable of str
+            TotalSegmentator structure names (each in `STRUCTURES`), at least one. A single str is
+            rejected (it would be read as characters): pass ``[name]``.
+        """
+        if not isinstance(name, str):
+            raise TypeError(f"name: expected a str, got {type(name).__name__}")
+        key = normalize(name)
+        if not key:
+            raise ValueError(f"name: expected a prompt with anatomical words, got {name!r}")
+        if isinstance(structures, str) or not isinstance(structures, Iterable):
+            raise TypeError(
+                f"structures: expected an iterable of structure names (not a str), got {structures!r}"
+            )
+        members = list(structures)
+        bad = [s for s in members if not isinstance(s, str) or s not in STRUCTURES]
+        if bad:
+            hints = {str(b): difflib.get_close_matches(str(b), sorted(STRUCTURES), n=3) for b in bad}
+            raise ValueError(f"structures: unknown TotalSegmentator names {bad!r} (closest: {hints})")
+        if not members:
+            raise ValueError("structures: expected at least one structure name, got none")
+        existing = self._keys.get(key)
+        if existing is not None and (existing not in self._registered or not replace):
+            kind = "a registered" if existing in self._registered else "a built-in"
+            hint = " (pass replace=True)" if existing in self._registered else ""
+            raise ValueError(f"name: {name!r} is already {kind} prompt ({existing!r}){hint}")
+        if existing is not None:
+            self.unregister(existing)
+        phrase = key
+        self._groups[phrase] = frozenset(members)
+        self._keys[key] = phrase
+        self._registered.add(phrase)
+        self._bags = self._build_bags()
+
+    def unregister(self, name: str) -> None:
+        """Remove a group added by `register` (built-in prompts cannot be removed)."""
+        key = normalize(name)
+        phrase = self._keys.get(key)
+        if phrase is None or phrase not in self._registered:
+            raise ValueError(f"name: {name!r} is not a registered user group")
+        del self._groups[phrase]
+        del self._keys[key]
+        self._registered.discard(phrase)
+        self._bags = self._build_bags()
+
+    @property
+    def registered(self) -> frozenset[str]:
+        """The canonical phrases of the user-registered groups."""
+        return frozenset(self._registered)
+
+    def __contains__(self, prompt: object) -> bool:
+        if not isinstance(prompt, str):
+            return False
+        try:
+            self._canonical_parts(prompt)
+        except UnknownPromptError:
+            return False
+        return True
+
+    def __repr__(self) -> str:
+        return f"Vocabulary({len(self._groups)} prompts, {len(self._registered)} registered)"
+
+
+_DEFAULT = Vocabulary()
+
+
+def default_vocabulary() -> Vocabulary:
+    """The instance the module-level functions use."""
+    return _DEFAULT
+
+
+def resolve(prompt: str) -> frozenset[str]:
+    """`Vocabulary.resolve` on the default vocabulary."""
+    return _DEFAULT.resolve(prompt)
+
+
+def canonical(prompt: str) -> str:
+    """`Vocabulary.canonical` on the default vocabulary."""
+    return _DEFAULT.canonical(prompt)
+
+
+def suggest(prompt: str, n: int = 5) -> list[str]:
+    """`Vocabulary.suggest` on the default vocabulary."""
+    return _DEFAULT.suggest(prompt, n)
+
+
+def known_prompts() -> list[str]:
+    """`Vocabulary.known_prompts` on the default vocabulary."""
+    return _DEFAULT.known_prompts()
+
+
+def register(name: str, structures: Iterable[str], *, replace: bool = False) -> None:
+    """`Vocabulary.register` on the default vocabulary (undo with `unregister`)."""
+    _DEFAULT.register(name, structures, replace=replace)
+
+
+def unregister(name: str) -> None:
+    """`Vocabulary.unregister` on the default vocabulary."""
+    _DEFAULT.unregister(name)

@@ -1,0 +1,229 @@
+"""The `fluorotwin` command line: ``demo | bench | eval | command``.
+
+Every sub-command takes ``--device cpu|cuda``, ``--seed`` and ``--output DIR``; ``fluorotwin --debug ...``
+shows the full traceback of an error, which is otherwise printed as one line with the fix. Progress bars
+(tqdm, the `progress` extra) appear on anything longer than a few seconds when tqdm is installed and
+stderr is a terminal; ``--quiet`` turns them off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from .demo import DEFAULT_PROMPTS, format_table, progress
+
+
+class CliError(Exception):
+    """An error whose message already says what to do; printed as one line."""
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _device(name: str) -> str:
+    import torch
+
+    if name == "cuda" and not torch.cuda.is_available():
+        raise CliError("--device cuda: no CUDA device is available to torch here; use --device cpu")
+    return name
+
+
+def _output(path: str) -> Path:
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise CliError(f"--output {path}: cannot create the folder ({error.strerror}); choose a writable "
+                       "path") from error
+    return out
+
+
+def _common(parser: argparse.ArgumentParser, output: str) -> None:
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                        help="where tensors and kernels run (default: cpu)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
+    parser.add_argument("--output", default=output, metavar="DIR",
+                        help=f"folder for tables, JSON and figures (default: {output})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    # SUPPRESS keeps `fluorotwin --debug demo` working: the sub-command would otherwise reset it to False.
+    parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show the full traceback of an error")
+
+
+# ---------------------------------------------------------------------------------------------- demo
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    result = run_demo(_output(args.output), prompts=args.prompts, seed=args.seed, device=_device(args.device),
+                      severity=args.severity, image_size=args.image_size, spacing_mm=args.spacing_mm,
+                      figure=not args.no_figure, show_progress=not args.quiet)
+    print(format_table(result.rows))
+    for path in result.files:
+        print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- bench
+def _benchmarks_dir(path: str | None) -> Path:
+    candidates = [Path(path)] if path else [Path.cwd() / "benchmarks", Path(__file__).resolve().parents[1] / "benchmarks"]
+    for candidate in candidates:
+        if candidate.is_dir() and any(candidate.glob("bench_*.py")):
+            return candidate
+    where = ", ".join(str(c) for c in candidates)
+    raise CliError(f"--benchmarks: no bench_*.py scripts found in {where}; run from a fluorotwin checkout "
+                   "or pass --benchmarks DIR")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    folder = _benchmarks_dir(args.benchmarks)
+    scripts = sorted(folder.glob("bench_*.py"))
+    if args.only:
+        scripts = [s for s in scripts if any(name in s.stem for name in args.only)]
+        if not scripts:
+            raise CliError(f"--only {' '.join(args.only)}: matches none of the benchmarks in {folder}")
+    out = _output(args.output)
+    _device(args.device)
+    summary = []
+    for script in progress(scripts, desc="benchmarks", enabled=not args.quiet):
+        json_path = out / f"{script.stem}.json"
+        command = [sys.executable, str(script), "--size", args.size, "--device", args.device,
+                   "--seed", str(args.seed), "--json", str(json_path)]
+        start = time.perf_counter()
+        completed = subprocess.run(command, capture_output=True, text=True, check=False)
+        seconds = time.perf_counter() - start
+        print(f"## {script.stem} ({seconds:.1f} s)")
+        print(completed.stdout.rstrip())
+        if completed.returncode != 0:
+            last = (completed.stderr.strip().splitlines() or ["(no message)"])[-1]
+            raise CliError(f"{script.name} failed (exit {completed.returncode}): {last}; rerun it alone with "
+                           f"`{' '.join(command)}` to see the full output")
+        summary.append({"benchmark": script.stem, "seconds": seconds, "json": str(json_path)})
+    (out / "bench_summary.json").write_text(json.dumps({"size": args.size, "runs": summary}, indent=2))
+    print(f"wrote {out / 'bench_summary.json'}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- eval
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .demo import run_evaluation
+
+    files = run_evaluation(_output(args.output), phantoms=args.phantoms, prompts=args.prompts, rules=args.rules,
+                           trials=args.trials, workers=args.workers, scheduler=args.scheduler,
+                           seed=args.seed, device=_device(args.device), severity=args.severity,
+                           show_progress=not args.quiet)
+    for path in files:
+        print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- command
+def _cmd_command(args: argparse.Namespace) -> int:
+    from .demo import run_command_session
+
+    if args.model and not args.llm_url:
+        raise CliError("--model needs --llm-url (the OpenAI-compatible endpoint, e.g. http://localhost:8000/v1)")
+    api_key = os.environ.get(args.api_key_env) if args.api_key_env else None
+    lines = None
+    if args.script:
+        script = Path(args.script)
+        if not script.is_file():
+            raise CliError(f"--script {args.script}: no such file")
+        lines = [line for line in script.read_text().splitlines() if line.strip()]
+    run_command_session(_output(args.output), llm_url=args.llm_url, model=args.model, api_key=api_key,
+                        seed=args.seed, device=_device(args.device), lines=lines)
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the `fluorotwin` command (exposed for documentation and tests)."""
+    parser = argparse.ArgumentParser(
+        prog="fluorotwin",
+        description="3D localization of named anatomy from a few C-arm X-ray images: demo, benchmarks, "
+                    "evaluation and the command layer.",
+        epilog="Run `fluorotwin <command> --help` for each command's options.")
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks of errors")
+    sub = parser.add_subparsers(dest="command", metavar="{demo,bench,eval,command}", required=True)
+
+    demo = sub.add_parser("demo", help="localize anatomy in 3D on the embedded phantom (< 1 minute)",
+                          description="Acquire a short simulated sequence (AP, lateral, oblique) of the "
+                                      "embedded torso phantom, localize prompts in 3D with the digital twin, "
+                                      "print the errors and write a figure.")
+    _common(demo, "demo_output")
+    demo.add_argument("--prompts", nargs="+", default=list(DEFAULT_PROMPTS), metavar="PROMPT",
+                      help=f"anatomy to localize (default: {', '.join(DEFAULT_PROMPTS)})")
+    demo.add_argument("--severity", type=float, default=0.0,
+                      help="segmentation error strength of the oracle (0 = exact masks; default: 0)")
+    demo.add_argument("--image-size", type=int, default=256, help="image side in pixels (default: 256)")
+    demo.add_argument("--spacing-mm", type=float, default=3.0, help="phantom voxel size in mm (default: 3)")
+    demo.add_argument("--no-figure", action="store_true", help="skip the figure (no matplotlib needed)")
+    demo.set_defaults(func=_cmd_demo)
+
+    bench = sub.add_parser("bench", help="run the benchmark suite and write JSON",
+                           description="Run benchmarks/bench_*.py at a size, print their tables and write "
+                                       "one JSON per benchmark plus bench_summary.json.")
+    _common(bench, "bench_output")
+    bench.add_argument("--size", choices=("smoke", "small", "full"), default="small",
+                       help="problem size (smoke: seconds, for CI; default: small)")
+    bench.add_argument("--only", nargs="+", metavar="NAME", help="run only benchmarks whose name contains NAME")
+    bench.add_argument("--benchmarks", metavar="DIR", help="folder of bench_*.py (default: ./benchmarks)")
+    bench.set_defaults(func=_cmd_bench)
+
+    evaluate = sub.add_parser("eval", help="the paper's evaluation protocol on phantoms",
+                              description="Post-hoc evaluation over view subsets (the paper's protocol): "
+                                          "per-prompt centroid error and bbox precision/recall, as CSV, "
+                                          "JSON and a plot per metric beside the paper's values.")
+    _common(evaluate, "eval_output")
+    evaluate.add_argument("--phantoms", type=int, default=2, help="number of phantom seeds (default: 2)")
+    evaluate.add_argument("--prompts", nargs="+", metavar="PROMPT", help="prompts (default: the paper's)")
+    evaluate.add_argument("--rules", nargs="+", default=["paper"], choices=("paper", "mean", "vote"),
+                          help="fusion rules to compare (default: paper)")
+    evaluate.add_argument("--trials", type=int, default=4, help="view subsets per phantom (default: 4)")
+    evaluate.add_argument("--severity", type=float, default=1.0,
+                          help="oracle segmentation error strength (default: 1, calibrated to the paper)")
+    evaluate.add_argument("--workers", type=int, default=1, help="local worker processes (default: 1)")
+    evaluate.add_argument("--scheduler", metavar="ADDRESS",
+                          help="Dask scheduler address (tcp://host:8786); needs fluorotwin[dask]")
+    evaluate.set_defaults(func=_cmd_eval)
+
+    command = sub.add_parser("command", help="interactive session: text commands drive a simulated C-arm",
+                             description="Type commands (\"show me the lateral view of the sacrum\", "
+                                         "\"collimate on the liver\"); each reply and the images it "
+                                         "produces are written to --output. Ctrl-D or 'quit' ends it.")
+    _common(command, "command_output")
+    command.add_argument("--llm-url", metavar="URL", help="OpenAI-compatible endpoint (default: the embedded "
+                                                           "rule-based interpreter)")
+    command.add_argument("--model", help="model name at --llm-url")
+    command.add_argument("--api-key-env", metavar="VAR", default="OPENAI_API_KEY",
+                         help="environment variable holding the API key (default: OPENAI_API_KEY)")
+    command.add_argument("--script", metavar="FILE", help="read commands from FILE instead of the terminal")
+    command.set_defaults(func=_cmd_command)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `fluorotwin` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("fluorotwin: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # one readable line instead of a traceback, unless --debug
+        if args.debug:
+            raise
+        message = " ".join((str(error) or type(error).__name__).split())
+        kind = "" if isinstance(error, CliError) else f"{type(error).__name__}: "
+        print(f"fluorotwin {args.command}: error: {kind}{message} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

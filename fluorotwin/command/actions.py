@@ -1,0 +1,249 @@
+"""Machine-readable actions for the C-arm assistant: pydantic models and one discriminated union.
+
+Low-level actions drive the device directly (`move`, `acquire`, `stop`, `reset`, `open_collimation`);
+high-level actions go through the digital twin (`highlight`, `collimate`, `view`); `none` is the reply to
+speech that is not a command. Each model carries its wire syntax, a description and worked examples as
+class variables: `fluorotwin.command.protocol` generates the LLM instruction text from them, so the
+models are the single source of truth of the protocol.
+
+Sign convention of `move` (DICOM positioner angles, world = LPS):
+
+* ``primary``: degrees, LAO positive / RAO negative (rotation about the patient's long axis);
+* ``secondary``: degrees, cranial positive / caudal negative;
+* ``lateral``: mm, toward the patient's left positive (world +x);
+* ``longitudinal``: mm, toward the head positive (world +z);
+* ``vertical``: mm, up (anterior for a supine patient, world -y) positive.
+
+Translations move the imaging isocentre relative to the patient.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, ClassVar, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
+
+#: Axes measured in degrees; the others are translations in mm.
+ANGULAR_AXES = frozenset({"primary", "secondary"})
+
+Axis = Literal["primary", "secondary", "lateral", "longitudinal", "vertical"]
+ViewName = Literal["ap", "lateral", "current"]
+
+#: The prompt that means "the anatomy the session is currently about".
+CURRENT = "current"
+
+
+def _check_prompt(value: str) -> str:
+    text = " ".join(value.split())
+    if not text:
+        raise ValueError("prompt: expected a non-empty anatomy description, got an empty string")
+    if ";" in text:
+        raise ValueError(f"prompt: expected no ';' (the field separator), got {value!r}")
+    return text
+
+
+#: An anatomy description: whitespace collapsed, non-empty, no ';'.
+Prompt = Annotated[str, AfterValidator(_check_prompt)]
+
+
+class _Action(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    #: Wire syntax, with the argument names of the fields.
+    syntax: ClassVar[str]
+    #: What the action does, for the LLM instruction text.
+    description: ClassVar[str]
+    #: Worked examples: (user utterance, wire reply).
+    examples: ClassVar[tuple[tuple[str, str], ...]] = ()
+
+
+class Move(_Action):
+    """Move one axis of the C-arm by (relative) or to (absolute) a signed amount.
+
+    Parameters
+    ----------
+    axis : {"primary", "secondary", "lateral", "longitudinal", "vertical"}
+        Angles in degrees for primary (LAO+/RAO-) and secondary (cranial+/caudal-); translations of the
+        isocentre in mm for lateral (patient's left +), longitudinal (head +) and vertical (up +).
+    amount : float
+        Degrees or mm, signed as above.
+    relative : bool
+        True: move by `amount` from the current pose; False: move to `amount`.
+    """
+
+    kind: Literal["move"] = "move"
+    axis: Axis = Field(description="primary (LAO+/RAO-, degrees) | secondary (cranial+/caudal-, degrees) | "
+                       "lateral (patient's left+, mm) | longitudinal (head+, mm) | vertical (up+, mm)")
+    amount: float = Field(allow_inf_nan=False,
+                          description="signed number, degrees for angles and mm for translations")
+    relative: bool = Field(True, description="a plain number moves by the amount; a leading '=' moves to it")
+
+    syntax: ClassVar[str] = "action;move;axis;amount   or   action;move;axis;=amount"
+    description: ClassVar[str] = (
+        "A `move` action moves one axis of the C-arm. A plain `amount` moves BY that amount from the current "
+        "position; `=amount` moves TO that absolute position. Angles are in degrees, translations in mm "
+        "(convert cm to mm). Signs: primary LAO positive, RAO negative; secondary cranial positive, caudal "
+        "negative; lateral toward the patient's left positive; longitudinal toward the head positive; "
+        "vertical up positive. 'Roll over' and 'rotate' mean the primary axis, 'tilt' the secondary axis."
+    )
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("Roll over 30 degrees", "action;move;primary;30"),
+        ("Rotate 15 degrees RAO", "action;move;primary;-15"),
+        ("Tilt ten degrees caudal", "action;move;secondary;-10"),
+        ("Go to 45 LAO", "action;move;primary;=45"),
+        ("Move 2 cm toward the feet", "action;move;longitudinal;-20"),
+    )
+
+    @property
+    def unit(self) -> str:
+        """'deg' for angular axes, 'mm' for translations."""
+        return "deg" if self.axis in ANGULAR_AXES else "mm"
+
+
+class Acquire(_Action):
+    """Acquire one X-ray image at the current pose (emits radiation)."""
+
+    kind: Literal["acquire"] = "acquire"
+
+    syntax: ClassVar[str] = "action;acquire"
+    description: ClassVar[str] = "An `acquire` action takes one X-ray image at the current position."
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Take a shot", "action;acquire"),)
+
+
+class Stop(_Action):
+    """Stop all motion and radiation now; the other actions of the same command are dropped."""
+
+    kind: Literal["stop"] = "stop"
+
+    syntax: ClassVar[str] = "action;stop"
+    description: ClassVar[str] = ("A `stop` action halts all motion and radiation immediately. Use it for "
+                                  "'stop', 'halt', 'abort', 'wait'.")
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Stop!", "action;stop"),)
+
+
+class Reset(_Action):
+    """Return the C-arm to its home pose (AP, home isocentre) and open the collimation."""
+
+    kind: Literal["reset"] = "reset"
+
+    syntax: ClassVar[str] = "action;reset"
+    description: ClassVar[str] = "A `reset` action returns the C-arm to its home position."
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Go back to the home position", "action;reset"),)
+
+
+class OpenCollimation(_Action):
+    """Open the collimator to the full detector field."""
+
+    kind: Literal["open_collimation"] = "open_collimation"
+
+    syntax: ClassVar[str] = "action;open_collimation"
+    description: ClassVar[str] = ("An `open_collimation` action opens the collimator to the full field. "
+                                  "Closing the collimator onto a structure is the `collimate` action.")
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("Open the collimator all the way", "action;open_collimation"),
+    )
+
+
+class Highlight(_Action):
+    """Show the segmentation of an anatomy on the current image.
+
+    Parameters
+    ----------
+    prompt : str
+        Anatomy description for the segmentation model, or ``"current"`` for the session's anatomy.
+    """
+
+    kind: Literal["highlight"] = "highlight"
+    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+
+    syntax: ClassVar[str] = "action;highlight;prompt"
+    description: ClassVar[str] = (
+        "A `highlight` action shows the segmentation of an anatomy on the current image, where `prompt` is a "
+        "concise description of the desired anatomy or structure, derived from the user input, to be used "
+        "as a language prompt for a segmentation model."
+    )
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("Show me the right lung", "action;highlight;right lung"),
+    )
+
+
+class Collimate(_Action):
+    """Collimate onto an anatomy localized by the digital twin.
+
+    Parameters
+    ----------
+    prompt : str
+        Anatomy description, or ``"current"`` for the session's anatomy.
+    """
+
+    kind: Literal["collimate"] = "collimate"
+    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+
+    syntax: ClassVar[str] = "action;collimate;prompt"
+    description: ClassVar[str] = (
+        "A `collimate` action closes the collimator onto an anatomy, where `prompt` is a concise description "
+        "of the desired anatomy or structure. If the user refers to the anatomy already being discussed, use "
+        "`prompt=current`. 'Focus in on', 'cone down to' and 'collimate to' all mean `collimate`."
+    )
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("Focus in on the lower lumbar vertebrae", "action;collimate;lower lumbar vertebrae"),
+        ("Now collimate to it", "action;collimate;current"),
+    )
+
+
+class ViewAction(_Action):
+    """Move the C-arm to a view of an anatomy found by the digital twin (patient-specific viewfinding).
+
+    Parameters
+    ----------
+    view_name : {"ap", "lateral", "current"}
+        The orientation: AP, lateral, or the current orientation (re-centred on the anatomy).
+    prompt : str
+        Anatomy description, or ``"current"`` for the session's anatomy.
+    """
+
+    kind: Literal["view"] = "view"
+    view_name: ViewName = Field(description="ap | lateral | current")
+    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+
+    syntax: ClassVar[str] = "action;view;view_name;prompt"
+    description: ClassVar[str] = (
+        "A `view` action requests a specific view, where `view_name={ap|lateral|current}` and `prompt` is "
+        "derived from the user input to be used as a language prompt for a segmentation model. `prompt` "
+        "should be a concise description of the desired anatomy or structure. If no anatomy is specified, "
+        "use `prompt=current`."
+    )
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("Give me a lateral view of the sacrum", "action;view;lateral;sacrum"),
+        ("Centre on the heart", "action;view;current;heart"),
+        ("Go to AP", "action;view;ap;current"),
+    )
+
+
+class NoAction(_Action):
+    """The reply to speech that is not a command for the system."""
+
+    kind: Literal["none"] = "none"
+
+    syntax: ClassVar[str] = "action;none"
+    description: ClassVar[str] = ("A `none` action means the speech was not a command for you (conversation, "
+                                  "questions to colleagues). It must be the only action of its reply.")
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Can you pass me the drill?", "action;none"),)
+
+
+#: Every action, discriminated on `.kind`.
+Action = Annotated[
+    Move | Acquire | Stop | Reset | OpenCollimation | Highlight | Collimate | ViewAction | NoAction,
+    Field(discriminator="kind"),
+]
+
+#: The action models in protocol order (the order of the instruction text).
+ACTION_MODELS: tuple[type[_Action], ...] = (
+    Move, Acquire, Stop, Reset, OpenCollimation, Highlight, Collimate, ViewAction, NoAction,
+)
+
+#: Validates a dict (e.g. JSON) into the right action model: `ACTION_ADAPTER.validate_python({...})`.
+ACTION_ADAPTER: TypeAdapter = TypeAdapter(Action)
+
+#: Actions that move the device or emit radiation, and so pass the assistant's confirmation hook.
+DEVICE_KINDS = frozenset({"move", "acquire", "reset", "view"})

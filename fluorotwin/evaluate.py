@@ -1,0 +1,811 @@
+"""The paper's post-hoc evaluation at scale, and the comparison of fusion configurations.
+
+`paper_protocol(phantoms, prompts)` reproduces the digital-twin experiment of Killeen et al. on phantoms:
+per phantom, a session of unique views (46 in the paper); each view in turn is the primary ("current")
+view, with randomly drawn additional views for n = 2..5 views in all (1990 subsets in the paper); the
+oracle segmenter, calibrated to the paper's per-prompt FluoroSAM DICE (Table 1), segments every view;
+prompts whose oracle DICE exceeds 0.3 are evaluated wherever the current image shows them. Per prompt and
+fusion configuration it reports the 3D centroid error and the 3D box precision and recall (Table 2), both
+box-to-box and voxel-wise (`fluorotwin.metrics`), with the ground truth restricted to the voxels the
+current image sees; and the single-image DICE and 2D centroid error (Table 1).
+
+Speed (why the fusion here is not a loop over `backproject`)
+-----------------------------------------------------------
+Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 128² by default). Per
+primary view, the grid voxels it sees are projected into every view once and the logits of every prompt
+are sampled there once (bilinear, `align_corners=False`, edge pixels replicated: the convention of
+`backproject`); a subset is then a sum over its views of cached samples, and every configuration is
+evaluated on the same cached numbers. The voxel masks equal `backproject`'s voxel for voxel (tested). Box
+quantiles use per-axis weighted histograms of voxel indices, and voxel-wise box counts use summed-volume
+tables of the ground truth, so each configuration costs a few vector operations per subset.
+
+Parallelism and determinism
+---------------------------
+One task per (phantom, primary view) runs on any `concurrent.futures.Executor` (a process pool by
+default; `dask.distributed.Client(...).get_executor()`; Ray's executor). Subsets are drawn in the caller
+from `seed`, tasks are pure functions of their inputs and results are gathered by task index, so the
+result is the same for a seed whatever the executor or the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy import ndimage
+
+from .geometry.camera import Camera
+from .grid import VoxelGrid
+from .segment.oracle import Calibration, OracleSegmenter, calibrate, dice_2d
+from .segment.protocol import check_prompts
+from .twin import PAPER, FusionConfig, triangulate
+from .views import View
+
+_REFERENCE = os.path.join(os.path.dirname(__file__), "data")
+_METRICS = ("centroid_error", "precision_box", "recall_box", "precision_voxel", "recall_voxel")
+
+#: The paper's Table 1 (FluoroSAM, single image): prompt -> (DICE mean, DICE std, 2D centroid error mean,
+#: std in mm). Killeen et al., supplement.
+PAPER_TABLE1: dict[str, tuple[float, float, float, float]] = {
+    "Vertebrae": (0.78, 0.15, 21.80, 24.04), "Lumbar vertebrae": (0.72, 0.18, 29.12, 35.00),
+    "Lower lumbar vertebrae": (0.68, 0.19, 37.57, 46.94), "Right lung": (0.67, 0.22, 42.18, 35.16),
+    "Femurs": (0.66, 0.17, 43.45, 29.83), "Thoracic vertebrae": (0.64, 0.20, 51.16, 43.23),
+    "Left femur bone": (0.64, 0.26, 41.39, 57.24), "Lungs": (0.64, 0.16, 45.96, 28.75),
+    "Spinal cord": (0.64, 0.24, 35.47, 32.48), "Left lung": (0.57, 0.22, 41.86, 17.36),
+    "Ribs": (0.54, 0.12, 50.62, 25.30), "Pelvis": (0.53, 0.16, 67.35, 41.86),
+    "Left ribs": (0.53, 0.12, 44.15, 29.74), "Left scapula bone": (0.53, 0.24, 38.03, 40.84),
+    "Right femur bone": (0.51, 0.33, 66.77, 77.62), "Left half of the pelvis": (0.51, 0.13, 69.75, 42.68),
+    "Right half of the pelvis": (0.50, 0.21, 66.92, 46.42), "Right scapula bone": (0.49, 0.15, 40.72, 22.21),
+    "Right ribs": (0.48, 0.21, 54.42, 50.28), "Left autochthon": (0.47, 0.24, 52.93, 40.06),
+    "Small bowel": (0.42, 0.20, 71.95, 48.55), "Right autochthon": (0.42, 0.25, 54.40, 36.07),
+    "Upper lumbar vertebrae": (0.42, 0.18, 77.13, 35.25), "Right gluteus maximus": (0.40, 0.23, 73.43, 78.34),
+    "Left gluteus minimus": (0.38, 0.23, 45.63, 44.00), "Left gluteus maximus": (0.35, 0.21, 72.05, 36.12),
+    "Sacrum": (0.35, 0.19, 62.85, 63.14), "Upper thoracic vertebrae": (0.35, 0.22, 141.87, 66.56),
+    "Urinary bladder": (0.34, 0.16, 37.76, 30.95), "Heart": (0.33, 0.19, 58.55, 24.90),
+    "Left gluteus medius": (0.32, 0.19, 72.97, 61.26), "Lower thoracic vertebrae": (0.27, 0.19, 159.99, 63.95),
+    "L5 vertebra bone": (0.25, 0.25, 50.71, 48.80), "Right clavicle bone": (0.25, 0.20, 46.99, 59.10),
+    "L3 vertebra bone": (0.21, 0.21, 53.86, 41.80), "Right kidney": (0.19, 0.09, 51.06, 23.15),
+    "Right gluteus minimus": (0.19, 0.19, 62.42, 41.89), "Left clavicle bone": (0.17, 0.18, 33.27, 24.40),
+    "Sternum bone": (0.17, 0.20, 70.62, 38.32), "L4 vertebra bone": (0.16, 0.15, 49.40, 38.92),
+    "Kidneys": (0.16, 0.09, 83.09, 30.16),
+}
+
+#: The paper's Table 2 (digital twin, 1990 subsets): prompt -> (centroid error mean, std mm, box precision
+#: mean, std, box recall mean, std).
+PAPER_TABLE2: dict[str, tuple[float, float, float, float, float, float]] = {
+    "Right femur bone": (27.50, 28.07, 0.17, 0.22, 0.77, 0.23),
+    "Right gluteus medius": (31.83, 8.97, 0.33, 0.39, 0.58, 0.41),
+    "Left gluteus minimus": (32.44, 15.87, 0.24, 0.18, 0.51, 0.20),
+    "Right gluteus minimus": (32.60, 7.19, 0.12, 0.07, 0.70, 0.27),
+    "Lumbar vertebrae": (35.28, 28.23, 0.30, 0.25, 0.84, 0.20),
+    "Urinary bladder": (35.29, 19.17, 0.25, 0.24, 0.44, 0.31),
+    "Spinal cord": (36.35, 26.84, 0.24, 0.22, 0.74, 0.29),
+    "Vertebrae": (37.77, 22.04, 0.32, 0.22, 0.82, 0.18),
+    "Left femur bone": (37.97, 30.08, 0.18, 0.17, 0.80, 0.24),
+    "Lower lumbar vertebrae": (40.27, 26.86, 0.26, 0.23, 0.81, 0.24),
+    "Thoracic vertebrae": (43.25, 30.24, 0.25, 0.25, 0.80, 0.25),
+    "Heart": (45.40, 19.16, 0.05, 0.06, 0.81, 0.30),
+    "Left gluteus medius": (47.11, 24.19, 0.28, 0.26, 0.68, 0.22),
+    "Right gluteus maximus": (49.00, 20.64, 0.20, 0.16, 0.62, 0.23),
+    "Sacrum": (49.19, 31.53, 0.25, 0.14, 0.46, 0.17),
+    "Right half of the pelvis": (49.53, 29.42, 0.29, 0.30, 0.65, 0.25),
+    "Right lung": (51.20, 25.85, 0.34, 0.23, 0.58, 0.22),
+    "Small bowel": (53.43, 24.87, 0.26, 0.19, 0.60, 0.22),
+    "Upper lumbar vertebrae": (53.67, 28.25, 0.14, 0.18, 0.93, 0.15),
+    "Left half of the pelvis": (53.98, 18.94, 0.21, 0.09, 0.73, 0.21),
+    "Left autochthon": (54.92, 19.04, 0.17, 0.22, 0.64, 0.27),
+    "Lungs": (55.24, 34.91, 0.35, 0.28, 0.54, 0.29),
+    "Femurs": (58.49, 33.84, 0.10, 0.08, 0.87, 0.19),
+    "Pelvis": (58.82, 34.77, 0.29, 0.19, 0.79, 0.21),
+    "Lower thoracic vertebrae": (61.17, 26.53, 0.23, 0.21, 0.57, 0.26),
+    "Colon": (62.85, 18.92, 0.33, 0.22, 0.50, 0.18),
+    "Upper thoracic vertebrae": (64.14, 16.54, 0.25, 0.04, 0.62, 0.19),
+    "Right autochthon": (64.55, 28.27, 0.23, 0.17, 0.57, 0.24),
+    "Left lung": (64.90, 28.98, 0.36, 0.26, 0.52, 0.32),
+    "Left ribs": (69.80, 33.14, 0.35, 0.26, 0.68, 0.24),
+    "Left scapula bone": (70.56, 58.55, 0.41, 0.33, 0.48, 0.29),
+    "Right ribs": (71.77, 44.00, 0.32, 0.29, 0.59, 0.25),
+    "Ribs": (76.16, 34.18, 0.35, 0.21, 0.73, 0.24),
+    "Left gluteus maximus": (78.10, 29.58, 0.14, 0.08, 0.73, 0.17),
+    "Liver": (89.05, 18.40, 0.16, 0.14, 0.85, 0.18),
+}
+#: The paper's averages over Table 2's prompts: (51.68 ± 30.84 mm, precision 0.26 ± 0.22, recall 0.70 ± 0.26).
+PAPER_AVERAGE = {"centroid_error": (51.68, 30.84), "precision_box": (0.26, 0.22), "recall_box": (0.70, 0.26)}
+
+
+# ============================================================================================ scene
+@dataclass
+class Scene:
+    """Everything the per-primary tasks need for one phantom (picklable, a few tens of MB).
+
+    Attributes
+    ----------
+    name : str
+    grid : VoxelGrid
+        The evaluation grid = the ground truth's grid (axis-aligned, positive spacing).
+    cameras : list of Camera
+        Per view, the camera of its logits (float64, CPU).
+    view_ids : list
+    prompts : tuple of str
+    logits : (V, P, h, w) float16 numpy
+        Oracle logits per view and prompt.
+    gt : (P, ceil(I J K / 8)) uint8
+        Ground-truth masks on `grid`, bit-packed (C order).
+    centroids_2d : (V, P, 2) float64
+        Probability-weighted centroid (u, v) of each view's positive pixels (NaN when none).
+    """
+
+    name: str
+    grid: VoxelGrid
+    cameras: list[Camera]
+    view_ids: list
+    prompts: tuple[str, ...]
+    logits: np.ndarray
+    gt: np.ndarray
+    centroids_2d: np.ndarray
+
+    def gt_mask(self, p: int) -> np.ndarray:
+        """(I J K,) bool: the ground truth of prompt p, flat."""
+        return np.unpackbits(self.gt[p], count=self.grid.num_voxels).astype(bool)
+
+
+def _axis_aligned(grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+    a = grid.world_from_index.numpy()
+    block = a[:3, :3]
+    if not np.allclose(block, np.diag(np.diag(block))) or not bool((np.diag(block) > 0).all()):
+        raise ValueError("grid: the evaluation needs an axis-aligned grid with positive spacing (LPS axes)")
+    return a[:3, 3].copy(), np.diag(block).copy()
+
+
+def positive_centroid(logits: np.ndarray) -> np.ndarray:
+    """(..., 2) probability-weighted (u, v) pixel centroid of the positive pixels of (..., h, w) logits.
+
+    NaN where a map has no positive pixel.
+    """
+    h, w = logits.shape[-2:]
+    p = 1.0 / (1.0 + np.exp(-logits.astype(np.float64)))
+    weight = np.where(logits > 0, p, 0.0)
+    total = weight.sum((-2, -1))
+    u = (weight * (np.arange(w) + 0.5)).sum((-2, -1))
+    v = (weight * (np.arange(h) + 0.5)[:, None]).sum((-2, -1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.stack([u / total, v / total], -1)
+
+
+def build_scene(
+    phantom: Any,
+    views: Sequence[View],
+    prompts: Sequence[str],
+    segmenter: OracleSegmenter,
+    *,
+    name: str = "phantom",
+) -> Scene:
+    """Segment every view for every prompt once and pack the ground truth (see `Scene`).
+
+    `phantom.mask(prompt)` must be a bool volume on `phantom.grid` (the evaluation grid).
+    """
+    prompts = check_prompts(prompts)
+    grid = phantom.grid
+    _axis_aligned(grid)
+    maps, cameras = [], []
+    for view in views:
+        lg = segmenter(view, list(prompts))
+        maps.append(lg.cpu().numpy().astype(np.float16))
+        size = tuple(lg.shape[-2:])
+        cameras.append((view.camera if size == view.camera.image_size else view.camera.resized(size))
+                       .to(dtype=torch.float64, device="cpu"))
+    logits = np.stack(maps)
+    gt = []
+    for prompt in prompts:
+        mask = phantom.mask(prompt)
+        mask = mask.cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
+        if mask.shape != grid.shape:
+            raise ValueError(f"phantom.mask({prompt!r}): expected the grid's shape {grid.shape}, got {mask.shape}")
+        gt.append(np.packbits(mask.astype(bool).reshape(-1)))
+    return Scene(name, grid, cameras, [v.view_id for v in views], prompts, logits, np.stack(gt),
+                 positive_centroid(logits.astype(np.float32)))
+
+
+# ============================================================================================ subsets
+def draw_subsets(
+    n_views: int, total: int = 2000, n_range: tuple[int, int] = (2, 5), seed: int = 0
+) -> list[list[tuple[int, ...]]]:
+    """Random view subsets per primary view: `result[i]` lists tuples (i, j1, ..., j_{n-1}).
+
+    About `total` subsets in all, spread evenly over primaries and over n in `n_range` (inclusive);
+    additional views are drawn without replacement and subsets are unique (as sets) per primary.
+    """
+    lo, hi = n_range
+    if not 2 <= lo <= hi or hi > n_views:
+        raise ValueError(f"n_range: expected 2 <= lo <= hi <= n_views = {n_views}, got {n_range}")
+    if total < 1:
+        raise ValueError(f"total: expected a positive number of subsets, got {total}")
+    rng = np.random.default_rng(seed)
+    cells = [(i, n) for i in range(n_views) for n in range(lo, hi + 1)]
+    per_cell = np.full(len(cells), total // len(cells))
+    per_cell[rng.permutation(len(cells))[: total % len(cells)]] += 1
+    out: list[list[tuple[int, ...]]] = [[] for _ in range(n_views)]
+    for (i, n), k in zip(cells, per_cell):
+        others = np.array([j for j in range(n_views) if j != i])
+        seen: set[tuple[int, ...]] = set()
+        limit = math.comb(len(others), n - 1)
+        while len(seen) < min(int(k), limit):
+            extra = tuple(sorted(int(j) for j in rng.choice(others, n - 1, replace=False)))
+            if extra not in seen:
+                seen.add(extra)
+                out[i].append((i, *extra))
+    return out
+
+
+# ============================================================================================ per primary
+@dataclass
+class _Cached:
+    values: np.ndarray  # (P, N) float32 logits at the candidate voxels
+    seen: np.ndarray  # (N,) bool
+
+
+def _sample_view(scene: Scene, j: int, points: torch.Tensor) -> _Cached:
+    cam = scene.cameras[j]
+    h, w = cam.image_size
+    uv, _ = cam.project(points)
+    seen = cam.contains(uv)
+    g = torch.stack([2 * uv[:, 0] / w - 1, 2 * uv[:, 1] / h - 1], -1).nan_to_num(0.0).to(torch.float32)
+    maps = torch.from_numpy(scene.logits[j].astype(np.float32))
+    values = F.grid_sample(maps[None], g[None, None], mode="bilinear", padding_mode="border",
+                           align_corners=False)[0, :, 0]
+    return _Cached(values.numpy(), seen.numpy())
+
+
+def _summed_volume(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(crop origin (3,), zero-padded 3D cumulative counts) of voxel indices (M, 3)."""
+    lo = ijk.min(0)
+    size = ijk.max(0) - lo + 1
+    vol = np.zeros(size, dtype=np.int32)
+    vol[tuple((ijk - lo).T)] = 1
+    table = np.zeros(size + 1, dtype=np.int64)
+    table[1:, 1:, 1:] = vol.cumsum(0).cumsum(1).cumsum(2)
+    return lo, table
+
+
+def _count_in(lo_origin: np.ndarray, table: np.ndarray, a: np.ndarray, b: np.ndarray) -> int:
+    """Voxels counted by a summed-volume table within the inclusive index range [a, b]."""
+    size = np.array(table.shape) - 1
+    a = np.clip(a - lo_origin, 0, size)
+    b = np.clip(b - lo_origin + 1, 0, size)
+    if bool((b <= a).any()):
+        return 0
+    t = table
+    return int(t[b[0], b[1], b[2]] - t[a[0], b[1], b[2]] - t[b[0], a[1], b[2]] - t[b[0], b[1], a[2]]
+               + t[a[0], a[1], b[2]] + t[a[0], b[1], a[2]] + t[b[0], a[1], a[2]] - t[a[0], a[1], a[2]])
+
+
+def _box_quantile_bins(hist: np.ndarray, trim: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of weighted histograms (P, S): first and last bin of the (trim, 1 - trim) range."""
+    total = hist.sum(1, keepdims=True)
+    cum = np.cumsum(hist, 1) / np.where(total > 0, total, 1.0)
+    if trim is None or trim == 0:
+        nz = hist > 0
+        return nz.argmax(1), hist.shape[1] - 1 - nz[:, ::-1].argmax(1)
+    lo = (cum >= trim).argmax(1)
+    hi = (cum >= 1 - trim).argmax(1)
+    return lo, hi
+
+
+def _labels_of(ijk: np.ndarray) -> np.ndarray:
+    """26-connected component label (1..n) of each voxel index (M, 3)."""
+    lo = ijk.min(0)
+    vol = np.zeros(ijk.max(0) - lo + 1, dtype=bool)
+    rel = tuple((ijk - lo).T)
+    vol[rel] = True
+    labels, _ = ndimage.label(vol, structure=np.ones((3, 3, 3), dtype=bool))
+    return labels[rel]
+
+
+def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ...]],
+                     configs: Sequence[FusionConfig], *, min_gt_voxels: int = 10) -> dict[str, np.ndarray]:
+    """Evaluate every configuration on the subsets of one primary view.
+
+    Returns
+    -------
+    dict with
+        "metrics": (S, P, C, 5) float64 — centroid error (mm), box-to-box precision, recall, voxel-wise
+        precision, recall; NaN where the reconstruction is empty or the prompt is not evaluated;
+        "evaluated": (P,) bool — the ground truth has >= `min_gt_voxels` voxels in the primary view;
+        "empty": (S, P, C) bool; "n_views": (S,) int.
+    """
+    grid = scene.grid
+    shape = grid.shape
+    origin, spacing = _axis_aligned(grid)
+    axes = [origin[d] + spacing[d] * np.arange(shape[d]) for d in range(3)]
+    # Candidate voxels: those the primary view sees (the paper's FOV condition on view 0).
+    centers = torch.from_numpy(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
+    uv0, _ = scene.cameras[primary].project(centers)
+    candidates = np.flatnonzero(scene.cameras[primary].contains(uv0).numpy())
+    del centers, uv0
+    ijk = np.stack(np.unravel_index(candidates, shape), 1)
+    points = origin + spacing * ijk
+    points_t = torch.from_numpy(points)
+    n_prompts, n_cfg = len(scene.prompts), len(configs)
+    half = spacing / 2
+
+    # Ground truth restricted to the primary view.
+    gt_centroid = np.full((n_prompts, 3), np.nan)
+    gt_lo = np.zeros((n_prompts, 3), dtype=np.int64)
+    gt_hi = np.zeros((n_prompts, 3), dtype=np.int64)
+    gt_count = np.zeros(n_prompts, dtype=np.int64)
+    tables: list[tuple[np.ndarray, np.ndarray] | None] = []
+    for p in range(n_prompts):
+        inside = scene.gt_mask(p)[candidates]
+        gt_count[p] = int(inside.sum())
+        if gt_count[p] == 0:
+            tables.append(None)
+            continue
+        sel = ijk[inside]
+        gt_centroid[p] = points[inside].mean(0)
+        gt_lo[p], gt_hi[p] = sel.min(0), sel.max(0)
+        tables.append(_summed_volume(sel))
+    evaluated = gt_count >= min_gt_voxels
+    gt_volume = np.prod((gt_hi - gt_lo + 1) * spacing, axis=1)
+
+    cache: dict[int, _Cached] = {}
+    metrics = np.full((len(subsets), n_prompts, n_cfg, len(_METRICS)), np.nan)
+    empty = np.zeros((len(subsets), n_prompts, n_cfg), dtype=bool)
+    n_views = np.zeros(len(subsets), dtype=np.int64)
+    min_views = min(c.min_views for c in configs)
+    for s, subset in enumerate(subsets):
+        n_views[s] = len(subset)
+        for j in subset:
+            if j not in cache:
+                cache[j] = _sample_view(scene, j, points_t)
+        views = [cache[j] for j in subset]
+        count = np.zeros((n_prompts, len(candidates)), dtype=np.uint8)
+        for v in views:
+            count += (v.values > 0) & v.seen
+        count[~evaluated] = 0
+        ep, en = np.nonzero(count >= min_views)
+        values = np.stack([v.values[ep, en] for v in views])
+        seen = np.stack([v.seen[en] for v in views])
+        positive = (values > 0) & seen
+        prob = np.where(seen, 1.0 / (1.0 + np.exp(-values.astype(np.float64))), 0.0)
+        k = positive.sum(0)
+        m = seen.sum(0)
+        mean_positive = (prob * positive).sum(0) / np.maximum(k, 1)
+        mean_all = prob.sum(0) / np.maximum(m, 1)
+        labels_cache: dict[tuple, np.ndarray] = {}
+        for c, cfg in enumerate(configs):
+            keep = k >= cfg.min_views
+            if cfg.rule == "paper":
+                keep &= mean_positive >= 0.5
+            elif cfg.rule == "mean":
+                keep &= mean_all >= 0.5
+            else:
+                keep &= k >= cfg.quorum * m - 1e-9
+            if cfg.weight == "consensus":
+                weight = (k / np.maximum(m, 1)) ** cfg.gamma
+            elif cfg.weight == "score":
+                weight = mean_positive
+            else:
+                weight = np.ones(k.shape)
+            weight = np.where(keep, weight, 0.0)
+            if cfg.component != "all":
+                weight = _select_component(cfg, ep, en, ijk, weight, positive, labels_cache)
+            total = np.bincount(ep, weight, minlength=n_prompts)
+            has = total > 0
+            centroid = np.stack([np.bincount(ep, weight * points[en, d], minlength=n_prompts)
+                                 for d in range(3)], 1) / np.where(has, total, 1.0)[:, None]
+            if cfg.centroid == "triangulate":
+                centroid = _triangulated(scene, subset, centroid, has, cfg.reject_mm)
+            lo = np.zeros((n_prompts, 3), dtype=np.int64)
+            hi = np.zeros((n_prompts, 3), dtype=np.int64)
+            for d in range(3):
+                hist = np.bincount(ep * shape[d] + ijk[en, d], weight,
+                                   minlength=n_prompts * shape[d]).reshape(n_prompts, shape[d])
+                lo[:, d], hi[:, d] = _box_quantile_bins(hist, cfg.trim)
+            for p in np.flatnonzero(evaluated):
+                if not has[p]:
+                    empty[s, p, c] = True
+                    continue
+                metrics[s, p, c] = _box_metrics(centroid[p], lo[p], hi[p], gt_centroid[p], gt_lo[p], gt_hi[p],
+                                                gt_volume[p], gt_count[p], tables[p], spacing, half, origin)
+    return {"metrics": metrics, "evaluated": evaluated, "empty": empty, "n_views": n_views}
+
+
+def _select_component(cfg: FusionConfig, ep: np.ndarray, en: np.ndarray, ijk: np.ndarray, weight: np.ndarray,
+                      positive: np.ndarray, labels_cache: dict) -> np.ndarray:
+    out = weight.copy()
+    for p in np.unique(ep[weight > 0]):
+        rows = np.flatnonzero((ep == p) & (weight > 0))
+        key = (cfg.rule, cfg.quorum, cfg.min_views, int(p))
+        if key not in labels_cache:
+            labels_cache[key] = _labels_of(ijk[en[rows]])
+        labels = labels_cache[key]
+        n = int(labels.max())
+        if n <= 1:
+            continue
+        sizes = np.bincount(labels, minlength=n + 1)
+        if cfg.component == "largest":
+            best = int(np.argmax(sizes[1:])) + 1
+        else:
+            support = np.stack([np.bincount(labels, positive[v, rows], minlength=n + 1)
+                                for v in range(positive.shape[0])]) / np.maximum(sizes, 1)
+            score = support.mean(0) * np.log1p(sizes)
+            score[0] = -1
+            best = int(np.argmax(score))
+        out[rows[labels != best]] = 0.0
+    return out
+
+
+def _triangulated(scene: Scene, subset: tuple[int, ...], fallback: np.ndarray, has: np.ndarray,
+                  reject_mm: float) -> np.ndarray:
+    out = fallback.copy()
+    for p in np.flatnonzero(has):
+        origins, dirs = [], []
+        for j in subset:
+            uv = scene.centroids_2d[j, p]
+            if np.isfinite(uv).all():
+                o, d = scene.cameras[j].rays(torch.from_numpy(uv))
+                origins.append(o.numpy())
+                dirs.append(d.numpy())
+        if len(origins) >= 2:
+            point = triangulate(np.stack(origins), np.stack(dirs), reject_mm=reject_mm)
+            if point is not None:
+                out[p] = point
+    return out
+
+
+def _box_metrics(centroid, lo, hi, g, glo, ghi, gvol, gcount, table, spacing, half, origin) -> np.ndarray:
+    err = float(np.linalg.norm(centroid - g))
+    inter = np.clip(np.minimum(hi, ghi) - np.maximum(lo, glo) + 1, 0, None)
+    # Box-to-box: world boxes of voxel faces; the two grids coincide so face boxes intersect in whole voxels.
+    box_volume = float(np.prod((hi - lo + 1) * spacing))
+    inter_volume = float(np.prod(inter * spacing))
+    voxels_in_box = int(np.prod(hi - lo + 1))
+    hit = _count_in(table[0], table[1], lo, hi)
+    return np.array([err, inter_volume / box_volume, inter_volume / gvol, hit / voxels_in_box, hit / gcount])
+
+
+# ============================================================================================ results
+@dataclass
+class ProtocolResult:
+    """Per-subset results of `paper_protocol`.
+
+    Attributes
+    ----------
+    prompts : tuple of str
+    configs : tuple of FusionConfig
+    metrics : (S, P, C, 5) float64 — see `evaluate_primary`; S = all subsets of all phantoms.
+    empty : (S, P, C) bool
+    n_views : (S,) int
+    phantom : (S,) int — index of the phantom of each subset.
+    single : dict prompt -> dict with "dice" and "centroid_error_2d" arrays (per view, all phantoms).
+    calibration : list of Calibration (per phantom) or empty.
+    wall_time_s : float
+    workers : int
+    """
+
+    prompts: tuple[str, ...]
+    configs: tuple[FusionConfig, ...]
+    metrics: np.ndarray
+    empty: np.ndarray
+    n_views: np.ndarray
+    phantom: np.ndarray
+    single: dict[str, dict[str, np.ndarray]]
+    calibration: list[Calibration] = field(default_factory=list)
+    wall_time_s: float = 0.0
+    workers: int = 1
+
+    def _index(self, config: str | FusionConfig) -> int:
+        name = config.name if isinstance(config, FusionConfig) else config
+        for c, cfg in enumerate(self.configs):
+            if cfg.name == name:
+                return c
+        raise KeyError(f"config: {name!r} was not evaluated; have {[c.name for c in self.configs]}")
+
+    @property
+    def n_subsets(self) -> int:
+        return int(self.metrics.shape[0])
+
+    def table(self, config: str | FusionConfig = "paper", *, common: Sequence[str] | None = None) -> dict:
+        """Per prompt: {metric: (mean, std), "n": evaluations, "empty": fraction} for one config.
+
+        `common`: names of configs whose reconstructions must all be non-empty for a subset to count
+        (compare methods on the same subsets); default: the config alone.
+        """
+        c = self._index(config)
+        out = {}
+        for p, prompt in enumerate(self.prompts):
+            m = self.metrics[:, p, c]
+            ok = np.isfinite(m[:, 0])
+            if common:
+                for other in common:
+                    ok &= np.isfinite(self.metrics[:, p, self._index(other), 0])
+            tried = np.isfinite(m[:, 0]) | self.empty[:, p, c]
+            if not tried.any():
+                continue
+            row = {name: (float(np.mean(m[ok, i])), float(np.std(m[ok, i]))) if ok.any() else (np.nan, np.nan)
+                   for i, name in enumerate(_METRICS)}
+            row["n"] = int(ok.sum())
+            row["empty"] = float(self.empty[tried, p, c].mean())
+            out[prompt] = row
+        return out
+
+    def summary(self, config: str | FusionConfig = "paper", *, common: Sequence[str] | None = None) -> dict:
+        """Average over prompts of the per-prompt means (as the paper's "Avg." row), and their std."""
+        rows = self.table(config, common=common)
+        out = {}
+        for name in _METRICS:
+            means = np.array([r[name][0] for r in rows.values() if np.isfinite(r[name][0])])
+            out[name] = (float(means.mean()), float(means.std())) if means.size else (np.nan, np.nan)
+        out["empty"] = float(np.mean([r["empty"] for r in rows.values()])) if rows else np.nan
+        out["prompts"] = len(rows)
+        return out
+
+    def single_image(self) -> dict[str, tuple[float, float, float, float]]:
+        """Per prompt: (DICE mean, std, 2D centroid error mean, std in detector mm), like Table 1."""
+        out = {}
+        for prompt, d in self.single.items():
+            dice = d["dice"][np.isfinite(d["dice"])]
+            err = d["centroid_error_2d"][np.isfinite(d["centroid_error_2d"])]
+            out[prompt] = (float(dice.mean()) if dice.size else np.nan, float(dice.std()) if dice.size else np.nan,
+                           float(err.mean()) if err.size else np.nan, float(err.std()) if err.size else np.nan)
+        return out
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary: per config the per-prompt table and the average row, and Table 1."""
+        names = [c.name for c in self.configs]
+        return {
+            "prompts": list(self.prompts),
+            "configs": {c.name: {k: v for k, v in c.__dict__.items()} for c in self.configs},
+            "subsets": self.n_subsets,
+            "wall_time_s": self.wall_time_s,
+            "workers": self.workers,
+            "tables": {n: self.table(n) for n in names},
+            "summary": {n: self.summary(n) for n in names},
+            "summary_common": {n: self.summary(n, common=names) for n in names},
+            "single_image": self.single_image(),
+            "calibration": [{"severity": c.severity, "target": c.target, "achieved": c.achieved}
+                            for c in self.calibration],
+        }
+
+    def save_json(self, path: str) -> None:
+        with open(path, "w") as f:
+            json.dump(self.to_dict(), f, indent=1, default=float)
+
+
+# ============================================================================================ driver
+def _task(scene: Scene, primary: int, subsets: list[tuple[int, ...]], configs: tuple[FusionConfig, ...],
+          min_gt_voxels: int) -> dict[str, np.ndarray]:
+    return evaluate_primary(scene, primary, subsets, configs, min_gt_voxels=min_gt_voxels)
+
+
+def _single_threaded_worker() -> None:
+    # Two processes on two cores: torch's own thread pool would oversubscribe them.
+    torch.set_num_threads(1)
+
+
+def _progress(progress: bool | Callable[[int, int], None], total: int):
+    if callable(progress):
+        return progress
+    if not progress:
+        return lambda done, total: None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        state = {"last": -1}
+
+        def report(done: int, total: int) -> None:
+            step = int(10 * done / total)
+            if step != state["last"]:
+                state["last"] = step
+                print(f"paper_protocol: {done}/{total} tasks", file=sys.stderr, flush=True)
+
+        return report
+    bar = tqdm(total=total, desc="paper_protocol", unit="view")
+
+    def update(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+        if done == total:
+            bar.close()
+
+    return update
+
+
+def single_image_stats(scene: Scene, segmenter: OracleSegmenter, views: Sequence[View],
+                       pixel_mm: Sequence[float]) -> dict[str, dict[str, np.ndarray]]:
+    """Per prompt, per view: 2D DICE and 2D centroid error (detector mm) of the scene's logits (Table 1)."""
+    out = {}
+    for p, prompt in enumerate(scene.prompts):
+        dice, err = [], []
+        for v, view in enumerate(views):
+            truth = segmenter.ground_truth(view, prompt, tuple(scene.logits.shape[-2:]))
+            if not truth.any():
+                continue
+            pred = scene.logits[v, p] > 0
+            dice.append(dice_2d(pred, truth))
+            c_pred = scene.centroids_2d[v, p]
+            rows, cols = np.nonzero(truth)
+            c_true = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
+            err.append(float(np.linalg.norm(c_pred - c_true) * pixel_mm[v]) if np.isfinite(c_pred).all()
+                       else np.nan)
+        out[prompt] = {"dice": np.array(dice), "centroid_error_2d": np.array(err)}
+    return out
+
+
+def paper_protocol(
+    phantoms: Sequence[Any],
+    prompts: Sequence[str] | None = None,
+    *,
+    views: Sequence[Sequence[View]] | None = None,
+    n_views: int = 46,
+    total_subsets: int = 2000,
+    n_range: tuple[int, int] = (2, 5),
+    configs: Sequence[FusionConfig] = (PAPER,),
+    severity: str | float | Mapping[str, float] | Sequence[Calibration] = "paper",
+    logits_size: int = 128,
+    min_dice: float = 0.3,
+    min_gt_voxels: int = 10,
+    seed: int = 0,
+    executor: Executor | None = None,
+    max_workers: int | None = None,
+    progress: bool | Callable[[int, int], None] = True,
+) -> ProtocolResult:
+    """The paper's digital-twin evaluation on phantoms, for one or several fusion configurations.
+
+    Parameters
+    ----------
+    phantoms : sequence of Phantom
+        Each with `.grid` (axis-aligned), `.mask(prompt)` and `.project_mask(prompt, camera)`.
+    prompts : sequence of str, optional
+        Candidates (default: the prompts of the paper's Table 1 the phantom knows).
+    views : per phantom a sequence of View, optional
+        The session; default `n_views` realistic poses from `fluorotwin.phantom.random_views`.
+    n_views : int
+        Views per phantom when `views` is None (46 in the paper).
+    total_subsets : int
+        Subsets per phantom (about 2000; the paper had 1990).
+    n_range : (lo, hi)
+        Views per subset, current one included (2..5 in the paper).
+    configs : sequence of FusionConfig
+        Evaluated on the same subsets.
+    severity : "paper" | float | mapping | sequence of Calibration
+        The oracle's error: "paper" calibrates per phantom to Table 1's DICE (the prompts' targets,
+        0.5 for prompts not in it); a number or mapping is used as is; Calibrations (one per phantom)
+        are reused.
+    logits_size : int
+        Resolution (square) of the oracle's logits.
+    min_dice : float
+        Prompts whose mean oracle DICE on a phantom is at most this are skipped there (0.3 in the paper).
+    min_gt_voxels : int
+        A prompt is evaluated on a primary view when that many ground-truth voxels are in its view.
+    seed : int
+        Subsets, views and the oracle's draws.
+    executor : Executor, optional
+        Default: a process pool of `max_workers` (default `os.cpu_count()`) single-threaded workers.
+    progress : bool or callable (done, total)
+        tqdm when installed (the `progress` extra), else lines on stderr; a callable gets the counts.
+
+    Returns
+    -------
+    ProtocolResult
+    """
+    t_start = time.perf_counter()
+    phantoms = list(phantoms)
+    if not phantoms:
+        raise ValueError("phantoms: expected at least one phantom, got none")
+    configs = tuple(configs)
+    if not configs or not all(isinstance(c, FusionConfig) for c in configs):
+        raise TypeError(f"configs: expected a non-empty sequence of FusionConfig, got {configs!r}")
+    if len({c.name for c in configs}) != len(configs):
+        raise ValueError(f"configs: expected unique names, got {[c.name for c in configs]}")
+    if views is not None and len(views) != len(phantoms):
+        raise ValueError(f"views: expected one sequence of views per phantom ({len(phantoms)}), got {len(views)}")
+    candidates = check_prompts(prompts) if prompts is not None else tuple(PAPER_TABLE1)
+
+    scenes, sessions, calibrations, singles = [], [], [], []
+    for index, phantom in enumerate(phantoms):
+        session = list(views[index]) if views is not None else _default_views(phantom, n_views, seed + index)
+        known = tuple(p for p in candidates if _knows(phantom, p))
+        oracle, cal = _oracle_for(phantom, known, session, severity, index, seed, logits_size)
+        if cal is not None:
+            calibrations.append(cal)
+            kept = tuple(p for p in known if np.isfinite(cal.achieved[p]) and cal.achieved[p] > min_dice)
+        else:
+            kept = tuple(p for p in known if _oracle_dice(oracle, session, p) > min_dice)
+        scene = build_scene(phantom, session, kept, oracle, name=f"phantom{index}")
+        scenes.append(scene)
+        sessions.append(session)
+        pixel_mm = [_pixel_mm(v, logits_size) for v in session]
+        singles.append(single_image_stats(scene, oracle, session, pixel_mm))
+
+    all_prompts = tuple(dict.fromkeys(p for s in scenes for p in s.prompts))
+    jobs = []
+    for index, scene in enumerate(scenes):
+        for primary, subs in enumerate(draw_subsets(len(sessions[index]), total_subsets, n_range, seed + index)):
+            if subs:
+                jobs.append((index, primary, subs))
+
+    own = executor is None
+    workers = max_workers or os.cpu_count() or 1
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_single_threaded_worker) if own else executor
+    report = _progress(progress, len(jobs))
+    results: list[dict | None] = [None] * len(jobs)
+    try:
+        futures = {pool.submit(_task, scenes[i], primary, subs, configs, min_gt_voxels): n
+                   for n, (i, primary, subs) in enumerate(jobs)}
+        for done, future in enumerate(as_completed(futures), 1):
+            results[futures[future]] = future.result()
+            report(done, len(jobs))
+    finally:
+        if own:
+            pool.shutdown()
+
+    blocks_m, blocks_e, blocks_n, blocks_ph = [], [], [], []
+    for (index, _, _), res in zip(jobs, results):
+        cols = [all_prompts.index(p) for p in scenes[index].prompts]
+        s = res["metrics"].shape[0]
+        m = np.full((s, len(all_prompts), len(configs), len(_METRICS)), np.nan)
+        e = np.zeros((s, len(all_prompts), len(configs)), dtype=bool)
+        m[:, cols] = res["metrics"]
+        e[:, cols] = res["empty"]
+        blocks_m.append(m)
+        blocks_e.append(e)
+        blocks_n.append(res["n_views"])
+        blocks_ph.append(np.full(s, index))
+    single = {}
+    for p in all_prompts:
+        parts = [s[p] for s in singles if p in s]
+        single[p] = {k: np.concatenate([d[k] for d in parts]) for k in ("dice", "centroid_error_2d")}
+    return ProtocolResult(all_prompts, configs, np.concatenate(blocks_m), np.concatenate(blocks_e),
+                          np.concatenate(blocks_n), np.concatenate(blocks_ph), single, calibrations,
+                          time.perf_counter() - t_start, workers if own else -1)
+
+
+def _knows(phantom: Any, prompt: str) -> bool:
+    try:
+        return bool(np.asarray(phantom.mask(prompt)).any()) if not hasattr(phantom, "has") else phantom.has(prompt)
+    except (KeyError, ValueError):
+        return False
+
+
+def _oracle_dice(oracle: OracleSegmenter, views: Sequence[View], prompt: str) -> float:
+    from .segment.oracle import mean_dice
+
+    return mean_dice(oracle, views, prompt, oracle.severity_of(prompt))
+
+
+def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size):
+    size = (logits_size, logits_size)
+    if isinstance(severity, str):
+        if severity != "paper":
+            raise ValueError(f"severity: expected 'paper', a number, a mapping or Calibrations, got {severity!r}")
+        targets = {p: PAPER_TABLE1.get(p, (0.5,))[0] for p in prompts}
+        cal = calibrate(phantom, prompts, views, targets, seed=seed + index, output_size=size)
+        return OracleSegmenter(phantom, cal.severity, seed + index, output_size=size), cal
+    if isinstance(severity, Sequence) and severity and isinstance(severity[0], Calibration):
+        cal = severity[index]
+        return OracleSegmenter(phantom, cal.severity, seed + index, output_size=size), cal
+    return OracleSegmenter(phantom, severity, seed + index, output_size=size), None
+
+
+def _pixel_mm(view: View, logits_size: int) -> float:
+    """Detector mm per logits pixel (from the pose; else from the focal length, assuming SDD 1020 mm)."""
+    if view.pose is not None:
+        return view.pose.detector_size[1] / logits_size
+    fx = float(view.camera.intrinsic[0, 0])
+    return 1020.0 / fx * view.camera.image_size[1] / logits_size
+
+
+def _default_views(phantom: Any, n: int, seed: int) -> list[View]:
+    from .phantom import random_views
+
+    return list(random_views(phantom, n, seed=seed))

@@ -1,0 +1,511 @@
+"""Digitally reconstructed radiographs (DRRs) and ground-truth mask projection by ray casting.
+
+Geometry (docs/conventions.md): one ray per pixel from the source (``camera.center``) through the pixel
+centre (c + 0.5, r + 0.5); volumes are indexed ``[i, j, k]`` on a `VoxelGrid` whose ``world_from_index``
+maps the index of a voxel *centre* to world LPS mm; voxel (i, j, k) covers the index box
+[i - 1/2, i + 1/2] x [j - 1/2, j + 1/2] x [k - 1/2, k + 1/2]. Rays are traced in index space, so oblique
+and anisotropic grids need no resampling: a world ray x(t) = source + t d (t in mm, |d| = 1) is the index
+ray s + t M d with M = index_from_world[:3, :3].
+
+DRR (`drr`): the line integral ∫ mu dl of the trilinear interpolant of the volume (zero outside), with
+mu in 1/mm, so the result is a dimensionless optical depth. Two samplers of that same integral:
+
+* ``method="slices"`` (default, Joseph's method): each ray is sampled once per voxel-centre plane of its
+  *dominant* index axis (the axis it advances fastest along), where trilinear interpolation reduces to
+  bilinear interpolation in that slice; the step along the ray is one voxel along the dominant axis,
+  1 / |(M d)_dominant| mm (for a 0.7 x 0.7 x 2.5 mm CT seen AP: 0.7 mm). The slices are sampled by
+  2D ``grid_sample`` with the slice index as the batch dimension, which on CPU is vectorized and
+  multi-threaded and measured 12-30x faster than 3D ``grid_sample`` on this machine.
+* ``method="march"``: midpoint-rule samples every ``step_mm`` (default half the smallest voxel size) by
+  3D ``grid_sample``; slower, but the step is free. Used when ``step_mm`` is given.
+
+Index coordinates map to ``grid_sample``'s normalized ones with ``align_corners=False``:
+x_norm = (2 x + 1) / n - 1 sends the voxel-centre index x exactly onto the centre of sample x (it also
+works for axes with a single voxel, where the ``align_corners=True`` form 2 x / (n - 1) - 1 divides by
+zero). For the 5D volume ``[1, 1, I, J, K]`` the last grid dimension is ordered (x, y, z) = (k, j, i).
+Rays are clipped to the index box [-1, n] per axis (where the zero-padded trilinear interpolant can be
+non-zero) by the slab method, so no samples are spent outside. The interpolant ramps from 0 to the edge
+voxels' value over [-1, 0]: a line through a uniform volume integrates to the length of its chord through
+the voxels' union [-1/2, n - 1/2] (exactly for lines along an index axis).
+
+Mask projection (`project_mask`) is exact: a pixel is in the mask when its ray passes through the
+interior of any mask voxel's box. Each ray is cut into its pieces inside the slabs
+[p - 1/2, p + 1/2] of its dominant axis; within a slab it moves at most one voxel along the other two
+axes, so it meets at most three voxels: those of its entry and exit points and, when these are diagonal
+neighbours, the one on the side of their shared edge that the ray passes. Only rays through the
+projected bounding box of the mask are traced, through the mask's bounding box only.
+
+Kernels run in float32 on the chosen device (same code on CPU and CUDA); ray set-up is float64.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..geometry.camera import Camera
+from ..grid import VoxelGrid
+
+Method = Literal["auto", "slices", "march"]
+DisplayMode = Literal["neglog", "intensity"]
+
+#: Samples (rays x samples per ray) per chunk: bounds the kernel's temporaries to about
+#: 20 bytes per sample (a float32 (x, y) grid point, the sampled value, the sum), ~80 MB on CPU.
+_CPU_CHUNK_SAMPLES = 1 << 22
+_CUDA_CHUNK_SAMPLES = 1 << 24
+
+#: Linear attenuation coefficient of water, 1/mm, at about 70 keV effective energy (NIST XCOM:
+#: 0.193 cm^2/g x 1 g/cm^3), the usual reference for converting Hounsfield units.
+MU_WATER = 0.0193
+
+
+def hu_to_mu(hu: torch.Tensor, mu_water: float = MU_WATER) -> torch.Tensor:
+    """Linear attenuation (1/mm) of CT numbers: mu = mu_water (1 + HU / 1000), clamped at 0 (air).
+
+    Parameters
+    ----------
+    hu : (...) float tensor, Hounsfield units
+    mu_water : float, 1/mm
+        Attenuation of water at the effective energy (default `MU_WATER`, ~70 keV).
+
+    Returns
+    -------
+    (...) float tensor, 1/mm, same dtype and device (a new tensor).
+    """
+    if not isinstance(hu, torch.Tensor):
+        raise TypeError(f"hu: expected a torch.Tensor of Hounsfield units, got {type(hu).__name__}")
+    if not hu.is_floating_point():
+        hu = hu.to(torch.float32)
+    if not (math.isfinite(mu_water) and mu_water > 0):
+        raise ValueError(f"mu_water: expected a positive attenuation in 1/mm, got {mu_water!r}")
+    return (mu_water * (1.0 + hu / 1000.0)).clamp_min(0.0)
+
+
+def display(
+    line_integrals: torch.Tensor,
+    mode: DisplayMode = "neglog",
+    *,
+    percentiles: tuple[float, float] = (0.5, 99.5),
+) -> torch.Tensor:
+    """An image in [0, 1] to look at (or to feed a segmenter) from DRR line integrals.
+
+    Parameters
+    ----------
+    line_integrals : (H, W) or (C, H, W) float tensor, dimensionless optical depth (output of `drr`)
+    mode : "neglog" (default) or "intensity"
+        "neglog": the line integrals windowed to [0, 1] between the given percentiles — the log-converted
+        radiograph as clinical systems show it, bone bright, air dark. "intensity": the Beer–Lambert
+        transmitted fraction exp(-line integral), air bright, bone dark (what the detector measures).
+    percentiles : (lo, hi) float, percent
+        Window of "neglog", computed over each image (each channel of a (C, H, W) stack).
+
+    Returns
+    -------
+    Tensor of the same shape, float, in [0, 1].
+    """
+    if not isinstance(line_integrals, torch.Tensor) or not line_integrals.is_floating_point():
+        raise TypeError(f"line_integrals: expected a floating torch.Tensor, "
+                        f"got {type(line_integrals).__name__}")
+    if line_integrals.ndim not in (2, 3):
+        raise ValueError(f"line_integrals: expected shape (H, W) or (C, H, W), "
+                         f"got {tuple(line_integrals.shape)}")
+    if not bool(torch.isfinite(line_integrals).all()):
+        raise ValueError("line_integrals: expected finite values, got NaN or inf")
+    if mode == "intensity":
+        return torch.exp(-line_integrals)
+    if mode != "neglog":
+        raise ValueError(f"mode: expected 'neglog' or 'intensity', got {mode!r}")
+    lo_pct, hi_pct = (float(p) for p in percentiles)
+    if not 0 <= lo_pct < hi_pct <= 100:
+        raise ValueError(f"percentiles: expected 0 <= lo < hi <= 100, got {percentiles!r}")
+    flat = line_integrals.reshape(-1, line_integrals.shape[-2] * line_integrals.shape[-1]).to(torch.float32)
+    q = torch.quantile(flat, torch.tensor([lo_pct / 100, hi_pct / 100], device=flat.device), dim=1)
+    lo, hi = q[0][:, None], q[1][:, None]
+    # A constant image has hi == lo: map it to 0 rather than dividing by zero.
+    scale = torch.where(hi > lo, hi - lo, torch.ones_like(hi))
+    out = ((flat - lo) / scale).clamp(0.0, 1.0)
+    return out.reshape(line_integrals.shape).to(line_integrals.dtype)
+
+
+# ---------------------------------------------------------------------------------------------- checks
+def _check_volume(volume: object, name: str, grid: VoxelGrid, *, boolean: bool) -> torch.Tensor:
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
+    if isinstance(volume, np.ndarray):
+        volume = torch.from_numpy(volume)
+    if not isinstance(volume, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor or numpy array [I, J, K], "
+                        f"got {type(volume).__name__}")
+    if volume.ndim != 3 or tuple(volume.shape) != grid.shape:
+        raise ValueError(f"{name}: expected shape (I, J, K) = {grid.shape} to match grid.shape, "
+                         f"got {tuple(volume.shape)}")
+    if boolean:
+        if volume.dtype != torch.bool:
+            raise TypeError(f"{name}: expected a bool mask, got dtype {volume.dtype}")
+    else:
+        if volume.dtype == torch.bool or volume.is_complex():
+            raise TypeError(f"{name}: expected a real floating volume (1/mm), got dtype {volume.dtype}")
+        if not bool(torch.isfinite(volume).all()):
+            raise ValueError(f"{name}: expected finite attenuation values, got NaN or inf")
+    return volume
+
+
+def _check_camera(camera: object) -> Camera:
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected a Camera, got {type(camera).__name__}")
+    if camera.batch_shape:
+        raise ValueError(f"camera: expected an unbatched Camera, got batch shape {tuple(camera.batch_shape)}")
+    return camera
+
+
+def _check_positive_int(value: object, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or int(value) < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    return int(value)
+
+
+# ---------------------------------------------------------------------------------------------- rays
+def _pixel_uv(image_size: tuple[int, int], supersample: int, rows: slice | None = None,
+              cols: slice | None = None) -> torch.Tensor:
+    """(H', W', s*s, 2) float64 (u, v) of the s x s sub-pixel centres of each pixel of a window."""
+    h, w = image_size
+    r = torch.arange(h, dtype=torch.float64)[rows if rows is not None else slice(None)]
+    c = torch.arange(w, dtype=torch.float64)[cols if cols is not None else slice(None)]
+    sub = (torch.arange(supersample, dtype=torch.float64) + 0.5) / supersample
+    su, sv = torch.meshgrid(sub, sub, indexing="xy")
+    offsets = torch.stack([su.reshape(-1), sv.reshape(-1)], dim=-1)  # (s*s, 2) (du, dv)
+    vv, uu = torch.meshgrid(r, c, indexing="ij")
+    base = torch.stack([uu, vv], dim=-1)  # (H', W', 2)
+    return base[:, :, None, :] + offsets
+
+
+def _index_rays(camera: Camera, grid: VoxelGrid, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Source (3,) and per-ray index velocity (R, 3), float64: index(t) = s + t v, t in mm."""
+    cam = camera.to(dtype=torch.float64, device="cpu")
+    _, directions = cam.rays(uv.reshape(-1, 2))
+    index_from_world = grid.index_from_world
+    source = index_from_world[:3, :3] @ cam.center + index_from_world[:3, 3]
+    velocity = directions @ index_from_world[:3, :3].T
+    return source, velocity
+
+
+def _clip(source: torch.Tensor, velocity: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+    """Slab method: (t_near, t_far) of rays in the index box [lo, hi]; t_near >= 0 (in front of the source).
+
+    A ray misses the box when t_far <= t_near.
+    """
+    inv = 1.0 / velocity  # +-inf where parallel; those entries are replaced below
+    t1 = (lo - source) * inv
+    t2 = (hi - source) * inv
+    # A ray parallel to a slab (velocity 0) is inside it for all t or for none.
+    parallel = velocity == 0
+    inside = (source >= lo) & (source <= hi)
+    big = torch.tensor(float("inf"), dtype=velocity.dtype)
+    t_min = torch.where(parallel, torch.where(inside, -big, big), torch.minimum(t1, t2))
+    t_max = torch.where(parallel, torch.where(inside, big, -big), torch.maximum(t1, t2))
+    t_near = t_min.amax(dim=-1).clamp_min(0.0)
+    t_far = t_max.amin(dim=-1)
+    return t_near, t_far
+
+
+def _norm_coefficients(source_1d: float, slope: torch.Tensor, s_dominant: float, n: int):
+    """Coefficients (A, B) with x_norm(p) = A + p B for the in-plane index s + (p - s_d) slope.
+
+    x_norm = (2 x + 1) / n - 1 is grid_sample's align_corners=False normalization of index x.
+    """
+    a = (2.0 * (source_1d - s_dominant * slope) + 1.0) / n - 1.0
+    b = 2.0 * slope / n
+    return a, b
+
+
+def _auto_chunk(chunk_rays: int | None, samples_per_ray: int, device: torch.device) -> int:
+    if chunk_rays is not None:
+        return chunk_rays
+    budget = _CUDA_CHUNK_SAMPLES if device.type == "cuda" else _CPU_CHUNK_SAMPLES
+    return max(1, budget // max(1, samples_per_ray))
+
+
+# ---------------------------------------------------------------------------------------------- DRR
+def drr(
+    attenuation: torch.Tensor,
+    grid: VoxelGrid,
+    camera: Camera,
+    *,
+    method: Method = "auto",
+    step_mm: float | None = None,
+    device: torch.device | str | None = None,
+    chunk_rays: int | None = None,
+    supersample: int = 1,
+) -> torch.Tensor:
+    """Line integrals of attenuation along the ray through each pixel centre.
+
+    Parameters
+    ----------
+    attenuation : (I, J, K) float tensor or array, 1/mm
+        Linear attenuation mu on `grid` (see `hu_to_mu` for CT numbers); zero outside the volume.
+    grid : VoxelGrid
+        Its geometry (world LPS mm of voxel centres; oblique and anisotropic affines allowed).
+    camera : Camera, unbatched
+        The view (source, detector, image size (H, W)).
+    method : "auto", "slices" or "march"
+        Sampler (module docstring): "slices" (Joseph's method, one bilinear sample per voxel-centre plane
+        of the dominant axis), "march" (trilinear samples every `step_mm`); "auto" is "march" when
+        `step_mm` is given, else "slices".
+    step_mm : float, mm, optional
+        Step of "march"; default half the smallest voxel size. Each ray uses the largest step <= step_mm
+        that divides its chord into whole steps (midpoint rule).
+    device : torch device, optional
+        Where to compute; default the device of `attenuation`. The result lives there.
+    chunk_rays : int, optional
+        Rays per kernel call; default: as many as keep a chunk at about 4M samples on CPU (16M on CUDA),
+        so a 1024 x 1024 DRR of a 2 mm torso needs well under 200 MB beyond the volume.
+    supersample : int
+        s: trace s x s rays per pixel at the centres of its sub-pixels and average their line integrals.
+
+    Returns
+    -------
+    (H, W) float32 tensor: dimensionless optical depth ∫ mu dl, >= 0 for non-negative mu. Rays that miss
+    the volume give 0. `display` turns it into an image.
+    """
+    volume = _check_volume(attenuation, "attenuation", grid, boolean=False)
+    camera = _check_camera(camera)
+    supersample = _check_positive_int(supersample, "supersample")
+    if chunk_rays is not None:
+        chunk_rays = _check_positive_int(chunk_rays, "chunk_rays")
+    if method not in ("auto", "slices", "march"):
+        raise ValueError(f"method: expected 'auto', 'slices' or 'march', got {method!r}")
+    if step_mm is not None:
+        if isinstance(step_mm, bool) or not isinstance(step_mm, int | float) or not (
+            math.isfinite(step_mm) and step_mm > 0
+        ):
+            raise ValueError(f"step_mm: expected a positive step in mm, got {step_mm!r}")
+        if method == "slices":
+            raise ValueError("step_mm: the 'slices' method samples once per voxel plane; use method='march'")
+    if method == "auto":
+        method = "march" if step_mm is not None else "slices"
+    dev = torch.device(device) if device is not None else volume.device
+    vol = volume.to(device=dev, dtype=torch.float32)
+
+    h, w = camera.image_size
+    uv = _pixel_uv((h, w), supersample)
+    source, velocity = _index_rays(camera, grid, uv)
+    shape = torch.tensor(grid.shape, dtype=torch.float64)
+    # Outside [-1, n] every trilinear neighbour is zero padding: clip there.
+    t_near, t_far = _clip(source, velocity, torch.full((3,), -1.0, dtype=torch.float64), shape)
+    if method == "slices":
+        values = _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays)
+    else:
+        step = float(step_mm) if step_mm is not None else 0.5 * float(grid.spacing.min())
+        values = _drr_march(vol, source, velocity, t_near, t_far, step, chunk_rays)
+    return values.reshape(h, w, supersample * supersample).mean(dim=-1)
+
+
+def _dominant_groups(velocity: torch.Tensor, hit: torch.Tensor):
+    """Yield (axis, sign, ray indices) of the rays that hit, grouped by dominant axis and direction."""
+    dominant = velocity.abs().argmax(dim=-1)
+    forward = velocity.gather(1, dominant[:, None]).squeeze(1) > 0
+    for axis in range(3):
+        for sign in (True, False):
+            idx = torch.nonzero(hit & (dominant == axis) & (forward == sign)).squeeze(1)
+            if idx.numel():
+                yield axis, idx
+
+
+def _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays):
+    dev = vol.device
+    out = torch.zeros(velocity.shape[0], dtype=torch.float32, device=dev)
+    hit = t_far > t_near
+    for axis, idx in _dominant_groups(velocity, hit):
+        a, b = (d for d in range(3) if d != axis)
+        n_d, n_a, n_b = vol.shape[axis], vol.shape[a], vol.shape[b]
+        # (n_d, 1, n_a, n_b) view, no copy: the slice index is the batch of a 2D grid_sample.
+        slices = vol.permute(axis, a, b).unsqueeze(1)
+        v = velocity[idx]
+        s_d = float(source[axis])
+        p_enter = s_d + t_near[idx] * v[:, axis]
+        p_exit = s_d + t_far[idx] * v[:, axis]
+        p_lo = torch.minimum(p_enter, p_exit).ceil().clamp(0, n_d - 1)
+        p_hi = torch.maximum(p_enter, p_exit).floor().clamp(0, n_d - 1)
+        slope_a, slope_b = v[:, a] / v[:, axis], v[:, b] / v[:, axis]
+        ca = _norm_coefficients(float(source[a]), slope_a, s_d, n_a)
+        cb = _norm_coefficients(float(source[b]), slope_b, s_d, n_b)
+        # grid_sample's (x, y) = (W, H) = (b, a).
+        coef_a = torch.stack([cb[0], ca[0]], dim=-1).to(device=dev, dtype=torch.float32)
+        coef_b = torch.stack([cb[1], ca[1]], dim=-1).to(device=dev, dtype=torch.float32)
+        step = (1.0 / v[:, axis].abs()).to(device=dev, dtype=torch.float32)
+        chunk = _auto_chunk(chunk_rays, n_d, dev)
+        for start in range(0, idx.numel(), chunk):
+            sl = slice(start, start + chunk)
+            lo, hi = int(p_lo[sl].min()), int(p_hi[sl].max())
+            if hi < lo:
+                continue
+            planes = torch.arange(lo, hi + 1, device=dev, dtype=torch.float32)
+            points = torch.addcmul(coef_a[sl][None], planes[:, None, None], coef_b[sl][None])
+            samples = F.grid_sample(slices[lo : hi + 1], points.unsqueeze(2), mode="bilinear",
+                                    padding_mode="zeros", align_corners=False)
+            out[idx[sl].to(dev)] = samples.sum(dim=0).reshape(-1) * step[sl]
+    return out
+
+
+def _drr_march(vol, source, velocity, t_near, t_far, step, chunk_rays):
+    dev = vol.device
+    out = torch.zeros(velocity.shape[0], dtype=torch.float32, device=dev)
+    length = (t_far - t_near).clamp_min(0.0)
+    hit = torch.nonzero(length > 0).squeeze(1)
+    if hit.numel() == 0:
+        return out
+    # Sort by chord length so that each chunk's rays need about the same number of samples.
+    order = hit[torch.argsort(length[hit])]
+    n = torch.tensor(vol.shape, dtype=torch.float64)
+    # grid_sample's (x, y, z) = (W, H, D) = (k, j, i); normalized x_norm = (2 x + 1) / n - 1.
+    perm = [2, 1, 0]
+    start_norm = ((2.0 * (source + t_near[:, None] * velocity) + 1.0) / n - 1.0)[:, perm]
+    vel_norm = (2.0 * velocity / n)[:, perm]
+    volume5 = vol[None, None]
+    max_samples = max(1, math.ceil(float(length[order[-1]]) / step))
+    chunk = _auto_chunk(chunk_rays, max_samples, dev)
+    for start in range(0, order.numel(), chunk):
+        rays = order[start : start + chunk]
+        chord = length[rays]
+        count = max(1, math.ceil(float(chord.max()) / step - 1e-9))
+        h = chord / count  # per-ray step <= `step`, dividing the chord into `count` equal parts
+        first = (start_norm[rays] + 0.5 * h[:, None] * vel_norm[rays]).to(device=dev, dtype=torch.float32)
+        inc = (h[:, None] * vel_norm[rays]).to(device=dev, dtype=torch.float32)
+        m = torch.arange(count, device=dev, dtype=torch.float32)
+        points = torch.addcmul(first[:, None, :], m[None, :, None], inc[:, None, :])
+        samples = F.grid_sample(volume5, points[None, None], mode="bilinear", padding_mode="zeros",
+                                align_corners=False)
+        sums = samples.reshape(rays.numel(), count).sum(dim=1)
+        out[rays.to(dev)] = sums * h.to(device=dev, dtype=torch.float32)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- masks
+def project_mask(
+    mask: torch.Tensor,
+    grid: VoxelGrid,
+    camera: Camera,
+    *,
+    device: torch.device | str | None = None,
+    chunk_rays: int | None = None,
+) -> torch.Tensor:
+    """The pixels whose ray (source -> pixel centre) passes through a voxel of a 3D mask.
+
+    Parameters
+    ----------
+    mask : (I, J, K) bool tensor or array on `grid`
+    grid : VoxelGrid
+    camera : Camera, unbatched
+    device : torch device, optional
+        Where to compute; default the device of `mask`. The result lives there.
+    chunk_rays : int, optional
+        Rays per kernel call (default: about 4M slab samples per chunk on CPU).
+
+    Returns
+    -------
+    (H, W) bool tensor. Exact for voxel boxes (module docstring), up to float32 rounding for rays that
+    graze a voxel's edge or face within ~1e-4 voxel; rays merely touching a box are not counted.
+    """
+    mask = _check_volume(mask, "mask", grid, boolean=True)
+    camera = _check_camera(camera)
+    if chunk_rays is not None:
+        chunk_rays = _check_positive_int(chunk_rays, "chunk_rays")
+    dev = torch.device(device) if device is not None else mask.device
+    h, w = camera.image_size
+    result = torch.zeros(h, w, dtype=torch.bool, device=dev)
+    occupied = [torch.nonzero(mask.any(dim=tuple(d for d in range(3) if d != axis))).squeeze(1)
+                for axis in range(3)]
+    if any(o.numel() == 0 for o in occupied):
+        return result
+    lo = [int(o[0]) for o in occupied]
+    hi = [int(o[-1]) for o in occupied]
+    crop = mask[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1].to(device=dev, dtype=torch.float32)
+    offset = torch.eye(4, dtype=torch.float64)
+    offset[:3, 3] = torch.tensor(lo, dtype=torch.float64)
+    sub = VoxelGrid(tuple(crop.shape), grid.world_from_index @ offset)
+
+    rows, cols = _pixel_window(sub, camera)
+    if rows.stop <= rows.start or cols.stop <= cols.start:
+        return result
+    uv = _pixel_uv((h, w), 1, rows, cols)
+    source, velocity = _index_rays(camera, sub, uv)
+    shape = torch.tensor(sub.shape, dtype=torch.float64)
+    t_near, t_far = _clip(source, velocity, torch.full((3,), -0.5, dtype=torch.float64), shape - 0.5)
+    inside = _mask_slabs(crop, source, velocity, t_near, t_far, chunk_rays)
+    result[rows, cols] = inside.reshape(rows.stop - rows.start, cols.stop - cols.start)
+    return result
+
+
+def _pixel_window(grid: VoxelGrid, camera: Camera) -> tuple[slice, slice]:
+    """Rows and columns of the pixels whose rays can meet the grid's box (all when it spans the source)."""
+    h, w = camera.image_size
+    uv, depth = camera.to(dtype=torch.float64, device="cpu").project(grid.corners())
+    if not bool((depth > 0).all()):
+        return slice(0, h), slice(0, w)
+    u_lo, v_lo = uv.min(dim=0).values.tolist()
+    u_hi, v_hi = uv.max(dim=0).values.tolist()
+    # Pixel centres c + 0.5 within [u_lo, u_hi]; one pixel of margin absorbs rounding.
+    c0, c1 = max(0, math.floor(u_lo) - 1), min(w, math.ceil(u_hi) + 1)
+    r0, r1 = max(0, math.floor(v_lo) - 1), min(h, math.ceil(v_hi) + 1)
+    return slice(r0, max(r0, r1)), slice(c0, max(c0, c1))
+
+
+def _mask_slabs(crop, source, velocity, t_near, t_far, chunk_rays):
+    dev = crop.device
+    out = torch.zeros(velocity.shape[0], dtype=torch.bool, device=dev)
+    hit = t_far > t_near
+    for axis, idx in _dominant_groups(velocity, hit):
+        a, b = (d for d in range(3) if d != axis)
+        n_d, n_a, n_b = crop.shape[axis], crop.shape[a], crop.shape[b]
+        slices = crop.permute(axis, a, b).unsqueeze(1)
+        v = velocity[idx].to(dev, torch.float32)
+        s = source.to(dev, torch.float32)
+        tn = t_near[idx].to(dev, torch.float32)
+        tf = t_far[idx].to(dev, torch.float32)
+        inv = 1.0 / v[:, axis]
+        p_enter = s[axis] + tn * v[:, axis]
+        p_exit = s[axis] + tf * v[:, axis]
+        p_lo = torch.minimum(p_enter, p_exit).round().clamp(0, n_d - 1)
+        p_hi = torch.maximum(p_enter, p_exit).round().clamp(0, n_d - 1)
+        plane = torch.stack([v[:, a], v[:, b]], dim=-1)  # in-plane index velocity (a, b)
+        s_plane = torch.stack([s[a], s[b]])
+        size = torch.tensor([n_a, n_b], device=dev, dtype=torch.float32)
+        chunk = _auto_chunk(chunk_rays, 3 * n_d, dev)
+        for start in range(0, idx.numel(), chunk):
+            sl = slice(start, start + chunk)
+            lo, hi = int(p_lo[sl].min()), int(p_hi[sl].max())
+            p = torch.arange(lo, hi + 1, device=dev, dtype=torch.float32)[:, None]  # (S, 1)
+            # The ray's piece in slab [p - 1/2, p + 1/2], clipped to its chord in the box.
+            t0 = (p - 0.5 - s[axis]) * inv[sl]
+            t1 = (p + 0.5 - s[axis]) * inv[sl]
+            t_in = torch.maximum(torch.minimum(t0, t1), tn[sl])
+            t_out = torch.minimum(torch.maximum(t0, t1), tf[sl])
+            valid = t_out > t_in  # (S, R)
+            entry = s_plane + t_in[..., None] * plane[sl]
+            exit_ = s_plane + t_out[..., None] * plane[sl]
+            cell_in = entry.round()
+            cell_out = exit_.round()
+            # Diagonal neighbours: the ray crosses the a-boundary first (into (out_a, in_b)) or the
+            # b-boundary first (into (in_a, out_b)); compare the ray parameters of the two crossings.
+            edge = 0.5 * (cell_in + cell_out)
+            delta = exit_ - entry
+            safe = torch.where(delta == 0, torch.ones_like(delta), delta)
+            cross = (edge - entry) / safe
+            a_first = cross[..., 0] < cross[..., 1]
+            diagonal = (cell_in != cell_out).all(dim=-1)
+            via_a = torch.stack([cell_out[..., 0], cell_in[..., 1]], dim=-1)
+            via_b = torch.stack([cell_in[..., 0], cell_out[..., 1]], dim=-1)
+            middle = torch.where((diagonal & a_first)[..., None], via_a,
+                                 torch.where(diagonal[..., None], via_b, cell_in))
+            cells = torch.stack([cell_in, middle, cell_out], dim=2)  # (S, R, 3, 2) (a, b)
+            norm = (2.0 * cells + 1.0) / size - 1.0
+            # Invalid pieces sample far outside the slice, where zero padding answers 0.
+            norm = torch.where(valid[..., None, None], norm, torch.full_like(norm, -4.0))
+            samples = F.grid_sample(slices[lo : hi + 1], norm.flip(-1), mode="nearest", padding_mode="zeros",
+                                    align_corners=False)
+            out[idx[sl].to(dev)] = samples.amax(dim=(0, 1, 3)) > 0.5
+    return out

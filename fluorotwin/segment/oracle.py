@@ -1,0 +1,460 @@
+"""A phantom oracle segmenter with a seeded, calibrated error model.
+
+`OracleSegmenter(phantom)` returns the logits a text-prompted model would return if it knew the phantom's
+ground truth, degraded by the failure modes seen with FluoroSAM on real images (Killeen et al.): ragged
+boundaries, erosion or dilation, missed parts, false-positive blobs, small shifts and warps, and confusion
+with neighbouring repeated structures (a vertebra level or a rib one off: DICE 0.04 and 0.02 in the paper).
+
+Error model
+-----------
+Everything is computed on the signed distance `d` (pixels, positive inside) of the projected ground-truth
+mask at the output resolution; logits are `clip(d / softness, -12, 12)`, so severity 0 gives the exact
+mask (logit > 0 exactly on it). For severity `s` (per prompt), with `L` = sqrt(mask area) in pixels (the
+object's size) and every random number drawn *before* scaling by `s` (so the error grows smoothly with `s`
+for a fixed seed, which makes calibration a one-dimensional monotone search):
+
+* confusion: with probability min(1, 0.3 s) a prompt made of numbered vertebrae or ribs is answered with
+  the structure(s) one (or two) positions up or down the spine or ribcage;
+* shift: a translation of 0.06 s L (normal per axis); warp: a smooth displacement field of amplitude
+  0.05 s L (cubic interpolation of a 5 x 5 normal grid);
+* erosion/dilation: d += 0.1 s L z, z normal; boundary noise: d += 0.06 s L n(x), n a smooth unit field;
+* missed parts: each of 3 discs of radius (0.15..0.45) L centred in the mask is cut out with probability
+  min(1, 0.25 s);
+* false positives: each of 3 discs of radius (0.1..0.35) L anywhere in the image is added with probability
+  min(1, 0.2 s);
+* softness (the logit slope) grows with s: 1 + 2 s pixels.
+
+Draws are seeded by (seed, view id, prompt): the same triple always gives the same logits, at any
+resolution (the random fields live on fixed coarse grids), in any call order.
+"""
+
+from __future__ import annotations
+
+import re
+import zlib
+from collections import OrderedDict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from ..geometry._checks import check_image_size
+from ..geometry.camera import Camera
+from ..views import View
+from .protocol import check_prompts, is_finite_number
+
+#: Logit magnitude far from a boundary (sigmoid(12) = 1 - 6e-6).
+LOGIT_CLIP = 12.0
+_SPINE = ([f"C{i}" for i in range(1, 8)] + [f"T{i}" for i in range(1, 13)]
+          + [f"L{i}" for i in range(1, 6)] + ["S1"])
+_VERTEBRA = re.compile(r"^vertebrae_([CTLS]\d+)$")
+_RIB = re.compile(r"^rib_(left|right)_(\d+)$")
+
+
+def neighbour_names(names: Iterable[str], offset: int) -> frozenset[str]:
+    """TotalSegmentator names of the repeated structures `offset` positions away (vertebra levels, ribs).
+
+    Names that are not numbered vertebrae or ribs, and positions past the ends, are dropped: the result
+    is empty when there is nothing to confuse the structures with.
+    """
+    out = set()
+    for name in names:
+        if (m := _VERTEBRA.match(name)) and m.group(1) in _SPINE:
+            k = _SPINE.index(m.group(1)) + offset
+            if 0 <= k < len(_SPINE):
+                out.add(f"vertebrae_{_SPINE[k]}")
+        elif m := _RIB.match(name):
+            k = int(m.group(2)) + offset
+            if 1 <= k <= 12:
+                out.add(f"rib_{m.group(1)}_{k}")
+    return frozenset(out)
+
+
+def signed_distance(mask: np.ndarray) -> np.ndarray:
+    """(h, w) float32 pixels: distance to the mask boundary, positive inside, negative outside.
+
+    Uses pixel-centre Euclidean distances shifted by half a pixel, so `signed_distance(m) > 0` is
+    exactly `m`. An empty mask gives a large negative constant; a full one a large positive constant.
+    """
+    m = np.asarray(mask, dtype=bool)
+    big = float(sum(m.shape))
+    if not m.any():
+        return np.full(m.shape, -big, dtype=np.float32)
+    if m.all():
+        return np.full(m.shape, big, dtype=np.float32)
+    inside = ndimage.distance_transform_edt(m)
+    outside = ndimage.distance_transform_edt(~m)
+    return np.where(m, inside - 0.5, 0.5 - outside).astype(np.float32)
+
+
+def _stable_key(value: object) -> int:
+    return zlib.crc32(repr(value).encode())
+
+
+def _smooth_field(rng: np.random.Generator, nodes: int, shape: tuple[int, int]) -> np.ndarray:
+    """A smooth zero-mean field of about unit std on `shape`, cubic-interpolated from a nodes² normal grid."""
+    coarse = rng.standard_normal((nodes, nodes))
+    rows = np.linspace(0, nodes - 1, shape[0])
+    cols = np.linspace(0, nodes - 1, shape[1])
+    grid = np.meshgrid(rows, cols, indexing="ij")
+    return ndimage.map_coordinates(coarse, grid, order=3, mode="nearest")
+
+
+@dataclass(frozen=True)
+class _Draws:
+    """Standardized random numbers for one (seed, view, prompt); the error is these scaled by severity."""
+
+    confuse_u: float
+    confuse_offset: int
+    shift: np.ndarray
+    dilate: float
+    missed_u: np.ndarray
+    missed_pos: np.ndarray
+    missed_radius: np.ndarray
+    false_u: np.ndarray
+    false_pos: np.ndarray
+    false_radius: np.ndarray
+    warp_seed: int
+    noise_seed: int
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> _Draws:
+        offset = int(rng.choice([-2, -1, 1, 2], p=[0.15, 0.35, 0.35, 0.15]))
+        return cls(
+            confuse_u=float(rng.uniform()),
+            confuse_offset=offset,
+            shift=rng.standard_normal(2),
+            dilate=float(rng.standard_normal()),
+            missed_u=rng.uniform(size=3),
+            missed_pos=rng.uniform(size=3),
+            missed_radius=rng.uniform(0.15, 0.45, size=3),
+            false_u=rng.uniform(size=3),
+            false_pos=rng.uniform(size=(3, 2)),
+            false_radius=rng.uniform(0.1, 0.35, size=3),
+            warp_seed=int(rng.integers(2**31)),
+            noise_seed=int(rng.integers(2**31)),
+        )
+
+
+class OracleSegmenter:
+    """Logits from a phantom's projected ground truth, with seeded failure modes.
+
+    Parameters
+    ----------
+    phantom : object
+        Has `project_mask(prompt, camera) -> (H, W) bool` (the ground truth of a prompt or of one
+        TotalSegmentator structure name in a camera), e.g. `fluorotwin.phantom.torso()`.
+    severity : float or mapping str -> float
+        Error strength, >= 0 (0 = exact masks). A mapping gives a per-prompt severity; prompts missing
+        from it use `default_severity`.
+    seed : int
+        With the view id and the prompt, determines every random draw.
+    output_size : (h, w) int, optional
+        Resolution of the logits (over the whole detector); default the view's (H, W). Lower is much
+        cheaper; the logits' camera is `view.camera.resized(output_size)`.
+    default_severity : float
+        Severity for prompts missing from a `severity` mapping.
+    resolve : callable, optional
+        prompt -> iterable of TotalSegmentator names, used to find the neighbours a prompt can be
+        confused with; default `fluorotwin.anatomy.resolve`. Prompts it does not know are never confused.
+    cache_size : int
+        How many ground-truth masks are kept (least recently used out), keyed by (view, structure, size).
+    device : torch device, optional
+        Where the logits are returned (default CPU).
+
+    The view's `view_id` keys the draws; a view without one is keyed by its camera's projection matrix.
+    """
+
+    def __init__(
+        self,
+        phantom: Any,
+        severity: float | Mapping[str, float] = 0.0,
+        seed: int = 0,
+        *,
+        output_size: Sequence[int] | None = None,
+        default_severity: float = 0.0,
+        resolve: Any = None,
+        cache_size: int = 4096,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if not callable(getattr(phantom, "project_mask", None)):
+            raise TypeError(f"phantom: expected an object with project_mask(prompt, camera), "
+                            f"got {type(phantom).__name__}")
+        if isinstance(severity, Mapping):
+            sev = {}
+            for key, value in severity.items():
+                if not isinstance(key, str) or not is_finite_number(value) or value < 0:
+                    raise ValueError(f"severity[{key!r}]: expected a non-negative finite number, "
+                                     f"got {value!r}")
+                sev[key] = float(value)
+            self.severity: float | dict[str, float] = sev
+        elif is_finite_number(severity) and severity >= 0:
+            self.severity = float(severity)
+        else:
+            raise ValueError(f"severity: expected a non-negative number or a mapping prompt -> number, "
+                             f"got {severity!r}")
+        if not is_finite_number(default_severity) or default_severity < 0:
+            raise ValueError(f"default_severity: expected a non-negative number, got {default_severity!r}")
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise TypeError(f"seed: expected an int, got {seed!r}")
+        if not isinstance(cache_size, int) or isinstance(cache_size, bool) or cache_size < 0:
+            raise ValueError(f"cache_size: expected a non-negative int, got {cache_size!r}")
+        self.phantom = phantom
+        self.seed = seed
+        self.output_size = None if output_size is None else check_image_size(output_size, "output_size")
+        self.default_severity = float(default_severity)
+        self._resolve = resolve
+        self.cache_size = cache_size
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        self._masks: OrderedDict[tuple, np.ndarray] = OrderedDict()
+
+    def __repr__(self) -> str:
+        sev = self.severity if isinstance(self.severity, float) else f"<{len(self.severity)} prompts>"
+        return f"OracleSegmenter(severity={sev}, seed={self.seed}, output_size={self.output_size})"
+
+    def with_severity(self, severity: float | Mapping[str, float]) -> OracleSegmenter:
+        """The same oracle (phantom, seed, size, shared mask cache) with another severity."""
+        other = OracleSegmenter(self.phantom, severity, self.seed, output_size=self.output_size,
+                                default_severity=self.default_severity, resolve=self._resolve,
+                                cache_size=self.cache_size, device=self.device)
+        other._masks = self._masks
+        return other
+
+    def severity_of(self, prompt: str) -> float:
+        """The severity used for `prompt`."""
+        if isinstance(self.severity, float):
+            return self.severity
+        return self.severity.get(prompt, self.default_severity)
+
+    # ------------------------------------------------------------------ ground truth
+    def _view_key(self, view: View) -> object:
+        if view.view_id is not None:
+            return view.view_id
+        return _stable_key(np.round(view.camera.projection_matrix.double().cpu().numpy(), 6).tobytes())
+
+    def ground_truth(self, view: View, target: str, size: tuple[int, int] | None = None) -> np.ndarray:
+        """(h, w) bool: the phantom's projected mask of a prompt or structure name (cached)."""
+        size = size or self.output_size or view.camera.image_size
+        key = (self._view_key(view), target, size)
+        if key in self._masks:
+            self._masks.move_to_end(key)
+            return self._masks[key]
+        camera: Camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
+        mask = self.phantom.project_mask(target, camera)
+        mask = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
+        mask = mask.astype(bool)
+        if mask.shape != size:
+            raise ValueError(f"phantom.project_mask({target!r}, camera): expected shape {size}, "
+                             f"got {mask.shape}")
+        if self.cache_size > 0:
+            self._masks[key] = mask
+            while len(self._masks) > self.cache_size:
+                self._masks.popitem(last=False)
+        return mask
+
+    def _neighbour_mask(
+        self, view: View, prompt: str, offset: int, size: tuple[int, int]
+    ) -> np.ndarray | None:
+        resolve = self._resolve
+        if resolve is None:
+            from ..anatomy import resolve
+        try:
+            names = frozenset(resolve(prompt))
+        except (KeyError, ValueError):
+            return None
+        others = neighbour_names(names, offset)
+        known = getattr(self.phantom, "names", None)
+        if known is not None:
+            others = frozenset(n for n in others if n in set(known))
+        if not others or others == names:
+            return None
+        out = np.zeros(size, dtype=bool)
+        for name in sorted(others):
+            out |= self.ground_truth(view, name, size)
+        return out
+
+    # ------------------------------------------------------------------ error model
+    def _draws(self, view: View, prompt: str) -> _Draws:
+        key = [self.seed & 0xFFFFFFFF, _stable_key(self._view_key(view)), _stable_key(prompt)]
+        rng = np.random.default_rng(key)
+        return _Draws.draw(rng)
+
+    def logits_one(self, view: View, prompt: str, severity: float | None = None) -> np.ndarray:
+        """(h, w) float32 logits of one prompt (numpy), at `severity` (default: this oracle's for it)."""
+        s = self.severity_of(prompt) if severity is None else float(severity)
+        size = self.output_size or view.camera.image_size
+        mask = self.ground_truth(view, prompt, size)
+        if s == 0:
+            return np.clip(signed_distance(mask), -LOGIT_CLIP, LOGIT_CLIP)
+        draws = self._draws(view, prompt)
+        if draws.confuse_u < min(1.0, 0.3 * s):
+            confused = self._neighbour_mask(view, prompt, draws.confuse_offset, size)
+            if confused is not None:
+                mask = confused
+        h, w = size
+        area = int(mask.sum())
+        scale = float(np.sqrt(area)) if area >= 16 else 0.1 * min(h, w)
+        d = signed_distance(mask).astype(np.float64)
+        # Shift and warp: resample d at displaced pixel positions.
+        warp_rng = np.random.default_rng(draws.warp_seed)
+        warp = np.stack([_smooth_field(warp_rng, 5, size), _smooth_field(warp_rng, 5, size)])
+        displacement = s * scale * (0.06 * draws.shift[:, None, None] + 0.05 * warp)
+        rows, cols = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64),
+                                 indexing="ij")
+        d = ndimage.map_coordinates(d, [rows - displacement[0], cols - displacement[1]], order=1,
+                                    mode="nearest")
+        # Erosion/dilation and a ragged boundary: offsets of the distance level set.
+        noise = _smooth_field(np.random.default_rng(draws.noise_seed), 12, size)
+        d = d + s * scale * (0.1 * draws.dilate + 0.06 * noise)
+        inside = np.flatnonzero(mask)
+        for k in range(3):
+            if inside.size and draws.missed_u[k] < min(1.0, 0.25 * s):
+                r0, c0 = divmod(int(inside[int(draws.missed_pos[k] * inside.size) % inside.size]), w)
+                disc = draws.missed_radius[k] * scale - np.hypot(rows - r0, cols - c0)
+                d = np.minimum(d, -disc)
+            if draws.false_u[k] < min(1.0, 0.2 * s):
+                r0, c0 = draws.false_pos[k, 0] * h, draws.false_pos[k, 1] * w
+                disc = draws.false_radius[k] * scale - np.hypot(rows + 0.5 - r0, cols + 0.5 - c0)
+                d = np.maximum(d, disc)
+        return np.clip(d / (1.0 + 2.0 * s), -LOGIT_CLIP, LOGIT_CLIP).astype(np.float32)
+
+    def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
+        """(len(prompts), h, w) float32 logits on `device`; h, w = `output_size` or the view's (H, W)."""
+        if not isinstance(view, View):
+            raise TypeError(f"view: expected a View, got {type(view).__name__}")
+        prompts = check_prompts(prompts)
+        size = self.output_size or view.camera.image_size
+        if not prompts:
+            return torch.zeros((0, *size), dtype=torch.float32, device=self.device)
+        maps = np.stack([self.logits_one(view, p) for p in prompts])
+        return torch.from_numpy(maps).to(self.device)
+
+
+def dice_2d(prediction: np.ndarray, truth: np.ndarray) -> float:
+    """DICE of two (h, w) bool masks; NaN when both are empty (undefined, skipped in means)."""
+    total = int(prediction.sum()) + int(truth.sum())
+    if total == 0:
+        return float("nan")
+    return 2.0 * int(np.logical_and(prediction, truth).sum()) / total
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Result of `calibrate`: per prompt, the severity found, the target and the DICE achieved.
+
+    Attributes
+    ----------
+    severity : dict str -> float
+    target : dict str -> float
+    achieved : dict str -> float
+        Mean 2D DICE over the calibration views (those where the ground truth is not empty).
+    views : int
+        Number of views used.
+    """
+
+    severity: dict[str, float]
+    target: dict[str, float]
+    achieved: dict[str, float]
+    views: int
+    notes: dict[str, str] = field(default_factory=dict)
+
+    def table(self) -> str:
+        """A plain-text table prompt | target | achieved | severity."""
+        lines = [f"{'prompt':32s} {'target':>7s} {'achieved':>9s} {'severity':>9s}"]
+        for p in self.severity:
+            lines.append(f"{p:32s} {self.target[p]:7.3f} {self.achieved[p]:9.3f} {self.severity[p]:9.3f}")
+        return "\n".join(lines)
+
+
+def mean_dice(oracle: OracleSegmenter, views: Sequence[View], prompt: str, severity: float) -> float:
+    """Mean 2D DICE of the oracle at `severity` against the exact masks, over views where the prompt shows."""
+    scores = []
+    for view in views:
+        truth = oracle.ground_truth(view, prompt)
+        if not truth.any():
+            continue
+        scores.append(dice_2d(oracle.logits_one(view, prompt, severity) > 0, truth))
+    return float(np.mean(scores)) if scores else float("nan")
+
+
+def calibrate(
+    phantom: Any,
+    prompts: Sequence[str],
+    views: Sequence[View],
+    target_dice: float | Mapping[str, float],
+    *,
+    seed: int = 0,
+    output_size: Sequence[int] | None = (128, 128),
+    max_severity: float = 8.0,
+    iterations: int = 12,
+    oracle: OracleSegmenter | None = None,
+) -> Calibration:
+    """Find, per prompt, the severity whose mean 2D DICE over `views` is the target.
+
+    Parameters
+    ----------
+    phantom : object with `project_mask` (see `OracleSegmenter`).
+    prompts : sequence of str
+    views : sequence of View
+        The views to average over (views where a prompt's ground truth is empty are skipped for it).
+    target_dice : float or mapping prompt -> float, in (0, 1]
+        E.g. the paper's Table 1 (`/reference/fluorosam_single_image.csv`).
+    seed, output_size
+        Of the oracle (the same seed must be used afterwards for the DICE to hold).
+    max_severity : float
+        Upper end of the search; targets below the DICE reached there get `max_severity` (noted).
+    iterations : int
+        Bisection steps (the bracket shrinks by 2^iterations).
+    oracle : OracleSegmenter, optional
+        Reuse an oracle (and its ground-truth cache) instead of building one from `phantom`.
+
+    Returns
+    -------
+    Calibration
+        `.severity` feeds `OracleSegmenter(phantom, severity=cal.severity, seed=seed)`.
+
+    Notes
+    -----
+    The draws are fixed per (seed, view, prompt) and the error grows with severity, so the mean DICE is
+    close to monotone in severity and bisection finds it; the achieved value is measured, not assumed.
+    """
+    prompts = check_prompts(prompts)
+    views = list(views)
+    if not views:
+        raise ValueError("views: expected at least one View to calibrate on, got none")
+    targets = {}
+    for p in prompts:
+        t = target_dice.get(p) if isinstance(target_dice, Mapping) else target_dice
+        if not is_finite_number(t) or not 0 < t <= 1:
+            raise ValueError(f"target_dice[{p!r}]: expected a DICE in (0, 1], got {t!r}")
+        targets[p] = float(t)
+    if oracle is None:
+        oracle = OracleSegmenter(phantom, 0.0, seed, output_size=output_size)
+    severity, achieved, notes = {}, {}, {}
+    for p in prompts:
+        lo, hi = 0.0, float(max_severity)
+        d_lo = mean_dice(oracle, views, p, lo)
+        if not np.isfinite(d_lo):
+            severity[p], achieved[p], notes[p] = 0.0, float("nan"), "not visible in any view"
+            continue
+        d_hi = mean_dice(oracle, views, p, hi)
+        if d_hi >= targets[p]:
+            severity[p], achieved[p], notes[p] = hi, d_hi, f"target below the DICE at max_severity={hi}"
+            continue
+        if d_lo <= targets[p]:
+            severity[p], achieved[p] = lo, d_lo
+            continue
+        best = (abs(d_hi - targets[p]), hi, d_hi)
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            d = mean_dice(oracle, views, p, mid)
+            best = min(best, (abs(d - targets[p]), mid, d))
+            if d > targets[p]:
+                lo = mid
+            else:
+                hi = mid
+        severity[p], achieved[p] = best[1], best[2]
+    return Calibration(severity, targets, achieved, len(views), notes)

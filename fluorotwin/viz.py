@@ -1,0 +1,458 @@
+"""Pictures (matplotlib, the `viz` extra): overlays on X-ray views, 3D scenes, per-prompt result plots.
+
+Every function draws into a new figure (or into `ax` when given) and returns the `matplotlib.figure.Figure`;
+none calls `show()`, so they work the same in scripts, tests and notebooks.
+
+Image convention: images are drawn **as seen from the X-ray source** (the library's convention), row 0
+at the top, with axes in pixels (u = column, v = row) and the continuous pixel convention: the image
+covers [0, W) x [0, H), pixel (r, c) is the square [c, c+1) x [r, r+1). A logits map at a lower resolution
+is stretched over the same detector area, as the segmenter protocol defines it.
+
+3D convention: world LPS millimetres, x = patient's left, y = posterior, z = superior (head).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .geometry.camera import Camera
+from .views import View
+
+#: Corner pairs of a box whose corner i has coordinates (lo or hi per bit of i): the 12 edges join
+#: corners that differ in exactly one bit.
+_BOX_EDGES = [(i, i ^ (1 << b)) for i in range(8) for b in range(3) if not i & (1 << b)]
+
+#: The paper's per-prompt tables (Killeen et al.), shipped as package data: 3D localization with the
+#: digital twin (Table 2) and the single-image FluoroSAM baseline.
+PAPER_TABLES = {"3d": "digital_twin_3d.csv", "2d": "fluorosam_single_image.csv"}
+
+_WORLD_LABELS = ("x (mm, patient left +)", "y (mm, posterior +)", "z (mm, head +)")
+
+
+def _mpl() -> Any:
+    try:
+        import matplotlib
+        import matplotlib.figure
+        import matplotlib.lines
+        import matplotlib.patches
+    except ImportError as error:
+        raise ImportError("fluorotwin.viz needs matplotlib: pip install fluorotwin[viz]") from error
+    return matplotlib
+
+
+def _numpy(x: Any, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().to("cpu", torch.float64).numpy()
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise TypeError(f"{name}: expected an array or tensor of numbers, got {type(x).__name__}") from error
+
+
+def _new_axes(ax: Any, *, projection: str | None = None, figsize: tuple[float, float] = (6.0, 6.0)) -> Any:
+    mpl = _mpl()
+    if ax is not None:
+        return ax.figure, ax
+    # A bare Figure, not pyplot's: no global figure registry to leak into, no backend to switch.
+    fig = mpl.figure.Figure(figsize=figsize, layout="constrained")
+    return fig, fig.add_subplot(projection=projection)
+
+
+def _image_2d(image: Any) -> np.ndarray:
+    array = _numpy(image, "image")
+    if array.ndim == 3:
+        array = array[0] if array.shape[0] == 1 else array.mean(0)
+    if array.ndim != 2:
+        raise ValueError(f"image: expected shape (H, W) or (C, H, W), got {array.shape}")
+    return array
+
+
+def box_corners(box: Any) -> np.ndarray:
+    """(8, 3) world mm: corner i of an axis-aligned box takes hi on axis b when bit b of i is set."""
+    lo = _numpy(box.lo, "box.lo").reshape(3)
+    hi = _numpy(box.hi, "box.hi").reshape(3)
+    bits = np.array([[(i >> b) & 1 for b in range(3)] for i in range(8)], dtype=bool)
+    return np.where(bits, hi, lo)
+
+
+#: Colours of labelled structures, in order (blue is kept for ground truth in 3D scenes).
+PALETTE = ("tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
+           "tab:cyan")
+
+
+def _labelled(value: Any) -> dict[str | None, Any]:
+    """A single item becomes {None: item}; a mapping label -> item is kept (insertion order)."""
+    if value is None:
+        return {}
+    if isinstance(value, Mapping):
+        return dict(value)
+    return {None: value}
+
+
+def overlay(
+    image: Any,
+    scores: Any = None,
+    *,
+    camera: Camera | None = None,
+    rect: Any = None,
+    box: Any = None,
+    kind: str = "auto",
+    colors: Mapping[str, str] | None = None,
+    title: str | None = None,
+    ax: Any = None,
+) -> Any:
+    """An X-ray view with highlighted masks or logits, collimation rectangles and projected 3D boxes.
+
+    Parameters
+    ----------
+    image : (H, W) or (C, H, W) array/tensor, or a View
+        Drawn in grey, as seen from the source; with a View its camera is used for `box`.
+    scores : (h, w) array/tensor, or mapping label -> (h, w), optional
+        Boolean masks, logits (probability = sigmoid) or probabilities; each is drawn as a translucent
+        fill whose opacity follows the probability, with its 0.5 contour. (h, w) may be lower than
+        (H, W): the map covers the same detector area. Labels (e.g. prompts) name the legend entries.
+    camera : Camera, optional
+        Needed to project `box` (taken from the View when `image` is one).
+    rect : Rect or (u0, v0, u1, v1) pixels, or mapping label -> Rect, optional
+        Collimation rectangles, drawn dashed in their label's colour.
+    box : Box3D (anything with `.lo`, `.hi` (3,) world mm), or mapping label -> Box3D, optional
+        Projected through `camera`; the 12 edges are drawn solid (edges behind the source are left out).
+    kind : "auto" | "mask" | "logits" | "probability"
+        How to read `scores`; "auto": bool -> mask, values outside [0, 1] -> logits, else probability.
+    colors : mapping label -> matplotlib colour, optional
+        Default: `PALETTE` in order of first appearance (unlabelled items: the first colour).
+    title : str, optional
+        Default: "view as seen from the source".
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    mpl = _mpl()
+    if isinstance(image, View):
+        camera = camera if camera is not None else image.camera
+        if image.image is None:
+            raise ValueError("image: the View has no image to draw (a geometry-only view)")
+        image = image.image
+    picture = _image_2d(image)
+    h, w = picture.shape
+    score_maps, rects, boxes = _labelled(scores), _labelled(rect), _labelled(box)
+    if boxes and camera is None:
+        raise ValueError("camera: needed to project box; pass camera= or a View as image")
+    palette = dict(colors or {})
+    for label in [*score_maps, *rects, *boxes]:
+        if label not in palette:
+            palette[label] = PALETTE[len(palette) % len(PALETTE)]
+    fig, ax = _new_axes(ax)
+    extent = (0.0, float(w), float(h), 0.0)
+    ax.imshow(picture, cmap="gray", extent=extent, interpolation="nearest")
+    for label, values in score_maps.items():
+        color = palette[label]
+        probability = _probability(values, kind)
+        rgba = np.zeros((*probability.shape, 4))
+        rgba[..., :3] = mpl.colors.to_rgb(color)
+        rgba[..., 3] = 0.55 * probability
+        ax.imshow(rgba, extent=extent, interpolation="nearest")
+        ph, pw = probability.shape
+        if probability.max() > 0.5 > probability.min():
+            # Contour on the pixel centres of the (h, w) map, in image pixel coordinates.
+            us = (np.arange(pw) + 0.5) * w / pw
+            vs = (np.arange(ph) + 0.5) * h / ph
+            ax.contour(us, vs, probability, levels=[0.5], colors=[color], linewidths=1.0)
+    for label, r in rects.items():
+        u0, v0, u1, v1 = _rect(r)
+        ax.add_patch(mpl.patches.Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, ec=palette[label],
+                                           lw=1.6, ls="--"))
+    for label, b in boxes.items():
+        corners = torch.as_tensor(box_corners(b), dtype=camera.dtype, device=camera.device)
+        uv = camera.project(corners)[0].detach().cpu().numpy()
+        for p, q in _BOX_EDGES:
+            ax.plot(uv[[p, q], 0], uv[[p, q], 1], color=palette[label], lw=1.2)
+    handles = [mpl.patches.Patch(color=palette[label], alpha=0.7, label=label or "segmentation")
+               for label in dict.fromkeys([*score_maps, *rects, *boxes])]
+    if rects:
+        handles.append(mpl.lines.Line2D([], [], color="white", ls="--", label="collimation"))
+    if boxes:
+        handles.append(mpl.lines.Line2D([], [], color="white", label="3D box, projected"))
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_xlabel("u (pixels, column)")
+    ax.set_ylabel("v (pixels, row)")
+    ax.set_title(title if title is not None else "view as seen from the source")
+    if handles:
+        legend = ax.legend(handles=handles, loc="lower right", fontsize="x-small", framealpha=0.6,
+                           facecolor="black", labelcolor="white")
+        legend.get_frame().set_edgecolor("none")
+    return fig
+
+
+def _probability(scores: Any, kind: str) -> np.ndarray:
+    is_bool = (isinstance(scores, torch.Tensor) and scores.dtype == torch.bool) or (
+        isinstance(scores, np.ndarray) and scores.dtype == bool)
+    values = _numpy(scores, "scores")
+    if values.ndim == 3 and values.shape[0] == 1:
+        values = values[0]
+    if values.ndim != 2:
+        raise ValueError(f"scores: expected one (h, w) map, got shape {values.shape}")
+    if kind == "auto":
+        kind = "mask" if is_bool else "logits" if (values.min() < 0 or values.max() > 1) else "probability"
+    if kind == "logits":
+        return 1.0 / (1.0 + np.exp(-np.clip(values, -60, 60)))
+    if kind in ("mask", "probability"):
+        return np.clip(values, 0.0, 1.0)
+    raise ValueError(f"kind: expected 'auto', 'mask', 'logits' or 'probability', got {kind!r}")
+
+
+def _rect(rect: Any) -> tuple[float, float, float, float]:
+    if all(hasattr(rect, k) for k in ("u0", "v0", "u1", "v1")):
+        values = (rect.u0, rect.v0, rect.u1, rect.v1)
+    else:
+        values = tuple(rect)
+    if len(values) != 4:
+        raise ValueError(f"rect: expected (u0, v0, u1, v1) in pixels, got {rect!r}")
+    return tuple(float(v) for v in values)  # type: ignore[return-value]
+
+
+def plot_scene(
+    cameras: Camera | Sequence[Camera] | Sequence[View] | None,
+    *,
+    points: Any = None,
+    truth: Any = None,
+    box: Any = None,
+    truth_box: Any = None,
+    frustum_depth: float | None = None,
+    max_points: int = 4000,
+    labels: Sequence[str] | None = None,
+    title: str | None = None,
+    ax: Any = None,
+    seed: int = 0,
+) -> Any:
+    """The cameras (sources and viewing frusta) and a reconstruction against ground truth, in 3D.
+
+    Parameters
+    ----------
+    cameras : Camera (batched or not), a sequence of Cameras or Views, or None
+        Each is drawn as its source (a dot) and the four edges of its frustum, from the source through
+        the image corners to `frustum_depth`; the thick edge is the image's top row (v = 0). None draws
+        the anatomy alone, zoomed on it.
+    points : (N, 3) world mm, or mapping label -> (N, 3), optional
+        Reconstruction points (e.g. `Reconstruction.points`).
+    truth : (M, 3) world mm, or mapping label -> (M, 3), optional
+        Ground-truth points (e.g. the phantom's mask voxel centres), drawn small and translucent.
+    box, truth_box : Box3D, or mapping label -> Box3D, optional
+        Reconstructed (solid) and true (dashed) bounding boxes.
+
+    One unlabelled structure is drawn orange (reconstruction) against blue (truth); labelled ones
+    (e.g. per prompt) take one `PALETTE` colour each, truth and reconstruction told apart by style.
+    frustum_depth : float, mm, optional
+        Default: the depth of the points' centroid along each principal axis (or 1000 mm).
+    max_points : int
+        Point clouds are randomly subsampled to this many (seeded) to keep the figure light.
+    labels : sequence of str, optional
+        One label per camera (default "view 0", "view 1", ...).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    mpl = _mpl()
+    cams = _camera_list(cameras) if cameras is not None else []
+    if not cams and points is None and truth is None and box is None and truth_box is None:
+        raise ValueError("cameras, points, truth, box, truth_box: expected something to draw, got nothing")
+    fig, ax = _new_axes(ax, projection="3d", figsize=(7.0, 6.5))
+    rng = np.random.default_rng(seed)
+    recon, true, boxes, true_boxes = _labelled(points), _labelled(truth), _labelled(box), _labelled(truth_box)
+    labels_3d = list(dict.fromkeys([*recon, *true, *boxes, *true_boxes]))
+    if labels_3d == [None]:
+        palette = {None: ("tab:orange", "tab:blue")}  # one structure: reconstruction orange, truth blue
+    else:
+        palette = {label: (PALETTE[i % len(PALETTE)],) * 2 for i, label in enumerate(labels_3d)}
+    clouds = []
+    for which, items in (("truth", true), ("points", recon)):
+        for label, cloud in items.items():
+            xyz = _numpy(cloud, which).reshape(-1, 3)
+            clouds.append(xyz)
+            if len(xyz) > max_points:
+                xyz = xyz[rng.choice(len(xyz), max_points, replace=False)]
+            color = palette[label][1 if which == "truth" else 0]
+            name = "ground truth" if which == "truth" else "reconstruction"
+            style = {"s": 2, "alpha": 0.08} if which == "truth" else {"s": 4, "alpha": 0.5}
+            ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=color, depthshade=False,
+                       label=f"{label}: {name}" if label else name, **style)
+    nonempty = [c for c in clouds if len(c)]
+    target = np.concatenate(nonempty).mean(0) if nonempty else None
+    for items, style, name in ((true_boxes, "--", "true box"), (boxes, "-", "reconstructed box")):
+        for label, b in items.items():
+            color = palette[label][1 if style == "--" else 0]
+            corners = box_corners(b)
+            for i, (p, q) in enumerate(_BOX_EDGES):
+                ax.plot(*corners[[p, q]].T, color=color, lw=1.2, ls=style,
+                        label=(f"{label}: {name}" if label else name) if i == 0 else None)
+    # Dark2 keeps camera colours apart from the blue truth and orange reconstruction.
+    colors = mpl.colormaps["Dark2"]
+    names = list(labels) if labels is not None else [f"view {i}" for i in range(len(cams))]
+    if len(names) != len(cams):
+        raise ValueError(f"labels: expected {len(cams)} labels (one per camera), got {len(names)}")
+    for i, cam in enumerate(cams):
+        source = cam.center.detach().cpu().to(torch.float64).numpy()
+        axis = cam.principal_axis.detach().cpu().to(torch.float64).numpy()
+        depth = frustum_depth
+        if depth is None:
+            depth = float((target - source) @ axis) if target is not None else 1000.0
+        h, w = cam.image_size
+        corners_uv = torch.tensor([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], dtype=cam.dtype,
+                                  device=cam.device)
+        _, directions = cam.rays(corners_uv)
+        directions = directions.detach().cpu().to(torch.float64).numpy()
+        # Scale each corner ray to reach the plane at `depth` along the principal axis.
+        far = source + directions * (depth / (directions @ axis))[:, None]
+        color = colors(i % 8)
+        ax.scatter(*source, color=color, s=25, marker="o", label=f"{names[i]} source")
+        for corner in far:
+            ax.plot(*np.stack([source, corner]).T, color=color, lw=0.7, alpha=0.8)
+        ax.plot(*np.concatenate([far, far[:1]]).T, color=color, lw=1.0)
+        # Mark the image's first row (v = 0, the top of the picture) so orientation can be read off.
+        ax.plot(*far[:2].T, color=color, lw=3.0)
+    _equal_aspect(ax)
+    ax.set_xlabel(_WORLD_LABELS[0])
+    ax.set_ylabel(_WORLD_LABELS[1])
+    ax.set_zlabel(_WORLD_LABELS[2])
+    if title is None:
+        title = ("cameras (thick edge = image top) and anatomy, world LPS" if cams else
+                 "reconstruction vs ground truth, world LPS")
+    ax.set_title(title)
+    legend = ax.legend(loc="upper left", fontsize="x-small", framealpha=0.7, markerscale=3)
+    for handle in legend.legend_handles:
+        handle.set_alpha(1.0)  # the faint truth cloud would otherwise be invisible in the legend
+    return fig
+
+
+def _camera_list(cameras: Any) -> list[Camera]:
+    if isinstance(cameras, Camera):
+        return list(cameras) if cameras.batch_shape else [cameras]
+    if isinstance(cameras, View):
+        return [cameras.camera]
+    out = []
+    for i, c in enumerate(cameras):
+        cam = c.camera if isinstance(c, View) else c
+        if not isinstance(cam, Camera) or cam.batch_shape:
+            raise TypeError(f"cameras[{i}]: expected an unbatched Camera or a View, got {type(c).__name__}")
+        out.append(cam)
+    if not out:
+        raise ValueError("cameras: expected at least one camera, got none")
+    return out
+
+
+def _equal_aspect(ax: Any) -> None:
+    """Equal mm per unit on all three axes (matplotlib 3D stretches each axis by default)."""
+    limits = np.array([ax.get_xlim3d(), ax.get_ylim3d(), ax.get_zlim3d()])
+    center = limits.mean(1)
+    radius = (limits[:, 1] - limits[:, 0]).max() / 2
+    for setter, c in zip((ax.set_xlim3d, ax.set_ylim3d, ax.set_zlim3d), center):
+        setter(c - radius, c + radius)
+    ax.set_box_aspect((1, 1, 1))
+
+
+def paper_table(which: str = "3d") -> dict[str, dict[str, float]]:
+    """The paper's per-prompt table: prompt -> {column: value} (e.g. "centroid_error_mm_mean").
+
+    Parameters
+    ----------
+    which : "3d" (the digital twin's 3D localization, Table 2) or "2d" (single-image FluoroSAM).
+
+    The "Avg." row is kept under its name. Values are as printed in the paper (mm; precision, recall and
+    Dice in [0, 1]).
+    """
+    if which not in PAPER_TABLES:
+        raise ValueError(f"which: expected one of {sorted(PAPER_TABLES)}, got {which!r}")
+    # A plain path beside the module: importlib.resources fails under some editable installs.
+    text = (Path(__file__).parent / "data" / PAPER_TABLES[which]).read_text()
+    rows = csv.DictReader(text.splitlines())
+    return {row["prompt"]: {k: float(v) for k, v in row.items() if k != "prompt"} for row in rows}
+
+
+def plot_per_prompt(
+    results: Mapping[str, Any],
+    *,
+    metric: str = "centroid_error_mm",
+    paper: str | None = "3d",
+    label: str = "fluorotwin",
+    title: str | None = None,
+    ax: Any = None,
+) -> Any:
+    """The paper-style per-prompt bar plot: mean ± standard deviation per prompt, ours beside the paper's.
+
+    Parameters
+    ----------
+    results : mapping prompt -> per-trial values (list or array of float) or a (mean, std) tuple
+        Our numbers for `metric`; NaN trials are left out of the mean.
+    metric : str
+        "centroid_error_mm", "bbox_precision", "bbox_recall" (paper "3d") or "dice",
+        "centroid_error_mm" (paper "2d"); it names the axis and picks the paper column
+        ``<metric>_mean`` / ``<metric>_std``.
+    paper : "3d", "2d" or None
+        Which of the paper's tables to draw beside ours (prompts matched case-insensitively; a prompt the
+        paper does not list gets no paper bar).
+
+    Returns
+    -------
+    matplotlib.figure.Figure, prompts sorted by our mean, horizontal bars with error bars.
+    """
+    if not results:
+        raise ValueError("results: expected at least one prompt, got none")
+    ours = {prompt: _mean_std(values, f"results[{prompt!r}]") for prompt, values in results.items()}
+    reference: dict[str, tuple[float, float]] = {}
+    if paper is not None:
+        table = {k.lower(): v for k, v in paper_table(paper).items()}
+        column = f"{metric}_mean"
+        for prompt in ours:
+            row = table.get(prompt.lower())
+            if row is not None and column in row:
+                reference[prompt] = (row[column], row.get(f"{metric}_std", float("nan")))
+    order = sorted(ours, key=lambda p: (math.isnan(ours[p][0]), ours[p][0]))
+    n = len(order)
+    fig, ax = _new_axes(ax, figsize=(7.5, 1.2 + 0.32 * n))
+    y = np.arange(n)
+    height = 0.38 if reference else 0.7
+    means = [ours[p][0] for p in order]
+    stds = [ours[p][1] for p in order]
+    ax.barh(y - (height / 2 if reference else 0), means, height, xerr=stds, color="tab:orange",
+            label=label, capsize=2, error_kw={"lw": 0.8})
+    if reference:
+        ref_means = [reference.get(p, (np.nan, np.nan))[0] for p in order]
+        ref_stds = [reference.get(p, (np.nan, np.nan))[1] for p in order]
+        ax.barh(y + height / 2, ref_means, height, xerr=ref_stds, color="tab:gray",
+                label=f"paper ({'3D twin, Table 2' if paper == '3d' else 'single image'})",
+                capsize=2, error_kw={"lw": 0.8})
+    ax.set_yticks(y, order, fontsize="small")
+    ax.invert_yaxis()
+    unit = " (mm)" if metric.endswith("_mm") else ""
+    ax.set_xlabel(metric.replace("_mm", "").replace("_", " ") + unit + ", mean ± std")
+    if not metric.endswith("_mm"):
+        ax.set_xlim(0, 1.05)
+    else:
+        ax.set_xlim(left=0)
+    ax.set_title(title if title is not None else f"per prompt: {ax.get_xlabel()}")
+    if ax is fig.axes[0] and len(fig.axes) == 1:
+        fig.legend(loc="outside lower center", ncols=2, fontsize="small")
+    else:
+        ax.legend(fontsize="small")
+    ax.grid(axis="x", alpha=0.3)
+    return fig
+
+
+def _mean_std(values: Any, name: str) -> tuple[float, float]:
+    if isinstance(values, tuple) and len(values) == 2 and all(isinstance(v, int | float) for v in values):
+        return float(values[0]), float(values[1])
+    array = _numpy(values, name).reshape(-1)
+    array = array[np.isfinite(array)]
+    if array.size == 0:
+        return float("nan"), float("nan")
+    return float(array.mean()), float(array.std())

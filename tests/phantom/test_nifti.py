@@ -1,0 +1,176 @@
+"""Tests of NIfTI import/export: orientation (RAS <-> LPS), label tables, folders, resampling."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+nib = pytest.importorskip("nibabel")
+
+from fluorotwin.phantom.nifti import TOTALSEGMENTATOR_TOTAL, load_ct_and_labels, save_nifti  # noqa: E402
+
+# An oblique RAS affine: rotated 20 degrees about z, anisotropic, offset.
+_C, _S = np.cos(np.radians(20)), np.sin(np.radians(20))
+RAS = np.array([[0.8 * _C, -0.9 * _S, 0.0, -50.0], [0.8 * _S, 0.9 * _C, 0.0, 30.0], [0.0, 0.0, 2.0, -100.0],
+                [0.0, 0.0, 0.0, 1.0]])
+SHAPE = (12, 10, 8)
+
+
+def write(path, data, affine=RAS, extension: bytes | None = None):
+    img = nib.Nifti1Image(data, affine)
+    if extension is not None:
+        img.header.extensions.append(nib.nifti1.Nifti1Extension(0, extension))
+    nib.save(img, str(path))
+    return path
+
+
+def ct_and_labels():
+    ct = np.full(SHAPE, -1000.0, dtype=np.float32)
+    ct[3, 4, 5] = 1000.0
+    labels = np.zeros(SHAPE, dtype=np.uint8)
+    labels[2:5, 3:6, 4:7] = 1
+    labels[7:10, 1:4, 1:3] = 2
+    return ct, labels
+
+
+def caret_xml(table: dict[int, str]) -> bytes:
+    """A label table in TotalSegmentator's header-extension layout (CaretExtension XML)."""
+    labels = "".join(f'<Label Key="{k}" Red="1" Green="0" Blue="0" Alpha="1"><![CDATA[{v}]]></Label>\n'
+                     for k, v in table.items())
+    xml = ('<?xml version="1.0" encoding="UTF-8"?> <CaretExtension> <VolumeInformation Index="0">'
+           f" <LabelTable>\n{labels}</LabelTable> <VolumeType><![CDATA[Label]]></VolumeType>"
+           " </VolumeInformation></CaretExtension>\n")
+    return xml.encode("utf-8")
+
+
+def test_orientation_voxel_lands_at_its_lps_position(tmp_path):
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct)
+    write(tmp_path / "labels.nii.gz", labels, extension=caret_xml({1: "liver", 2: "spleen"}))
+    vol, lab, world_from_index, names = load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "labels.nii.gz")
+    assert vol.dtype == torch.float32 and lab.dtype == torch.int32 and world_from_index.dtype == torch.float64
+    assert tuple(vol.shape) == SHAPE and tuple(lab.shape) == SHAPE
+    assert names == {1: "liver", 2: "spleen"}
+    # The bright voxel, in RAS by the file's affine, then negated in x and y for LPS.
+    ras = RAS @ np.array([3, 4, 5, 1.0])
+    lps = np.array([-ras[0], -ras[1], ras[2]])
+    bright = torch.nonzero(vol == 1000.0)[0].double()
+    np.testing.assert_allclose((world_from_index[:3, :3] @ bright + world_from_index[:3, 3]).numpy(), lps,
+                               atol=1e-9)
+    assert np.array_equal(lab.numpy(), labels.astype(np.int32))
+
+
+def test_save_nifti_writes_ras_and_round_trips(tmp_path):
+    # An LPS grid whose voxel (1, 2, 3) sits at LPS (10, 20, 30) mm.
+    world_from_index = np.eye(4)
+    world_from_index[:3, :3] = np.diag([2.0, 1.5, 3.0])
+    world_from_index[:3, 3] = np.array([10.0, 20.0, 30.0]) - np.array([2.0, 3.0, 9.0])
+    volume = np.zeros(SHAPE, dtype=np.float32)
+    volume[1, 2, 3] = 5.0
+    path = save_nifti(torch.from_numpy(volume), torch.from_numpy(world_from_index), tmp_path / "v.nii.gz")
+    raw = nib.load(str(path))
+    np.testing.assert_allclose(raw.affine @ np.array([1, 2, 3, 1.0]), [-10.0, -20.0, 30.0, 1.0], atol=1e-5)
+    assert int(raw.header["sform_code"]) == 1 and int(raw.header["qform_code"]) == 1
+    save_nifti(volume > 0, world_from_index, tmp_path / "m.nii.gz")
+    ct, lab, affine, names = load_ct_and_labels(path, tmp_path / "m.nii.gz", names={1: "bead"})
+    np.testing.assert_allclose(affine.numpy(), world_from_index, atol=1e-5)
+    assert torch.equal(ct, torch.from_numpy(volume))
+    assert lab[1, 2, 3] == 1 and int(lab.sum()) == 1 and names == {1: "bead"}
+    assert nib.load(str(tmp_path / "m.nii.gz")).get_data_dtype() == np.uint8
+
+
+def test_name_tables_dict_total_json_and_text(tmp_path):
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii", ct)
+    write(tmp_path / "labels.nii", labels)
+    ct_path, labels_path = tmp_path / "ct.nii", tmp_path / "labels.nii"
+    assert load_ct_and_labels(ct_path, labels_path, {1: "femur_left", 2: "sacrum"})[3] == {
+        1: "femur_left", 2: "sacrum"}
+    assert load_ct_and_labels(ct_path, labels_path, "total")[3][25] == "sacrum"
+    (tmp_path / "a.json").write_text(json.dumps({"1": "heart", "2": "aorta"}))
+    (tmp_path / "b.json").write_text(json.dumps({"heart": 1, "aorta": 2}))
+    (tmp_path / "c.txt").write_text("# Slicer colour table\n0 background 0 0 0 0\n1 heart 255 0 0 255\n"
+                                    "2 aorta 1 2 3 4  # comment\n")
+    for sidecar in ("a.json", "b.json", "c.txt"):
+        assert load_ct_and_labels(ct_path, labels_path, tmp_path / sidecar)[3] == {1: "heart", 2: "aorta"}
+    with pytest.raises(ValueError, match=r"names: .* has no label table in its header"):
+        load_ct_and_labels(ct_path, labels_path)
+    with pytest.raises(ValueError, match="names: expected positive integer label ids"):
+        load_ct_and_labels(ct_path, labels_path, {0: "background"})
+    with pytest.raises(TypeError, match="names: expected a dict"):
+        load_ct_and_labels(ct_path, labels_path, ["heart"])
+
+
+def test_folder_of_binary_masks(tmp_path):
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct)
+    folder = tmp_path / "segmentations"
+    folder.mkdir()
+    write(folder / "spleen.nii.gz", (labels == 2).astype(np.uint8))
+    write(folder / "liver.nii.gz", (labels == 1).astype(np.uint8))
+    _, lab, _, names = load_ct_and_labels(tmp_path / "ct.nii.gz", folder)
+    assert names == {1: "liver", 2: "spleen"}  # sorted by name
+    assert np.array_equal(lab.numpy(), labels.astype(np.int32))
+    _, lab, _, names = load_ct_and_labels(tmp_path / "ct.nii.gz", folder, names={5: "spleen"})
+    assert names == {5: "spleen"}
+    assert np.array_equal(lab.numpy(), np.where(labels == 2, 5, 0))
+    _, lab, _, names = load_ct_and_labels(tmp_path / "ct.nii.gz", folder, names="total")
+    assert names == {1: "spleen", 5: "liver"}
+    with pytest.raises(FileNotFoundError, match=r"no kidney_left\.nii\.gz"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", folder, names={1: "kidney_left"})
+
+
+def test_labels_on_another_grid_are_resampled_nearest(tmp_path):
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct)
+    # The same labels stored with i reversed (and the affine that keeps each voxel in place) ...
+    flip = np.eye(4)
+    flip[0, 0], flip[0, 3] = -1.0, SHAPE[0] - 1
+    write(tmp_path / "flipped.nii.gz", labels[::-1].copy(), RAS @ flip)
+    _, lab, _, _ = load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "flipped.nii.gz", {1: "a", 2: "b"})
+    assert np.array_equal(lab.numpy(), labels.astype(np.int32))
+    # ... and on a grid twice as coarse in j: CT voxel (i, j, k) lies in coarse voxel (i, j // 2, k).
+    coarse_affine = RAS @ np.diag([1.0, 2.0, 1.0, 1.0]) @ np.array(
+        [[1, 0, 0, 0], [0, 1, 0, 0.25], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    coarse = np.random.default_rng(0).integers(0, 4, size=(12, 5, 8)).astype(np.int16)
+    write(tmp_path / "coarse.nii.gz", coarse, coarse_affine)
+    _, lab, _, _ = load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "coarse.nii.gz",
+                                      {1: "a", 2: "b", 3: "c"})
+    assert np.array_equal(lab.numpy(), np.repeat(coarse, 2, axis=1))
+    with pytest.raises(ValueError, match="labels_path: expected the CT's grid"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "coarse.nii.gz", {1: "a"}, resample=False)
+
+
+def test_bad_files(tmp_path, monkeypatch):
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct)
+    write(tmp_path / "frac.nii.gz", labels + np.float32(0.5))
+    write(tmp_path / "four.nii.gz", np.zeros((*SHAPE, 2), dtype=np.uint8))
+    with pytest.raises(ValueError, match="labels_path: expected integer label ids"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "frac.nii.gz", {1: "a"})
+    with pytest.raises(ValueError, match="labels_path: expected a 3D volume"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "four.nii.gz", {1: "a"})
+    with pytest.raises(FileNotFoundError, match="ct_path: no such NIfTI file"):
+        load_ct_and_labels(tmp_path / "missing.nii.gz", tmp_path / "frac.nii.gz", {1: "a"})
+    with pytest.raises(ValueError, match="volume: expected shape"):
+        save_nifti(np.zeros((2, 2)), np.eye(4), tmp_path / "x.nii")
+    with pytest.raises(ValueError, match="world_from_index: expected an invertible"):
+        save_nifti(np.zeros((2, 2, 2)), np.zeros((4, 4)), tmp_path / "x.nii")
+    monkeypatch.setitem(sys.modules, "nibabel", None)
+    with pytest.raises(ImportError, match=r"pip install fluorotwin\[io\]"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "frac.nii.gz", {1: "a"})
+
+
+def test_totalsegmentator_total_class_map():
+    # Spot checks against TotalSegmentator v2's class_map["total"] (map_to_binary.py).
+    assert len(TOTALSEGMENTATOR_TOTAL) == 117 and sorted(TOTALSEGMENTATOR_TOTAL) == list(range(1, 118))
+    expected = {1: "spleen", 5: "liver", 21: "urinary_bladder", 25: "sacrum", 26: "vertebrae_S1",
+                27: "vertebrae_L5", 31: "vertebrae_L1", 32: "vertebrae_T12", 43: "vertebrae_T1",
+                44: "vertebrae_C7", 50: "vertebrae_C1", 51: "heart", 75: "femur_left", 79: "spinal_cord",
+                86: "autochthon_left", 92: "rib_left_1", 103: "rib_left_12", 104: "rib_right_1",
+                115: "rib_right_12", 116: "sternum", 117: "costal_cartilages"}
+    assert {k: TOTALSEGMENTATOR_TOTAL[k] for k in expected} == expected

@@ -1,0 +1,114 @@
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+from fluorotwin.segment import OracleSegmenter, calibrate, check_segmenter, neighbour_names, signed_distance
+from fluorotwin.segment.oracle import dice_2d, mean_dice
+
+from .conftest import make_views
+
+
+def test_signed_distance_sign_is_the_mask_and_matches_edt():
+    mask = np.zeros((20, 30), dtype=bool)
+    mask[5:15, 8:20] = True
+    d = signed_distance(mask)
+    assert np.array_equal(d > 0, mask)
+    # Centre pixel (10, 14): 5 pixels to the nearest outside pixel centre (row 4 or 15 ... col 7), minus 1/2.
+    assert d[10, 14] == pytest.approx(ndimage.distance_transform_edt(mask)[10, 14] - 0.5)
+    assert d[0, 0] < -5
+    assert np.all(signed_distance(np.zeros((4, 4), bool)) < 0)
+
+
+def test_neighbour_names():
+    assert neighbour_names({"vertebrae_L5"}, 1) == {"vertebrae_S1"}
+    assert neighbour_names({"vertebrae_L3", "vertebrae_L4"}, -1) == {"vertebrae_L2", "vertebrae_L3"}
+    assert neighbour_names({"vertebrae_T12"}, 1) == {"vertebrae_L1"}
+    assert neighbour_names({"rib_left_12"}, 1) == frozenset()
+    assert neighbour_names({"rib_right_3"}, -2) == {"rib_right_1"}
+    assert neighbour_names({"liver"}, 1) == frozenset()
+
+
+def test_severity_zero_is_the_exact_projected_mask(phantom, views):
+    oracle = OracleSegmenter(phantom)
+    logits = check_segmenter(oracle, view=views[0], prompts=["lower lumbar vertebrae", "liver"])
+    for i, prompt in enumerate(["lower lumbar vertebrae", "liver"]):
+        truth = phantom.project_mask(prompt, views[0].camera).numpy()
+        assert truth.any()
+        assert np.array_equal(logits[i].numpy() > 0, truth)
+    assert float(logits.abs().max()) <= 12.0
+
+
+def test_output_size_renders_the_truth_at_that_size(phantom, views):
+    oracle = OracleSegmenter(phantom, output_size=(32, 32))
+    out = oracle(views[1], ["liver"])
+    assert out.shape == (1, 32, 32)
+    truth = phantom.project_mask("liver", views[1].camera.resized((32, 32))).numpy()
+    assert np.array_equal(out[0].numpy() > 0, truth)
+
+
+def test_deterministic_per_seed_view_prompt_whatever_the_order(phantom, views):
+    a = OracleSegmenter(phantom, severity=1.0, seed=3)
+    b = OracleSegmenter(phantom, severity=1.0, seed=3)
+    first = a(views[2], ["liver", "vertebrae_L4"])
+    b(views[0], ["liver"])
+    second = b(views[2], ["vertebrae_L4", "liver"])
+    assert torch.equal(first[0], second[1]) and torch.equal(first[1], second[0])
+    other_seed = OracleSegmenter(phantom, severity=1.0, seed=4)(views[2], ["liver"])
+    assert not torch.equal(first[0], other_seed[0])
+
+
+def test_error_grows_with_severity(phantom):
+    views = make_views(12)
+    oracle = OracleSegmenter(phantom, seed=1)
+    dice = [mean_dice(oracle, views, "liver", s) for s in (0.0, 0.5, 1.5, 4.0)]
+    assert dice[0] == pytest.approx(1.0)
+    assert dice[0] > dice[1] > dice[2] > dice[3]
+    assert dice[3] < 0.6
+
+
+def test_confusion_with_neighbouring_levels(phantom):
+    views = make_views(12)
+    oracle = OracleSegmenter(phantom, severity=3.0, seed=0)
+    hits = 0
+    for view in views:
+        pred = oracle(view, ["L4"])[0].numpy() > 0
+        truth = oracle.ground_truth(view, "L4")
+        others = oracle.ground_truth(view, "vertebrae_L3") | oracle.ground_truth(view, "vertebrae_L5")
+        if dice_2d(pred, others & ~truth) > dice_2d(pred, truth):
+            hits += 1
+    # p(confuse) = min(1, 0.3 s) = 0.9, half the offsets are +-1 (the others fall off the phantom's L3..L5).
+    assert 2 <= hits <= 12
+
+
+def test_per_prompt_severity_mapping(phantom, views):
+    oracle = OracleSegmenter(phantom, severity={"liver": 2.0}, default_severity=0.0)
+    out = oracle(views[0], ["liver", "vertebrae_L4"])
+    assert np.array_equal(out[1].numpy() > 0, oracle.ground_truth(views[0], "vertebrae_L4"))
+    assert not np.array_equal(out[0].numpy() > 0, oracle.ground_truth(views[0], "liver"))
+    with pytest.raises(ValueError, match=r"severity\['liver'\]"):
+        OracleSegmenter(phantom, severity={"liver": -1.0})
+    with pytest.raises(TypeError, match="project_mask"):
+        OracleSegmenter(object())
+
+
+def test_ground_truth_is_cached(phantom, views):
+    oracle = OracleSegmenter(phantom, severity=1.0)
+    oracle(views[0], ["liver"])
+    calls = phantom.calls
+    oracle.with_severity(2.0)(views[0], ["liver"])
+    assert phantom.calls == calls
+
+
+def test_calibrate_reaches_the_target(phantom):
+    views = make_views(10)
+    cal = calibrate(phantom, ["liver", "lower lumbar vertebrae"], views,
+                    {"liver": 0.6, "lower lumbar vertebrae": 0.45}, output_size=(48, 48), iterations=10)
+    assert cal.achieved["liver"] == pytest.approx(0.6, abs=0.04)
+    assert cal.achieved["lower lumbar vertebrae"] == pytest.approx(0.45, abs=0.04)
+    # The achieved value is what an oracle with those severities really gives.
+    oracle = OracleSegmenter(phantom, cal.severity, output_size=(48, 48))
+    assert mean_dice(oracle, views, "liver", cal.severity["liver"]) == pytest.approx(cal.achieved["liver"])
+    assert "liver" in cal.table()
+    with pytest.raises(ValueError, match="target_dice"):
+        calibrate(phantom, ["liver"], views, 1.5)

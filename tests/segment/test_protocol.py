@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+import torch
+
+from fluorotwin.segment import CallableSegmenter, Segmenter, check_segmenter, logits_camera, tiny_view
+
+
+def zeros(view, prompts):
+    return torch.zeros((len(prompts), *view.camera.image_size))
+
+
+def test_check_segmenter_accepts_a_valid_plugin_and_returns_its_output():
+    out = check_segmenter(zeros, prompts=["liver", "heart", "ribs"])
+    assert out.shape == (3, 32, 32)
+    assert isinstance(CallableSegmenter(zeros), Segmenter)
+
+
+def test_check_segmenter_accepts_lower_resolution_of_same_aspect():
+    out = check_segmenter(lambda v, p: torch.zeros((len(p), 16, 16)))
+    assert out.shape[1:] == (16, 16)
+    cam = logits_camera(tiny_view(), out)
+    assert cam.image_size == (16, 16)
+    # The resized camera maps the image centre to the same ray.
+    full = tiny_view().camera
+    assert torch.allclose(cam.rays(cam.image_center)[1], full.rays(full.image_center)[1])
+
+
+@pytest.mark.parametrize(
+    ("fn", "error", "match"),
+    [
+        (lambda v, p: np.zeros((len(p), 32, 32)), TypeError, "torch.Tensor"),
+        (lambda v, p: torch.zeros((len(p), 32, 32), dtype=torch.int64), TypeError, "floating"),
+        (lambda v, p: torch.zeros((32, 32)), ValueError, r"\(2, H, W\)"),
+        (lambda v, p: torch.zeros((len(p) + 1, 32, 32)), ValueError, r"got \(3, 32, 32\)"),
+        (lambda v, p: torch.zeros((len(p), 64, 64)), ValueError, "lower"),
+        (lambda v, p: torch.zeros((len(p), 32, 8)), ValueError, "aspect"),
+        (lambda v, p: torch.full((len(p), 32, 32), float("nan")), ValueError, "finite"),
+    ],
+)
+def test_check_segmenter_rejects_bad_output(fn, error, match):
+    with pytest.raises(error, match=match):
+        check_segmenter(fn)
+
+
+def test_check_segmenter_rejects_non_callables_and_bad_prompts():
+    with pytest.raises(TypeError, match="callable"):
+        check_segmenter(42)
+    with pytest.raises(TypeError, match="sequence of strings"):
+        check_segmenter(zeros, prompts="liver")
+    with pytest.raises(TypeError, match=r"prompts\[1\]"):
+        check_segmenter(zeros, prompts=["liver", ""])
+
+
+def test_check_segmenter_device_check():
+    with pytest.raises(ValueError, match="device meta"):
+        check_segmenter(zeros, device="meta")
+
+
+def test_callable_per_prompt_and_numpy():
+    calls = []
+
+    def one(view, prompt):
+        calls.append(prompt)
+        return np.full(view.camera.image_size, float(len(prompt)))
+
+    seg = CallableSegmenter(one, per_prompt=True)
+    out = seg(tiny_view(), ["ab", "abcd"])
+    assert calls == ["ab", "abcd"]
+    assert out.dtype == torch.float32
+    assert out[0].unique().tolist() == [2.0] and out[1].unique().tolist() == [4.0]
+
+
+def test_callable_errors_name_the_call():
+    with pytest.raises(ValueError, match=r"fn\(view, prompts\[0\]\)"):
+        CallableSegmenter(lambda v, p: np.zeros((2, 32, 32)), per_prompt=True)(tiny_view(), ["x"])
+    with pytest.raises(TypeError, match="fn: expected a callable"):
+        CallableSegmenter("nope")
+    with pytest.raises(TypeError, match="real logits"):
+        CallableSegmenter(lambda v, p: torch.zeros((1, 32, 32), dtype=torch.bool))(tiny_view(), ["x"])

@@ -1,0 +1,532 @@
+"""Rect, Box3D (projection against brute force), Reconstruction (sparse storage, centroid, bbox,
+components) and the 2D fallback."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from fluorotwin.geometry.camera import Camera
+from fluorotwin.geometry.carm import CArmPose
+from fluorotwin.grid import VoxelGrid
+from fluorotwin.reconstruction import (
+    Box3D,
+    EmptyReconstructionError,
+    Reconstruction,
+    Rect,
+    localize_2d,
+)
+
+_finite = {"allow_nan": False, "allow_infinity": False}
+F64 = torch.float64
+
+
+# ============================================================================================ Rect
+def test_rect_measures():
+    r = Rect(1, 2, 4, 8)
+    assert (r.width, r.height, r.area, r.center) == (3.0, 6.0, 18.0, (2.5, 5.0))
+    assert not r.is_empty
+    assert Rect(1, 2, 1, 8).is_empty and Rect.empty().is_empty
+    assert r.as_tuple() == (1.0, 2.0, 4.0, 8.0)
+
+
+def test_rect_validation():
+    with pytest.raises(ValueError, match="u1: expected u1 >= u0"):
+        Rect(2, 0, 1, 1)
+    with pytest.raises(ValueError, match="v1: expected v1 >= v0"):
+        Rect(0, 2, 1, 1)
+    with pytest.raises(ValueError, match="u0: expected a finite number"):
+        Rect(float("nan"), 0, 1, 1)
+    with pytest.raises(TypeError, match="v1: expected a real number"):
+        Rect(0, 0, 1, "1")
+
+
+def test_rect_contains_is_half_open():
+    r = Rect(0, 0, 2, 3)
+    uv = torch.tensor([[0.0, 0.0], [1.999, 2.999], [2.0, 1.0], [1.0, 3.0], [-0.001, 1.0], [math.nan, 1.0]])
+    assert r.contains(uv).tolist() == [True, True, False, False, False, False]
+
+
+def test_rect_intersection_and_iou_by_hand():
+    a, b = Rect(0, 0, 2, 2), Rect(1, 1, 3, 3)
+    assert a.intersection(b) == Rect(1, 1, 2, 2)
+    assert a.iou(b) == pytest.approx(1 / 7)
+    assert a.iou(a) == 1.0
+    assert a.intersection(Rect(2, 0, 3, 1)) == Rect.empty()  # touching edges share no area
+    assert a.iou(Rect(5, 5, 6, 6)) == 0.0
+    assert Rect.empty().iou(Rect.empty()) == 0.0
+
+
+def test_rect_expand_and_clip():
+    r = Rect(2, 3, 4, 7)
+    assert r.expand(1) == Rect(1, 2, 5, 8)
+    assert r.expand(-0.5) == Rect(2.5, 3.5, 3.5, 6.5)
+    assert r.expand(-1) == Rect.empty()  # width 2 shrunk by 2
+    assert Rect.empty().expand(5) == Rect.empty()
+    assert Rect(-3, -1, 10, 4).clip((3, 8)) == Rect(0, 0, 8, 3)
+    assert Rect(9, 0, 12, 2).clip((3, 8)) == Rect.empty()
+
+
+@pytest.mark.parametrize(
+    "rect",
+    [Rect(0.5, 1.2, 2.0, 3.7), Rect(1, 1, 3, 3), Rect(-2.5, -0.5, 1.5, 0.25), Rect(3.9, 4.1, 9.5, 9.0)],
+)
+def test_rect_to_slices_against_pixel_overlap(rect):
+    h, w = 6, 7
+    rows, cols = rect.to_slices((h, w))
+    covered = torch.zeros(h, w, dtype=torch.bool)
+    covered[rows, cols] = True
+    # Reference: pixel (r, c) overlaps the rectangle with positive area.
+    expected = torch.zeros(h, w, dtype=torch.bool)
+    for r in range(h):
+        for c in range(w):
+            du = min(c + 1, rect.u1) - max(c, rect.u0)
+            dv = min(r + 1, rect.v1) - max(r, rect.v0)
+            expected[r, c] = du > 0 and dv > 0
+    assert torch.equal(covered, expected)
+
+
+def test_rect_to_slices_without_image_size_and_empty():
+    assert Rect(-1.5, 2.2, 3.0, 4.0).to_slices() == (slice(2, 4), slice(0, 3))
+    assert Rect.empty().to_slices() == (slice(0, 0), slice(0, 0))
+
+
+def test_rect_from_mask():
+    mask = torch.zeros(5, 6, dtype=torch.bool)
+    mask[1, 2] = mask[3, 4] = True
+    assert Rect.from_mask(mask) == Rect(2, 1, 5, 4)
+    assert Rect.from_mask(torch.zeros(3, 3, dtype=torch.bool)) == Rect.empty()
+    with pytest.raises(TypeError, match="mask: expected a"):
+        Rect.from_mask(torch.zeros(3, 3))
+
+
+# ============================================================================================ Box3D
+def test_box_measures_and_corners():
+    box = Box3D([0, 1, 2], [2, 4, 3])
+    assert box.size.tolist() == [2, 3, 1]
+    assert box.center.tolist() == [1, 2.5, 2.5]
+    assert box.volume == 6.0
+    corners = box.corners()
+    assert corners.shape == (8, 3) and corners.dtype == F64
+    assert corners[0].tolist() == [0, 1, 2] and corners[7].tolist() == [2, 4, 3]
+    assert corners[4].tolist() == [2, 1, 2] and corners[2].tolist() == [0, 4, 2]
+    assert corners[1].tolist() == [0, 1, 3]
+    assert len({tuple(c) for c in corners.tolist()}) == 8
+    assert Box3D([0, 0, 0], [1, 0, 1]).is_empty and not box.is_empty
+
+
+def test_box_validation():
+    with pytest.raises(ValueError, match="hi: expected every coordinate >= lo"):
+        Box3D([0, 0, 0], [1, -1, 1])
+    with pytest.raises(ValueError, match=r"lo: expected shape \(3,\)"):
+        Box3D([0, 0], [1, 1, 1])
+    with pytest.raises(ValueError, match="hi: expected finite values"):
+        Box3D([0, 0, 0], [1, float("inf"), 1])
+
+
+def test_box_contains_is_closed():
+    box = Box3D([0, 0, 0], [1, 2, 3])
+    pts = torch.tensor([[0, 0, 0], [1, 2, 3], [0.5, 1, 1.5], [1.0001, 1, 1], [0.5, -0.1, 1]], dtype=F64)
+    assert box.contains(pts).tolist() == [True, True, True, False, False]
+    assert box.contains(pts.float().reshape(5, 1, 3)).shape == (5, 1)
+
+
+def test_box_algebra_by_hand():
+    a, b = Box3D([0, 0, 0], [2, 2, 2]), Box3D([1, 1, 1], [3, 3, 3])
+    inter = a.intersection(b)
+    assert inter.lo.tolist() == [1, 1, 1] and inter.hi.tolist() == [2, 2, 2]
+    assert a.iou(b) == pytest.approx(1 / 15)
+    far = Box3D([5, 0, 0], [6, 1, 1])
+    assert a.intersection(far).is_empty and a.iou(far) == 0.0
+    grown = a.expand(1)
+    assert grown.lo.tolist() == [-1, -1, -1] and grown.hi.tolist() == [3, 3, 3]
+    per_axis = a.expand([1, 0, -0.5])
+    assert per_axis.lo.tolist() == [-1, 0, 0.5] and per_axis.hi.tolist() == [3, 2, 1.5]
+    collapsed = a.expand([0, 0, -3])
+    assert collapsed.is_empty and collapsed.lo.tolist() == [0, 0, 1] and collapsed.hi.tolist() == [2, 2, 1]
+    assert Box3D.from_points([[1, 5, 0], [2, -1, 3]]).lo.tolist() == [1, -1, 0]
+
+
+POSE = CArmPose(sid=500.0, sdd=1000.0, detector_size=(320.0, 320.0), pixels=(64, 64))
+
+
+def test_project_cube_at_isocentre_by_hand():
+    # AP view, source at (0, 500, 0) looking along -y: the face nearest the source, at depth 500 - 50,
+    # bounds the image: half-width = f/du * 50 / 450 pixels with f/du = 1000 mm / 5 mm = 200.
+    camera = POSE.camera()
+    box = Box3D([-50, -50, -50], [50, 50, 50])
+    half = 200.0 * 50.0 / 450.0
+    rect = box.project(camera)
+    assert rect.as_tuple() == pytest.approx((32 - half, 32 - half, 32 + half, 32 + half), abs=1e-9)
+
+
+def test_project_offset_box_by_hand():
+    # AP view: source at (0, 500, 0) (posterior), camera z = (0, -1, 0), x = (-1, 0, 0), y = (0, 0, -1);
+    # so depth = 500 - y, u = 32 - 200 x / depth, v = 32 - 200 z / depth. A box with x in [10, 30],
+    # y in [-20, 0], z in [20, 40] has depths in [500, 520].
+    camera = POSE.camera()
+    box = Box3D([10, -20, 20], [30, 0, 40])
+    # u is least for the largest x / depth (30 / 500) and greatest for the smallest (10 / 520); v alike.
+    u0 = 32 + 200 * (-30) / 500
+    u1 = 32 + 200 * (-10) / 520
+    v0 = 32 + 200 * (-40) / 500
+    v1 = 32 + 200 * (-20) / 520
+    assert box.project(camera).as_tuple() == pytest.approx((u0, v0, u1, v1), abs=1e-9)
+
+
+def test_project_special_cases():
+    camera = POSE.camera()  # source at (0, 500, 0), looking along -y
+    assert Box3D([-10, 600, -10], [10, 700, 10]).project(camera) == Rect.empty()  # behind the source
+    assert Box3D([-10, 490, -10], [10, 510, 10]).project(camera) == Rect(0, 0, 64, 64)  # source inside
+    assert Box3D([2000, -10, -10], [2100, 10, 10]).project(camera) == Rect.empty()  # off the detector
+    assert Box3D([0, 0, 0], [10, 10, 0]).project(camera) == Rect.empty()  # empty box
+    # Straddling the source plane on one side: x in [5, 50] (the u < 32 half) from y = 400 to 600.
+    rect = Box3D([5, 400, -10], [50, 600, 10]).project(camera)
+    assert rect.u0 == 0.0 and rect.u1 == pytest.approx(32 - 200 * 5 / 100)
+    assert rect.v0 == 0.0 and rect.v1 == 64.0
+
+
+def test_project_mirrored_camera_mirrors_the_rect():
+    camera = POSE.replace(alpha=20, beta=-10).camera()
+    box = Box3D([-40, -30, 10], [20, 60, 90])
+    rect, mirrored = box.project(camera), box.project(camera.flip_u())
+    assert mirrored.as_tuple() == pytest.approx((64 - rect.u1, rect.v0, 64 - rect.u0, rect.v1), abs=1e-9)
+
+
+def test_project_validation():
+    with pytest.raises(TypeError, match="camera: expected a Camera"):
+        Box3D([0, 0, 0], [1, 1, 1]).project("AP")
+    batch = Camera.stack([POSE.camera(), POSE.camera()])
+    with pytest.raises(ValueError, match="camera: expected an unbatched Camera"):
+        Box3D([0, 0, 0], [1, 1, 1]).project(batch)
+
+
+def surface_points(box: Box3D, n: int) -> torch.Tensor:
+    """(6 n^2, 3) points on a regular n x n grid over each face, edges included."""
+    t = torch.linspace(0, 1, n, dtype=F64)
+    a, b = torch.meshgrid(t, t, indexing="ij")
+    out = []
+    for axis in range(3):
+        others = [d for d in range(3) if d != axis]
+        for side in (0.0, 1.0):
+            unit = torch.empty(n * n, 3, dtype=F64)
+            unit[:, axis] = side
+            unit[:, others[0]] = a.reshape(-1)
+            unit[:, others[1]] = b.reshape(-1)
+            out.append(box.lo + unit * box.size)
+    return torch.cat(out)
+
+
+@st.composite
+def box_and_camera(draw):
+    h, w = draw(st.integers(16, 48)), draw(st.integers(16, 48))
+    source = torch.tensor(draw(st.lists(st.floats(-300, 300, **_finite), min_size=3, max_size=3)), dtype=F64)
+    target = torch.tensor(draw(st.lists(st.floats(-50, 50, **_finite), min_size=3, max_size=3)), dtype=F64)
+    if float(torch.linalg.norm(target - source)) < 50:
+        target = source + torch.tensor([0.0, -100.0, 0.0], dtype=F64)
+    up = draw(st.sampled_from([(0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.3, -0.5, 0.8)]))
+    direction = (target - source) / torch.linalg.norm(target - source)
+    if abs(float(direction @ torch.tensor(up, dtype=F64))) > 0.95:
+        up = (0.0, 1.0, 0.0) if abs(float(direction[1])) < 0.9 else (1.0, 0.0, 0.0)
+    camera = Camera.look_at(source, target, up, image_size=(h, w), sdd=draw(st.floats(600, 1200)),
+                            pixel_spacing=(draw(st.floats(4, 10)), draw(st.floats(4, 10))))
+    # Boxes near the source too (partly behind it, or around it) as well as in front.
+    center = torch.tensor(draw(st.lists(st.floats(-300, 300, **_finite), min_size=3, max_size=3)), dtype=F64)
+    size = torch.tensor(draw(st.lists(st.floats(5, 400, **_finite), min_size=3, max_size=3)), dtype=F64)
+    return Box3D(center - size / 2, center + size / 2), camera
+
+
+@settings(max_examples=80, deadline=None)
+@given(box_and_camera())
+def test_project_against_dense_surface_sampling(scene):
+    box, camera = scene
+    rect = box.project(camera)
+    uv, depth = camera.project(surface_points(box, 61))
+    uv = uv[depth > 0]
+    image = Rect.image(camera.image_size)
+    if uv.shape[0] == 0:
+        sampled = Rect.empty()
+    else:
+        lo, hi = uv.min(0).values, uv.max(0).values
+        sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).intersection(image)
+    # Sampled points lie in the exact image: sampled ⊆ rect (up to rounding).
+    if not sampled.is_empty:
+        assert not rect.is_empty
+        assert rect.expand(1e-6).intersection(sampled) == sampled
+    # The exact rect is tight: it exceeds the sampled one by at most the sampling step's image, bounded
+    # here by (box size / 60) * focal / depth; we allow 2 pixels, and skip the bound for boxes reaching
+    # within 20 mm of the source plane, whose nearest points move by many pixels per sampling step.
+    near = float(box.corners().sub(camera.center).matmul(camera.principal_axis).abs().min())
+    straddles = bool(((box.corners() - camera.center) @ camera.principal_axis > 0).any()) and bool(
+        ((box.corners() - camera.center) @ camera.principal_axis < 0).any()
+    )
+    if rect.is_empty:
+        assert sampled.is_empty or sampled.area < 1e-9
+    elif not straddles and near > 20:
+        assert sampled.expand(2.0).intersection(rect) == rect
+
+
+def test_project_straddling_box_matches_fine_sampling():
+    # A box through the source plane (but not around the source): compare with a fine sampling of its
+    # surface on a coarse image.
+    camera = POSE.replace(alpha=35, beta=10).camera()
+    source = camera.center
+    box = Box3D(source + torch.tensor([20.0, -60.0, -80.0]), source + torch.tensor([90.0, 80.0, 40.0]))
+    rect = box.project(camera)
+    uv, depth = camera.project(surface_points(box, 401))
+    uv = uv[depth > 0]
+    lo, hi = uv.min(0).values, uv.max(0).values
+    sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(camera.image_size)
+    assert rect.as_tuple() == pytest.approx(sampled.as_tuple(), abs=0.5)
+    assert not rect.is_empty
+
+
+# ============================================================================================ Reconstruction
+def small_grid() -> VoxelGrid:
+    affine = torch.eye(4, dtype=F64)
+    affine[:3, :3] = torch.diag(torch.tensor([1.0, 2.0, 3.0], dtype=F64))
+    affine[:3, 3] = torch.tensor([10.0, 20.0, 30.0], dtype=F64)
+    return VoxelGrid((4, 5, 6), affine)
+
+
+def flat(grid: VoxelGrid, ijk: list[tuple[int, int, int]]) -> torch.Tensor:
+    _, nj, nk = grid.shape
+    return torch.tensor(sorted(i * nj * nk + j * nk + k for i, j, k in ijk), dtype=torch.int64)
+
+
+def test_reconstruction_basics_by_hand():
+    grid = small_grid()
+    voxels = flat(grid, [(0, 0, 0), (2, 1, 0), (3, 4, 5)])
+    values = torch.tensor([0.6, 0.9, 0.75], dtype=torch.float32)
+    rec = Reconstruction(grid, voxels, values, prompt="liver", view_ids=[3, 1])
+    assert rec.count == 3 and not rec.is_empty and rec.view_ids == (3, 1)
+    assert "mask" not in rec.__dict__  # dense volumes are built lazily
+    assert rec.indices.tolist() == [[0, 0, 0], [2, 1, 0], [3, 4, 5]]
+    assert rec.points.tolist() == [[10, 20, 30], [12, 22, 30], [13, 28, 45]]
+    mask = rec.mask
+    assert mask.shape == (4, 5, 6) and mask.dtype == torch.bool and int(mask.sum()) == 3
+    assert bool(mask[2, 1, 0]) and bool(mask[3, 4, 5]) and not bool(mask[1, 1, 1])
+    score = rec.score
+    assert score.dtype == torch.float32 and float(score[2, 1, 0]) == pytest.approx(0.9)
+    assert float(score.sum()) == pytest.approx(2.25)
+    assert rec.centroid.tolist() == pytest.approx([35 / 3, 70 / 3, 35])
+    weights = [0.6, 0.9, 0.75]
+    expected = [
+        sum(w * p for w, p in zip(weights, axis)) / sum(weights)
+        for axis in ([10, 12, 13], [20, 22, 28], [30, 30, 45])
+    ]
+    assert rec.weighted_centroid.tolist() == pytest.approx(expected, rel=1e-6)
+    box = rec.bbox
+    assert box.lo.tolist() == [9.5, 19.0, 28.5] and box.hi.tolist() == [13.5, 29.0, 46.5]
+    assert rec.to("cpu").voxels.equal(rec.voxels) and rec.device.type == "cpu"
+
+
+def test_empty_reconstruction():
+    grid = small_grid()
+    rec = Reconstruction(grid, torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.float32))
+    assert rec.count == 0 and rec.is_empty and not bool(rec.mask.any())
+    assert rec.points.shape == (0, 3)
+    for name in ("centroid", "weighted_centroid", "bbox"):
+        with pytest.raises(EmptyReconstructionError, match=f"{name}: the reconstruction holds no voxel"):
+            getattr(rec, name)
+    assert issubclass(EmptyReconstructionError, ValueError)
+    assert rec.components() == [] and rec.largest_component().is_empty
+
+
+@pytest.mark.parametrize(
+    ("voxels", "values", "match"),
+    [
+        (torch.tensor([1, 2], dtype=torch.int32), torch.ones(2), "voxels: expected a .N,. torch.int64"),
+        (torch.tensor([[1, 2]]), torch.ones(2), "voxels: expected a .N,. torch.int64"),
+        (torch.tensor([1, 2]), torch.ones(2, dtype=F64), "values: expected a .N,. torch.float32"),
+        (torch.tensor([1, 2]), torch.ones(3), r"values: expected shape \(2,\) to match voxels"),
+        (torch.tensor([2, 1]), torch.ones(2), "voxels: expected strictly increasing"),
+        (torch.tensor([1, 1]), torch.ones(2), "voxels: expected strictly increasing"),
+        (torch.tensor([-1, 3]), torch.ones(2), r"voxels: expected indices in \[0, 120\)"),
+        (torch.tensor([3, 120]), torch.ones(2), r"voxels: expected indices in \[0, 120\)"),
+        (torch.tensor([3, 4]), torch.tensor([0.5, 1.5]), r"values: expected scores in \[0, 1\]"),
+        (torch.tensor([3, 4]), torch.tensor([0.5, float("nan")]), r"values: expected scores in \[0, 1\]"),
+    ],
+)
+def test_reconstruction_validation(voxels, values, match):
+    with pytest.raises(ValueError, match=match):
+        Reconstruction(small_grid(), voxels, values)
+
+
+def test_reconstruction_validation_types():
+    with pytest.raises(TypeError, match="grid: expected a VoxelGrid"):
+        Reconstruction((4, 5, 6), torch.tensor([1]), torch.ones(1))
+    with pytest.raises(TypeError, match="prompt: expected a str"):
+        Reconstruction(small_grid(), torch.tensor([1]), torch.ones(1), prompt=3)
+    with pytest.raises(TypeError):
+        Reconstruction(small_grid(), torch.tensor([1]), torch.ones(1), "liver")  # prompt is keyword-only
+
+
+def test_bbox_on_an_oblique_grid_against_voxel_corners():
+    angle = math.radians(30)
+    affine = torch.eye(4, dtype=F64)
+    rotation = torch.tensor([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0],
+                             [0, 0, 1]], dtype=F64)
+    affine[:3, :3] = rotation @ torch.diag(torch.tensor([2.0, 1.0, 3.0], dtype=F64))
+    affine[:3, 3] = torch.tensor([5.0, -7.0, 1.0])
+    grid = VoxelGrid((6, 7, 5), affine)
+    rng = np.random.default_rng(0)
+    voxels = torch.from_numpy(np.sort(rng.choice(grid.num_voxels, 9, replace=False)))
+    rec = Reconstruction(grid, voxels, torch.ones(9))
+    half = (-0.5, 0.5)
+    offsets = torch.tensor([[a, b, c] for a in half for b in half for c in half], dtype=F64)
+    corners = grid.index_to_world(rec.indices.to(F64)[:, None, :] + offsets).reshape(-1, 3)
+    assert rec.bbox.lo.tolist() == pytest.approx(corners.min(0).values.tolist(), abs=1e-9)
+    assert rec.bbox.hi.tolist() == pytest.approx(corners.max(0).values.tolist(), abs=1e-9)
+
+
+def test_components_against_scipy_on_the_full_grid():
+    grid = VoxelGrid((12, 10, 9), torch.eye(4, dtype=F64))
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[1:4, 1:4, 1:4] = True  # 27 voxels
+    mask[4, 4, 4] = True  # touches the cube only at a corner
+    mask[8:11, 6:8, 2:7] = True  # 30 voxels
+    mask[6, 0, 8] = True  # isolated
+    rec = Reconstruction.from_mask(grid, mask, prompt="p")
+    for connectivity, rank in ((6, 1), (18, 2), (26, 3)):
+        labels, n = ndimage.label(mask.numpy(), structure=ndimage.generate_binary_structure(3, rank))
+        expected = sorted(np.bincount(labels.ravel())[1:].tolist(), reverse=True)
+        parts = rec.components(connectivity)
+        assert [p.count for p in parts] == expected and len(parts) == n
+        union = torch.zeros(grid.shape, dtype=torch.bool)
+        for p in parts:
+            assert not bool((union & p.mask).any())
+            union |= p.mask
+            assert p.prompt == "p"
+            assert len(np.unique(labels[p.mask.numpy()])) == 1  # each part is one scipy component
+        assert torch.equal(union, mask)
+    assert rec.largest_component(6).count == 30
+    assert rec.largest_component(26).count == 30
+    assert [p.count for p in rec.components(26)] == [30, 28, 1]
+
+
+def test_largest_component_tie_takes_the_first_voxel():
+    grid = VoxelGrid((6, 3, 3), torch.eye(4, dtype=F64))
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[4:6, 0, 0] = True
+    mask[0:2, 2, 2] = True
+    rec = Reconstruction.from_mask(grid, mask)
+    assert rec.largest_component().indices.tolist() == [[0, 2, 2], [1, 2, 2]]
+    with pytest.raises(ValueError, match="connectivity: expected 6, 18 or 26"):
+        rec.components(8)
+    with pytest.raises(ValueError, match="connectivity: expected 6, 18 or 26"):
+        rec.largest_component(True)
+
+
+def test_components_keep_values():
+    grid = VoxelGrid((5, 1, 1), torch.eye(4, dtype=F64))
+    rec = Reconstruction(grid, torch.tensor([0, 1, 3]), torch.tensor([0.6, 0.7, 0.8]))
+    big, small = rec.components()
+    assert big.values.tolist() == pytest.approx([0.6, 0.7]) and small.values.tolist() == pytest.approx([0.8])
+
+
+def test_filter_forms():
+    grid = small_grid()
+    rec = Reconstruction(grid, flat(grid, [(0, 0, 0), (2, 1, 0), (3, 4, 5)]), torch.tensor([0.6, 0.9, 0.75]))
+    region = torch.zeros(grid.shape, dtype=torch.bool)
+    region[2:] = True
+    assert rec.filter(region).indices.tolist() == [[2, 1, 0], [3, 4, 5]]
+    assert rec.filter(torch.tensor([True, False, True])).values.tolist() == pytest.approx([0.6, 0.75])
+    keep = torch.tensor([int(rec.voxels[2]), 7, int(rec.voxels[2])])
+    assert rec.filter(keep).voxels.tolist() == [int(rec.voxels[2])]
+    with pytest.raises(ValueError, match="selection: expected a bool tensor of grid shape"):
+        rec.filter(torch.tensor([True, False]))
+    with pytest.raises(TypeError, match="selection: expected a bool or int64 tensor"):
+        rec.filter([0, 1])
+
+
+def test_from_mask_round_trip():
+    grid = small_grid()
+    generator = torch.Generator().manual_seed(0)
+    mask = torch.rand(grid.shape, generator=generator) > 0.7
+    score = torch.rand(grid.shape, generator=generator, dtype=F64)
+    rec = Reconstruction.from_mask(grid, mask, score)
+    assert torch.equal(rec.mask, mask)
+    assert torch.allclose(rec.score, torch.where(mask, score, 0).float())
+    assert rec.centroid.tolist() == pytest.approx(grid.centers(dtype=F64)[mask].mean(0).tolist())
+    with pytest.raises(ValueError, match="mask: expected a bool tensor of grid shape"):
+        Reconstruction.from_mask(grid, mask[:2])
+
+
+# ============================================================================================ localize_2d
+def test_localize_2d_by_hand():
+    pose = POSE.replace(isocenter=(10.0, 20.0, 30.0))
+    camera = pose.camera()
+    logits = torch.full((64, 64), -3.0)
+    logits[10:14, 40:42] = 2.0  # rows 10-13, columns 40-41
+    logits[20, 30] = 0.5
+    out = localize_2d(logits, camera, pose.isocenter)
+    assert out.count == 9 and not out.is_empty
+    assert out.rect == Rect(30, 10, 42, 21)
+    expected_uv = [(8 * 41.0 + 30.5) / 9, (2 * (10.5 + 11.5 + 12.5 + 13.5) + 20.5) / 9]
+    assert out.centroid_uv.tolist() == pytest.approx(expected_uv)
+    point = out.point
+    # On the plane through the isocentre parallel to the detector, and on the centroid's ray.
+    assert float((point - torch.tensor(pose.isocenter, dtype=F64)) @ camera.principal_axis) == pytest.approx(
+        0, abs=1e-9
+    )
+    uv, _ = camera.project(point)
+    assert uv.tolist() == pytest.approx(expected_uv, abs=1e-9)
+    # AP view: the isocentre plane is y = 20, and pixel offsets scale by SID / (f/du) = 500 / 200 mm.
+    assert point.tolist() == pytest.approx(
+        [10 - (expected_uv[0] - 32) * 2.5, 20.0, 30 - (expected_uv[1] - 32) * 2.5], abs=1e-9
+    )
+
+
+def test_localize_2d_empty_mask():
+    camera = POSE.camera()
+    out = localize_2d(torch.zeros(64, 64), camera, (0.0, 0.0, 0.0))  # logit 0 is not positive
+    assert out.count == 0 and out.is_empty and out.rect == Rect.empty()
+    with pytest.raises(EmptyReconstructionError, match="centroid_uv: the mask has no positive pixel"):
+        _ = out.centroid_uv
+    with pytest.raises(EmptyReconstructionError, match="point: the mask has no positive pixel"):
+        _ = out.point
+
+
+def test_localize_2d_validation():
+    camera = POSE.camera()
+    with pytest.raises(ValueError, match=r"logits: expected shape \(H, W\) = \(64, 64\)"):
+        localize_2d(torch.zeros(32, 32), camera, (0, 0, 0))
+    bad = torch.zeros(64, 64)
+    bad[3, 3] = float("nan")
+    with pytest.raises(ValueError, match="logits: expected finite values"):
+        localize_2d(bad, camera, (0, 0, 0))
+    with pytest.raises(ValueError, match="isocenter: expected a point in front of the source"):
+        localize_2d(torch.zeros(64, 64), camera, (0, 900, 0))
+    with pytest.raises(ValueError, match=r"isocenter: expected shape \(3,\)"):
+        localize_2d(torch.zeros(64, 64), camera, (0, 0))
+    with pytest.raises(ValueError, match=r"logits: expected a \(H, W\) floating tensor"):
+        localize_2d(torch.zeros(64, 64, dtype=torch.int64), camera, (0, 0, 0))
+
+
+# ============================================================================================ CUDA
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_reconstruction_on_cuda_matches_cpu():
+    grid = VoxelGrid((12, 10, 9), torch.eye(4, dtype=F64))
+    generator = torch.Generator().manual_seed(1)
+    mask = torch.rand(grid.shape, generator=generator) > 0.8
+    score = torch.rand(grid.shape, generator=generator)
+    cpu = Reconstruction.from_mask(grid, mask, score)
+    gpu = cpu.to("cuda")
+    assert gpu.device.type == "cuda" and gpu.mask.device.type == "cuda"
+    assert torch.equal(gpu.mask.cpu(), cpu.mask) and torch.equal(gpu.score.cpu(), cpu.score)
+    assert torch.allclose(gpu.points.cpu(), cpu.points) and torch.allclose(gpu.centroid.cpu(), cpu.centroid)
+    assert torch.allclose(gpu.bbox.lo.cpu(), cpu.bbox.lo) and torch.allclose(gpu.bbox.hi.cpu(), cpu.bbox.hi)
+    assert [c.count for c in gpu.components()] == [c.count for c in cpu.components()]
+    assert torch.equal(gpu.largest_component().voxels.cpu(), cpu.largest_component().voxels)
+    logits = torch.randn(64, 64, generator=generator)
+    out_cpu = localize_2d(logits, POSE.camera(), (0.0, 0.0, 0.0))
+    out_gpu = localize_2d(logits.cuda(), POSE.camera(device="cuda"), (0.0, 0.0, 0.0))
+    assert out_gpu.rect == out_cpu.rect and torch.allclose(out_gpu.point.cpu(), out_cpu.point)
