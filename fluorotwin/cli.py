@@ -63,6 +63,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                       severity=args.severity, image_size=args.image_size, spacing_mm=args.spacing_mm,
                       figure=not args.no_figure, show_progress=not args.quiet)
     print(format_table(result.rows))
+    print(f"{len(result.rows)} prompts localized in {result.seconds:.1f} s (one fused pass, {args.device})")
     for path in result.files:
         print(f"wrote {path}")
     return 0
@@ -70,7 +71,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- bench
 def _benchmarks_dir(path: str | None) -> Path:
-    candidates = [Path(path)] if path else [Path.cwd() / "benchmarks", Path(__file__).resolve().parents[1] / "benchmarks"]
+    checkout = Path(__file__).resolve().parents[1] / "benchmarks"
+    candidates = [Path(path)] if path else [Path.cwd() / "benchmarks", checkout]
     for candidate in candidates:
         if candidate.is_dir() and any(candidate.glob("bench_*.py")):
             return candidate
@@ -91,8 +93,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     summary = []
     for script in progress(scripts, desc="benchmarks", enabled=not args.quiet):
         json_path = out / f"{script.stem}.json"
-        command = [sys.executable, str(script), "--size", args.size, "--device", args.device,
-                   "--seed", str(args.seed), "--json", str(json_path)]
+        # The benchmark scripts' shared interface: --smoke (CI size) and --json PATH; --device goes to
+        # the scripts that declare it (a kernel benchmark may time every device it finds).
+        command = [sys.executable, str(script), "--json", str(json_path)]
+        if '"--device"' in script.read_text():
+            command += ["--device", args.device]
+        if args.size == "smoke":
+            command.append("--smoke")
         start = time.perf_counter()
         completed = subprocess.run(command, capture_output=True, text=True, check=False)
         seconds = time.perf_counter() - start
@@ -109,16 +116,74 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- eval
-def _cmd_eval(args: argparse.Namespace) -> int:
-    from .demo import run_evaluation
+#: `fluorotwin.evaluate` metric names -> the paper table's column stems (`fluorotwin.viz.paper_table`).
+EVAL_METRICS = {"centroid_error": "centroid_error_mm", "precision_box": "bbox_precision",
+                "recall_box": "bbox_recall"}
 
-    files = run_evaluation(_output(args.output), phantoms=args.phantoms, prompts=args.prompts, rules=args.rules,
-                           trials=args.trials, workers=args.workers, scheduler=args.scheduler,
-                           seed=args.seed, device=_device(args.device), severity=args.severity,
-                           show_progress=not args.quiet)
+
+def _executor(args: argparse.Namespace) -> object | None:
+    if not args.scheduler:
+        return None
+    try:
+        from dask.distributed import Client
+    except ImportError as error:
+        raise CliError("--scheduler needs dask.distributed: pip install fluorotwin[dask]") from error
+    return Client(args.scheduler).get_executor()
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from .evaluate import paper_protocol
+    from .phantom import torso
+    from .twin import config_from
+
+    configs = [config_from(rule) for rule in args.rules]
+    out = _output(args.output)
+    _device(args.device)
+    phantoms = [torso(seed=args.seed + i, spacing_mm=args.spacing_mm)
+                for i in progress(range(args.phantoms), desc="phantoms", enabled=not args.quiet)]
+    severity: str | float = "paper" if args.severity is None else args.severity
+    result = paper_protocol(phantoms, args.prompts, n_views=args.views, total_subsets=args.subsets,
+                            configs=configs, severity=severity, seed=args.seed, executor=_executor(args),
+                            max_workers=args.workers, progress=not args.quiet)
+    result.save_json(str(out / "evaluation.json"))
+    files = [out / "evaluation.json"]
+    for config in configs:
+        table = result.table(config)
+        rows = [{"prompt": prompt, "n": row["n"], "empty": row["empty"],
+                 **{f"{EVAL_METRICS.get(m, m)}_{stat}": row[m][k] for m in EVAL_METRICS
+                    for k, stat in enumerate(("mean", "std"))}} for prompt, row in table.items()]
+        slug = "".join(ch if ch.isalnum() else "_" for ch in config.name)
+        csv_path = out / f"evaluation_{slug}.csv"
+        _write_csv(csv_path, rows)
+        files.append(csv_path)
+        print(f"## {config.name}: {result.n_subsets} view subsets, {len(phantoms)} phantom(s)")
+        print(format_table(rows, [("prompt", "prompt", "{}"), ("n", "n", "{}"),
+                                  ("centroid_error_mm_mean", "centroid error (mm)", "{:.1f}"),
+                                  ("centroid_error_mm_std", "± std", "{:.1f}"),
+                                  ("bbox_precision_mean", "bbox precision", "{:.2f}"),
+                                  ("bbox_recall_mean", "bbox recall", "{:.2f}")]))
+        if not args.no_figure and rows:
+            from . import viz
+
+            for metric, column in EVAL_METRICS.items():
+                means = {prompt: row[metric] for prompt, row in table.items()}
+                fig = viz.plot_per_prompt(means, metric=column, paper="3d",
+                                          label=f"fluorotwin ({config.name})")
+                path = out / f"per_prompt_{column}_{slug}.png"
+                fig.savefig(path, dpi=110)
+                files.append(path)
     for path in files:
         print(f"wrote {path}")
     return 0
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    import csv
+
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["prompt"])
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 # ---------------------------------------------------------------------------------------------- command
@@ -168,9 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
                            description="Run benchmarks/bench_*.py at a size, print their tables and write "
                                        "one JSON per benchmark plus bench_summary.json.")
     _common(bench, "bench_output")
-    bench.add_argument("--size", choices=("smoke", "small", "full"), default="small",
-                       help="problem size (smoke: seconds, for CI; default: small)")
-    bench.add_argument("--only", nargs="+", metavar="NAME", help="run only benchmarks whose name contains NAME")
+    bench.add_argument("--size", choices=("smoke", "full"), default="full",
+                       help="problem size: smoke takes seconds, for CI, with no speed claim; full is the "
+                            "benchmarks' own sizes (default: full)")
+    bench.add_argument("--only", nargs="+", metavar="NAME",
+                       help="run only benchmarks whose name contains NAME")
     bench.add_argument("--benchmarks", metavar="DIR", help="folder of bench_*.py (default: ./benchmarks)")
     bench.set_defaults(func=_cmd_bench)
 
@@ -179,16 +246,24 @@ def build_parser() -> argparse.ArgumentParser:
                                           "per-prompt centroid error and bbox precision/recall, as CSV, "
                                           "JSON and a plot per metric beside the paper's values.")
     _common(evaluate, "eval_output")
-    evaluate.add_argument("--phantoms", type=int, default=2, help="number of phantom seeds (default: 2)")
-    evaluate.add_argument("--prompts", nargs="+", metavar="PROMPT", help="prompts (default: the paper's)")
-    evaluate.add_argument("--rules", nargs="+", default=["paper"], choices=("paper", "mean", "vote"),
-                          help="fusion rules to compare (default: paper)")
-    evaluate.add_argument("--trials", type=int, default=4, help="view subsets per phantom (default: 4)")
-    evaluate.add_argument("--severity", type=float, default=1.0,
-                          help="oracle segmentation error strength (default: 1, calibrated to the paper)")
-    evaluate.add_argument("--workers", type=int, default=1, help="local worker processes (default: 1)")
+    evaluate.add_argument("--phantoms", type=int, default=1, help="number of phantoms, seeds seed, seed+1, "
+                                                                  "... (default: 1)")
+    evaluate.add_argument("--spacing-mm", type=float, default=3.0, help="phantom voxel size (default: 3)")
+    evaluate.add_argument("--prompts", nargs="+", metavar="PROMPT",
+                          help="prompts (default: those of the paper's tables the phantom has)")
+    evaluate.add_argument("--rules", nargs="+", default=["paper"], metavar="RULE",
+                          help="fusion configurations to compare on the same subsets: paper, "
+                               "consensus+trim (the twin's default), mean, vote (default: paper)")
+    evaluate.add_argument("--views", type=int, default=46, help="views per phantom (the paper's 46)")
+    evaluate.add_argument("--subsets", type=int, default=2000,
+                          help="view subsets per phantom (about the paper's 1990; default: 2000)")
+    evaluate.add_argument("--severity", type=float, default=None,
+                          help="oracle error strength (default: calibrated to the paper's per-prompt DICE)")
+    evaluate.add_argument("--workers", type=int, default=None,
+                          help="local worker processes (default: one per CPU core)")
     evaluate.add_argument("--scheduler", metavar="ADDRESS",
-                          help="Dask scheduler address (tcp://host:8786); needs fluorotwin[dask]")
+                          help="Dask scheduler address (tcp://host:8786) to run on; needs fluorotwin[dask]")
+    evaluate.add_argument("--no-figure", action="store_true", help="skip the per-prompt plots")
     evaluate.set_defaults(func=_cmd_eval)
 
     command = sub.add_parser("command", help="interactive session: text commands drive a simulated C-arm",

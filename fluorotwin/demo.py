@@ -25,8 +25,8 @@ from .geometry.carm import LOOP_X, CArmPose
 
 T = TypeVar("T")
 
-#: Prompts localized by default: a bone group, two organs and a paired bone (all in the paper's tables).
-DEFAULT_PROMPTS = ("lumbar vertebrae", "liver", "right kidney", "left femur")
+#: Prompts localized by default: a bone group and three organs, all inside one Loop-X field of view.
+DEFAULT_PROMPTS = ("lumbar vertebrae", "liver", "right kidney", "spleen")
 
 #: The acquired sequence: (name, primary angle alpha (LAO+), secondary angle beta (cranial+)), degrees.
 SEQUENCE = (("AP", 0.0, 0.0), ("lateral", 90.0, 0.0), ("oblique LAO 45, cranial 15", 45.0, 15.0))
@@ -42,7 +42,6 @@ COLUMNS = (
     ("centroid_error_mm", "centroid error (mm)", "{:.1f}"),
     ("bbox_precision", "bbox precision", "{:.2f}"),
     ("bbox_recall", "bbox recall", "{:.2f}"),
-    ("seconds", "time (s)", "{:.2f}"),
 )
 
 
@@ -79,13 +78,15 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, st
 
 @dataclass
 class DemoResult:
-    """What `run_demo` produced: one row per prompt (see `COLUMNS`), the files written, the live objects."""
+    """What `run_demo` produced: one row per prompt (see `COLUMNS`), the files written, the live objects
+    and the wall time of the localization of every prompt (one fused pass), seconds."""
 
     rows: list[dict[str, Any]]
     files: list[Path]
     twin: Any
     phantom: Any
     localizations: list[Any] = field(default_factory=list)
+    seconds: float = 0.0
 
 
 def _slug(text: str) -> str:
@@ -129,7 +130,7 @@ def run_demo(
     -------
     DemoResult; rows hold prompt, mode ("3d"/"2d"), views (count), centroid_error_mm (to the ground-truth
     centroid of the part of the structure the current image shows), bbox_precision and bbox_recall
-    (box definition of `fluorotwin.metrics`, ground truth restricted to the current view), seconds.
+    (box definition of `fluorotwin.metrics`, ground truth restricted to the current view).
     """
     from . import metrics
     from .phantom import torso
@@ -138,7 +139,8 @@ def run_demo(
     from .views import View
 
     if not (isinstance(image_size, int) and 16 <= image_size <= 2880):
-        raise ValueError(f"image_size: expected an integer number of pixels in [16, 2880], got {image_size!r}")
+        raise ValueError(f"image_size: expected an integer number of pixels in [16, 2880], "
+                         f"got {image_size!r}")
     phantom = torso(seed=seed, spacing_mm=spacing_mm)
     centroids = torch.stack([torch.as_tensor(phantom.centroid(p), dtype=torch.float64) for p in prompts])
     isocenter = tuple(centroids.mean(0).tolist())
@@ -154,20 +156,22 @@ def run_demo(
         twin.add(view)
         views.append(view)
     current = views[-1].camera
-    rows, localizations = [], []
-    for prompt in progress(prompts, desc="localize", enabled=show_progress):
-        start = time.perf_counter()
-        loc = twin.localize(prompt)
-        seconds = time.perf_counter() - start
-        localizations.append(loc)
-        truth = metrics.restrict_to_view(phantom.mask(prompt), phantom.grid, current)
-        row = {"prompt": prompt, "mode": loc.mode, "views": len(loc.views), "seconds": seconds,
-               "centroid_error_mm": float("nan"), "bbox_precision": float("nan"), "bbox_recall": float("nan")}
+    start = time.perf_counter()
+    # One fused pass for every prompt: each view is segmented once and the grid is shared.
+    localizations = twin.localize_many(list(prompts))
+    seconds = time.perf_counter() - start
+    # Ground truth as the paper evaluates it: the structure's voxels that the current image shows.
+    truths = {p: metrics.restrict_to_view(phantom.mask(p), phantom.grid, current) for p in prompts}
+    rows = []
+    for prompt, loc in zip(prompts, localizations):
+        truth = truths[prompt]
+        row = {"prompt": prompt, "mode": loc.mode, "views": len(loc.views), "centroid_error_mm": float("nan"),
+               "bbox_precision": float("nan"), "bbox_recall": float("nan")}
         if loc.found and bool(truth.any()):
             true_centroid = metrics.mask_centroid(truth, phantom.grid)
             row["centroid_error_mm"] = metrics.centroid_error(loc.centroid, true_centroid)
         if loc.bbox is not None:
-            pr = metrics.bbox_precision_recall(loc.bbox, phantom.mask(prompt), phantom.grid, camera=current)
+            pr = metrics.bbox_precision_recall(loc.bbox, truth, phantom.grid)
             row["bbox_precision"], row["bbox_recall"] = pr.precision, pr.recall
         rows.append(row)
     files: list[Path] = []
@@ -176,23 +180,26 @@ def run_demo(
 
         out = Path(output)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps({"seed": seed, "severity": severity, "rows": rows},
-                                                     indent=2))
+        summary = {"seed": seed, "severity": severity, "localize_seconds": seconds, "rows": rows}
+        (out / "results.json").write_text(json.dumps(summary, indent=2))
         files += [out / "results.json", io.save_session(twin, out / "session.json")]
         if figure:
-            fig = demo_figure(phantom, twin, views, localizations, preset, show_progress=show_progress)
+            fig = demo_figure(phantom, twin, views, localizations, truths, preset,
+                              show_progress=show_progress)
             fig.savefig(out / "demo.png", dpi=110)
             files.append(out / "demo.png")
-    return DemoResult(rows, files, twin, phantom, localizations)
+    return DemoResult(rows, files, twin, phantom, localizations, seconds)
 
 
-def demo_figure(phantom: Any, twin: Any, views: Sequence[Any], localizations: Sequence[Any], preset: CArmPose,
-                *, show_progress: bool = False) -> Any:
+def demo_figure(phantom: Any, twin: Any, views: Sequence[Any], localizations: Sequence[Any],
+                truths: dict[str, torch.Tensor], preset: CArmPose, *, show_progress: bool = False) -> Any:
     """The demo's figure: the acquired views with their segmentations, a novel view with the twin's
-    collimation rectangles and projected 3D boxes over the true masks, and the 3D reconstruction."""
+    collimation rectangles and projected 3D boxes over the true masks, and the 3D reconstruction against
+    `truths` (prompt -> (I, J, K) bool ground truth on the phantom's grid)."""
     from matplotlib.figure import Figure
 
     from . import viz
+    from .reconstruction import Reconstruction
 
     prompts = [loc.prompt for loc in localizations]
     colors = {p: viz.PALETTE[i % len(viz.PALETTE)] for i, p in enumerate(prompts)}
@@ -212,21 +219,20 @@ def demo_figure(phantom: Any, twin: Any, views: Sequence[Any], localizations: Se
     boxes = {loc.prompt: loc.bbox for loc in localizations if loc.bbox is not None}
     viz.overlay(phantom.drr(novel), truth, camera=novel, rect=rects, box=boxes, colors=colors,
                 ax=fig.add_subplot(grid[1, 0]),
-                title=f"{name}, never acquired: twin's collimation\n(dashed) and 3D boxes over the true masks")
+                title=f"{name}, never acquired: twin's collimation\n"
+                      "(dashed) and 3D boxes over the true masks")
     found = [loc for loc in localizations if loc.reconstruction is not None]
     points = {loc.prompt: loc.reconstruction.points for loc in found}
-    true_points = {p: _mask_points(phantom, p) for p in prompts}
-    viz.plot_scene([v.camera for v in views], points=points, truth=true_points,
-                   labels=[str(v.view_id) for v in views], ax=fig.add_subplot(grid[1, 1], projection="3d"),
-                   title="acquired cameras and the anatomy (world LPS)")
-    viz.plot_scene(None, points=points, truth=true_points, box={loc.prompt: loc.bbox for loc in found},
-                   ax=fig.add_subplot(grid[1, 2], projection="3d"),
-                   title="3D reconstruction (dots, solid boxes) vs ground truth (faint)")
+    truth_sets = {p: Reconstruction.from_mask(phantom.grid, t) for p, t in truths.items() if bool(t.any())}
+    viz.plot_scene([v.camera for v in views], points=points, labels=[str(v.view_id) for v in views],
+                   ax=fig.add_subplot(grid[1, 1], projection="3d"),
+                   title="the acquired cameras (thick edge: image top)\n"
+                         "and the reconstruction (world LPS, mm)")
+    viz.plot_scene(None, points=points, truth={p: r.points for p, r in truth_sets.items()},
+                   box={loc.prompt: loc.bbox for loc in found},
+                   truth_box={p: r.bbox for p, r in truth_sets.items()},
+                   ax=fig.add_subplot(grid[1, 2], projection="3d"), elev=15, azim=125,
+                   title="reconstruction vs ground truth in the current view\n"
+                         "(world LPS, mm; seen from the patient's right, behind)")
     fig.suptitle("fluorotwin demo: 3D localization from three simulated C-arm views of the synthetic torso")
     return fig
-
-
-def _mask_points(phantom: Any, prompt: str) -> torch.Tensor:
-    """(M, 3) world mm: the centres of the phantom's ground-truth voxels of `prompt`."""
-    mask = phantom.mask(prompt)
-    return phantom.grid.index_to_world(torch.nonzero(mask).to(torch.float64))

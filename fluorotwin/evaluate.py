@@ -195,6 +195,8 @@ def build_scene(
     `phantom.mask(prompt)` must be a bool volume on `phantom.grid` (the evaluation grid).
     """
     prompts = check_prompts(prompts)
+    if len(prompts) > 64:
+        raise ValueError(f"prompts: a scene packs positives of up to 64 prompts in one word, got {len(prompts)}")
     grid = phantom.grid
     _axis_aligned(grid)
     maps, cameras = [], []
@@ -250,20 +252,64 @@ def draw_subsets(
 # ============================================================================================ per primary
 @dataclass
 class _Cached:
-    values: np.ndarray  # (P, N) float32 logits at the candidate voxels
+    positive: np.ndarray  # (N,) uint64: bit p set where prompt p's bilinear logit > 0 (and the view sees it)
     seen: np.ndarray  # (N,) bool
 
 
-def _sample_view(scene: Scene, j: int, points: torch.Tensor) -> _Cached:
+def _bilinear(maps: np.ndarray, channel: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of maps[channel] (C, h, w) at pixels (u, v): align_corners=False, border replicated."""
+    _, h, w = maps.shape
+    x = np.clip(u - 0.5, 0, w - 1)
+    y = np.clip(v - 0.5, 0, h - 1)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    x1 = np.minimum(x0 + 1, w - 1)
+    y1 = np.minimum(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    m = maps.astype(np.float32, copy=False)
+    return ((1 - fy) * ((1 - fx) * m[channel, y0, x0] + fx * m[channel, y0, x1])
+            + fy * ((1 - fx) * m[channel, y1, x0] + fx * m[channel, y1, x1]))
+
+
+class _ViewBits:
+    """Per view: positive-pixel bits of all prompts, and their AND / OR over each bilinear 2x2 cell."""
+
+    def __init__(self, logits: np.ndarray) -> None:
+        n, h, w = logits.shape
+        bits = np.zeros((h, w), dtype=np.uint64)
+        for p in range(n):
+            bits |= (logits[p] > 0).astype(np.uint64) << np.uint64(p)
+        right = np.concatenate([bits[:, 1:], bits[:, -1:]], 1)
+        down = np.concatenate([bits[1:], bits[-1:]], 0)
+        diag = np.concatenate([right[1:], right[-1:]], 0)
+        self.all = bits & right & down & diag
+        self.any = bits | right | down | diag
+
+
+def _sample_view(scene: Scene, j: int, points: np.ndarray, bits: _ViewBits) -> _Cached:
     cam = scene.cameras[j]
     h, w = cam.image_size
-    uv, _ = cam.project(points)
-    seen = cam.contains(uv)
-    g = torch.stack([2 * uv[:, 0] / w - 1, 2 * uv[:, 1] / h - 1], -1).nan_to_num(0.0).to(torch.float32)
-    maps = torch.from_numpy(scene.logits[j].astype(np.float32))
-    values = F.grid_sample(maps[None], g[None, None], mode="bilinear", padding_mode="border",
-                           align_corners=False)[0, :, 0]
-    return _Cached(values.numpy(), seen.numpy())
+    uv, _ = cam.project(torch.from_numpy(points))
+    seen = cam.contains(uv).numpy()
+    uv = np.nan_to_num(uv.numpy())
+    x0 = np.floor(np.clip(uv[:, 0] - 0.5, 0, w - 1)).astype(np.int64)
+    y0 = np.floor(np.clip(uv[:, 1] - 0.5, 0, h - 1)).astype(np.int64)
+    sure = bits.all[y0, x0]
+    unsure = bits.any[y0, x0] & ~sure
+    # Where the four pixels of a bilinear cell agree the sample's sign is theirs (a convex combination);
+    # only cells that straddle a boundary are interpolated.
+    rows = np.flatnonzero(unsure & np.where(seen, np.uint64(0xFFFFFFFFFFFFFFFF), np.uint64(0)))
+    positive = sure.copy()
+    if rows.size:
+        n_prompts = scene.logits.shape[1]
+        for p in range(n_prompts):
+            bit = np.uint64(1) << np.uint64(p)
+            r = rows[(unsure[rows] & bit) != 0]
+            if r.size:
+                value = _bilinear(scene.logits[j], np.full(r.size, p), uv[r, 0], uv[r, 1])
+                positive[r] = np.where(value > 0, positive[r] | bit, positive[r] & ~bit)
+    positive[~seen] = 0
+    return _Cached(positive, seen)
 
 
 def _summed_volume(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -334,7 +380,6 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     del centers, uv0
     ijk = np.stack(np.unravel_index(candidates, shape), 1)
     points = origin + spacing * ijk
-    points_t = torch.from_numpy(points)
     n_prompts, n_cfg = len(scene.prompts), len(configs)
     half = spacing / 2
 
@@ -358,37 +403,57 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     gt_volume = np.prod((gt_hi - gt_lo + 1) * spacing, axis=1)
 
     cache: dict[int, _Cached] = {}
+    view_bits: dict[int, _ViewBits] = {}
     metrics = np.full((len(subsets), n_prompts, n_cfg, len(_METRICS)), np.nan)
     empty = np.zeros((len(subsets), n_prompts, n_cfg), dtype=bool)
     n_views = np.zeros(len(subsets), dtype=np.int64)
-    min_views = min(c.min_views for c in configs)
+    if any(c.min_views < 2 for c in configs):
+        raise ValueError("configs: the evaluation's fused pass needs min_views >= 2 for every config")
+    wanted = np.uint64(0)
+    for p in np.flatnonzero(evaluated):
+        wanted |= np.uint64(1) << np.uint64(p)
+    bit_index = np.arange(64, dtype=np.uint64)
+    needs_prob = any(c.rule == "mean" or c.weight == "score" for c in configs)
     for s, subset in enumerate(subsets):
         n_views[s] = len(subset)
         for j in subset:
             if j not in cache:
-                cache[j] = _sample_view(scene, j, points_t)
+                if j not in view_bits:
+                    view_bits[j] = _ViewBits(scene.logits[j])
+                cache[j] = _sample_view(scene, j, points, view_bits[j])
         views = [cache[j] for j in subset]
-        count = np.zeros((n_prompts, len(candidates)), dtype=np.uint8)
+        once = np.zeros(len(candidates), dtype=np.uint64)
+        twice = np.zeros(len(candidates), dtype=np.uint64)
         for v in views:
-            count += (v.values > 0) & v.seen
-        count[~evaluated] = 0
-        ep, en = np.nonzero(count >= min_views)
-        values = np.stack([v.values[ep, en] for v in views])
+            twice |= once & v.positive
+            once |= v.positive
+        twice &= wanted
+        voxels = np.flatnonzero(twice)
+        flags = ((twice[voxels, None] >> bit_index[None, :]) & np.uint64(1)).astype(bool)
+        row, ep = np.nonzero(flags[:, :n_prompts])
+        en = voxels[row]
+        positive = np.stack([((v.positive[en] >> ep.astype(np.uint64)) & np.uint64(1)).astype(bool)
+                             for v in views])
         seen = np.stack([v.seen[en] for v in views])
-        positive = (values > 0) & seen
-        prob = np.where(seen, 1.0 / (1.0 + np.exp(-values.astype(np.float64))), 0.0)
         k = positive.sum(0)
         m = seen.sum(0)
-        mean_positive = (prob * positive).sum(0) / np.maximum(k, 1)
-        mean_all = prob.sum(0) / np.maximum(m, 1)
+        # Every positive view has p > 1/2, so the paper's mean over positive views is >= 1/2 (DESIGN.md).
+        mean_positive = mean_all = None
+        if needs_prob and en.size:
+            prob = np.zeros((len(subset), en.size))
+            for n, j in enumerate(subset):
+                uv, _ = scene.cameras[j].project(torch.from_numpy(points[en]))
+                uv = np.nan_to_num(uv.numpy())
+                value = _bilinear(scene.logits[j], ep, uv[:, 0], uv[:, 1])
+                prob[n] = np.where(seen[n], 1.0 / (1.0 + np.exp(-value.astype(np.float64))), 0.0)
+            mean_positive = (prob * positive).sum(0) / np.maximum(k, 1)
+            mean_all = prob.sum(0) / np.maximum(m, 1)
         labels_cache: dict[tuple, np.ndarray] = {}
         for c, cfg in enumerate(configs):
             keep = k >= cfg.min_views
-            if cfg.rule == "paper":
-                keep &= mean_positive >= 0.5
-            elif cfg.rule == "mean":
+            if cfg.rule == "mean":
                 keep &= mean_all >= 0.5
-            else:
+            elif cfg.rule == "vote":
                 keep &= k >= cfg.quorum * m - 1e-9
             if cfg.weight == "consensus":
                 weight = (k / np.maximum(m, 1)) ** cfg.gamma
@@ -654,6 +719,7 @@ def paper_protocol(
     logits_size: int = 128,
     min_dice: float = 0.3,
     min_gt_voxels: int = 10,
+    calibration_views: int = 16,
     seed: int = 0,
     executor: Executor | None = None,
     max_workers: int | None = None,
@@ -687,6 +753,8 @@ def paper_protocol(
         Prompts whose mean oracle DICE on a phantom is at most this are skipped there (0.3 in the paper).
     min_gt_voxels : int
         A prompt is evaluated on a primary view when that many ground-truth voxels are in its view.
+    calibration_views : int
+        With severity "paper": the first this many views of each session calibrate the oracle.
     seed : int
         Subsets, views and the oracle's draws.
     executor : Executor, optional
@@ -715,7 +783,8 @@ def paper_protocol(
     for index, phantom in enumerate(phantoms):
         session = list(views[index]) if views is not None else _default_views(phantom, n_views, seed + index)
         known = tuple(p for p in candidates if _knows(phantom, p))
-        oracle, cal = _oracle_for(phantom, known, session, severity, index, seed, logits_size)
+        oracle, cal = _oracle_for(phantom, known, session, severity, index, seed, logits_size,
+                                  calibration_views)
         if cal is not None:
             calibrations.append(cal)
             kept = tuple(p for p in known if np.isfinite(cal.achieved[p]) and cal.achieved[p] > min_dice)
@@ -783,18 +852,23 @@ def _oracle_dice(oracle: OracleSegmenter, views: Sequence[View], prompt: str) ->
     return mean_dice(oracle, views, prompt, oracle.severity_of(prompt))
 
 
-def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size):
+def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size, calibration_views):
     size = (logits_size, logits_size)
+    # Ray-sampled ground truth (one ray pass per view for every prompt) when the phantom has labels:
+    # the exact per-prompt projection costs about 50x more (oracle.ray_label_bits).
+    mode = "sampled" if all(hasattr(phantom, a) for a in ("labels", "grid", "label_ids")) else "exact"
+    base = OracleSegmenter(phantom, 0.0, seed + index, output_size=size, ground_truth=mode)
     if isinstance(severity, str):
         if severity != "paper":
             raise ValueError(f"severity: expected 'paper', a number, a mapping or Calibrations, got {severity!r}")
         targets = {p: PAPER_TABLE1.get(p, (0.5,))[0] for p in prompts}
-        cal = calibrate(phantom, prompts, views, targets, seed=seed + index, output_size=size)
-        return OracleSegmenter(phantom, cal.severity, seed + index, output_size=size), cal
+        cal = calibrate(phantom, prompts, views[:calibration_views], targets, seed=seed + index,
+                        output_size=size, iterations=8, oracle=base)
+        return base.with_severity(cal.severity), cal
     if isinstance(severity, Sequence) and severity and isinstance(severity[0], Calibration):
         cal = severity[index]
-        return OracleSegmenter(phantom, cal.severity, seed + index, output_size=size), cal
-    return OracleSegmenter(phantom, severity, seed + index, output_size=size), None
+        return base.with_severity(cal.severity), cal
+    return base.with_severity(severity), None
 
 
 def _pixel_mm(view: View, logits_size: int) -> float:
@@ -806,6 +880,8 @@ def _pixel_mm(view: View, logits_size: int) -> float:
 
 
 def _default_views(phantom: Any, n: int, seed: int) -> list[View]:
-    from .phantom import random_views
+    """`n` unique viewpoints of a Loop-X session (the paper's device), detector read out at 288²."""
+    from .geometry.carm import LOOP_X
+    from .phantom.views import random_views
 
-    return list(random_views(phantom, n, seed=seed))
+    return list(random_views(phantom, n, preset=LOOP_X, seed=seed, downsample=10, repeat_fraction=0.0))

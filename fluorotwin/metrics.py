@@ -169,8 +169,10 @@ def restrict_to_view(target: torch.Tensor, grid: VoxelGrid, camera: Camera) -> t
     (I, J, K) bool, a new tensor (the input is not modified). Only the True voxels are projected.
     """
     t = _check_volume(target, grid)
-    if not isinstance(camera, Camera) or camera.batch_shape:
-        raise TypeError(f"camera: expected one unbatched Camera, got {type(camera).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected a Camera, got {type(camera).__name__}")
+    if camera.batch_shape:
+        raise ValueError(f"camera: expected an unbatched Camera, got batch shape {tuple(camera.batch_shape)}")
     ijk = torch.nonzero(t)
     uv, _ = camera.project(grid.index_to_world(ijk.to(torch.float64)))
     inside = camera.contains(uv).to(t.device)  # NaN (behind the source) is outside

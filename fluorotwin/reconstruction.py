@@ -379,9 +379,11 @@ class Reconstruction:
         The `View.view_id` of the fused views, current view first.
 
     Dense volumes (`mask`, `score`) are built on access; a 1 mm torso grid holds 85 M voxels, so only
-    the N kept voxels are stored. Empty results (N = 0) are valid: `count` is 0, and `centroid`,
-    `weighted_centroid` and `bbox` raise `EmptyReconstructionError` (a ValueError) rather than return
-    NaN.
+    the N kept voxels are stored. The object is immutable, so `mask`, `indices`, `centroid` and `bbox`
+    are cached on first access (`score` and `points` are not: 4 and 24 bytes per voxel).
+
+    Empty results (N = 0) are valid: `count` is 0, and `centroid`, `weighted_centroid` and `bbox` raise
+    `EmptyReconstructionError` (a ValueError) rather than return NaN.
     """
 
     grid: VoxelGrid
@@ -477,9 +479,9 @@ class Reconstruction:
         return Reconstruction(self.grid, self.voxels.to(device), self.values.to(device), prompt=self.prompt,
                               view_ids=self.view_ids)
 
-    @property
+    @cached_property
     def indices(self) -> torch.Tensor:
-        """(N, 3) int64: voxel indices (i, j, k) of the kept voxels, in the order of `voxels`."""
+        """(N, 3) int64: voxel indices (i, j, k) of the kept voxels, in the order of `voxels` (cached)."""
         _, nj, nk = self.grid.shape
         v = self.voxels
         return torch.stack([v // (nj * nk), (v // nk) % nj, v % nk], dim=-1)
@@ -510,9 +512,9 @@ class Reconstruction:
                 f"{what}: the reconstruction{_about(self.prompt)} holds no voxel (count == 0)"
             )
 
-    @property
+    @cached_property
     def centroid(self) -> torch.Tensor:
-        """(3,) float64, mm, world: mean of the kept voxel centres.
+        """(3,) float64, mm, world: mean of the kept voxel centres (cached).
 
         Raises EmptyReconstructionError (a ValueError) when `count` is 0.
         """
@@ -533,9 +535,9 @@ class Reconstruction:
         mean_index = (self.indices.to(torch.float64) * w[:, None]).sum(0) / total
         return self.grid.index_to_world(mean_index)
 
-    @property
+    @cached_property
     def bbox(self) -> Box3D:
-        """The world axis-aligned box of the kept voxels' extent (their faces, not their centres).
+        """The world axis-aligned box of the kept voxels' extent (their faces, not their centres; cached).
 
         It is the AABB of the corners of every kept voxel: for each world axis d, the extreme centre
         coordinate ± half a voxel's world extent along d, h_d = ½ Σ_m |world_from_index[d, m]| (exact for
@@ -644,10 +646,22 @@ class Reconstruction:
 class Fallback2D:
     """2D-only localization in the current image, when too few suitable views exist for 3D fusion.
 
-    Built by `localize_2d`. Attributes: `rect` (Rect, pixels: the positive pixels' bounding rectangle),
-    `count` (int: number of positive pixels), `camera` (the camera of the logits), `isocenter` ((3,)
-    mm, world), and the properties `centroid_uv` ((2,) float64 pixels) and `point` ((3,) float64 mm,
-    world), which raise EmptyReconstructionError when `count` is 0 (then `rect` is ``Rect.empty()``).
+    Built by `localize_2d` (or by deserialization, with the same values).
+
+    Parameters
+    ----------
+    rect : Rect, pixels
+        The positive pixels' bounding rectangle (``Rect.empty()`` when `count` is 0).
+    count : int
+        Number of positive pixels (logit > 0).
+    centroid_uv : (2,) float64 tensor, pixels (column, row), or None when `count` is 0
+    point : (3,) float64 tensor, mm, world (LPS), or None when `count` is 0
+    camera : Camera
+        The camera of the logits.
+    isocenter : (3,) float64 tensor, mm, world
+        The point the plane of `point` passes through.
+
+    The properties `centroid_uv` and `point` raise EmptyReconstructionError when `count` is 0.
     """
 
     __slots__ = ("_centroid_uv", "_point", "camera", "count", "isocenter", "rect")

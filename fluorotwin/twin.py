@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -65,6 +66,11 @@ class FusionConfig:
         Exponent of the "consensus" weight.
     trim : float in [0, 0.5), optional
         Quantile trimmed from each end of each axis for the box.
+    centroid : "voxels" | "triangulate"
+        The centroid of the (weighted) voxels, or the least-squares meeting point of the rays through
+        each view's 2D centroid of positive pixels (`triangulate`; voxels when fewer than 2 rays).
+    reject_mm : float
+        Rays farther than this from the triangulated point are dropped, worst first, while >= 3 remain.
     """
 
     name: str
@@ -75,6 +81,8 @@ class FusionConfig:
     weight: Weight = "uniform"
     gamma: float = 2.0
     trim: float | None = None
+    centroid: Literal["voxels", "triangulate"] = "voxels"
+    reject_mm: float = 20.0
 
     def __post_init__(self) -> None:
         if self.rule not in ("paper", "mean", "vote"):
@@ -91,11 +99,15 @@ class FusionConfig:
             raise ValueError(f"gamma: expected a finite exponent >= 0, got {self.gamma!r}")
         if self.trim is not None and not (isinstance(self.trim, int | float) and 0 <= self.trim < 0.5):
             raise ValueError(f"trim: expected a quantile in [0, 0.5) or None, got {self.trim!r}")
+        if self.centroid not in ("voxels", "triangulate"):
+            raise ValueError(f"centroid: expected 'voxels' or 'triangulate', got {self.centroid!r}")
+        if not (isinstance(self.reject_mm, int | float) and self.reject_mm > 0):
+            raise ValueError(f"reject_mm: expected a positive distance in mm, got {self.reject_mm!r}")
 
     @property
     def needs_view_statistics(self) -> bool:
         """True when the post-processing samples the views again at the kept voxels."""
-        return self.component == "consistent" or self.weight == "consensus"
+        return self.component == "consistent" or self.weight == "consensus" or self.centroid == "triangulate"
 
 
 #: The paper's reconstruction (Killeen et al., eq. 1): >= 2 positive views, all voxels, plain centroid.
@@ -192,6 +204,52 @@ def _component_support(rec: Reconstruction, components: list[Reconstruction],
     return best
 
 
+def triangulate(origins: np.ndarray, directions: np.ndarray, *, reject_mm: float = 20.0) -> np.ndarray | None:
+    """Least-squares meeting point of rays, dropping the farthest ray while it is > `reject_mm` away.
+
+    Parameters
+    ----------
+    origins, directions : (R, 3) float, mm, world; directions need not be unit.
+    reject_mm : float
+        With >= 3 rays, the ray farthest from the point is dropped while its distance exceeds this.
+
+    Returns
+    -------
+    (3,) float64 mm, or None when the kept rays are (nearly) parallel.
+    """
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    keep = np.ones(len(o), dtype=bool)
+    while True:
+        # Sum over rays of (I - d d^T) (x - o) = 0.
+        proj = np.eye(3)[None] - d[keep, :, None] * d[keep, None, :]
+        a = proj.sum(0)
+        if np.linalg.cond(a) > 1e8:
+            return None
+        x = np.linalg.solve(a, np.einsum("rij,rj->i", proj, o[keep]))
+        offsets = x - o
+        dist = np.linalg.norm(offsets - (offsets * d).sum(1, keepdims=True) * d, axis=1)
+        dist[~keep] = -1.0
+        worst = int(np.argmax(dist))
+        if keep.sum() < 3 or dist[worst] <= reject_mm:
+            return x
+        keep[worst] = False
+
+
+def positive_centroid_uv(logits: torch.Tensor) -> torch.Tensor | None:
+    """(2,) float64 (u, v): probability-weighted mean pixel centre of the positive pixels; None if none."""
+    lg = logits.detach().to(device="cpu", dtype=torch.float64)
+    w = torch.where(lg > 0, torch.sigmoid(lg), torch.zeros_like(lg))
+    total = float(w.sum())
+    if total <= 0:
+        return None
+    h, wd = lg.shape
+    u = float((w * (torch.arange(wd, dtype=torch.float64) + 0.5)).sum()) / total
+    v = float((w * (torch.arange(h, dtype=torch.float64) + 0.5)[:, None]).sum()) / total
+    return torch.tensor([u, v], dtype=torch.float64)
+
+
 @dataclass(frozen=True)
 class Estimate:
     """Centroid and box of one fused reconstruction after post-processing (empty: both None)."""
@@ -249,6 +307,14 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
         weights = torch.ones(keep.count, dtype=torch.float64)
     points = points.cpu()
     centroid = (points * weights[:, None]).sum(0) / weights.sum()
+    if config.centroid == "triangulate":
+        rays = [(cam, positive_centroid_uv(lg)) for lg, cam in zip(logits, cameras)]
+        rays = [cam.to(dtype=torch.float64, device="cpu").rays(uv) for cam, uv in rays if uv is not None]
+        if len(rays) >= 2:
+            point = triangulate(np.stack([o.numpy() for o, _ in rays]), np.stack([d.numpy() for _, d in rays]),
+                                reject_mm=config.reject_mm)
+            if point is not None:
+                centroid = torch.from_numpy(point)
     half = 0.5 * keep.grid.world_from_index[:3, :3].abs().sum(1)
     return Estimate(keep, centroid, weighted_box(points, weights, config.trim, half))
 
@@ -482,16 +548,18 @@ class DigitalTwin:
         ids = tuple(v.view_id for v in views)
         out = []
         for i, (prompt, rec) in enumerate(zip(prompts, recs)):
+            t3 = time.perf_counter()
             est = postprocess(rec, cfg, [lg[i] for lg in logits], cameras)
             if est.centroid is None:
                 out.append(self._fallback(prompt, views[0], logits[0][i], t0, t1,
                                           "the 3D reconstruction is empty"))
                 continue
-            t3 = time.perf_counter()
+            t4 = time.perf_counter()
+            # Segmentation and fusion ran once for all prompts: each localization reports the shared time.
             out.append(Localization(prompt, "3d", ids, cfg, est.reconstruction, est.centroid, est.bbox,
                                     est.bbox.project(views[0].camera),
-                                    timings={"segment": t1 - t0, "fuse": (t2 - t1) / len(prompts),
-                                             "postprocess": t3 - t2, "total": t3 - t0}))
+                                    timings={"segment": t1 - t0, "fuse": t2 - t1, "postprocess": t4 - t3,
+                                             "total": (t2 - t0) + (t4 - t3)}))
         return out
 
     def _fallback(self, prompt: str, view: View, logits: torch.Tensor, t0: float, t1: float,
@@ -622,7 +690,9 @@ __all__ = [
     "config_from",
     "consensus_weights",
     "postprocess",
+    "positive_centroid_uv",
     "sample_logits",
+    "triangulate",
     "weighted_box",
     "with_name",
 ]

@@ -233,6 +233,8 @@ def plot_scene(
     title: str | None = None,
     ax: Any = None,
     seed: int = 0,
+    elev: float | None = None,
+    azim: float | None = None,
 ) -> Any:
     """The cameras (sources and viewing frusta) and a reconstruction against ground truth, in 3D.
 
@@ -250,13 +252,16 @@ def plot_scene(
         Reconstructed (solid) and true (dashed) bounding boxes.
 
     One unlabelled structure is drawn orange (reconstruction) against blue (truth); labelled ones
-    (e.g. per prompt) take one `PALETTE` colour each, truth and reconstruction told apart by style.
+    (e.g. per prompt) take one `PALETTE` colour each for the reconstruction and its boxes, with the
+    truth voxels in grey and the true boxes dashed.
     frustum_depth : float, mm, optional
         Default: the depth of the points' centroid along each principal axis (or 1000 mm).
     max_points : int
         Point clouds are randomly subsampled to this many (seeded) to keep the figure light.
     labels : sequence of str, optional
         One label per camera (default "view 0", "view 1", ...).
+    elev, azim : float, degrees, optional
+        Viewpoint of the 3D axes (matplotlib's `view_init`; azim 90 looks from posterior, +y).
 
     Returns
     -------
@@ -270,10 +275,13 @@ def plot_scene(
     rng = np.random.default_rng(seed)
     recon, true, boxes, true_boxes = _labelled(points), _labelled(truth), _labelled(box), _labelled(truth_box)
     labels_3d = list(dict.fromkeys([*recon, *true, *boxes, *true_boxes]))
-    if labels_3d == [None]:
-        palette = {None: ("tab:orange", "tab:blue")}  # one structure: reconstruction orange, truth blue
+    single = labels_3d == [None]
+    # One structure: reconstruction orange, truth blue. Several: one colour per structure for the
+    # reconstruction and its boxes, the truth voxels in grey, truth boxes dashed in the structure's colour.
+    if single:
+        palette, truth_color = {None: "tab:orange"}, "tab:blue"
     else:
-        palette = {label: (PALETTE[i % len(PALETTE)],) * 2 for i, label in enumerate(labels_3d)}
+        palette, truth_color = {k: PALETTE[i % len(PALETTE)] for i, k in enumerate(labels_3d)}, "0.45"
     clouds = []
     for which, items in (("truth", true), ("points", recon)):
         for label, cloud in items.items():
@@ -281,20 +289,27 @@ def plot_scene(
             clouds.append(xyz)
             if len(xyz) > max_points:
                 xyz = xyz[rng.choice(len(xyz), max_points, replace=False)]
-            color = palette[label][1 if which == "truth" else 0]
-            name = "ground truth" if which == "truth" else "reconstruction"
-            style = {"s": 2, "alpha": 0.08} if which == "truth" else {"s": 4, "alpha": 0.5}
-            ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], color=color, depthshade=False,
-                       label=f"{label}: {name}" if label else name, **style)
+            if which == "truth":
+                ax.scatter(*xyz.T, color=truth_color, s=1.5, alpha=0.1, depthshade=False)
+            else:
+                ax.scatter(*xyz.T, color=palette[label], s=3, alpha=0.3, depthshade=False)
     nonempty = [c for c in clouds if len(c)]
     target = np.concatenate(nonempty).mean(0) if nonempty else None
-    for items, style, name in ((true_boxes, "--", "true box"), (boxes, "-", "reconstructed box")):
+    for items, style in ((true_boxes, "--"), (boxes, "-")):
         for label, b in items.items():
-            color = palette[label][1 if style == "--" else 0]
+            color = truth_color if single and style == "--" else palette[label]
             corners = box_corners(b)
-            for i, (p, q) in enumerate(_BOX_EDGES):
-                ax.plot(*corners[[p, q]].T, color=color, lw=1.2, ls=style,
-                        label=(f"{label}: {name}" if label else name) if i == 0 else None)
+            for p, q in _BOX_EDGES:
+                ax.plot(*corners[[p, q]].T, color=color, lw=1.2, ls=style)
+    handles = [] if single else [mpl.patches.Patch(color=palette[k], label=k) for k in labels_3d]
+    if recon or boxes:
+        color = palette[None] if single else "0.1"
+        handles.append(mpl.lines.Line2D([], [], color=color, marker="o", ms=4, ls="-" if boxes else "",
+                                        label="reconstruction" + (" (dots, solid box)" if boxes else "")))
+    if true or true_boxes:
+        handles.append(mpl.lines.Line2D([], [], color=truth_color, marker="o" if true else "", ms=3,
+                                        ls="--" if true_boxes else "",
+                                        label="ground truth" + (" (dashed box)" if true_boxes else "")))
     # Dark2 keeps camera colours apart from the blue truth and orange reconstruction.
     colors = mpl.colormaps["Dark2"]
     names = list(labels) if labels is not None else [f"view {i}" for i in range(len(cams))]
@@ -314,13 +329,17 @@ def plot_scene(
         # Scale each corner ray to reach the plane at `depth` along the principal axis.
         far = source + directions * (depth / (directions @ axis))[:, None]
         color = colors(i % 8)
-        ax.scatter(*source, color=color, s=25, marker="o", label=f"{names[i]} source")
+        ax.scatter(*source, color=color, s=25, marker="o")
+        handles.append(mpl.lines.Line2D([], [], color=color, marker="o", ms=4,
+                                        label=f"{names[i]}: source, frustum"))
         for corner in far:
             ax.plot(*np.stack([source, corner]).T, color=color, lw=0.7, alpha=0.8)
         ax.plot(*np.concatenate([far, far[:1]]).T, color=color, lw=1.0)
         # Mark the image's first row (v = 0, the top of the picture) so orientation can be read off.
         ax.plot(*far[:2].T, color=color, lw=3.0)
     _equal_aspect(ax)
+    if elev is not None or azim is not None:
+        ax.view_init(elev=elev, azim=azim)
     ax.set_xlabel(_WORLD_LABELS[0])
     ax.set_ylabel(_WORLD_LABELS[1])
     ax.set_zlabel(_WORLD_LABELS[2])
@@ -328,9 +347,7 @@ def plot_scene(
         title = ("cameras (thick edge = image top) and anatomy, world LPS" if cams else
                  "reconstruction vs ground truth, world LPS")
     ax.set_title(title)
-    legend = ax.legend(loc="upper left", fontsize="x-small", framealpha=0.7, markerscale=3)
-    for handle in legend.legend_handles:
-        handle.set_alpha(1.0)  # the faint truth cloud would otherwise be invisible in the legend
+    ax.legend(handles=handles, loc="upper left", fontsize="x-small", framealpha=0.7)
     return fig
 
 

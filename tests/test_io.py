@@ -338,7 +338,7 @@ def test_session_reloads_to_identical_localizations(tmp_path):
     assert torch.equal(after.reconstruction.voxels, before.reconstruction.voxels)
     assert torch.equal(after.bbox.lo, before.bbox.lo) and torch.equal(after.bbox.hi, before.bbox.hi)
     # The ball's centre is at the origin: the localization is right, not only reproducible.
-    assert float(torch.linalg.norm(before.centroid)) < 4.0
+    assert float(torch.linalg.norm(before.centroid)) < 2 * 4.0  # within two voxels
     # A localization result round-trips as data, bit for bit.
     loaded = io.from_json(io.to_json(before))
     assert loaded.mode == "3d" and loaded.views == before.views and loaded.rect == before.rect

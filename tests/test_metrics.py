@@ -176,6 +176,8 @@ def test_validation():
         bbox_precision_recall((0, 0, 0, 1, 1, 1), gt_cube(), grid)
     with pytest.raises(TypeError, match="grid: expected a VoxelGrid"):
         bbox_precision_recall(box, gt_cube(), None)
+    with pytest.raises(TypeError, match="camera: expected a Camera"):
+        bbox_precision_recall(box, gt_cube(), grid, camera="AP")
 
 
 # ============================================================================================ field of view

@@ -190,6 +190,10 @@ def test_project_special_cases():
     rect = Box3D([5, 400, -10], [50, 600, 10]).project(camera)
     assert rect.u0 == 0.0 and rect.u1 == pytest.approx(32 - 200 * 5 / 100)
     assert rect.v0 == 0.0 and rect.v1 == 64.0
+    # Straddling, with the corners in front (y = -300, depth 800) projecting inside the image to
+    # u in [19.5, 30.75], v in [29.5, 34.5]: the part just in front of the source reaches the borders.
+    rect = Box3D([5, -300, -10], [50, 600, 10]).project(camera)
+    assert rect.as_tuple() == pytest.approx((0.0, 0.0, 32 - 200 * 5 / 800, 64.0))
 
 
 def test_project_mirrored_camera_mirrors_the_rect():
@@ -247,40 +251,38 @@ def box_and_camera(draw):
 def test_project_against_dense_surface_sampling(scene):
     box, camera = scene
     rect = box.project(camera)
-    uv, depth = camera.project(surface_points(box, 61))
-    uv = uv[depth > 0]
-    image = Rect.image(camera.image_size)
+    uv, depth = camera.project(surface_points(box, 25))
+    # Points a hair in front of the source project to ±inf; any far value clips to the same border.
+    uv = uv[depth > 0].clamp(-1e12, 1e12)
     if uv.shape[0] == 0:
         sampled = Rect.empty()
     else:
         lo, hi = uv.min(0).values, uv.max(0).values
-        sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).intersection(image)
+        sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(camera.image_size)
     # Sampled points lie in the exact image: sampled ⊆ rect (up to rounding).
     if not sampled.is_empty:
         assert not rect.is_empty
         assert rect.expand(1e-6).intersection(sampled) == sampled
-    # The exact rect is tight: it exceeds the sampled one by at most the sampling step's image, bounded
-    # here by (box size / 60) * focal / depth; we allow 2 pixels, and skip the bound for boxes reaching
-    # within 20 mm of the source plane, whose nearest points move by many pixels per sampling step.
-    near = float(box.corners().sub(camera.center).matmul(camera.principal_axis).abs().min())
-    straddles = bool(((box.corners() - camera.center) @ camera.principal_axis > 0).any()) and bool(
-        ((box.corners() - camera.center) @ camera.principal_axis < 0).any()
-    )
-    if rect.is_empty:
-        assert sampled.is_empty or sampled.area < 1e-9
-    elif not straddles and near > 20:
-        assert sampled.expand(2.0).intersection(rect) == rect
+    else:
+        assert rect.is_empty or bool(((box.corners() - camera.center) @ camera.principal_axis < 0).any())
+    # A box wholly in front of the source has its image's extremes at its corners, which the sampling
+    # includes: there the two rectangles agree to rounding.
+    if bool(((box.corners() - camera.center) @ camera.principal_axis > 0).all()):
+        assert rect.as_tuple() == pytest.approx(sampled.as_tuple(), abs=1e-6)
 
 
 def test_project_straddling_box_matches_fine_sampling():
     # A box through the source plane (but not around the source): compare with a fine sampling of its
     # surface on a coarse image.
-    camera = POSE.replace(alpha=35, beta=10).camera()
-    source = camera.center
-    box = Box3D(source + torch.tensor([20.0, -60.0, -80.0]), source + torch.tensor([90.0, 80.0, 40.0]))
+    # Lateral view (source at x = -500, looking along +x). The box's corners in front (depth 800)
+    # project inside the image, so its reach to the borders comes from the clipped edges alone.
+    camera = POSE.replace(alpha=90).camera()
+    box = Box3D([-600.0, 5.0, -10.0], [300.0, 50.0, 25.0])
+    uv, depth = camera.project(box.corners())
+    assert bool((depth < 0).any()) and bool(camera.contains(uv[depth > 0]).all())
     rect = box.project(camera)
     uv, depth = camera.project(surface_points(box, 401))
-    uv = uv[depth > 0]
+    uv = uv[depth > 0].clamp(-1e12, 1e12)
     lo, hi = uv.min(0).values, uv.max(0).values
     sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(camera.image_size)
     assert rect.as_tuple() == pytest.approx(sampled.as_tuple(), abs=0.5)

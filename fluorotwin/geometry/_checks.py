@@ -90,6 +90,15 @@ def orthonormality_tol(dtype: torch.dtype) -> float:
     return _ORTHO_TOL.get(dtype, 1e-4)
 
 
+def det3(matrix: torch.Tensor) -> torch.Tensor:
+    """(...) determinants of (..., 3, 3) matrices as the triple product of their rows.
+
+    torch.linalg.det goes through a batched LU that costs milliseconds for a handful of 3x3 blocks on
+    CPU; the triple product is exact enough and costs microseconds.
+    """
+    return (torch.linalg.cross(matrix[..., 0, :], matrix[..., 1, :]) * matrix[..., 2, :]).sum(-1)
+
+
 def check_rigid(transform: torch.Tensor, name: str) -> None:
     """Raise unless every (..., 4, 4) `transform` is rigid: a proper rotation, a translation, (0, 0, 0, 1)."""
     tol = orthonormality_tol(transform.dtype)
@@ -97,7 +106,7 @@ def check_rigid(transform: torch.Tensor, name: str) -> None:
     eye = torch.eye(3, dtype=transform.dtype, device=transform.device)
     if not bool(((rotation @ rotation.transpose(-1, -2) - eye).abs() < tol).all()):
         raise ValueError(f"{name}: expected a rotation in the upper-left 3x3 (R R^T = I)")
-    if not bool((torch.linalg.det(rotation) > 0).all()):
+    if not bool((det3(rotation) > 0).all()):
         raise ValueError(f"{name}: expected a proper rotation (det R = +1), got a reflection")
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=transform.dtype, device=transform.device)
     if not bool(((transform[..., 3, :] - bottom).abs() < tol).all()):

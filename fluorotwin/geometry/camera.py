@@ -23,28 +23,44 @@ from typing import Literal
 
 import torch
 
-from ._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape, orthonormality_tol
+from ._checks import (
+    as_tensor,
+    check_finite,
+    check_image_size,
+    check_rigid,
+    check_shape,
+    det3,
+    orthonormality_tol,
+)
 
 Direction = Literal["center", "principal"]
 
 def rq(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """RQ decomposition of (..., 3, 3) matrices: `matrix = upper @ orthogonal`.
+    """RQ decomposition of invertible (..., 3, 3) matrices: `matrix = upper @ orthogonal`.
 
     Signs are canonical for cameras: diag(upper)[1:] > 0, det(orthogonal) = +1, and upper[0, 0]
     takes the sign of det(matrix) (negative for a mirrored image).
     """
-    flip = torch.flip(torch.eye(3, dtype=matrix.dtype, device=matrix.device), dims=(0,))
-    q, r = torch.linalg.qr((flip @ matrix).transpose(-1, -2))
-    upper = flip @ r.transpose(-1, -2) @ flip
-    orthogonal = flip @ q.transpose(-1, -2)
-    signs = torch.sign(torch.diagonal(upper, dim1=-2, dim2=-1))
-    signs = torch.where(signs == 0, torch.ones_like(signs), signs)
-    det = torch.linalg.det(signs.unsqueeze(-1) * orthogonal)
-    signs = signs.clone()
-    signs[..., 0] = signs[..., 0] * torch.sign(det)
-    upper = upper * signs.unsqueeze(-2)
-    orthogonal = signs.unsqueeze(-1) * orthogonal
-    return upper, orthogonal
+    # Closed-form Gram-Schmidt from the last row up (row i of `matrix` is a combination of the rows
+    # i..2 of `orthogonal`): exact signs by construction, and far cheaper than a batched LAPACK QR
+    # for 3x3 blocks. Camera rows are well conditioned (the last is a unit vector times a scale).
+    m0, m1, m2 = matrix[..., 0, :], matrix[..., 1, :], matrix[..., 2, :]
+
+    def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return (a * b).sum(-1, keepdim=True)
+
+    u22 = torch.linalg.norm(m2, dim=-1, keepdim=True)
+    q2 = m2 / u22
+    u12 = dot(m1, q2)
+    rest1 = m1 - u12 * q2
+    u11 = torch.linalg.norm(rest1, dim=-1, keepdim=True)
+    q1 = rest1 / u11
+    q0 = torch.linalg.cross(q1, q2)
+    u01, u02 = dot(m0, q1), dot(m0, q2)
+    u00 = dot(m0 - u01 * q1 - u02 * q2, q0)
+    zero = torch.zeros_like(u00)
+    upper = torch.cat([u00, u01, u02, zero, u11, u12, zero, zero, u22], dim=-1)
+    return upper.reshape(*matrix.shape), torch.stack([q0, q1, q2], dim=-2)
 
 
 def intrinsic_matrix(
@@ -131,8 +147,9 @@ class Camera:
         except RuntimeError as error:
             raise ValueError(f"intrinsic and camera_from_world: batch shapes {tuple(k.shape[:-2])} and "
                              f"{tuple(e.shape[:-2])} do not broadcast") from error
-        k = k.expand(*batch, 3, 3)
-        e = e.expand(*batch, 4, 4)
+        # Own copies: a caller editing its tensor in place later must not change this immutable camera.
+        k = k.expand(*batch, 3, 3).clone()
+        e = e.expand(*batch, 4, 4).clone()
         tol = orthonormality_tol(dtype)
         last = k[..., 2, :]
         scale = k[..., :2, :2].abs().amax(dim=(-2, -1), keepdim=False).clamp_min(1.0)
@@ -164,27 +181,35 @@ class Camera:
             tells which side is in front (P @ x has w > 0 for points in front of the source).
         image_size : (H, W) int
 
+        dtype : torch.dtype, optional
+            Default float64.
+
         Returns
         -------
-        Camera with K[2, 2] = 1, K[1, 1] > 0 and K[0, 0] < 0 only for a mirrored image.
+        Camera with K[2, 2] = 1, K[1, 1] > 0 and K[0, 0] < 0 only for a mirrored image; `P` is
+        reproduced up to its positive scale. Peer layouts (integer pixel centres, detector mm, Loop-X's
+        4x4) are in `fluorotwin.geometry.interop.from_projection`.
         """
         p = as_tensor(projection, "projection", dtype=dtype)
         check_shape(p, "projection", (3, 4), "(a 3x4 projection matrix)")
         check_finite(p, "projection")
         p = p.to(torch.float64) if dtype is None and p.dtype != torch.float64 else p
         m = p[..., :3]
-        det = torch.linalg.det(m)
+        det = det3(m)
         norm = torch.linalg.matrix_norm(m)
         if not bool((det.abs() > 1e-12 * norm**3).all()):
             raise ValueError("projection: expected a full-rank left 3x3 block "
                              "(a finite centre of projection)")
         upper, rotation = rq(m)
         scale = upper[..., 2, 2]
-        translation = torch.linalg.solve(upper, p[..., 3:]).squeeze(-1)
-        k = upper / scale[..., None, None]
-        k[..., 1, 0] = 0.0
-        k[..., 2, :2] = 0.0
-        k[..., 2, 2] = 1.0
+        # t = upper^-1 p[:, 3] by back-substitution (upper is triangular; batched LAPACK solves of 3x3
+        # blocks are slow on CPU).
+        b = p[..., 3]
+        t2 = b[..., 2] / upper[..., 2, 2]
+        t1 = (b[..., 1] - upper[..., 1, 2] * t2) / upper[..., 1, 1]
+        t0 = (b[..., 0] - upper[..., 0, 1] * t1 - upper[..., 0, 2] * t2) / upper[..., 0, 0]
+        translation = torch.stack([t0, t1, t2], dim=-1)
+        k = upper / scale[..., None, None]  # rq's zeros are exact, and K[2, 2] = u22 / u22 = 1
         e = torch.zeros(*p.shape[:-2], 4, 4, dtype=p.dtype, device=p.device)
         e[..., :3, :3] = rotation
         e[..., :3, 3] = translation

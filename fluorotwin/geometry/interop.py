@@ -17,7 +17,7 @@ the detector, +x along u, +y along v; world in mm.
 | DeepDRR `MobileCArm` | `to_deepdrr_angles`, `from_deepdrr_angles` | signs and Euler order of alpha/beta |
 | DiffDRR | `to_diffdrr`, `from_diffdrr` | rows along camera x, columns along -y, x0/y0 in mm |
 | ASTRA | `to_astra_vectors`, `from_astra_vectors` | source, detector centre and pixel steps in its units |
-| TIGRE | `to_tigre`, `from_tigre` | source on +x rotated by ZYZ angles, detector (v, u) order |
+| TIGRE (Python) | `to_tigre`, `from_tigre` | source on +x turned by ZYZ angles; (v, u) and (z, y, x) orders |
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from ._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape
+from ._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape, det3
 from .camera import Camera
 
 PixelCenters = Literal["half", "integer"]
@@ -44,7 +44,7 @@ def _numpy(tensor: torch.Tensor) -> np.ndarray:
     return tensor.detach().to(device="cpu", dtype=torch.float64).numpy().copy()
 
 
-def _unbatched(camera: object, name: str = "camera") -> Camera:
+def _require_camera(camera: object, name: str = "camera") -> Camera:
     if not isinstance(camera, Camera):
         raise TypeError(f"{name}: expected a Camera, got {type(camera).__name__}")
     return camera
@@ -99,8 +99,10 @@ def _frame(transform: object | None, name: str, *, rigid: bool) -> torch.Tensor:
     check_finite(t, name)
     if rigid:
         check_rigid(t, name)
-    elif abs(float(torch.linalg.det(t[:3, :3]))) <= 1e-12 * float(torch.linalg.matrix_norm(t[:3, :3])) ** 3:
+    elif abs(float(det3(t[:3, :3]))) <= 1e-12 * float(torch.linalg.matrix_norm(t[:3, :3])) ** 3:
         raise ValueError(f"{name}: expected an invertible affine transform")
+    elif not torch.equal(t[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
+        raise ValueError(f"{name}: expected last row (0, 0, 0, 1), got {t[3].tolist()}")
     return t
 
 
@@ -117,7 +119,7 @@ def to_opencv(camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     R : (..., 3, 3) float64, world -> camera rotation.
     t : (..., 3) float64, mm.
     """
-    camera = _unbatched(camera)
+    camera = _require_camera(camera)
     k = _TO_INTEGER_CENTERS @ _numpy(camera.intrinsic)
     return k, _numpy(camera.rotation), _numpy(camera.translation)
 
@@ -175,7 +177,7 @@ def to_projection(
     -------
     (..., 3, 4) float64 P with P @ (x, y, z, 1) = depth * (u, v, 1) in the requested convention.
     """
-    camera = _unbatched(camera)
+    camera = _require_camera(camera)
     _check_centers(pixel_centers)
     p = _numpy(camera.projection_matrix)
     if pixel_centers == "integer":
@@ -243,7 +245,7 @@ def to_deepdrr(camera: Camera) -> dict[str, object]:
     dict with "intrinsic" (..., 3, 3) (pass to `CameraIntrinsicTransform`), "extrinsic" (..., 4, 4)
     camera3d_from_world (mm), "index_from_world" (..., 3, 4) and "sensor_size" (W, H).
     """
-    camera = _unbatched(camera)
+    camera = _require_camera(camera)
     h, w = camera.image_size
     return {
         "intrinsic": _numpy(camera.intrinsic),
@@ -339,11 +341,15 @@ def to_diffdrr(camera: Camera, *, sdd: float) -> dict[str, object]:
     Returns
     -------
     dict with "sdd", "height", "width", "delx" (row spacing, mm), "dely" (column spacing, mm), "x0", "y0"
-    (mm, as passed to `Detector`: the geometric shift of the detector, not the negated value its later
-    `x0` property reports), "reverse_x_axis" (False only for a mirrored image) and "world_from_camera"
-    (4, 4): DiffDRR's pose (camera -> world, our world frame; wrap it in `diffdrr.pose.RigidTransform`).
+    (mm, the detector shift as `Detector` applies it to its target points, `target -= (x0, y0)`),
+    "reverse_x_axis" (False only for a mirrored image) and "world_from_camera" (4, 4): DiffDRR's pose
+    (camera -> world, our world frame; wrap it in `diffdrr.pose.RigidTransform`).
+
+    DiffDRR's sign of x0 changed between versions (its pull request #323, "Fix x0 principal offset sign
+    flip"; before it the intrinsic matrix it reports shows the negated shift): pass these values to the
+    constructor and check one projected point against `camera.project` once for your version.
     """
-    camera = _unbatched(camera)
+    camera = _require_camera(camera)
     if camera.batch_shape:
         raise ValueError(f"camera: expected an unbatched Camera, got batch shape {tuple(camera.batch_shape)}")
     sdd = _positive(sdd, "sdd")
@@ -429,7 +435,7 @@ def to_astra_vectors(camera: Camera, *, sdd: float, astra_from_world: object | N
     -------
     (..., 12) float64.
     """
-    camera = _unbatched(camera)
+    camera = _require_camera(camera)
     sdd = _positive(sdd, "sdd")
     t = _frame(astra_from_world, "astra_from_world", rigid=False)
     h, w = camera.image_size
@@ -469,7 +475,7 @@ def from_astra_vectors(
     # A pixel (u, v) lies at center + (u - W/2) step_u + (v - H/2) step_v, so the ray from the source is
     # M (u, v, 1) with M = [step_u | step_v | center - W/2 step_u - H/2 step_v - source]; P = M^-1 [I | -src].
     m = torch.stack([step_u, step_v, center - (w / 2.0) * step_u - (h / 2.0) * step_v - source], dim=-1)
-    det = torch.linalg.det(m)
+    det = det3(m)
     if not bool((det.abs() > 1e-12 * torch.linalg.matrix_norm(m) ** 3).all()):
         raise ValueError("vectors: expected a source off the detector plane and independent u, v steps")
     m_inv = torch.linalg.inv(m)
@@ -535,11 +541,13 @@ def to_tigre(cameras: Camera, *, pixel_spacing: object, tigre_from_world: object
     Returns
     -------
     dict with "DSD" (N,), "DSO" (N,) mm, "nDetector" (nV, nU) = (H, W), "dDetector" (dV, dU) mm,
-    "sDetector" (2,) mm, "offDetector" (N, 2) (v, u) mm, "offOrigin" (N, 3) mm, "angles" (N, 3) radians
-    (ZYZ), "rotDetector" (N, 3) zeros, "COR" (N,) zeros, "mode" "cone". Set nVoxel, sVoxel, dVoxel from
-    your volume.
+    "sDetector" (2,) mm, "offDetector" (N, 2) (v, u) mm, "offOrigin" (N, 3) (z, y, x) mm, "angles"
+    (N, 3) radians (ZYZ; TIGRE takes them as the separate `angles` argument of `Ax` and its algorithms),
+    "rotDetector" (N, 3) zeros, "COR" (N,) zeros, "mode" "cone". Like every vector field of Python
+    TIGRE, offOrigin and nVoxel / sVoxel / dVoxel (set those from your volume) run (z, y, x); TIGRE's
+    projections come back as [view, v, u].
     """
-    cameras = _unbatched(cameras, "cameras")
+    cameras = _require_camera(cameras, "cameras")
     if len(cameras.batch_shape) > 1:
         raise ValueError(f"cameras: expected batch shape (N,), got {tuple(cameras.batch_shape)}")
     dv, du = _spacing(pixel_spacing)
@@ -574,7 +582,7 @@ def to_tigre(cameras: Camera, *, pixel_spacing: object, tigre_from_world: object
         "dDetector": np.array([dv, du]),
         "sDetector": np.array([h * dv, w * du]),
         "offDetector": _numpy(torch.stack([off_v, off_u], dim=-1)),
-        "offOrigin": _numpy(-rotation_center),
+        "offOrigin": _numpy(-rotation_center.flip(-1)),  # Python TIGRE orders it (z, y, x)
         "angles": _numpy(_zyz_angles(rotation)),
         "rotDetector": np.zeros((n, 3)),
         "COR": np.zeros(n),
@@ -595,8 +603,8 @@ def _field(geometry: object, name: str, default: object = None) -> object:
 def from_tigre(geometry: object, *, tigre_from_world: object | None = None) -> Camera:
     """Cameras (batch (N,)) from TIGRE geometry fields (a dict or a `tigre.geometry` object).
 
-    Reads DSD, DSO, nDetector, dDetector (Python order (v, u)), offDetector, offOrigin and angles
-    ((N,) about z, or (N, 3) ZYZ, radians). rotDetector and COR must be absent or zero (not supported).
+    Reads DSD, DSO, nDetector, dDetector and offDetector (Python order (v, u)), offOrigin (z, y, x) and
+    angles ((N,) about z, or (N, 3) ZYZ, radians). rotDetector and COR must be absent or zero.
     """
     angles = as_tensor(_field(geometry, "angles"), "angles", dtype=torch.float64, device="cpu")
     if angles.ndim == 1:
@@ -619,7 +627,7 @@ def from_tigre(geometry: object, *, tigre_from_world: object | None = None) -> C
 
     dsd, dso = per_view("DSD", 1), per_view("DSO", 1)
     off_detector = per_view("offDetector", 2, np.zeros(2))
-    off_origin = per_view("offOrigin", 3, np.zeros(3))
+    off_origin = per_view("offOrigin", 3, np.zeros(3)).flip(-1)  # stored (z, y, x) in Python TIGRE
     for name in ("rotDetector", "COR"):
         value = geometry.get(name) if isinstance(geometry, Mapping) else getattr(geometry, name, None)
         if value is not None and bool(np.any(np.asarray(value) != 0)):

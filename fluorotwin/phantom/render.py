@@ -57,6 +57,8 @@ DisplayMode = Literal["neglog", "intensity"]
 #: 20 bytes per sample (a float32 (x, y) grid point, the sampled value, the sum), ~80 MB on CPU.
 _CPU_CHUNK_SAMPLES = 1 << 22
 _CUDA_CHUNK_SAMPLES = 1 << 24
+#: Rays set up at a time (float64 geometry, ~0.3 kB per ray of temporaries): ~20 MB.
+_BLOCK_RAYS = 1 << 16
 
 #: Linear attenuation coefficient of water, 1/mm, at about 70 keV effective energy (NIST XCOM:
 #: 0.193 cm^2/g x 1 g/cm^3), the usual reference for converting Hounsfield units.
@@ -291,17 +293,29 @@ def drr(
     vol = volume.to(device=dev, dtype=torch.float32)
 
     h, w = camera.image_size
-    uv = _pixel_uv((h, w), supersample)
-    source, velocity = _index_rays(camera, grid, uv)
+    image = torch.zeros(h, w, dtype=torch.float32, device=dev)
     shape = torch.tensor(grid.shape, dtype=torch.float64)
-    # Outside [-1, n] every trilinear neighbour is zero padding: clip there.
-    t_near, t_far = _clip(source, velocity, torch.full((3,), -1.0, dtype=torch.float64), shape)
-    if method == "slices":
-        values = _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays)
-    else:
-        step = float(step_mm) if step_mm is not None else 0.5 * float(grid.spacing.min())
-        values = _drr_march(vol, source, velocity, t_near, t_far, step, chunk_rays)
-    return values.reshape(h, w, supersample * supersample).mean(dim=-1)
+    # Outside the index box [-1, n] every trilinear neighbour is zero padding: clip there.
+    lo, hi = torch.full((3,), -1.0, dtype=torch.float64), shape
+    rows, cols = _pixel_window(grid, camera, lo, hi)
+    step = float(step_mm) if step_mm is not None else 0.5 * float(grid.spacing.min())
+    for block in _row_blocks(rows, (cols.stop - cols.start) * supersample**2):
+        uv = _pixel_uv((h, w), supersample, block, cols)
+        source, velocity = _index_rays(camera, grid, uv)
+        t_near, t_far = _clip(source, velocity, lo, hi)
+        if method == "slices":
+            values = _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays)
+        else:
+            values = _drr_march(vol, source, velocity, t_near, t_far, step, chunk_rays)
+        image[block, cols] = values.reshape(block.stop - block.start, -1, supersample**2).mean(dim=-1)
+    return image
+
+
+def _row_blocks(rows: slice, rays_per_row: int):
+    """Consecutive row slices of `rows` with about `_BLOCK_RAYS` rays each."""
+    count = max(1, _BLOCK_RAYS // max(1, rays_per_row))
+    for start in range(rows.start, rows.stop, count):
+        yield slice(start, min(rows.stop, start + count))
 
 
 def _dominant_groups(velocity: torch.Tensor, hit: torch.Tensor):
@@ -315,7 +329,8 @@ def _dominant_groups(velocity: torch.Tensor, hit: torch.Tensor):
                 yield axis, idx
 
 
-def _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays):
+def _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays, *, peak: bool = False):
+    """Joseph's sampler: per ray, the sum of samples times the step (mm), or their maximum if `peak`."""
     dev = vol.device
     out = torch.zeros(velocity.shape[0], dtype=torch.float32, device=dev)
     hit = t_far > t_near
@@ -347,7 +362,10 @@ def _drr_slices(vol, source, velocity, t_near, t_far, chunk_rays):
             points = torch.addcmul(coef_a[sl][None], planes[:, None, None], coef_b[sl][None])
             samples = F.grid_sample(slices[lo : hi + 1], points.unsqueeze(2), mode="bilinear",
                                     padding_mode="zeros", align_corners=False)
-            out[idx[sl].to(dev)] = samples.sum(dim=0).reshape(-1) * step[sl]
+            if peak:
+                out[idx[sl].to(dev)] = samples.amax(dim=0).reshape(-1)
+            else:
+                out[idx[sl].to(dev)] = samples.sum(dim=0).reshape(-1) * step[sl]
     return out
 
 
@@ -428,22 +446,41 @@ def project_mask(
     offset[:3, 3] = torch.tensor(lo, dtype=torch.float64)
     sub = VoxelGrid(tuple(crop.shape), grid.world_from_index @ offset)
 
-    rows, cols = _pixel_window(sub, camera)
-    if rows.stop <= rows.start or cols.stop <= cols.start:
-        return result
-    uv = _pixel_uv((h, w), 1, rows, cols)
-    source, velocity = _index_rays(camera, sub, uv)
     shape = torch.tensor(sub.shape, dtype=torch.float64)
-    t_near, t_far = _clip(source, velocity, torch.full((3,), -0.5, dtype=torch.float64), shape - 0.5)
-    inside = _mask_slabs(crop, source, velocity, t_near, t_far, chunk_rays)
-    result[rows, cols] = inside.reshape(rows.stop - rows.start, cols.stop - cols.start)
+    rows, cols = _pixel_window(sub, camera, torch.full((3,), -0.5, dtype=torch.float64), shape - 0.5)
+    for block in _row_blocks(rows, cols.stop - cols.start):
+        result[block, cols] = _mask_block(crop, sub, camera, block, cols, chunk_rays)
     return result
 
 
-def _pixel_window(grid: VoxelGrid, camera: Camera) -> tuple[slice, slice]:
-    """Rows and columns of the pixels whose rays can meet the grid's box (all when it spans the source)."""
+def _mask_block(crop, sub, camera, rows, cols, chunk_rays):
+    uv = _pixel_uv(camera.image_size, 1, rows, cols)
+    source, velocity = _index_rays(camera, sub, uv)
+    shape = torch.tensor(sub.shape, dtype=torch.float64)
+    # Pass 1, Joseph's sampler on the mask: the peak of its bilinear samples is 0 when the ray meets no
+    # voxel box (the support of a voxel's bilinear hat, |offset| < 1 in-plane, contains the ray's point
+    # on the voxel's centre plane whenever the ray crosses the voxel), and above 3/4 only where the
+    # voxel nearest that point - whose box contains it - is in the mask. Pass 2 decides the rest exactly.
+    t_near, t_far = _clip(source, velocity, torch.full((3,), -1.0, dtype=torch.float64), shape)
+    peak = _drr_slices(crop, source, velocity, t_near, t_far, chunk_rays, peak=True)
+    inside = peak > 0.75
+    unsure = torch.nonzero((peak > 0) & ~inside).squeeze(1)
+    if unsure.numel():
+        v = velocity[unsure.cpu()]
+        t_near, t_far = _clip(source, v, torch.full((3,), -0.5, dtype=torch.float64), shape - 0.5)
+        inside[unsure] = _mask_slabs(crop, source, v, t_near, t_far, chunk_rays)
+    return inside.reshape(rows.stop - rows.start, cols.stop - cols.start)
+
+
+def _pixel_window(grid: VoxelGrid, camera: Camera, lo: torch.Tensor, hi: torch.Tensor) -> tuple[slice, slice]:
+    """Rows and columns of the pixels whose rays can meet the index box [lo, hi] (all if it spans the source).
+
+    The box is convex: with every corner in front of the source, its image lies in the corners' bounding box.
+    """
     h, w = camera.image_size
-    uv, depth = camera.to(dtype=torch.float64, device="cpu").project(grid.corners())
+    corners = torch.stack(torch.meshgrid(*[torch.stack([lo[d], hi[d]]) for d in range(3)], indexing="ij"), -1)
+    points = grid.index_to_world(corners.reshape(8, 3))
+    uv, depth = camera.to(dtype=torch.float64, device="cpu").project(points)
     if not bool((depth > 0).all()):
         return slice(0, h), slice(0, w)
     u_lo, v_lo = uv.min(dim=0).values.tolist()

@@ -90,6 +90,17 @@ def signed_distance(mask: np.ndarray) -> np.ndarray:
     return np.where(m, inside - 0.5, 0.5 - outside).astype(np.float32)
 
 
+def _structure_names(phantom: Any) -> set[str] | None:
+    """The structure names a phantom holds: `structures` (name -> ids), or `names` (ids -> name, or names)."""
+    structures = getattr(phantom, "structures", None)
+    if isinstance(structures, Mapping):
+        return set(structures)
+    names = getattr(phantom, "names", None)
+    if isinstance(names, Mapping):
+        return set(names.values())
+    return set(names) if names is not None else None
+
+
 def _stable_key(value: object) -> int:
     return zlib.crc32(repr(value).encode())
 
@@ -101,6 +112,50 @@ def _smooth_field(rng: np.random.Generator, nodes: int, shape: tuple[int, int]) 
     cols = np.linspace(0, nodes - 1, shape[1])
     grid = np.meshgrid(rows, cols, indexing="ij")
     return ndimage.map_coordinates(coarse, grid, order=3, mode="nearest")
+
+
+def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fraction: float = 0.5,
+                   chunk: int = 4096) -> np.ndarray:
+    """(h, w, 2) uint64: per pixel, the bit set of the label ids (0 < id < 128) its ray meets.
+
+    The ray from the source through each pixel centre is sampled every `step_fraction` voxels (nearest
+    voxel) inside the grid; bit `id % 64` of word `id // 64` is set when a sample has label `id`. One
+    pass serves every prompt of a view (`OracleSegmenter(ground_truth="sampled")`); a ray that crosses
+    a voxel over less than the step can be missed, so boundary pixels may differ from the exact
+    `render.project_mask`.
+    """
+    h, w = camera.image_size
+    rows, cols = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    uv = torch.from_numpy(np.stack([cols, rows], -1).reshape(-1, 2))
+    cam = camera.to(dtype=torch.float64, device="cpu")
+    origins, dirs = cam.rays(uv)
+    index_from_world = grid.index_from_world.numpy()
+    o = origins.numpy() @ index_from_world[:3, :3].T + index_from_world[:3, 3]
+    d = dirs.numpy() @ index_from_world[:3, :3].T
+    shape = np.array(labels.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (-0.5 - o) / d
+        t1 = (shape - 0.5 - o) / d
+    near = np.nanmax(np.minimum(t0, t1), axis=1).clip(min=0)
+    far = np.nanmin(np.maximum(t0, t1), axis=1)
+    step = step_fraction / np.abs(d).max(1)  # world step per index-space step_fraction along the major axis
+    out = np.zeros((h * w, 2), dtype=np.uint64)
+    hit = np.flatnonzero(far > near)
+    flat = labels.reshape(-1)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    for start in range(0, hit.size, chunk):
+        r = hit[start:start + chunk]
+        n = int(np.ceil(((far[r] - near[r]) / step[r]).max())) + 1
+        t = near[r, None] + step[r, None] * np.arange(n)[None]
+        valid = t <= far[r, None]
+        pts = np.rint(o[r, None, :] + t[..., None] * d[r, None, :]).astype(np.int64)
+        np.clip(pts, 0, shape - 1, out=pts)
+        lab = np.where(valid, flat[pts @ strides], 0).astype(np.int64)
+        bit = np.left_shift(np.uint64(1), (lab & 63).astype(np.uint64))
+        bit[lab == 0] = 0
+        for word in (0, 1):
+            out[r, word] = np.bitwise_or.reduce(np.where((lab >> 6) == word, bit, np.uint64(0)), axis=1)
+    return out.reshape(h, w, 2)
 
 
 @dataclass(frozen=True)
@@ -178,8 +233,13 @@ class OracleSegmenter:
         default_severity: float = 0.0,
         resolve: Any = None,
         cache_size: int = 4096,
+        ground_truth: str = "exact",
         device: torch.device | str | None = None,
     ) -> None:
+        if ground_truth not in ("exact", "sampled"):
+            raise ValueError(f"ground_truth: expected 'exact' or 'sampled', got {ground_truth!r}")
+        if ground_truth == "sampled" and not all(hasattr(phantom, a) for a in ("labels", "grid", "label_ids")):
+            raise TypeError("phantom: ground_truth='sampled' needs .labels, .grid and .label_ids(prompt)")
         if not callable(getattr(phantom, "project_mask", None)):
             raise TypeError(f"phantom: expected an object with project_mask(prompt, camera), "
                             f"got {type(phantom).__name__}")
@@ -208,8 +268,11 @@ class OracleSegmenter:
         self.default_severity = float(default_severity)
         self._resolve = resolve
         self.cache_size = cache_size
+        self.ground_truth_mode = ground_truth
         self.device = torch.device("cpu") if device is None else torch.device(device)
         self._masks: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._bits: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._labels_np: np.ndarray | None = None
 
     def __repr__(self) -> str:
         sev = self.severity if isinstance(self.severity, float) else f"<{len(self.severity)} prompts>"
@@ -219,8 +282,9 @@ class OracleSegmenter:
         """The same oracle (phantom, seed, size, shared mask cache) with another severity."""
         other = OracleSegmenter(self.phantom, severity, self.seed, output_size=self.output_size,
                                 default_severity=self.default_severity, resolve=self._resolve,
-                                cache_size=self.cache_size, device=self.device)
-        other._masks = self._masks
+                                cache_size=self.cache_size, ground_truth=self.ground_truth_mode,
+                                device=self.device)
+        other._masks, other._bits = self._masks, self._bits
         return other
 
     def severity_of(self, prompt: str) -> float:
@@ -243,9 +307,12 @@ class OracleSegmenter:
             self._masks.move_to_end(key)
             return self._masks[key]
         camera: Camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
-        mask = self.phantom.project_mask(target, camera)
-        mask = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
-        mask = mask.astype(bool)
+        if self.ground_truth_mode == "sampled":
+            mask = self._sampled_mask(key[0], target, camera)
+        else:
+            mask = self.phantom.project_mask(target, camera)
+            mask = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
+            mask = mask.astype(bool)
         if mask.shape != size:
             raise ValueError(f"phantom.project_mask({target!r}, camera): expected shape {size}, "
                              f"got {mask.shape}")
@@ -254,6 +321,23 @@ class OracleSegmenter:
             while len(self._masks) > self.cache_size:
                 self._masks.popitem(last=False)
         return mask
+
+    def _sampled_mask(self, view_key: object, target: str, camera: Camera) -> np.ndarray:
+        bkey = (view_key, camera.image_size)
+        if bkey not in self._bits:
+            if self._labels_np is None:
+                labels = self.phantom.labels
+                self._labels_np = labels.cpu().numpy() if isinstance(labels, torch.Tensor) else np.asarray(labels)
+            self._bits[bkey] = ray_label_bits(self._labels_np, self.phantom.grid, camera)
+            while len(self._bits) > 64:
+                self._bits.popitem(last=False)
+        bits = self._bits[bkey]
+        words = np.zeros(2, dtype=np.uint64)
+        for i in self.phantom.label_ids(target):
+            if not 0 < i < 128:
+                raise ValueError(f"ground_truth='sampled': label ids must lie in 1..127, got {i} for {target!r}")
+            words[i >> 6] |= np.uint64(1) << np.uint64(i & 63)
+        return ((bits & words) != 0).any(-1)
 
     def _neighbour_mask(
         self, view: View, prompt: str, offset: int, size: tuple[int, int]
@@ -266,9 +350,9 @@ class OracleSegmenter:
         except (KeyError, ValueError):
             return None
         others = neighbour_names(names, offset)
-        known = getattr(self.phantom, "names", None)
+        known = _structure_names(self.phantom)
         if known is not None:
-            others = frozenset(n for n in others if n in set(known))
+            others = frozenset(n for n in others if n in known)
         if not others or others == names:
             return None
         out = np.zeros(size, dtype=bool)

@@ -6,7 +6,7 @@ from scipy import ndimage
 from fluorotwin.segment import OracleSegmenter, calibrate, check_segmenter, neighbour_names, signed_distance
 from fluorotwin.segment.oracle import dice_2d, mean_dice
 
-from .conftest import make_views
+from .spheres import make_views
 
 
 def test_signed_distance_sign_is_the_mask_and_matches_edt():

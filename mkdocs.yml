@@ -1,0 +1,51 @@
+site_name: fluorotwin
+site_description: 3D knowledge of named anatomy from a few casually acquired C-arm X-ray images.
+repo_url: https://github.com/fluorotwin/fluorotwin
+docs_dir: docs
+strict: true
+
+theme:
+  name: readthedocs
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          options:
+            docstring_style: numpy
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            merge_init_into_class: true
+            filters: ["!^_"]
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Conventions: conventions.md
+  - Method:
+      - Fusion and view selection: method.md
+      - Metrics and view selection details: method_selection.md
+  - Benchmarks: benchmarks.md
+  - Evaluation: evaluation.md
+  - API reference:
+      - Geometry: api/geometry.md
+      - Grids and views: api/grid.md
+      - Fusion and reconstructions: api/fusion.md
+      - Digital twin: api/twin.md
+      - Anatomy: api/anatomy.md
+      - Segmenters: api/segment.md
+      - Phantoms: api/phantom.md
+      - Metrics and evaluation: api/evaluation.md
+      - Files (io): api/io.md
+      - Pictures (viz): api/viz.md
+      - Command layer: api/command.md
+      - Command line: api/cli.md

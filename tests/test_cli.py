@@ -1,0 +1,117 @@
+"""The `fluorotwin` command line: help, one-line errors, the bench runner, the demo and eval jobs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from fluorotwin import cli
+
+COMMANDS = ("demo", "bench", "eval", "command")
+
+
+def test_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    assert all(name in text for name in COMMANDS)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help_with_the_common_options(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([command, "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--device", "--seed", "--output", "--debug"):
+        assert option in text
+
+
+def test_entry_point_runs_as_a_module():
+    completed = subprocess.run([sys.executable, "-m", "fluorotwin.cli", "--help"], capture_output=True,
+                               text=True, check=False)
+    assert completed.returncode == 0 and "demo" in completed.stdout
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_errors_are_one_line_with_the_fix(capsys, tmp_path):
+    assert cli.main(["demo", "--device", "cuda", "--output", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "use --device cpu" in err and "Traceback" not in err
+
+
+def _bench_folder(tmp_path, body: str):
+    folder = tmp_path / "benchmarks"
+    folder.mkdir()
+    (folder / "bench_fake.py").write_text(textwrap.dedent(body))
+    return folder
+
+
+FAKE_BENCH = """
+    import argparse, json, sys
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--device", action="append")
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    print("size  ms")
+    print("64    1.0")
+    json.dump({"smoke": args.smoke, "device": args.device}, open(args.json, "w"))
+"""
+
+
+def test_bench_runs_scripts_with_the_shared_options(tmp_path, capsys):
+    folder = _bench_folder(tmp_path, FAKE_BENCH)
+    out = tmp_path / "out"
+    args = ["bench", "--benchmarks", str(folder), "--size", "smoke", "--output", str(out), "--quiet"]
+    assert cli.main(args) == 0
+    assert json.loads((out / "bench_fake.json").read_text()) == {"smoke": True, "device": ["cpu"]}
+    summary = json.loads((out / "bench_summary.json").read_text())
+    assert summary["size"] == "smoke" and summary["runs"][0]["benchmark"] == "bench_fake"
+    assert "size  ms" in capsys.readouterr().out
+
+
+def test_bench_failure_is_reported_on_one_line(tmp_path, capsys):
+    folder = _bench_folder(tmp_path, "import sys\nsys.exit('broken kernel')\n")
+    assert cli.main(["bench", "--benchmarks", str(folder), "--output", str(tmp_path / "o"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "bench_fake.py failed" in err and "broken kernel" in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(cli.CliError, match="broken kernel"):  # --debug before the command works too
+        cli.main(["--debug", "bench", "--benchmarks", str(folder), "--output", str(tmp_path / "o")])
+
+
+def test_bench_without_scripts_says_where_it_looked(tmp_path, capsys):
+    assert cli.main(["bench", "--benchmarks", str(tmp_path), "--output", str(tmp_path / "o")]) == 1
+    assert "no bench_*.py" in capsys.readouterr().err
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    with pytest.raises(cli.CliError, match="no bench"):
+        cli.main(["bench", "--debug", "--benchmarks", str(folder), "--output", str(tmp_path / "o")])
+
+
+def test_demo_prints_the_table_and_writes_the_figure(tmp_path, capsys):
+    pytest.importorskip("fluorotwin.phantom")
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "demo"
+    code = cli.main(["demo", "--output", str(out), "--image-size", "96", "--spacing-mm", "6", "--quiet",
+                     "--prompts", "lumbar vertebrae", "liver"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "centroid error (mm)" in text and "lumbar vertebrae" in text
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [r["prompt"] for r in rows] == ["lumbar vertebrae", "liver"]
+    assert all(r["mode"] == "3d" and r["views"] == 3 for r in rows)
+    # Exact masks from three views: the localization is close, whatever the details of the fusion.
+    assert all(r["centroid_error_mm"] < 20.0 for r in rows)
+    assert all(0.0 < r["bbox_recall"] <= 1.0 for r in rows)
+    assert (out / "demo.png").stat().st_size > 10_000 and (out / "session.json").exists()
