@@ -55,8 +55,11 @@ def workload(spacing: float, n_views: int, n_prompts: int = 1, seed: int = 0, sc
     iso = rng.uniform([-40, -30, -150], [40, 30, 150]) * scale
     cameras = []
     while len(cameras) < n_views:
-        pose = MOBILE_CARM.replace(alpha=float(rng.uniform(-90, 90)), beta=float(rng.uniform(-25, 25)),
-                                   isocenter=tuple(iso + rng.uniform(-15, 15, size=3)))
+        pose = MOBILE_CARM.replace(
+            alpha=float(rng.uniform(-90, 90)),
+            beta=float(rng.uniform(-25, 25)),
+            isocenter=tuple(iso + rng.uniform(-15, 15, size=3)),
+        )
         cam = pose.camera().resized(IMAGE)
         if all(float(angle_between(cam, c)) >= 30 for c in cameras):
             cameras.append(cam)
@@ -64,8 +67,9 @@ def workload(spacing: float, n_views: int, n_prompts: int = 1, seed: int = 0, sc
     half = np.array([90, 60, 120]) * scale
     for _ in range(n_prompts - 1):
         centre = iso + rng.uniform(-half, half)
-        structures.append(random_ellipsoids(rng, centre, 20 * scale, (8 * scale, 40 * scale),
-                                            int(rng.integers(1, 4))))
+        structures.append(
+            random_ellipsoids(rng, centre, 20 * scale, (8 * scale, 40 * scale), int(rng.integers(1, 4)))
+        )
     logits = []
     for cam in cameras:
         maps = [ellipsoid_logits(cam, s) for s in structures]
@@ -83,8 +87,9 @@ def variants(include_reference: bool) -> dict:
         out["numpy reference"] = lambda lg, cams, g: reference_call(lg, cams, g)
     for backend in (["numba"] if numba_available() else []) + ["torch"]:
         for method in ("dense", "hierarchical"):
-            out[f"{method} ({backend})"] = (
-                lambda lg, cams, g, b=backend, m=method: _backproject(lg, cams, g, method=m, backend=b))
+            out[f"{method} ({backend})"] = lambda lg, cams, g, b=backend, m=method: _backproject(
+                lg, cams, g, method=m, backend=b
+            )
     return out
 
 
@@ -93,14 +98,20 @@ def child_ratio(args) -> dict:
     """Hierarchical (auto backend) times for the three ratio targets, in this one process."""
     scale = args.scale
     out = {}
-    for name, spacing, n, prompts in (("3mm_n5", 3.0, 5, 1), ("1mm_n5", 1.0, 5, 1),
-                                      ("3mm_n3_1p", 3.0, 3, 1), ("3mm_n3_35p", 3.0, 3, 35)):
+    for name, spacing, n, prompts in (
+        ("3mm_n5", 3.0, 5, 1),
+        ("1mm_n5", 1.0, 5, 1),
+        ("3mm_n3_1p", 3.0, 3, 1),
+        ("3mm_n3_35p", 3.0, 3, 35),
+    ):
         lg, cams, g = workload(spacing, n, prompts, seed=args.seed, scale=scale)
         if name == "3mm_n3_1p":  # the single-prompt baseline is the first prompt of the 35-prompt scene
             lg35, cams, g = workload(spacing, n, 35, seed=args.seed, scale=scale)
             lg = [t[0] for t in lg35]
-        out[name] = time_ms(lambda lg=lg, cams=cams, g=g: _backproject(lg, cams, g, method="hierarchical"),
-                            min_run_time=args.min_run_time)["median_ms"]
+        out[name] = time_ms(
+            lambda lg=lg, cams=cams, g=g: _backproject(lg, cams, g, method="hierarchical"),
+            min_run_time=args.min_run_time,
+        )["median_ms"]
     if args.with_reference:
         lg, cams, g = workload(3.0, 5, 1, seed=args.seed, scale=scale)
         out["reference_3mm_n5"] = time_ms(lambda: reference_call(lg, cams, g), min_run_time=0.1)["median_ms"]
@@ -123,7 +134,9 @@ def child_memory(args) -> dict:
 
 # ----------------------------------------------------------------------------------------------- main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--smoke", action="store_true", help="small grids, few processes (CI)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--processes", type=int, default=None, help="fresh processes per ratio (default 5)")
@@ -156,64 +169,143 @@ def main() -> None:
             for name, fn in variants(include_reference=spacing == 3.0).items():
                 if spacing == 1.0 and name == "dense (torch)" and not args.smoke:
                     continue  # ~seconds per call; the numba dense row gives the dense baseline at 1 mm
-                t = time_ms(lambda fn=fn, lg=lg, cams=cams, g=g: fn(lg, cams, g),
-                            min_run_time=0.05 if name == "numpy reference" else min_run)
+                t = time_ms(
+                    lambda fn=fn, lg=lg, cams=cams, g=g: fn(lg, cams, g),
+                    min_run_time=0.05 if name == "numpy reference" else min_run,
+                )
                 result = fn(lg, cams, g)
                 kept = int(result[0][0].sum()) if name == "numpy reference" else result.count
                 if name == "numpy reference":
                     ref_ms = t["median_ms"]
                 rate = g.num_voxels * n / (t["median_ms"] * 1e-3)
                 speedup = ref_ms / t["median_ms"] if ref_ms else None
-                rows.append({"case": f"{spacing:g} mm n={n}", "spacing_mm": spacing, "views": n, "prompts": 1,
-                             "grid": list(g.shape), "variant": name, **t, "voxel_view_per_s": rate,
-                             "speedup_vs_reference": speedup, "kept": kept})
-                print(f"{rows[-1]['case']:<18}{name:<24}{t['median_ms']:>10.2f}{t['iqr_ms']:>9.2f}{rate:>14.3g}"
-                      f"{(f'{speedup:.1f}x' if speedup else '-'):>8}{kept:>10}")
+                rows.append(
+                    {
+                        "case": f"{spacing:g} mm n={n}",
+                        "spacing_mm": spacing,
+                        "views": n,
+                        "prompts": 1,
+                        "grid": list(g.shape),
+                        "variant": name,
+                        **t,
+                        "voxel_view_per_s": rate,
+                        "speedup_vs_reference": speedup,
+                        "kept": kept,
+                    }
+                )
+                print(
+                    f"{rows[-1]['case']:<18}{name:<24}{t['median_ms']:>10.2f}{t['iqr_ms']:>9.2f}{rate:>14.3g}"
+                    f"{(f'{speedup:.1f}x' if speedup else '-'):>8}{kept:>10}"
+                )
     lg, cams, g = workload(3.0, 3, 35, scale=scale)
     for name, fn in variants(include_reference=False).items():
         if name.startswith("dense (torch)") and not args.smoke:
             continue
         t = time_ms(lambda fn=fn: fn(lg, cams, g), min_run_time=min_run)
         rate = g.num_voxels * 3 * 35 / (t["median_ms"] * 1e-3)
-        rows.append({"case": "3 mm n=3, 35 prompts", "spacing_mm": 3.0, "views": 3, "prompts": 35,
-                     "grid": list(g.shape), "variant": name, **t, "voxel_view_per_s": rate})
+        rows.append(
+            {
+                "case": "3 mm n=3, 35 prompts",
+                "spacing_mm": 3.0,
+                "views": 3,
+                "prompts": 35,
+                "grid": list(g.shape),
+                "variant": name,
+                **t,
+                "voxel_view_per_s": rate,
+            }
+        )
         print(f"{'3 mm n=3 35p':<18}{name:<24}{t['median_ms']:>10.2f}{t['iqr_ms']:>9.2f}{rate:>14.3g}")
 
     # Ratios, each from fresh processes (median over processes).
-    base = ["benchmarks/bench_backproject.py", "--child", "ratio", "--scale", str(scale),
-            "--min-run-time", str(min_run)]
-    per_process = [run_json_subprocess([*base, "--seed", "0", *(["--with-reference"] if i == 0 else [])])
-                   for i in range(processes)]
+    base = [
+        "benchmarks/bench_backproject.py",
+        "--child",
+        "ratio",
+        "--scale",
+        str(scale),
+        "--min-run-time",
+        str(min_run),
+    ]
+    per_process = [
+        run_json_subprocess([*base, "--seed", "0", *(["--with-reference"] if i == 0 else [])])
+        for i in range(processes)
+    ]
     ratio_1mm = statistics.median(p["1mm_n5"] / p["3mm_n5"] for p in per_process)
     ratio_35 = statistics.median(p["3mm_n3_35p"] / p["3mm_n3_1p"] for p in per_process)
     speedup_ref = per_process[0]["reference_3mm_n5"] / per_process[0]["3mm_n5"]
     memory = {}
     mem_variants = ["hierarchical (numba)", "dense (numba)"] if numba_available() else []
     for variant in [*mem_variants, "hierarchical (torch)"]:
-        memory[variant] = run_json_subprocess(["benchmarks/bench_backproject.py", "--child", "memory",
-                                               "--variant", variant, "--spacing", "1", "--views", "5",
-                                               "--scale", str(scale)])
+        memory[variant] = run_json_subprocess(
+            [
+                "benchmarks/bench_backproject.py",
+                "--child",
+                "memory",
+                "--variant",
+                variant,
+                "--spacing",
+                "1",
+                "--views",
+                "5",
+                "--scale",
+                str(scale),
+            ]
+        )
     memory["numpy reference (3 mm)"] = run_json_subprocess(
-        ["benchmarks/bench_backproject.py", "--child", "memory", "--variant", "numpy reference", "--spacing", "3",
-         "--views", "5", "--scale", str(scale)])
+        [
+            "benchmarks/bench_backproject.py",
+            "--child",
+            "memory",
+            "--variant",
+            "numpy reference",
+            "--spacing",
+            "3",
+            "--views",
+            "5",
+            "--scale",
+            str(scale),
+        ]
+    )
     print()
     print(f"reference / hierarchical, 3 mm n=5: {speedup_ref:.1f}x   (target >= 50x; process 0)")
-    print(f"1 mm / 3 mm hierarchical, n=5: {ratio_1mm:.2f}x   (target <= 10x; median of {processes} processes: "
-          + ", ".join(f"{p['1mm_n5'] / p['3mm_n5']:.2f}" for p in per_process) + ")")
-    print(f"35 prompts / 1 prompt, 3 mm n=3: {ratio_35:.2f}x   (target <= 10x; "
-          + ", ".join(f"{p['3mm_n3_35p'] / p['3mm_n3_1p']:.2f}" for p in per_process) + ")")
+    print(
+        f"1 mm / 3 mm hierarchical, n=5: {ratio_1mm:.2f}x   (target <= 10x; median of {processes} processes: "
+        + ", ".join(f"{p['1mm_n5'] / p['3mm_n5']:.2f}" for p in per_process)
+        + ")"
+    )
+    print(
+        f"35 prompts / 1 prompt, 3 mm n=3: {ratio_35:.2f}x   (target <= 10x; "
+        + ", ".join(f"{p['3mm_n3_35p'] / p['3mm_n3_1p']:.2f}" for p in per_process)
+        + ")"
+    )
     for variant, mem in memory.items():
         extra = mem["extra_bytes"]
         text = "n/a" if extra is None else f"{extra / 2**20:.1f} MiB"
-        print(f"peak extra memory, {variant}, 1 mm n=5: {text}   (mask {mem['mask_bytes'] / 2**20:.1f} MiB; "
-              f"target <= mask + 64 MiB; kept {mem['kept']})" if "3 mm" not in variant else
-              f"peak extra memory, {variant}, n=5: {text}")
+        print(
+            f"peak extra memory, {variant}, 1 mm n=5: {text}   (mask {mem['mask_bytes'] / 2**20:.1f} MiB; "
+            f"target <= mask + 64 MiB; kept {mem['kept']})"
+            if "3 mm" not in variant
+            else f"peak extra memory, {variant}, n=5: {text}"
+        )
     if args.json:
-        out = metadata("cpu", dtype="float32", image=list(IMAGE), extent_mm=list(EXTENT_MM), scale=scale,
-                       numba=numba_available())
-        out.update(rows=rows, ratio_processes=per_process, ratio_1mm_over_3mm=ratio_1mm,
-                   ratio_35_over_1_prompt=ratio_35, speedup_reference_3mm_n5=speedup_ref, memory=memory,
-                   voxels=math.prod(workload(3.0, 2, 1, scale=scale)[2].shape))
+        out = metadata(
+            "cpu",
+            dtype="float32",
+            image=list(IMAGE),
+            extent_mm=list(EXTENT_MM),
+            scale=scale,
+            numba=numba_available(),
+        )
+        out.update(
+            rows=rows,
+            ratio_processes=per_process,
+            ratio_1mm_over_3mm=ratio_1mm,
+            ratio_35_over_1_prompt=ratio_35,
+            speedup_reference_3mm_n5=speedup_ref,
+            memory=memory,
+            voxels=math.prod(workload(3.0, 2, 1, scale=scale)[2].shape),
+        )
         args.json.write_text(json.dumps(out, indent=2))
         print(f"wrote {args.json}")
 

@@ -32,15 +32,16 @@ def machine() -> str:
 
 def commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
-                             check=False)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=False
+        )
         return out.stdout.strip() or "unknown"
     except OSError:
         return "unknown"
 
 
 def metadata(device: str, **extra: object) -> dict:
-    """What every benchmark JSON records: commit, machine, device, versions, plus `extra` (sizes, dtype...)."""
+    """What every benchmark JSON records: commit, machine, device, versions, and `extra` (sizes, dtype)."""
     return {
         "commit": commit(),
         "machine": machine(),
@@ -99,6 +100,7 @@ def peak_extra_bytes(fn: Callable[[], object]) -> int | None:
 
 def run_json_subprocess(args: list[str], timeout: float = 300) -> dict:
     """Run `python <args>` in a fresh process and parse the JSON object it prints last."""
-    out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT,
-                         check=True)
+    out = subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])

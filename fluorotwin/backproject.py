@@ -93,12 +93,32 @@ def backproject(
         views, NaN/inf logits, fewer views than `min_views`, unknown `rule`/`method`, `quorum` outside
         (0, 1]. Inputs are never modified.
     """
-    return _backproject(logits, cameras, grid, min_views=min_views, rule=rule, quorum=quorum, device=device,
-                        method=method, backend=None)
+    return _backproject(
+        logits,
+        cameras,
+        grid,
+        min_views=min_views,
+        rule=rule,
+        quorum=quorum,
+        device=device,
+        method=method,
+        backend=None,
+    )
 
 
-def _backproject(logits, cameras, grid, *, min_views=2, rule="paper", quorum=0.5, device=None, method="auto",
-                 backend: Backend | None = None, cell: int | None = None):
+def _backproject(
+    logits,
+    cameras,
+    grid,
+    *,
+    min_views=2,
+    rule="paper",
+    quorum=0.5,
+    device=None,
+    method="auto",
+    backend: Backend | None = None,
+    cell: int | None = None,
+):
     """`backproject` with the backend ("numba" | "torch", default: numba on CPU when installed) and the cell
     size (voxels per side) selectable, for tests and benchmarks."""
     problem, batched = _prepare(logits, cameras, grid, min_views, rule, quorum, device)
@@ -125,10 +145,13 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
     if isinstance(logits, torch.Tensor | np.ndarray) or not isinstance(logits, Sequence):
-        raise TypeError("logits: expected a sequence (list or tuple) of per-view tensors, "
-                        f"got {type(logits).__name__}")
+        raise TypeError(
+            f"logits: expected a sequence (list or tuple) of per-view tensors, got {type(logits).__name__}"
+        )
     if isinstance(cameras, Camera) or not isinstance(cameras, Sequence):
-        raise TypeError(f"cameras: expected a sequence of unbatched Camera objects, got {type(cameras).__name__}")
+        raise TypeError(
+            f"cameras: expected a sequence of unbatched Camera objects, got {type(cameras).__name__}"
+        )
     n = len(logits)
     if n == 0:
         raise ValueError("logits: expected at least one view, got an empty sequence")
@@ -155,20 +178,28 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         if not isinstance(cam, Camera):
             raise TypeError(f"cameras[{i}]: expected a Camera, got {type(cam).__name__}")
         if cam.batch_shape:
-            raise ValueError(f"cameras[{i}]: expected an unbatched Camera, got batch shape {tuple(cam.batch_shape)}")
+            raise ValueError(
+                f"cameras[{i}]: expected an unbatched Camera, got batch shape {tuple(cam.batch_shape)}"
+            )
         if t.ndim not in (2, 3):
             raise ValueError(f"logits[{i}]: expected shape (H, W) or (C, H, W), got {tuple(t.shape)}")
         if (t.ndim == 3) != batched:
-            raise ValueError(f"logits[{i}]: expected {'(C, H, W)' if batched else '(H, W)'} like logits[0], "
-                             f"got shape {tuple(t.shape)}")
+            raise ValueError(
+                f"logits[{i}]: expected {'(C, H, W)' if batched else '(H, W)'} like logits[0], "
+                f"got shape {tuple(t.shape)}"
+            )
         if batched and t.shape[0] != n_prompts:
-            raise ValueError(f"logits[{i}]: expected C = {n_prompts} prompts like logits[0], got {t.shape[0]}")
+            raise ValueError(
+                f"logits[{i}]: expected C = {n_prompts} prompts like logits[0], got {t.shape[0]}"
+            )
         if batched and n_prompts == 0:
             raise ValueError("logits[0]: expected at least one prompt (C >= 1), got C = 0")
         size = tuple(t.shape[-2:])
         if size != cam.image_size:
-            raise ValueError(f"logits[{i}]: expected (H, W) = {cam.image_size} to match cameras[{i}].image_size, "
-                             f"got {size}")
+            raise ValueError(
+                f"logits[{i}]: expected (H, W) = {cam.image_size} to match cameras[{i}].image_size, "
+                f"got {size}"
+            )
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
         image = t.detach().to(device=dev, dtype=torch.float32)
@@ -177,8 +208,9 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         prepared.append(image)
         sizes.append(size)
     world_from_index = grid.world_from_index.to(torch.float64)
-    m64 = torch.stack([c.projection_matrix.to(device="cpu", dtype=torch.float64) @ world_from_index
-                       for c in cameras])
+    m64 = torch.stack(
+        [c.projection_matrix.to(device="cpu", dtype=torch.float64) @ world_from_index for c in cameras]
+    )
     problem = FusionProblem(
         shape=grid.shape,
         n_views=n,

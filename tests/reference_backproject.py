@@ -41,7 +41,7 @@ def sample_border(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     u_norm = 2u/W - 1, unnormalize ix = ((u_norm + 1) W - 1) / 2, clip to [0, W - 1], weight the four
     neighbours by the opposite areas. Returns (C, *u.shape).
     """
-    c, h, w = image.shape
+    _, h, w = image.shape
     x_norm = 2.0 * u / w - 1.0
     y_norm = 2.0 * v / h - 1.0
     ix = np.clip(((x_norm + 1.0) * w - 1.0) / 2.0, 0.0, w - 1.0)
@@ -82,12 +82,15 @@ def reference_samples(logits: list[torch.Tensor], cameras: list[Camera], grid: V
         vs.append(v)
         depths.append(depth)
         sizes.append((h, w))
-    return ReferenceSamples(np.stack(seen), np.stack(logit), np.stack(us), np.stack(vs), np.stack(depths), sizes)
+    return ReferenceSamples(
+        np.stack(seen), np.stack(logit), np.stack(us), np.stack(vs), np.stack(depths), sizes
+    )
 
 
-def reference_fuse(samples: ReferenceSamples, *, min_views: int = 2, rule: str = "paper",
-                   quorum: float = 0.5) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per prompt: (kept (I, J, K) bool, value (I, J, K) float64: mean positive probability, NaN if not kept)."""
+def reference_fuse(
+    samples: ReferenceSamples, *, min_views: int = 2, rule: str = "paper", quorum: float = 0.5
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per prompt: (kept (I, J, K) bool, value (I, J, K) float64: mean positive probability or NaN)."""
     out = []
     candidate = samples.seen[0]
     n_seen = samples.seen.sum(0)
@@ -112,8 +115,9 @@ def reference_fuse(samples: ReferenceSamples, *, min_views: int = 2, rule: str =
     return out
 
 
-def ambiguous_voxels(samples: ReferenceSamples, rule: str, *, tol_px: float = 1e-3, tol_rel: float = 1e-4
-                     ) -> np.ndarray:
+def ambiguous_voxels(
+    samples: ReferenceSamples, rule: str, *, tol_px: float = 1e-3, tol_rel: float = 1e-4
+) -> np.ndarray:
     """(C, I, J, K) bool: voxels whose decision float32 rounding may legitimately flip.
 
     A voxel is ambiguous when, in some view, its projection lies within `tol_px` pixels of the image
@@ -122,13 +126,18 @@ def ambiguous_voxels(samples: ReferenceSamples, rule: str, *, tol_px: float = 1e
     float32 projection errors on the test grids are ~1e-5 px and sample errors ~1e-6 max|logit|, far
     inside these bands.
     """
-    n, c_count = samples.logit.shape[:2]
+    c_count = samples.logit.shape[1]
     edge = np.zeros(samples.seen.shape[1:], dtype=bool)
     for i, (h, w) in enumerate(samples.sizes):
         u, v, d = samples.u[i], samples.v[i], samples.depth[i]
         near = np.abs(d) < 1e-6 * (1 + np.abs(d).max())
         with np.errstate(invalid="ignore"):
-            near |= (np.abs(u) < tol_px) | (np.abs(u - w) < tol_px) | (np.abs(v) < tol_px) | (np.abs(v - h) < tol_px)
+            near |= (
+                (np.abs(u) < tol_px)
+                | (np.abs(u - w) < tol_px)
+                | (np.abs(v) < tol_px)
+                | (np.abs(v - h) < tol_px)
+            )
         edge |= near
     out = np.zeros((c_count, *edge.shape), dtype=bool)
     for c in range(c_count):
@@ -157,9 +166,10 @@ class Ellipsoid:
         return np.einsum("...i,ij,...j->...", d, self.a, d) <= 1.0
 
 
-def random_ellipsoids(rng: np.random.Generator, centre: np.ndarray, spread: float, radii: tuple[float, float],
-                      count: int) -> list[Ellipsoid]:
-    """`count` randomly oriented ellipsoids with semi-axes in `radii` (mm), centres within `spread` of `centre`."""
+def random_ellipsoids(
+    rng: np.random.Generator, centre: np.ndarray, spread: float, radii: tuple[float, float], count: int
+) -> list[Ellipsoid]:
+    """`count` random ellipsoids, semi-axes in `radii` (mm), centres within `spread` mm of `centre`."""
     out = []
     for _ in range(count):
         q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
@@ -192,9 +202,15 @@ def ellipsoid_logits(camera: Camera, ellipsoids: list[Ellipsoid], *, gain: float
     return torch.from_numpy(best.reshape(h, w).astype(np.float32))
 
 
-def random_camera(rng: np.random.Generator, target: np.ndarray, image_size: tuple[int, int], *,
-                  distance: tuple[float, float] = (250.0, 600.0), fov_mm: float = 120.0) -> Camera:
-    """A camera at a random direction and distance looking near `target`, whose image spans ~`fov_mm` there."""
+def random_camera(
+    rng: np.random.Generator,
+    target: np.ndarray,
+    image_size: tuple[int, int],
+    *,
+    distance: tuple[float, float] = (250.0, 600.0),
+    fov_mm: float = 120.0,
+) -> Camera:
+    """A camera at a random direction and distance looking near `target`; its image spans ~`fov_mm` there."""
     direction = rng.normal(size=3)
     direction /= np.linalg.norm(direction)
     dist = rng.uniform(*distance)
@@ -209,8 +225,9 @@ def random_camera(rng: np.random.Generator, target: np.ndarray, image_size: tupl
     return Camera.look_at(centre, aim, up, image_size=image_size, sdd=sdd, pixel_spacing=spacing)
 
 
-def random_grid(rng: np.random.Generator, centre: np.ndarray, shape: tuple[int, int, int], spacing: float,
-                oblique: bool) -> VoxelGrid:
+def random_grid(
+    rng: np.random.Generator, centre: np.ndarray, shape: tuple[int, int, int], spacing: float, oblique: bool
+) -> VoxelGrid:
     """A grid of `shape` voxels of ~`spacing` mm around `centre`; rotated and anisotropic when `oblique`."""
     affine = np.eye(4)
     if oblique:

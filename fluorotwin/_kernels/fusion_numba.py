@@ -27,12 +27,13 @@ from .problem import (
     PAPER,
     POW2_MIN,
     REJECT,
+    SAFE_POSITIVE,
     VOTE,
     FusionProblem,
-    summed_area_tables,
 )
 
-CELL = 8
+CELL = 4  # voxels per cell side (the unit of the per-voxel stage)
+BLOCK = 4  # cells per block side (the first, coarse classification)
 
 _F = np.float32
 _ZERO, _HALF, _ONE = _F(0.0), _F(0.5), _F(1.0)
@@ -71,8 +72,12 @@ def _half_tanh_array(s):  # pragma: no cover - compiled
 
 @nb.njit(cache=True, nogil=True)
 def _rect(sat, base, stride, r0, r1, c0, c1):  # pragma: no cover - compiled
-    return (np.int64(sat[base + (r1 + 1) * stride + c1 + 1]) - sat[base + r0 * stride + c1 + 1]
-            - sat[base + (r1 + 1) * stride + c0] + sat[base + r0 * stride + c0])
+    return (
+        np.int64(sat[base + (r1 + 1) * stride + c1 + 1])
+        - sat[base + r0 * stride + c1 + 1]
+        - sat[base + (r1 + 1) * stride + c0]
+        + sat[base + r0 * stride + c0]
+    )
 
 
 @nb.njit(cache=True, nogil=True)
@@ -83,12 +88,126 @@ def _taps(lo_h, hi_h, d1, d2, size, e_r, e2):  # pragma: no cover - compiled
     slack = (e_r + (size + 1) * e2) / (d1 - e2) + 2.0**-20 * (size + 1) + 1e-6
     x_lo = min(max(min(max(p_lo - slack, 0.0), size) - 0.5, 0.0), size - 1.0)
     x_hi = min(max(min(max(p_hi + slack, 0.0), size) - 0.5, 0.0), size - 1.0)
-    return int(math.floor(x_lo)), min(int(math.floor(x_hi)) + 1, size - 1)
+    return math.floor(x_lo), min(math.floor(x_hi) + 1, size - 1)
 
 
 @nb.njit(cache=True, nogil=True)
-def _classify(shape, cell, m, err, hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views, need,
-              bounds, status, skip, col_ptr, active_ck, cap):  # pragma: no cover - compiled
+def _box(i0, i1, j0, j1, k0, k1, m, err, hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views,
+         need, bounds, st_out, skip_out, kmin, kmax, negpossible, irrelevant, none_v):  # pragma: no cover
+    """Classify the voxel box [i0, i1] x [j0, j1] x [k0, k1] (inclusive): st_out (C,), skip_out (n,)."""
+    n = m.shape[0]
+    ic, jc, kc = 0.5 * (i0 + i1), 0.5 * (j0 + j1), 0.5 * (k0 + k1)
+    ir, jr, kr = 0.5 * (i1 - i0), 0.5 * (j1 - j0), 0.5 * (k1 - k0)
+    kmin[:] = 0
+    kmax[:] = 0
+    negpossible[:] = False
+    smin = 0
+    smax = 0
+    all0 = False
+    for v in range(n):
+        h = hs[v]
+        w = ws[v]
+        e0, e1, e2 = err[v, 0], err[v, 1], err[v, 2]
+        hc0 = m[v, 0, 0] * ic + m[v, 0, 1] * jc + m[v, 0, 2] * kc + m[v, 0, 3]
+        hc1 = m[v, 1, 0] * ic + m[v, 1, 1] * jc + m[v, 1, 2] * kc + m[v, 1, 3]
+        hc2 = m[v, 2, 0] * ic + m[v, 2, 1] * jc + m[v, 2, 2] * kc + m[v, 2, 3]
+        r0_ = abs(m[v, 0, 0]) * ir + abs(m[v, 0, 1]) * jr + abs(m[v, 0, 2]) * kr
+        r1_ = abs(m[v, 1, 0]) * ir + abs(m[v, 1, 1]) * jr + abs(m[v, 1, 2]) * kr
+        r2_ = abs(m[v, 2, 0]) * ir + abs(m[v, 2, 1]) * jr + abs(m[v, 2, 2]) * kr
+        gu_c = w * hc2 - hc0
+        gv_c = h * hc2 - hc1
+        gu_r = (
+            abs(w * m[v, 2, 0] - m[v, 0, 0]) * ir
+            + abs(w * m[v, 2, 1] - m[v, 0, 1]) * jr
+            + abs(w * m[v, 2, 2] - m[v, 0, 2]) * kr
+        )
+        gv_r = (
+            abs(h * m[v, 2, 0] - m[v, 1, 0]) * ir
+            + abs(h * m[v, 2, 1] - m[v, 1, 1]) * jr
+            + abs(h * m[v, 2, 2] - m[v, 1, 2]) * kr
+        )
+        d_lo, d_hi = hc2 - r2_, hc2 + r2_
+        # u < W in float32 needs W h2 - h0 above the errors of h0 and W h2 and the division's rounding.
+        tol_u = e0 + w * e2 + w * abs(d_hi) * 2.0**-21
+        tol_v = e1 + h * e2 + h * abs(d_hi) * 2.0**-21
+        front = d_lo > e2
+        all_seen = front and hc0 - r0_ > e0 and hc1 - r1_ > e1 and gu_c - gu_r > tol_u and gv_c - gv_r > tol_v
+        none = d_hi < -e2 or (
+            front and (hc0 + r0_ < -e0 or hc1 + r1_ < -e1 or gu_c + gu_r < -tol_u or gv_c + gv_r < -tol_v)
+        )
+        if v == 0:
+            if none:
+                st_out[:] = _REJECT
+                return
+            all0 = all_seen
+            if not bounds:
+                st_out[:] = _BOUNDARY
+                skip_out[:] = False
+                return
+        none_v[v] = none
+        if none:
+            irrelevant[v, :] = True
+            continue
+        smax += 1
+        if all_seen:
+            smin += 1
+        c0 = c1 = r0 = r1 = 0
+        if front:
+            c0, c1 = _taps(hc0 - r0_, hc0 + r0_, d_lo, d_hi, w, e0, e2)
+            r0, r1 = _taps(hc1 - r1_, hc1 + r1_, d_lo, d_hi, h, e1, e2)
+        area = (r1 - r0 + 1) * (c1 - c0 + 1)
+        stride = w + 1
+        for c in range(n_prompts):
+            pos_all = False
+            pos_none = False
+            if front:
+                base = sat_off[v] + c * (h + 1) * stride
+                pos_all = _rect(sat_safe, base, stride, r0, r1, c0, c1) == area
+                pos_none = _rect(sat_strict, base, stride, r0, r1, c0, c1) == 0
+            if all_seen and pos_all:
+                kmin[c] += 1
+            if not pos_none:
+                kmax[c] += 1
+            if not pos_all:
+                negpossible[c] = True
+            irrelevant[v, c] = pos_none
+    for c in range(n_prompts):
+        st = _BOUNDARY
+        if kmax[c] < min_views or (rule == _VOTE and kmax[c] < need[smin]):
+            st = _REJECT
+        elif (
+            all0
+            and kmin[c] >= min_views
+            and (
+                rule == _PAPER
+                or (rule == _VOTE and kmin[c] >= need[smax])
+                or (rule == _MEAN and not negpossible[c])
+            )
+        ):
+            st = _ACCEPT
+        st_out[c] = st
+    # A view may be skipped where it sees nothing, or where every prompt is settled and the view is
+    # negative (or unseen) for each accepted one: it then adds neither a positive count nor a value.
+    for v in range(n):
+        flag = none_v[v]
+        if not flag:
+            flag = True
+            for c in range(n_prompts):
+                if st_out[c] == _BOUNDARY or (st_out[c] == _ACCEPT and not irrelevant[v, c]):
+                    flag = False
+                    break
+        skip_out[v] = flag
+
+
+@nb.njit(cache=True, nogil=True)
+def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views,
+              need, bounds, status, skip, col_ptr, active_ck, cap):  # pragma: no cover - compiled
+    """Statuses of the cells of `cell` voxels, settled first on blocks of `factor`^3 cells.
+
+    A block whose prompts are all settled (rejected or accepted) passes its status and view-skip flags to
+    its cells (the bounds of a box hold on its sub-boxes); only the cells of unsettled blocks are
+    classified one by one. Then the active cells are listed per (ci, cj) column (CSR) for `_fuse_voxels`.
+    """
     ni, nj, nk = shape[0], shape[1], shape[2]
     n = m.shape[0]
     nci, ncj, nck = (ni + cell - 1) // cell, (nj + cell - 1) // cell, (nk + cell - 1) // cell
@@ -97,125 +216,84 @@ def _classify(shape, cell, m, err, hs, ws, sat_strict, sat_safe, sat_off, n_prom
     negpossible = np.zeros(n_prompts, np.bool_)
     irrelevant = np.zeros((n, n_prompts), np.bool_)
     none_v = np.zeros(n, np.bool_)
-    p = 0
-    for ci in range(nci):
-        i0 = ci * cell
-        i1 = min(i0 + cell, ni) - 1
-        for cj in range(ncj):
-            j0 = cj * cell
-            j1 = min(j0 + cell, nj) - 1
-            col = ci * ncj + cj
-            col_ptr[col] = p
-            for ck in range(nck):
-                k0 = ck * cell
-                k1 = min(k0 + cell, nk) - 1
-                c_id = col * nck + ck
-                ic, jc, kc = 0.5 * (i0 + i1), 0.5 * (j0 + j1), 0.5 * (k0 + k1)
-                ir, jr, kr = 0.5 * (i1 - i0), 0.5 * (j1 - j0), 0.5 * (k1 - k0)
-                nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
-                kmin[:] = 0
-                kmax[:] = 0
-                negpossible[:] = False
-                smin = 0
-                smax = 0
-                cand = True
-                all0 = False
-                for v in range(n):
-                    h = hs[v]
-                    w = ws[v]
-                    e0, e1, e2 = err[v, 0], err[v, 1], err[v, 2]
-                    hc0 = m[v, 0, 0] * ic + m[v, 0, 1] * jc + m[v, 0, 2] * kc + m[v, 0, 3]
-                    hc1 = m[v, 1, 0] * ic + m[v, 1, 1] * jc + m[v, 1, 2] * kc + m[v, 1, 3]
-                    hc2 = m[v, 2, 0] * ic + m[v, 2, 1] * jc + m[v, 2, 2] * kc + m[v, 2, 3]
-                    r0_ = abs(m[v, 0, 0]) * ir + abs(m[v, 0, 1]) * jr + abs(m[v, 0, 2]) * kr
-                    r1_ = abs(m[v, 1, 0]) * ir + abs(m[v, 1, 1]) * jr + abs(m[v, 1, 2]) * kr
-                    r2_ = abs(m[v, 2, 0]) * ir + abs(m[v, 2, 1]) * jr + abs(m[v, 2, 2]) * kr
-                    gu_c = w * hc2 - hc0
-                    gv_c = h * hc2 - hc1
-                    gu_r = (abs(w * m[v, 2, 0] - m[v, 0, 0]) * ir + abs(w * m[v, 2, 1] - m[v, 0, 1]) * jr
-                            + abs(w * m[v, 2, 2] - m[v, 0, 2]) * kr)
-                    gv_r = (abs(h * m[v, 2, 0] - m[v, 1, 0]) * ir + abs(h * m[v, 2, 1] - m[v, 1, 1]) * jr
-                            + abs(h * m[v, 2, 2] - m[v, 1, 2]) * kr)
-                    d_lo, d_hi = hc2 - r2_, hc2 + r2_
-                    tol_u = e0 + w * e2 + w * abs(d_hi) * 2.0**-21
-                    tol_v = e1 + h * e2 + h * abs(d_hi) * 2.0**-21
-                    front = d_lo > e2
-                    all_seen = (front and hc0 - r0_ > e0 and hc1 - r1_ > e1 and gu_c - gu_r > tol_u
-                                and gv_c - gv_r > tol_v)
-                    none = d_hi < -e2 or (front and (hc0 + r0_ < -e0 or hc1 + r1_ < -e1
-                                                      or gu_c + gu_r < -tol_u or gv_c + gv_r < -tol_v))
-                    if v == 0:
-                        if none:
-                            cand = False
-                            break
-                        all0 = all_seen
-                        if not bounds:
-                            break
-                    none_v[v] = none
-                    if none:
-                        irrelevant[v, :] = True
-                        continue
-                    smax += 1
-                    if all_seen:
-                        smin += 1
-                    c0 = c1 = r0 = r1 = 0
-                    if front:
-                        c0, c1 = _taps(hc0 - r0_, hc0 + r0_, d_lo, d_hi, w, e0, e2)
-                        r0, r1 = _taps(hc1 - r1_, hc1 + r1_, d_lo, d_hi, h, e1, e2)
-                    area = (r1 - r0 + 1) * (c1 - c0 + 1)
-                    stride = w + 1
-                    for c in range(n_prompts):
-                        pos_all = False
-                        pos_none = False
-                        if front:
-                            base = sat_off[v] + c * (h + 1) * stride
-                            pos_all = _rect(sat_safe, base, stride, r0, r1, c0, c1) == area
-                            pos_none = _rect(sat_strict, base, stride, r0, r1, c0, c1) == 0
-                        if all_seen and pos_all:
-                            kmin[c] += 1
-                        if not pos_none:
-                            kmax[c] += 1
-                        if not pos_all:
-                            negpossible[c] = True
-                        irrelevant[v, c] = pos_none
-                if not cand:
-                    for c in range(n_prompts):
-                        status[c_id * n_prompts + c] = _REJECT
-                    continue
-                any_active = False
+    st_block = np.zeros(n_prompts, np.int8)
+    skip_block = np.zeros(n, np.bool_)
+    st_cell = np.zeros(n_prompts, np.int8)
+    skip_cell = np.zeros(n, np.bool_)
+    active = np.zeros(nci * ncj * nck, np.bool_)
+    big = cell * factor
+    for bi in range(0, ni, big):
+        for bj in range(0, nj, big):
+            for bk in range(0, nk, big):
+                _box(bi, min(bi + big, ni) - 1, bj, min(bj + big, nj) - 1, bk, min(bk + big, nk) - 1, m, err,
+                     hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views, need, bounds, st_block,
+                     skip_block, kmin, kmax, negpossible, irrelevant, none_v)
+                settled = True
+                alive = False
                 for c in range(n_prompts):
-                    st = _BOUNDARY
-                    if bounds:
-                        if kmax[c] < min_views or (rule == _VOTE and kmax[c] < need[smin]):
-                            st = _REJECT
-                        elif all0 and kmin[c] >= min_views and (
-                            rule == _PAPER or (rule == _VOTE and kmin[c] >= need[smax])
-                            or (rule == _MEAN and not negpossible[c])
-                        ):
-                            st = _ACCEPT
-                    status[c_id * n_prompts + c] = st
-                    if st != _REJECT:
-                        any_active = True
-                        cap[c] += nvox
-                for v in range(n):
-                    flag = bounds and (v > 0 and none_v[v])
-                    if bounds and not flag:
-                        flag = True
-                        for c in range(n_prompts):
-                            st = status[c_id * n_prompts + c]
-                            if st == _BOUNDARY or (st == _ACCEPT and not irrelevant[v, c]):
-                                flag = False
-                                break
-                    skip[c_id * n + v] = flag
-                if any_active:
-                    active_ck[p] = ck
-                    p += 1
+                    if st_block[c] == _BOUNDARY:
+                        settled = False
+                    if st_block[c] != _REJECT:
+                        alive = True
+                if not alive:
+                    continue
+                for ci in range(bi // cell, min(bi + big, ni) // cell + (1 if min(bi + big, ni) % cell else 0)):
+                    i0 = ci * cell
+                    i1 = min(i0 + cell, ni) - 1
+                    for cj in range(bj // cell, (min(bj + big, nj) + cell - 1) // cell):
+                        j0 = cj * cell
+                        j1 = min(j0 + cell, nj) - 1
+                        for ck in range(bk // cell, (min(bk + big, nk) + cell - 1) // cell):
+                            k0 = ck * cell
+                            k1 = min(k0 + cell, nk) - 1
+                            c_id = (ci * ncj + cj) * nck + ck
+                            if settled:
+                                st_cell[:] = st_block
+                                skip_cell[:] = skip_block
+                            else:
+                                _box(i0, i1, j0, j1, k0, k1, m, err, hs, ws, sat_strict, sat_safe, sat_off,
+                                     n_prompts, rule, min_views, need, bounds, st_cell, skip_cell, kmin, kmax,
+                                     negpossible, irrelevant, none_v)
+                            nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
+                            for c in range(n_prompts):
+                                status[c_id * n_prompts + c] = st_cell[c]
+                                if st_cell[c] != _REJECT:
+                                    active[c_id] = True
+                                    cap[c] += nvox
+                            for v in range(n):
+                                skip[c_id * n + v] = skip_cell[v]
+    p = 0
+    for col in range(nci * ncj):
+        col_ptr[col] = p
+        for ck in range(nck):
+            if active[col * nck + ck]:
+                active_ck[p] = ck
+                p += 1
     col_ptr[nci * ncj] = p
 
 
 @nb.njit(cache=True, nogil=True)
-def _fuse_voxels(shape, cell, m, logits, l_off, hs, ws, n_prompts, rule, min_views, need, status, skip,
-                 col_ptr, active_ck, out_idx, out_val, out_off, counts):  # pragma: no cover - compiled
+def _fuse_voxels(
+    shape,
+    cell,
+    m,
+    logits,
+    l_off,
+    hs,
+    ws,
+    n_prompts,
+    rule,
+    min_views,
+    need,
+    status,
+    skip,
+    col_ptr,
+    active_ck,
+    out_idx,
+    out_val,
+    out_off,
+    counts,
+):  # pragma: no cover - compiled
     ni, nj, nk = shape[0], shape[1], shape[2]
     n = m.shape[0]
     ncj, nck = (nj + cell - 1) // cell, (nk + cell - 1) // cell
@@ -223,8 +301,9 @@ def _fuse_voxels(shape, cell, m, logits, l_off, hs, ws, n_prompts, rule, min_vie
     a = np.empty((n, 3), np.float32)
     b = np.empty((n, 3), np.float32)
     kc = np.zeros(n_prompts, np.int64)
-    qs = np.zeros(n_prompts, np.float32)
-    ps = np.zeros(n_prompts, np.float32)
+    sv = np.zeros((n, n_prompts), np.float32)  # this voxel's samples
+    qv = np.zeros(n, np.float32)
+    vis = np.zeros(n, np.bool_)
     hf = np.empty(n, np.float32)
     wf = np.empty(n, np.float32)
     for v in range(n):
@@ -255,14 +334,14 @@ def _fuse_voxels(shape, cell, m, logits, l_off, hs, ws, n_prompts, rule, min_vie
                             fk = _F(k)
                             seen = 0
                             cand = True
-                            kc[:] = 0
-                            qs[:] = _ZERO
-                            ps[:] = _ZERO
+                            for c in range(n_prompts):
+                                kc[c] = 0
+                            # Pass 1: project, test, sample; count positives.
                             for v in range(n):
+                                vis[v] = False
                                 if skip[vbase + v]:
                                     continue
                                 h2 = b[v, 2] + fk * m[v, 2, 2]
-                                hh, ww = hf[v], wf[v]
                                 if not h2 > _ZERO:
                                     if v == 0:
                                         cand = False
@@ -270,11 +349,13 @@ def _fuse_voxels(shape, cell, m, logits, l_off, hs, ws, n_prompts, rule, min_vie
                                     continue
                                 u = (b[v, 0] + fk * m[v, 0, 2]) / h2
                                 y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
+                                hh, ww = hf[v], wf[v]
                                 if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
                                     if v == 0:
                                         cand = False
                                         break
                                     continue
+                                vis[v] = True
                                 seen += 1
                                 x = min(max(u - _HALF, _ZERO), ww - _ONE)
                                 y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
@@ -297,43 +378,67 @@ def _fuse_voxels(shape, cell, m, logits, l_off, hs, ws, n_prompts, rule, min_vie
                                 for c in range(n_prompts):
                                     if status[sbase + c] == _REJECT:
                                         continue
-                                    s = (omy * (omx * logits[t00 + c] + wx * logits[t01 + c])
-                                         + wy * (omx * logits[t10 + c] + wx * logits[t11 + c]))
+                                    s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
+                                        omx * logits[t10 + c] + wx * logits[t11 + c]
+                                    )
+                                    sv[v, c] = s
                                     if s > _ZERO:
-                                        q = _half_tanh(s)
                                         kc[c] += 1
-                                        ps[c] += _HALF + q
-                                        qs[c] += q
-                                    elif rule == _MEAN:
-                                        qs[c] += _half_tanh(s)
                             if not cand:
                                 continue
+                            # Pass 2: decide; probabilities only where needed (mean rule, kept voxels).
                             flat = (i * nj + j) * nk + k
                             for c in range(n_prompts):
                                 st = status[sbase + c]
                                 if st == _REJECT:
                                     continue
                                 keep = st == _ACCEPT
+                                have_q = False
                                 if not keep and kc[c] >= min_views:
                                     if rule == _PAPER:
                                         keep = True
                                     elif rule == _VOTE:
                                         keep = kc[c] >= need[seen]
                                     else:
-                                        keep = qs[c] >= _ZERO
+                                        qsum = _ZERO
+                                        for v in range(n):
+                                            if vis[v]:
+                                                qv[v] = _half_tanh(sv[v, c])
+                                                qsum += qv[v]
+                                        have_q = True
+                                        keep = qsum >= _ZERO
                                 if keep:
+                                    psum = _ZERO
+                                    for v in range(n):
+                                        if vis[v] and sv[v, c] > _ZERO:
+                                            q = qv[v] if have_q else _half_tanh(sv[v, c])
+                                            psum += _HALF + q
                                     pos = out_off[c] + counts[c]
                                     out_idx[pos] = flat
-                                    out_val[pos] = ps[c] / _F(kc[c])
+                                    out_val[pos] = psum / _F(kc[c])
                                     counts[c] += 1
 
 
+def _summed_area_tables(logits: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """`problem.summed_area_tables` in numpy (single-threaded: cheaper than torch at this size), flattened."""
+    h, w = size
+    image = logits.T.reshape(-1, h, w)
+    out = []
+    for positive in (image > 0, image >= SAFE_POSITIVE):
+        table = np.zeros((image.shape[0], h + 1, w + 1), dtype=np.int32)
+        np.cumsum(np.cumsum(positive, axis=2, dtype=np.int32), axis=1, dtype=np.int32, out=table[:, 1:, 1:])
+        out.append(table.reshape(-1))
+    return out[0], out[1]
+
+
 def half_tanh(s: torch.Tensor) -> torch.Tensor:
-    """The compiled q(s) on a 1-D float32 CPU tensor (for the bit-parity tests against `problem.half_tanh`)."""
+    """The compiled q(s) of a 1-D float32 CPU tensor (bit-parity tests against `problem.half_tanh`)."""
     return torch.from_numpy(_half_tanh_array(s.contiguous().numpy()))
 
 
-def fuse(problem: FusionProblem, hierarchical: bool, cell: int = CELL) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def fuse(
+    problem: FusionProblem, hierarchical: bool, cell: int = CELL
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per prompt: (voxels (N,) int64 sorted flat indices, values (N,) float32), CPU tensors."""
     n, c_count = problem.n_views, problem.n_prompts
     shape = np.array(problem.shape, dtype=np.int64)
@@ -344,21 +449,41 @@ def fuse(problem: FusionProblem, hierarchical: bool, cell: int = CELL) -> list[t
     need = np.array(problem.need, dtype=np.int64)
     m64 = problem.m64.numpy()
     if hierarchical:
-        tables = [summed_area_tables(problem.logits[v], problem.sizes[v]) for v in range(n)]
-        sat_strict = np.concatenate([t[0].reshape(-1).numpy() for t in tables])
-        sat_safe = np.concatenate([t[1].reshape(-1).numpy() for t in tables])
-        sizes = [t[0].numel() for t in tables]
+        tables = [_summed_area_tables(problem.logits[v].numpy(), problem.sizes[v]) for v in range(n)]
+        sat_strict = np.concatenate([t[0] for t in tables])
+        sat_safe = np.concatenate([t[1] for t in tables])
+        sizes = [t[0].size for t in tables]
     else:
         sat_strict = sat_safe = np.zeros(1, dtype=np.int32)
         sizes = [0] * n
     sat_off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    status = np.empty(ncells * c_count, dtype=np.int8)
+    status = np.zeros(ncells * c_count, dtype=np.int8)  # REJECT where no block reaches
     skip = np.zeros(ncells * n, dtype=np.bool_)
     col_ptr = np.zeros(nci * ncj + 1, dtype=np.int64)
     active_ck = np.empty(ncells, dtype=np.int64)
     cap = np.zeros(c_count, dtype=np.int64)
-    _classify(shape, cell, m64, problem.err.numpy(), hs, ws, sat_strict, sat_safe, sat_off, c_count,
-              problem.rule, problem.min_views, need, hierarchical, status, skip, col_ptr, active_ck, cap)
+    _classify(
+        shape,
+        cell,
+        BLOCK if hierarchical else 1,
+        m64,
+        problem.err.numpy(),
+        hs,
+        ws,
+        sat_strict,
+        sat_safe,
+        sat_off,
+        c_count,
+        problem.rule,
+        problem.min_views,
+        need,
+        hierarchical,
+        status,
+        skip,
+        col_ptr,
+        active_ck,
+        cap,
+    )
     flat_logits = [t.reshape(-1).numpy() for t in problem.logits]
     logits = flat_logits[0] if n == 1 else np.concatenate(flat_logits)
     l_off = np.concatenate([[0], np.cumsum([t.size for t in flat_logits])[:-1]]).astype(np.int64)
@@ -367,14 +492,37 @@ def fuse(problem: FusionProblem, hierarchical: bool, cell: int = CELL) -> list[t
     out_idx = np.empty(total, dtype=np.int64)
     out_val = np.empty(total, dtype=np.float32)
     counts = np.zeros(c_count, dtype=np.int64)
-    _fuse_voxels(shape, cell, problem.m32.numpy(), logits, l_off, hs, ws, c_count, problem.rule,
-                 problem.min_views, need, status, skip, col_ptr, active_ck, out_idx, out_val, out_off, counts)
+    _fuse_voxels(
+        shape,
+        cell,
+        problem.m32.numpy(),
+        logits,
+        l_off,
+        hs,
+        ws,
+        c_count,
+        problem.rule,
+        problem.min_views,
+        need,
+        status,
+        skip,
+        col_ptr,
+        active_ck,
+        out_idx,
+        out_val,
+        out_off,
+        counts,
+    )
     out = []
     for c in range(c_count):
         start, count = int(out_off[c]), int(counts[c])
         if c_count == 1 and count == total:
             out.append((torch.from_numpy(out_idx), torch.from_numpy(out_val)))
         else:
-            out.append((torch.from_numpy(out_idx[start:start + count].copy()),
-                        torch.from_numpy(out_val[start:start + count].copy())))
+            out.append(
+                (
+                    torch.from_numpy(out_idx[start : start + count].copy()),
+                    torch.from_numpy(out_val[start : start + count].copy()),
+                )
+            )
     return out

@@ -24,7 +24,9 @@ F32 = torch.float32
 F64 = torch.float64
 
 
-def cell_layout(shape: tuple[int, int, int], cell: int) -> tuple[tuple[int, int, int], torch.Tensor, torch.Tensor]:
+def cell_layout(
+    shape: tuple[int, int, int], cell: int
+) -> tuple[tuple[int, int, int], torch.Tensor, torch.Tensor]:
     """Cell grid shape, and per cell (C order) its first and last voxel index (ncells, 3) int64 (CPU)."""
     counts = tuple(math.ceil(s / cell) for s in shape)
     axes = [torch.arange(c, dtype=torch.int64) for c in counts]
@@ -34,7 +36,9 @@ def cell_layout(shape: tuple[int, int, int], cell: int) -> tuple[tuple[int, int,
     return counts, lo, hi  # type: ignore[return-value]
 
 
-def classify(problem: FusionProblem, lo: torch.Tensor, hi: torch.Tensor, bounds: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def classify(
+    problem: FusionProblem, lo: torch.Tensor, hi: torch.Tensor, bounds: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Status (ncells, C) int8 and view-skip flags (ncells, n) bool of every cell (CPU tensors).
 
     With `bounds=False` (dense) only view 0's exact "sees none" test is used.
@@ -68,8 +72,9 @@ def classify(problem: FusionProblem, lo: torch.Tensor, hi: torch.Tensor, bounds:
         tol_v = e1 + h * e2 + h * d_hi.abs() * 2.0**-21
         front = d_lo > e2
         all_seen = front & (h0_lo > e0) & (h1_lo > e1) & (gu_c - gu_r > tol_u) & (gv_c - gv_r > tol_v)
-        none = (d_hi < -e2) | (front & ((h0_hi < -e0) | (h1_hi < -e1) | (gu_c + gu_r < -tol_u)
-                                        | (gv_c + gv_r < -tol_v)))
+        none = (d_hi < -e2) | (
+            front & ((h0_hi < -e0) | (h1_hi < -e1) | (gu_c + gu_r < -tol_u) | (gv_c + gv_r < -tol_v))
+        )
         if v == 0:
             cand, all_seen0 = ~none, all_seen
             if not bounds:
@@ -123,8 +128,12 @@ def classify(problem: FusionProblem, lo: torch.Tensor, hi: torch.Tensor, bounds:
     # A view may be skipped where it sees nothing, or where every prompt is settled and the view is
     # negative (or unseen) for each accepted one: it then adds neither a positive count nor a value.
     skip = torch.stack(
-        [none_views[v] | ((status == REJECT) | ((status == ACCEPT) & irrelevant[v])).all(1) for v in range(n)],
-        dim=1)
+        [
+            none_views[v] | ((status == REJECT) | ((status == ACCEPT) & irrelevant[v])).all(1)
+            for v in range(n)
+        ],
+        dim=1,
+    )
     return status, skip
 
 
@@ -135,8 +144,9 @@ def _rect_count(table: torch.Tensor, corners: tuple) -> torch.Tensor:
     return a - b - c + d
 
 
-def evaluate(problem: FusionProblem, ijk: torch.Tensor, status: torch.Tensor, skip: torch.Tensor
-             ) -> tuple[torch.Tensor, torch.Tensor]:
+def evaluate(
+    problem: FusionProblem, ijk: torch.Tensor, status: torch.Tensor, skip: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Evaluate voxels exactly.
 
     Parameters
@@ -179,7 +189,12 @@ def evaluate(problem: FusionProblem, ijk: torch.Tensor, status: torch.Tensor, sk
         c1 = torch.clamp(c0 + 1, max=ww - 1)
         r1 = torch.clamp(r0 + 1, max=hh - 1)
         table = problem.logits[v]
-        t00, t01, t10, t11 = table[r0 * ww + c0], table[r0 * ww + c1], table[r1 * ww + c0], table[r1 * ww + c1]
+        t00, t01, t10, t11 = (
+            table[r0 * ww + c0],
+            table[r0 * ww + c1],
+            table[r1 * ww + c0],
+            table[r1 * ww + c1],
+        )
         omx, omy = 1.0 - wx, 1.0 - wy
         s = omy * (omx * t00 + wx * t01) + wy * (omx * t10 + wx * t11)
         q = half_tanh(s)
@@ -201,7 +216,9 @@ def evaluate(problem: FusionProblem, ijk: torch.Tensor, status: torch.Tensor, sk
     return keep, value
 
 
-def fuse(problem: FusionProblem, hierarchical: bool, cell: int = CELL) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def fuse(
+    problem: FusionProblem, hierarchical: bool, cell: int = CELL
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per prompt: (voxels (N,) int64 sorted flat indices, values (N,) float32), on the problem's device."""
     shape = problem.shape
     counts, lo, hi = cell_layout(shape, cell)
@@ -220,7 +237,7 @@ def fuse(problem: FusionProblem, hierarchical: bool, cell: int = CELL) -> list[t
         slab_idx: list[list[torch.Tensor]] = [[] for _ in range(c_count)]
         slab_val: list[list[torch.Tensor]] = [[] for _ in range(c_count)]
         for start in range(0, cells.numel(), per_chunk):
-            chunk = cells[start:start + per_chunk]
+            chunk = cells[start : start + per_chunk]
             ijk = (lo[chunk].unsqueeze(1) + offsets).reshape(-1, 3)
             owner = chunk.repeat_interleave(offsets.shape[0])
             inside = (ijk <= hi[owner]).all(1)
@@ -242,5 +259,7 @@ def fuse(problem: FusionProblem, hierarchical: bool, cell: int = CELL) -> list[t
         if kept[c]:
             out.append((torch.cat(kept[c]), torch.cat(values[c])))
         else:
-            out.append((torch.zeros(0, dtype=torch.int64, device=device), torch.zeros(0, dtype=F32, device=device)))
+            out.append(
+                (torch.zeros(0, dtype=torch.int64, device=device), torch.zeros(0, dtype=F32, device=device))
+            )
     return out

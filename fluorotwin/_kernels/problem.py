@@ -43,8 +43,14 @@ EXP_MIN = -87.0  # exp(-87) = 1.6e-38 is still a normal float32; below it q is 1
 LOG2E = 1.44269502162933349609375
 LN2_HI = 0.693359375
 LN2_LO = -2.12194440e-4
-EXP_POLY = (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1,
-            5.0000001201e-1)
+EXP_POLY = (
+    1.9875691500e-4,
+    1.3981999507e-3,
+    8.3334519073e-3,
+    4.1665795894e-2,
+    1.6666665459e-1,
+    5.0000001201e-1,
+)
 POW2_MIN = -126  # table of 2^k, k in [-126, 0]
 
 # A logit counts as "surely positive after interpolation" when it is at least this: every bilinear weight
@@ -147,6 +153,8 @@ def summed_area_tables(logits: torch.Tensor, size: tuple[int, int]) -> tuple[tor
     out = []
     for positive in (image > 0, image >= SAFE_POSITIVE):
         table = torch.zeros(image.shape[0], h + 1, w + 1, dtype=torch.int32, device=logits.device)
-        table[:, 1:, 1:] = positive.to(torch.int32).cumsum(-1, dtype=torch.int32).cumsum(-2, dtype=torch.int32)
+        table[:, 1:, 1:] = (
+            positive.to(torch.int32).cumsum(-1, dtype=torch.int32).cumsum(-2, dtype=torch.int32)
+        )
         out.append(table.cpu())
     return out[0], out[1]

@@ -1,0 +1,74 @@
+"""The command layer: spoken/typed commands -> actions -> digital twin -> C-arm device.
+
+A thin layer on top of the core (the core never imports it):
+
+* `actions` — pydantic models of every action, one discriminated union `Action` on ``.kind``;
+* `protocol` — the ``action;<kind>;<args>`` wire format (`parse_actions`, `format_actions`) and the
+  LLM instruction text generated from the models (`instructions`, `PROTOCOL_VERSION`);
+* `interpreters` — the `Interpreter` protocol, the embedded `RuleInterpreter` (default) and the
+  OpenAI-compatible `OpenAIInterpreter` (extra ``llm``), with the session `Context`;
+* `speech` — the `Transcriber` protocol and `PocketSphinxTranscriber` (extra ``speech``);
+* `device` — the `CArmDevice` protocol and `SimulatedCArm` on a phantom;
+* `assistant` — `Assistant(interpreter, twin, device)`, with the safety rules;
+* `session` — `run_session` (terminal loop, images saved) and `simulated_assistant`.
+"""
+
+from .actions import (
+    ACTION_ADAPTER,
+    CURRENT,
+    Acquire,
+    Action,
+    Collimate,
+    Highlight,
+    Move,
+    NoAction,
+    OpenCollimation,
+    Reset,
+    Stop,
+    ViewAction,
+)
+from .assistant import Assistant, Result, Step, auto_confirm
+from .device import LOOP_X_LIMITS, MOBILE_CARM_LIMITS, CArmDevice, JointLimits, MoveResult, SimulatedCArm
+from .interpreters import Context, Interpreter, InterpreterError, OpenAIInterpreter, RuleInterpreter
+from .protocol import PROTOCOL_VERSION, ProtocolError, format_actions, instructions, parse_actions
+from .session import run_session, simulated_assistant
+from .speech import PocketSphinxTranscriber, Transcriber
+
+__all__ = [
+    "ACTION_ADAPTER",
+    "CURRENT",
+    "LOOP_X_LIMITS",
+    "MOBILE_CARM_LIMITS",
+    "PROTOCOL_VERSION",
+    "Acquire",
+    "Action",
+    "Assistant",
+    "CArmDevice",
+    "Collimate",
+    "Context",
+    "Highlight",
+    "Interpreter",
+    "InterpreterError",
+    "JointLimits",
+    "Move",
+    "MoveResult",
+    "NoAction",
+    "OpenAIInterpreter",
+    "OpenCollimation",
+    "PocketSphinxTranscriber",
+    "ProtocolError",
+    "Reset",
+    "Result",
+    "RuleInterpreter",
+    "SimulatedCArm",
+    "Step",
+    "Stop",
+    "Transcriber",
+    "ViewAction",
+    "auto_confirm",
+    "format_actions",
+    "instructions",
+    "parse_actions",
+    "run_session",
+    "simulated_assistant",
+]

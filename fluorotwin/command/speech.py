@@ -191,7 +191,8 @@ class PocketSphinxTranscriber:
         try:
             from pocketsphinx import Decoder
         except ImportError:
-            raise ImportError("PocketSphinxTranscriber needs pocketsphinx: pip install fluorotwin[speech]") from None
+            raise ImportError("PocketSphinxTranscriber needs pocketsphinx: "
+                              "pip install fluorotwin[speech]") from None
         if not isinstance(grammar, bool | str):
             raise TypeError(f"grammar: expected a bool or a JSGF string, got {type(grammar).__name__}")
         self._decoder = Decoder(samprate=SAMPLE_RATE, loglevel="ERROR")
@@ -201,7 +202,8 @@ class PocketSphinxTranscriber:
             for word, phones in _EXTRA_WORDS.items():
                 if word not in dictionary:
                     self._decoder.add_word(word, phones, False)
-            text = grammar if isinstance(grammar, str) else command_grammar(prompts, dictionary | set(_EXTRA_WORDS))
+            known = dictionary | set(_EXTRA_WORDS)
+            text = grammar if isinstance(grammar, str) else command_grammar(prompts, known)
             self._decoder.add_jsgf_string("commands", text)
             self._decoder.activate_search("commands")
             self.grammar = text
@@ -215,10 +217,12 @@ class PocketSphinxTranscriber:
         if samples.ndim != 1 or samples.size == 0:
             raise ValueError(f"audio: expected (N,) mono samples with N > 0, got shape {samples.shape}")
         if sample_rate != SAMPLE_RATE:
-            raise ValueError(f"sample_rate: expected {SAMPLE_RATE} Hz (resample with read_wav), got {sample_rate}")
+            raise ValueError(f"sample_rate: expected {SAMPLE_RATE} Hz (resample with read_wav), "
+                             f"got {sample_rate}")
         if samples.dtype != np.int16:
             if not np.issubdtype(samples.dtype, np.floating) or not np.isfinite(samples).all():
-                raise ValueError(f"audio: expected int16 PCM or finite floats in [-1, 1], got {samples.dtype}")
+                raise ValueError("audio: expected int16 PCM or finite floats in [-1, 1], "
+                                 f"got {samples.dtype}")
             samples = np.clip(np.round(samples * 32767.0), -32768, 32767).astype(np.int16)
         self._decoder.start_utt()
         self._decoder.process_raw(samples.tobytes(), full_utt=True)
@@ -231,4 +235,5 @@ class PocketSphinxTranscriber:
         return self(read_wav(Path(path)))
 
 
-__all__ = ["SAMPLE_RATE", "PocketSphinxTranscriber", "Transcriber", "command_grammar", "read_wav", "write_wav"]
+__all__ = ["SAMPLE_RATE", "PocketSphinxTranscriber", "Transcriber", "command_grammar", "read_wav",
+           "write_wav"]

@@ -285,22 +285,27 @@ class Camera:
     # ------------------------------------------------------------------ basic properties
     @property
     def batch_shape(self) -> torch.Size:
+        """Leading batch shape of the camera's tensors (() for one camera)."""
         return self.intrinsic.shape[:-2]
 
     @property
     def dtype(self) -> torch.dtype:
+        """Floating dtype of K and camera_from_world."""
         return self.intrinsic.dtype
 
     @property
     def device(self) -> torch.device:
+        """Device of K and camera_from_world."""
         return self.intrinsic.device
 
     @property
     def height(self) -> int:
+        """H, pixels (rows)."""
         return self.image_size[0]
 
     @property
     def width(self) -> int:
+        """W, pixels (columns)."""
         return self.image_size[1]
 
     def __len__(self) -> int:

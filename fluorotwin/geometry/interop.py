@@ -343,7 +343,7 @@ def to_diffdrr(camera: Camera, *, sdd: float) -> dict[str, object]:
     dict with "sdd", "height", "width", "delx" (row spacing, mm), "dely" (column spacing, mm), "x0", "y0"
     (mm, the detector shift as `Detector` applies it to its target points, `target -= (x0, y0)`),
     "reverse_x_axis" (False only for a mirrored image) and "world_from_camera" (4, 4): DiffDRR's pose
-    (camera -> world, our world frame; wrap it in `diffdrr.pose.RigidTransform`).
+    (camera -> world, column vectors, our world frame): `diffdrr.pose.RigidTransform(matrix[None])`.
 
     DiffDRR's sign of x0 changed between versions (its pull request #323, "Fix x0 principal offset sign
     flip"; before it the intrinsic matrix it reports shows the negated shift): pass these values to the
@@ -392,7 +392,8 @@ def from_diffdrr(
 
     Parameters are DiffDRR's: `delx` is the spacing along image rows (its camera x), `dely` along
     columns (its camera y), `x0`, `y0` the detector shift in mm as given to `Detector`, and
-    `world_from_camera` the (4, 4) matrix of the pose. The world is whatever frame the pose maps to
+    `world_from_camera` the (4, 4) matrix of the pose (`RigidTransform.matrix[0]`, column vectors).
+    The world is whatever frame the pose maps to
     (DiffDRR centres and reorients its volumes; bring that frame to ours with `Camera.in_frame`).
     """
     sdd = _positive(sdd, "sdd")
@@ -506,16 +507,20 @@ def _zyz_matrix(angles: torch.Tensor) -> torch.Tensor:
 
 
 def _zyz_angles(rotation: torch.Tensor) -> torch.Tensor:
-    """(..., 3) ZYZ angles (radians) of rotations; at the gimbal lock (t = 0 or pi) the last angle is 0."""
+    """(..., 3) ZYZ angles (a, t, p), radians, of rotations Rz(a) Ry(t) Rz(p); exact near the gimbal lock.
+
+    Near t = 0 only a + p is well determined (from the upper-left block, scaled by 1 + cos t), near
+    t = pi only a - p; a itself comes from the third column, whose error the rotation only feels through
+    sin t. At the lock itself (sin t = 0) the whole turn goes to a.
+    """
     r = rotation
-    theta = torch.arccos(r[..., 2, 2].clamp(-1.0, 1.0))
-    locked = torch.sin(theta).abs() < 1e-9
+    theta = torch.atan2(torch.hypot(r[..., 0, 2], r[..., 1, 2]), r[..., 2, 2])
+    total = torch.atan2(r[..., 1, 0] - r[..., 0, 1], r[..., 0, 0] + r[..., 1, 1])
+    diff = torch.atan2(-(r[..., 1, 0] + r[..., 0, 1]), r[..., 1, 1] - r[..., 0, 0])
     alpha = torch.atan2(r[..., 1, 2], r[..., 0, 2])
-    psi = torch.atan2(r[..., 2, 1], -r[..., 2, 0])
-    # Locked: R = Rz(alpha + psi) (theta = 0) or Rz(alpha - psi) Ry(pi) (theta = pi); put it all in alpha.
-    sign = torch.where(r[..., 2, 2] > 0, 1.0, -1.0)
-    alpha_locked = torch.atan2(sign * r[..., 1, 0], sign * r[..., 0, 0])
-    alpha = torch.where(locked, alpha_locked, alpha)
+    psi = torch.where(theta < math.pi / 2, total - alpha, alpha - diff)
+    locked = torch.sin(theta) < 1e-14
+    alpha = torch.where(locked, torch.where(theta < math.pi / 2, total, diff), alpha)
     psi = torch.where(locked, torch.zeros_like(psi), psi)
     return torch.stack([alpha, theta, psi], dim=-1)
 

@@ -32,8 +32,11 @@ Mask projection (`project_mask`) is exact: a pixel is in the mask when its ray p
 interior of any mask voxel's box. Each ray is cut into its pieces inside the slabs
 [p - 1/2, p + 1/2] of its dominant axis; within a slab it moves at most one voxel along the other two
 axes, so it meets at most three voxels: those of its entry and exit points and, when these are diagonal
-neighbours, the one on the side of their shared edge that the ray passes. Only rays through the
-projected bounding box of the mask are traced, through the mask's bounding box only.
+neighbours, the one on the side of their shared edge that the ray passes. That exact test runs only
+for the rays a first, cheap pass leaves undecided: Joseph's sampler on the mask as a float volume,
+whose peak is 0 for rays that meet no mask voxel and above 3/4 only for rays through one (see
+`project_mask`), so it is needed in a band about a voxel wide along the silhouette. Only rays through
+the projected bounding box of the mask are traced, through the mask's bounding box only.
 
 Kernels run in float32 on the chosen device (same code on CPU and CUDA); ray set-up is float64.
 """
@@ -264,7 +267,8 @@ def drr(
         Where to compute; default the device of `attenuation`. The result lives there.
     chunk_rays : int, optional
         Rays per kernel call; default: as many as keep a chunk at about 4M samples on CPU (16M on CUDA),
-        so a 1024 x 1024 DRR of a 2 mm torso needs well under 200 MB beyond the volume.
+        so a 1024 x 1024 DRR of a 2 mm torso needs about 100 MB beyond the volume (rays are also set
+        up 64K at a time).
     supersample : int
         s: trace s x s rays per pixel at the centres of its sub-pixels and average their line integrals.
 
@@ -299,6 +303,8 @@ def drr(
     lo, hi = torch.full((3,), -1.0, dtype=torch.float64), shape
     rows, cols = _pixel_window(grid, camera, lo, hi)
     step = float(step_mm) if step_mm is not None else 0.5 * float(grid.spacing.min())
+    if rows.stop <= rows.start or cols.stop <= cols.start:
+        return image
     for block in _row_blocks(rows, (cols.stop - cols.start) * supersample**2):
         uv = _pixel_uv((h, w), supersample, block, cols)
         source, velocity = _index_rays(camera, grid, uv)
@@ -319,7 +325,11 @@ def _row_blocks(rows: slice, rays_per_row: int):
 
 
 def _dominant_groups(velocity: torch.Tensor, hit: torch.Tensor):
-    """Yield (axis, sign, ray indices) of the rays that hit, grouped by dominant axis and direction."""
+    """Yield (axis, ray indices) of the rays that hit, grouped by dominant axis and its direction.
+
+    Splitting by direction keeps each group's planes in front of the source one contiguous range, even
+    when the source lies between the volume's first and last planes.
+    """
     dominant = velocity.abs().argmax(dim=-1)
     forward = velocity.gather(1, dominant[:, None]).squeeze(1) > 0
     for axis in range(3):
@@ -448,6 +458,8 @@ def project_mask(
 
     shape = torch.tensor(sub.shape, dtype=torch.float64)
     rows, cols = _pixel_window(sub, camera, torch.full((3,), -0.5, dtype=torch.float64), shape - 0.5)
+    if rows.stop <= rows.start or cols.stop <= cols.start:
+        return result
     for block in _row_blocks(rows, cols.stop - cols.start):
         result[block, cols] = _mask_block(crop, sub, camera, block, cols, chunk_rays)
     return result

@@ -248,19 +248,17 @@ def _tube(cv: _Canvas, curve: _Curve, n: float = 2.0) -> _Hit:
     piece = max(1, int(radius / curve.step))
     r_vox = (radius + piece * curve.step / 2 + h) / h
     ball = (4.0 / 3.0) * math.pi * r_vox**3
-    if math.ceil(len(curve.points) / piece) * ball < 3 * math.prod(shape):
+    if math.ceil(len(curve.points) / piece) * ball < 0.3 * math.prod(shape):
         local, j = _match_pieces(curve, origin, shape, h, piece, r_vox, reach)
-        slack = curve.step
     else:
         local, j = _match_edt(curve, origin, shape, h, reach)
-        slack = curve.step + h
     idx = tuple(local[d] + start[d] for d in range(3))
     d = cv.world(idx) - curve.points[j]  # type: ignore[arg-type]
     along = np.sum(d * curve.tangent[j], axis=1)
     u = np.sum(d * curve.normal[j], axis=1) / curve.a[j]
     v = np.sum(d * curve.binormal[j], axis=1) / curve.b[j]
     f = np.abs(u) ** n + np.abs(v) ** n if n != 2.0 else u * u + v * v
-    inside = (f <= 1.0) & (np.abs(along) <= slack)
+    inside = (f <= 1.0) & (np.abs(along) <= curve.step)
     rho = f[inside] ** (1.0 / n)
     return _Hit(tuple(i[inside] for i in idx), rho, size, j[inside])  # type: ignore[arg-type]
 
@@ -301,9 +299,22 @@ def _match_edt(curve: _Curve, origin: np.ndarray, shape: tuple[int, ...], h: flo
     ids = np.full(shape, -1, dtype=np.int32)
     ids[tuple(vox[ok].T)] = np.flatnonzero(ok)
     dist, inds = ndimage.distance_transform_edt(ids < 0, sampling=h, return_indices=True)
-    local = np.nonzero(dist <= reach + h)
+    local = np.nonzero(dist <= reach + h)  # a sample voxel is within 0.87 h of its sample
     j = ids[inds[0][local], inds[1][local], inds[2][local]]
-    return local, j
+    # The nearest sample *voxel* can sit several samples along the curve from the nearest sample (the
+    # distance to a curve is flat along it far from the axis): refine over a window of samples.
+    pts = origin + h * np.stack(local, axis=1)
+    window = int(math.ceil(2 * h / curve.step)) + 1
+    best = np.full(len(j), np.inf)
+    best_j = j.copy()
+    for k in range(-window, window + 1):
+        jk = np.clip(j + k, 0, len(curve.points) - 1)
+        d2 = np.sum((pts - curve.points[jk]) ** 2, axis=1)
+        better = d2 < best
+        best[better] = d2[better]
+        best_j[better] = jk[better]
+    keep = best <= reach * reach
+    return tuple(i[keep] for i in local), best_j[keep]
 
 
 # ----------------------------------------------------------------------------------------- parameters
@@ -1124,7 +1135,7 @@ def _paint_scapulae_clavicles(cv: _Canvas, spine: _Spine, body: _Body, cage: tup
         for row in grid[:-1]:
             if np.linalg.norm(row[-1] - row[0]) > 4:
                 normal = np.cross(row[-1] - row[0], [0, 1, 0])
-                hits.append(_tube(cv, _Curve.through(row[::3].tolist() + [row[-1].tolist()], 5.0, 2.5,
+                hits.append(_tube(cv, _Curve.through([*row[::3].tolist(), row[-1].tolist()], 6.0, 3.5,
                                                      normal / np.linalg.norm(normal), step)))
         # Lateral border (thick), glenoid, spine of the scapula and acromion, coracoid.
         lat3 = np.array([lat[0], chest_back(np.array([lat[0]]), np.array([lat[1]]))[0] + 14 - 17, lat[1]])

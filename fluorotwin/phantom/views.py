@@ -17,9 +17,10 @@ draws such a sequence, deterministically for a seed:
 * Timestamps increase by a uniform interval in `interval_s`.
 
 Targets come from, in order: the `targets` argument (world points, or prompts resolved by the
-phantom's ``centroid(prompt)``), else labelled voxels of the phantom (``labels > 0``), else the central
-half of the bounds. The phantom is duck-typed (``.grid`` and optionally ``.labels`` and
-``.centroid(prompt)``), so this module does not import the Phantom class.
+phantom's ``centroid(prompt)``), else the centroids of the phantom's structures (each non-zero label id
+of ``labels``, equally likely, so small structures such as single vertebrae are targeted as often as
+the liver), else the central half of the bounds. The phantom is duck-typed (``.grid`` and optionally
+``.labels`` and ``.centroid(prompt)``), so this module does not import the Phantom class.
 """
 
 from __future__ import annotations
@@ -80,12 +81,25 @@ def _target_points(source: object, targets: object, grid: VoxelGrid | None, lo: 
         return points
     labels = getattr(source, "labels", None)
     if grid is not None and isinstance(labels, torch.Tensor) and tuple(labels.shape) == grid.shape:
-        voxels = torch.nonzero(labels.cpu() > 0)
-        if len(voxels):
-            # A few hundred labelled voxels stand for "inside the body", weighted by structure volume.
-            pick = voxels[rng.choice(len(voxels), size=min(256, len(voxels)), replace=False)]
-            return grid.index_to_world(pick.to(torch.float64)).numpy()
+        centroids = _label_centroids(labels)
+        if len(centroids):
+            return grid.index_to_world(centroids).numpy()
     return lo + (hi - lo) * (0.25 + 0.5 * rng.random((64, 3)))
+
+
+def _label_centroids(labels: torch.Tensor) -> torch.Tensor:
+    """(N, 3) float64 index-space centroids of the non-zero label ids present, in id order."""
+    flat = labels.detach().cpu().reshape(-1).to(torch.int64)
+    if flat.numel() == 0 or int(flat.min()) < 0:
+        return torch.zeros(0, 3, dtype=torch.float64)
+    counts = torch.bincount(flat).to(torch.float64)
+    axes = [torch.arange(n, dtype=torch.float64) for n in labels.shape]
+    index = torch.meshgrid(*axes, indexing="ij")
+    # One weighted bincount per axis: a single pass over the volume for all structures at once.
+    sums = torch.stack([torch.bincount(flat, weights=i.reshape(-1), minlength=len(counts)) for i in index],
+                       dim=-1)
+    present = torch.nonzero(counts[1:] > 0).squeeze(1) + 1
+    return sums[present] / counts[present, None]
 
 
 def _new_angles(kind: str, rng: np.random.Generator) -> tuple[float, float]:
@@ -125,8 +139,8 @@ def random_views(
     seed : int
         The same seed gives the same sequence.
     targets : (N, 3) world points (mm) or a sequence of prompts, optional
-        Regions of interest for the isocentre (default: labelled voxels, else the central half of the
-        bounds).
+        Regions of interest for the isocentre (default: the centroids of the phantom's label ids, else
+        the central half of the bounds).
     downsample : int
         Detector binning (``preset.binned(downsample)``); default 8 (1536^2 -> 192^2 for MOBILE_CARM).
     repeat_fraction : float in [0, 1)

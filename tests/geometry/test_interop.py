@@ -311,6 +311,29 @@ def test_tigre_round_trip_of_carm_views(poses: list[CArmPose]) -> None:
     same_projection(interop.from_tigre(geo), cam)
 
 
+def test_tigre_angles_of_a_carm_orbit_hand_derived() -> None:
+    # With TIGRE's frame = LPS and the isocentre at its origin, a C-arm orbit turns about z: the source
+    # of AP sits on +y (TIGRE angle 90°), of LAO 90° on -x (180°), of RAO 45° at 45°.
+    orbit = POSE.replace(beta=0.0, isocenter=(0.0, 0.0, 0.0), detector_offset=(0.0, 0.0))
+    cam = Camera.stack([orbit.replace(alpha=a).camera() for a in (0.0, 90.0, -45.0)])
+    geo = interop.to_tigre(cam, pixel_spacing=POSE.pixel_spacing)
+    expected = np.radians([90.0, 180.0, 45.0])
+    np.testing.assert_allclose(np.cos(geo["angles"][:, 0]), np.cos(expected), atol=1e-12)
+    np.testing.assert_allclose(np.sin(geo["angles"][:, 0]), np.sin(expected), atol=1e-12)
+    np.testing.assert_allclose(geo["angles"][:, 1:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(geo["DSO"], POSE.sid)
+    np.testing.assert_allclose(geo["offOrigin"], 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 180.0, 33.0])
+@pytest.mark.parametrize("beta", [0.0, 1e-7, -1e-7, 89.9999999])
+def test_tigre_round_trip_at_the_gimbal_lock(alpha: float, beta: float) -> None:
+    # A plain orbit (beta = 0) is TIGRE's ZYZ gimbal lock; hypothesis found the precision loss next to it.
+    cam = POSE.replace(alpha=alpha, beta=beta).camera()
+    same_projection(interop.from_tigre(interop.to_tigre(cam, pixel_spacing=POSE.pixel_spacing)),
+                    Camera.stack([cam]))
+
+
 def test_tigre_frame_round_trip() -> None:
     tigre_from_world = np.eye(4)
     tigre_from_world[:3, :3] = Rotation.from_rotvec([0.2, 0.1, -0.5]).as_matrix()

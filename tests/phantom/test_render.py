@@ -207,6 +207,12 @@ def test_source_inside_volume_integrates_only_ahead():
     assert drr(vol, grid, camera).item() == pytest.approx(0.01 * 40.0, rel=2e-3)
 
 
+def test_volume_outside_the_view_renders_zero():
+    grid = VoxelGrid.around((1000.0, 0.0, 0.0), 40.0, 2.0)  # beside the cone of rays
+    image = drr(torch.ones(grid.shape), grid, POSE.camera())
+    assert image.shape == (128, 128) and not image.any()
+
+
 def test_drr_bad_input():
     grid = VoxelGrid.around((0.0, 0.0, 0.0), 20.0, 2.0)
     vol = torch.zeros(grid.shape)

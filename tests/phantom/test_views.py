@@ -84,14 +84,14 @@ def test_near_duplicates_match_the_paper_proportion():
 
 def test_phantom_duck_typing_labels_and_prompts():
     labels = torch.zeros(GRID.shape, dtype=torch.int32)
-    labels[30:40, 20:30, 60:80] = 3  # a small labelled region
+    labels[30:40, 20:30, 60:80] = 3  # two labelled boxes: targets are their centroids
+    labels[5:8, 10:11, 2:4] = 7
     centroids = {"liver": torch.tensor([20.0, -10.0, 150.0])}
     phantom = SimpleNamespace(grid=GRID, labels=labels, centroid=lambda prompt: centroids[prompt])
-    region_lo = GRID.index_to_world(torch.tensor([29.5, 19.5, 59.5], dtype=torch.float64)).numpy()
-    region_hi = GRID.index_to_world(torch.tensor([39.5, 29.5, 79.5], dtype=torch.float64)).numpy()
-    for v in random_views(phantom, 40, seed=2):
-        t = np.array(v.metadata["target"])
-        assert np.all(t >= region_lo) and np.all(t <= region_hi)  # targets are labelled voxels
+    expected = GRID.index_to_world(torch.tensor([[34.5, 24.5, 69.5], [6.0, 10.0, 2.5]], dtype=torch.float64))
+    targets = {tuple(v.metadata["target"]) for v in random_views(phantom, 40, seed=2)}
+    assert len(targets) == 2
+    assert all(any(np.allclose(t, e, atol=1e-9) for e in expected.numpy()) for t in targets)
     views = random_views(phantom, 10, seed=2, targets=["liver"])
     assert all(v.metadata["target"] == [20.0, -10.0, 150.0] for v in views)
     with pytest.raises(TypeError, match="targets: prompts need a phantom"):

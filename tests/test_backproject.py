@@ -1,0 +1,474 @@
+"""backproject: exactness against a float64 numpy reference, hierarchical == dense, backend parity,
+fusion properties (visual hull, monotonicity, rigid motion, multi-prompt), conventions and bad input.
+
+The float64 reference is tests/reference_backproject.py. The kernels compute in float32, so a voxel may
+legitimately differ from the reference only where rounding can flip its decision: where a sampled logit is
+within rounding of 0, a projection within rounding of the image edge, or (rule "mean") the mean
+probability within rounding of 1/2. Those ambiguous voxels are computed in float64 by
+`ambiguous_voxels` and excluded, and each test checks that they are few (so the comparison is not vacuous).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fluorotwin.backproject import _backproject, backproject, numba_available
+from fluorotwin.geometry.camera import Camera
+from fluorotwin.grid import VoxelGrid
+from fluorotwin.reconstruction import Reconstruction
+from tests.reference_backproject import (
+    ambiguous_voxels,
+    ellipsoid_logits,
+    random_camera,
+    random_ellipsoids,
+    random_grid,
+    reference_fuse,
+    reference_samples,
+    sample_border,
+)
+
+BACKENDS = ["torch", *(["numba"] if numba_available() else [])]
+RULES = ["paper", "mean", "vote"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # The development machine is shared by several processes: torch's OpenMP threads spin badly under
+    # load, and these grids are far too small to gain from them.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def scene(seed: int, n_views: int = 4, n_prompts: int = 1, kind: str = "smooth", oblique: bool = True):
+    """Random cameras around a random (possibly oblique, anisotropic) grid, logits of ellipsoid unions.
+
+    kind: "smooth" (closed-form ellipsoid logits), "quantized" (rounded to multiples of 1/2: many exact
+    zeros), "noise" (i.i.d. normal, no smoothness), "tiny" (smooth logits scaled to 1e-38, with subnormal
+    and exactly-zero pixels).
+    """
+    rng = np.random.default_rng(seed)
+    centre = rng.uniform(-50, 50, 3)
+    shape = tuple(int(x) for x in rng.integers(6, 18, size=3))
+    grid = random_grid(rng, centre, shape, float(rng.uniform(3, 7)), oblique)
+    cams = [
+        random_camera(rng, centre, (int(rng.integers(10, 36)), int(rng.integers(10, 36))))
+        for _ in range(n_views)
+    ]
+    structures = [
+        random_ellipsoids(rng, centre, 20, (6, 25), int(rng.integers(1, 4))) for _ in range(n_prompts)
+    ]
+    logits = []
+    for cam in cams:
+        maps = []
+        for s in structures:
+            m = ellipsoid_logits(cam, s, gain=float(rng.uniform(1, 10)))
+            if kind == "quantized":
+                m = torch.round(m * 2) / 2
+            elif kind == "noise":
+                m = torch.from_numpy(rng.normal(size=cam.image_size).astype(np.float32))
+            elif kind == "tiny":
+                m = m * 1e-38
+                m[0, :] = 0.0
+            maps.append(m)
+        logits.append(maps[0] if n_prompts == 1 else torch.stack(maps))
+    return logits, cams, grid
+
+
+def as_mask(rec: Reconstruction) -> np.ndarray:
+    mask = np.zeros(rec.grid.num_voxels, dtype=bool)
+    mask[rec.voxels.numpy()] = True
+    return mask.reshape(rec.grid.shape)
+
+
+def as_list(result):
+    return result if isinstance(result, list) else [result]
+
+
+# ======================================================================== exactness vs the reference
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("method", ["dense", "hierarchical"])
+@pytest.mark.parametrize("rule", RULES)
+def test_matches_float64_reference_on_random_scenes(backend, method, rule):
+    compared = 0
+    for seed in range(3):
+        logits, cams, grid = scene(100 + seed, n_views=3 + seed, n_prompts=2)
+        samples = reference_samples(logits, cams, grid)
+        ref = reference_fuse(samples, rule=rule, min_views=2, quorum=0.6)
+        amb = ambiguous_voxels(samples, rule)
+        recs = _backproject(logits, cams, grid, rule=rule, quorum=0.6, method=method, backend=backend, cell=4)
+        for c, rec in enumerate(recs):
+            mask = as_mask(rec)
+            kept, value = ref[c]
+            assert not ((mask != kept) & ~amb[c]).any(), f"seed {seed} prompt {c}: kept voxels differ"
+            candidates = int(samples.seen[0].sum())
+            assert amb[c].sum() <= max(3, 0.02 * candidates), (
+                "too many ambiguous voxels for a meaningful test"
+            )
+            both = (mask & kept).reshape(-1)
+            got = np.zeros(grid.num_voxels)
+            got[rec.voxels.numpy()] = rec.values.numpy()
+            np.testing.assert_allclose(got[both], value.reshape(-1)[both], atol=2e-5, rtol=0)
+            compared += int(kept.sum())
+    assert compared > 100, "the scenes kept too few voxels to test anything"
+
+
+def test_reference_sampling_is_grid_sample():
+    """The reference's sampler is torch's grid_sample(align_corners=False, border) at u_norm = 2u/W - 1."""
+    rng = np.random.default_rng(0)
+    image = rng.normal(size=(2, 7, 11))
+    u = rng.uniform(-1, 12, size=50)
+    v = rng.uniform(-1, 8, size=50)
+    ours = sample_border(image, u, v)
+    grid = torch.from_numpy(np.stack([2 * u / 11 - 1, 2 * v / 7 - 1], -1)).reshape(1, 1, -1, 2)
+    theirs = torch.nn.functional.grid_sample(
+        torch.from_numpy(image)[None], grid, mode="bilinear", padding_mode="border", align_corners=False
+    )[0, :, 0]
+    np.testing.assert_allclose(ours, theirs.numpy(), atol=1e-12)
+
+
+# ======================================================================== hierarchical == dense, parity
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["smooth", "quantized", "noise", "tiny"]),
+    rule=st.sampled_from(RULES),
+    min_views=st.integers(1, 3),
+    quorum=st.sampled_from([0.25, 0.5, 2 / 3, 0.7, 1.0]),
+    n_prompts=st.integers(1, 3),
+    cell=st.sampled_from([2, 3, 4, 8]),
+)
+def test_hierarchical_equals_dense_and_backends_agree_bitwise(
+    seed, kind, rule, min_views, quorum, n_prompts, cell
+):
+    logits, cams, grid = scene(seed, n_views=3, n_prompts=n_prompts, kind=kind, oblique=seed % 2 == 0)
+    results = {}
+    for backend in BACKENDS:
+        for method in ("dense", "hierarchical"):
+            recs = as_list(
+                _backproject(
+                    logits,
+                    cams,
+                    grid,
+                    rule=rule,
+                    min_views=min_views,
+                    quorum=quorum,
+                    method=method,
+                    backend=backend,
+                    cell=cell,
+                )
+            )
+            results[backend, method] = recs
+    first = next(iter(results.values()))
+    for key, recs in results.items():
+        for a, b in zip(first, recs):
+            assert torch.equal(a.voxels, b.voxels), f"{key}: kept voxels differ"
+            assert torch.equal(a.values, b.values), f"{key}: values differ"
+
+
+def test_hierarchical_settles_cells_in_a_typical_scene():
+    """Guards the efficiency claim: the bounds both reject and accept whole cells, for every rule."""
+    from fluorotwin._kernels import fusion_torch
+    from fluorotwin._kernels.problem import ACCEPT, BOUNDARY, REJECT
+    from fluorotwin.backproject import _prepare
+
+    logits, cams, grid = scene(7, n_views=3)
+    logits = [
+        ellipsoid_logits(c, random_ellipsoids(np.random.default_rng(1), grid.center.numpy(), 5, (25, 30), 1))
+        for c in cams
+    ]
+    for rule in RULES:
+        problem, _ = _prepare(logits, cams, grid, 2, rule, 0.5, None)
+        _, lo, hi = fusion_torch.cell_layout(grid.shape, 2)
+        status, _ = fusion_torch.classify(problem, lo, hi, True)
+        counts = torch.bincount(status[:, 0].long(), minlength=3)
+        assert counts[REJECT] > 0 and counts[ACCEPT] > 0 and counts[BOUNDARY] > 0, (rule, counts)
+
+
+def test_compiled_probability_matches_torch_bitwise():
+    if not numba_available():
+        pytest.skip("numba not installed")
+    from fluorotwin._kernels import fusion_numba
+    from fluorotwin._kernels.problem import half_tanh
+
+    gen = torch.Generator().manual_seed(0)
+    s = torch.cat(
+        [
+            torch.randn(200_000, generator=gen) * 8,
+            torch.randn(1000, generator=gen) * 1e-6,
+            torch.tensor([0.0, -0.0, 1e-45, -1e-45, 87.0, 88.0, 100.0, -100.0, 1e30, -1e30]),
+        ]
+    ).float()
+    ours = half_tanh(s)
+    assert torch.equal(fusion_numba.half_tanh(s), ours)
+    exact = torch.sigmoid(s.double()) - 0.5
+    assert float((ours.double() - exact).abs().max()) < 1e-7
+    # q never has the wrong sign (the hierarchical accept tests rely on it); it is 0 only for |s| ~< 6e-8.
+    assert bool((ours[s > 0] >= 0).all() and (ours[s <= 0] <= 0).all())
+    assert bool((ours[s.abs() > 1e-7] != 0).all())
+
+
+# ======================================================================== properties of the fusion
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_visual_hull_contains_the_object(backend):
+    """Perfect (smooth, exact-silhouette) logits, quorum 1.0: every voxel well inside the object is kept."""
+    rng = np.random.default_rng(3)
+    centre = np.array([10.0, -20.0, 30.0])
+    objects = random_ellipsoids(rng, centre, 10, (15, 30), 3)
+    cams = [random_camera(rng, centre, (128, 128), fov_mm=220.0) for _ in range(4)]
+    grid = VoxelGrid.around(torch.from_numpy(centre), 130.0, 2.5)
+    logits = [ellipsoid_logits(c, objects) for c in cams]
+    rec = _backproject(logits, cams, grid, rule="vote", quorum=1.0, min_views=4, backend=backend)
+    points = []
+    # Random points at Mahalanobis radius <= 0.6; rounding to the nearest voxel centre (<= 2.2 mm away,
+    # semi-axes >= 15 mm) keeps them below 0.75, and the four pixel taps of their projections (~1.7 mm
+    # apart at the object) below 0.9: every tap is strictly inside the silhouette, so every view is positive.
+    for e in objects:
+        d = rng.normal(size=(300, 3))
+        d *= (0.6 * rng.uniform(size=(300, 1)) ** (1 / 3)) / np.linalg.norm(d, axis=1, keepdims=True)
+        points.append(e.centre + d @ np.linalg.inv(np.linalg.cholesky(e.a)))
+    idx = torch.round(grid.world_to_index(torch.from_numpy(np.concatenate(points)))).long()
+    i, j, k = idx.unbind(-1)
+    flat = (i * grid.shape[1] + j) * grid.shape[2] + k
+    assert bool(torch.isin(flat, rec.voxels).all())
+    # ...and the hull is a hull, not the whole frustum: far fewer voxels than view 0 sees.
+    assert rec.count < 0.5 * int(reference_samples(logits[:1], cams[:1], grid).seen[0].sum())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("rule", ["paper", "vote"])
+def test_raising_logits_never_removes_a_voxel(backend, rule):
+    for seed in range(4):
+        logits, cams, grid = scene(200 + seed, n_views=4)
+        rng = np.random.default_rng(seed)
+        raised = [t + torch.from_numpy(rng.uniform(0, 3, size=t.shape).astype(np.float32)) for t in logits]
+        before = _backproject(logits, cams, grid, rule=rule, quorum=0.6, backend=backend)
+        after = _backproject(raised, cams, grid, rule=rule, quorum=0.6, backend=backend)
+        assert bool(torch.isin(before.voxels, after.voxels).all())
+        assert after.count > before.count
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rigid_motion_of_world_cameras_and_grid_moves_the_result(backend):
+    logits, cams, grid = scene(11, n_views=4)
+    rng = np.random.default_rng(5)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    new_from_world = torch.eye(4, dtype=torch.float64)
+    new_from_world[:3, :3] = torch.from_numpy(q)
+    new_from_world[:3, 3] = torch.from_numpy(rng.uniform(-300, 300, 3))
+    moved_cams = [c.in_frame(new_from_world) for c in cams]
+    moved_grid = VoxelGrid(grid.shape, new_from_world @ grid.world_from_index)
+    for rule in RULES:
+        a = _backproject(logits, cams, grid, rule=rule, backend=backend)
+        b = _backproject(logits, moved_cams, moved_grid, rule=rule, backend=backend)
+        amb = ambiguous_voxels(reference_samples(logits, cams, grid), rule)[0]
+        assert not ((as_mask(a) != as_mask(b)) & ~amb).any()
+        common = torch.isin(a.voxels, b.voxels)
+        np.testing.assert_allclose(
+            a.values[common].numpy(), b.values[torch.isin(b.voxels, a.voxels)].numpy(), atol=1e-5
+        )
+        assert a.count > 0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_multi_prompt_equals_per_prompt_loop(backend):
+    logits, cams, grid = scene(21, n_views=4, n_prompts=3)
+    for method in ("dense", "hierarchical"):
+        fused = _backproject(logits, cams, grid, rule="mean", method=method, backend=backend, cell=4)
+        assert isinstance(fused, list) and len(fused) == 3
+        for c in range(3):
+            single = _backproject(
+                [t[c] for t in logits], cams, grid, rule="mean", method=method, backend=backend, cell=4
+            )
+            assert torch.equal(fused[c].voxels, single.voxels)
+            assert torch.equal(fused[c].values, single.values)
+
+
+def test_paper_rule_is_the_count_rule():
+    """The paper's mean-over-positive-views clause never binds: "paper" equals a vote with a tiny quorum."""
+    logits, cams, grid = scene(31, n_views=5)
+    samples = reference_samples(logits, cams, grid)
+    literal = reference_fuse(samples, rule="paper", min_views=2)[0][0]
+    count_only = samples.seen[0] & ((samples.seen & (samples.logit[:, 0] > 0)).sum(0) >= 2)
+    assert np.array_equal(literal, count_only)
+    for backend in BACKENDS:
+        a = _backproject(logits, cams, grid, rule="paper", backend=backend)
+        b = _backproject(logits, cams, grid, rule="vote", quorum=1e-9, backend=backend)
+        assert torch.equal(a.voxels, b.voxels) and a.count > 0
+
+
+# ======================================================================== conventions by hand
+def _pinhole(width: int, height: int) -> Camera:
+    """Source at the origin looking along +z; f = 100 px/mm-ratio, principal point (W/2, H/2)."""
+    k = torch.tensor(
+        [[100.0, 0.0, width / 2], [0.0, 100.0, height / 2], [0.0, 0.0, 1.0]], dtype=torch.float64
+    )
+    return Camera(k, torch.eye(4, dtype=torch.float64), (height, width))
+
+
+def _row_of_voxels(x0: float, step: float, count: int, y: float = 0.0, z: float = 100.0) -> VoxelGrid:
+    """A 1 x 1 x count grid whose voxel k sits at world (x0 + k step, y, z) mm."""
+    affine = torch.eye(4, dtype=torch.float64)
+    affine[:3, :3] = torch.tensor(
+        [[0.0, 0.0, step], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]
+    )  # index k -> world +x
+    affine[:3, 3] = torch.tensor([x0, y, z])
+    return VoxelGrid((1, 1, count), affine)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_convention_bilinear_sample_and_half_pixel_border(backend):
+    # World (x, y, 100) projects to u = x + 2, v = y + 1.5 (f = 100, depth 100) in a 4 x 3 image.
+    cam = _pinhole(4, 3)
+    image = torch.tensor([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0], [9.0, 10.0, 11.0, 12.0]])
+    grid = _row_of_voxels(-1.75, 1.0, 4)
+    # Voxel k at u = 0.25 + k, v = 1.5: row 1 exactly; columns x = u - 0.5 = -0.25 (border: clamps to 0),
+    # 0.75, 1.75, 2.75 -> 5, 5.75, 6.75, 7.75.
+    rec = _backproject([image], [cam], grid, min_views=1, backend=backend)
+    expected = 1 / (1 + np.exp(-np.array([5.0, 5.75, 6.75, 7.75])))
+    assert rec.voxels.tolist() == [0, 1, 2, 3]
+    np.testing.assert_allclose(rec.values.numpy(), expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_convention_image_area_is_half_open(backend):
+    # u = x + 2 in a 4-wide image: x = -2 -> u = 0 (seen), x = 2 -> u = 4 (not seen), x = 1.5 -> u = 3.5.
+    cam = _pinhole(4, 3)
+    grid = _row_of_voxels(-2.0, 0.5, 9)
+    rec = _backproject([torch.ones(3, 4)], [cam], grid, min_views=1, backend=backend)
+    assert rec.voxels.tolist() == list(range(8))  # u = 0, 0.5, ..., 3.5 seen; u = 4 not
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_only_voxels_view0_sees_are_candidates_and_behind_source_is_unseen(backend):
+    cam0 = _pinhole(4, 3)
+    behind = Camera(
+        cam0.intrinsic, torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64)), (3, 4)
+    )
+    grid = _row_of_voxels(-1.0, 3.0, 3)  # x = -1, 2, 5: u = 1, 4 (unseen: the area is [0, 4)), 7
+    ones = torch.ones(3, 4)
+    assert _backproject([ones, ones], [cam0, cam0], grid, backend=backend).voxels.tolist() == [0]
+    # A second view looking away from the voxels (they are behind its source) adds no positive view.
+    assert _backproject([ones, ones], [cam0, behind], grid, backend=backend).count == 0
+    assert _backproject([ones, ones], [behind, cam0], grid, min_views=1, backend=backend).count == 0
+
+
+# ======================================================================== API, results, errors
+def test_return_types_and_empty_result():
+    logits, cams, grid = scene(41, n_views=2)
+    rec = backproject(logits, cams, grid)
+    assert rec.count > 0
+    assert (
+        isinstance(rec, Reconstruction)
+        and rec.voxels.dtype == torch.int64
+        and rec.values.dtype == torch.float32
+    )
+    stacked = backproject([t[None] for t in logits], cams, grid)
+    assert isinstance(stacked, list) and len(stacked) == 1 and torch.equal(stacked[0].voxels, rec.voxels)
+    empty = backproject([-torch.ones_like(t) for t in logits], cams, grid)
+    assert isinstance(empty, Reconstruction) and empty.count == 0
+    assert backproject(logits, cams, grid, device="cpu", method="dense").voxels.equal(rec.voxels)
+    # float64 logits are accepted (the kernel computes in float32).
+    assert backproject([t.double() for t in logits], cams, grid).voxels.equal(rec.voxels)
+
+
+def test_inputs_are_not_modified():
+    logits, cams, grid = scene(43, n_views=3, n_prompts=2)
+    before = (
+        [t.clone() for t in logits],
+        [c.camera_from_world.clone() for c in cams],
+        grid.world_from_index.clone(),
+    )
+    for backend in BACKENDS:
+        _backproject(logits, cams, grid, rule="mean", backend=backend)
+    assert all(torch.equal(a, b) for a, b in zip(before[0], logits))
+    assert all(torch.equal(a, c.camera_from_world) for a, c in zip(before[1], cams))
+    assert torch.equal(before[2], grid.world_from_index)
+
+
+def _bad_inputs():
+    logits, cams, grid = scene(47, n_views=2)
+    nan = logits[1].clone()
+    nan[0, 0] = math.nan
+    inf = logits[0].clone()
+    inf[1, 1] = math.inf
+    small = cams[1].resized((5, 5))
+    return (
+        logits,
+        cams,
+        grid,
+        [
+            (dict(logits=[logits[0], nan]), ValueError, r"logits\[1\]: expected finite"),
+            (dict(logits=[inf, logits[1]]), ValueError, r"logits\[0\]: expected finite"),
+            (dict(cameras=[cams[0], small]), ValueError, r"logits\[1\]: expected \(H, W\) = \(5, 5\)"),
+            (dict(cameras=cams[:1]), ValueError, r"cameras: expected one camera per view \(2\), got 1"),
+            (
+                dict(logits=logits[:1], cameras=cams[:1]),
+                ValueError,
+                r"logits: expected at least min_views = 2",
+            ),
+            (dict(logits=[]), ValueError, "logits: expected at least one view"),
+            (dict(logits=logits[0]), TypeError, "logits: expected a sequence"),
+            (dict(logits=[logits[0], logits[1].numpy()]), TypeError, r"logits\[1\]: expected a torch.Tensor"),
+            (dict(logits=[logits[0], logits[1] > 0]), TypeError, r"logits\[1\]: expected a floating-point"),
+            (
+                dict(logits=[logits[0], logits[1][None]]),
+                ValueError,
+                r"logits\[1\]: expected \(H, W\) like logits\[0\]",
+            ),
+            (
+                dict(logits=[torch.stack([logits[0]] * 2), logits[1][None]]),
+                ValueError,
+                r"logits\[1\]: expected C = 2",
+            ),
+            (
+                dict(logits=[logits[0][None, None], logits[1]]),
+                ValueError,
+                r"logits\[0\]: expected shape \(H, W\)",
+            ),
+            (dict(cameras=[cams[0], "camera"]), TypeError, r"cameras\[1\]: expected a Camera"),
+            (dict(cameras=cams[0]), TypeError, "cameras: expected a sequence"),
+            (dict(grid=grid.world_from_index), TypeError, "grid: expected a VoxelGrid"),
+            (dict(rule="median"), ValueError, "rule: expected one of"),
+            (dict(method="octree"), ValueError, "method: expected one of"),
+            (dict(quorum=0.0), ValueError, r"quorum: expected a fraction in \(0, 1\]"),
+            (dict(quorum=1.5), ValueError, r"quorum: expected a fraction in \(0, 1\]"),
+            (dict(min_views=0), ValueError, "min_views: expected an integer >= 1"),
+            (dict(min_views=2.0), ValueError, "min_views: expected an integer >= 1"),
+        ],
+    )
+
+
+def test_bad_input_raises_naming_the_argument():
+    logits, cams, grid, cases = _bad_inputs()
+    for change, error, message in cases:
+        kwargs = dict(logits=logits, cameras=cams, grid=grid) | change
+        with pytest.raises(error, match=message):
+            backproject(kwargs.pop("logits"), kwargs.pop("cameras"), kwargs.pop("grid"), **kwargs)
+
+
+def test_batched_camera_is_rejected():
+    logits, cams, grid = scene(49, n_views=2)
+    with pytest.raises(ValueError, match=r"cameras\[0\]: expected an unbatched Camera"):
+        backproject(logits, [Camera.stack(cams[:1]), cams[1]], grid)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu_bitwise():
+    for seed, rule in ((1, "paper"), (2, "mean"), (3, "vote")):
+        logits, cams, grid = scene(seed, n_views=4, n_prompts=2)
+        cpu = _backproject(logits, cams, grid, rule=rule, backend="torch")
+        for method in ("dense", "hierarchical"):
+            gpu = backproject([t.cuda() for t in logits], cams, grid, rule=rule, method=method, device="cuda")
+            for a, b in zip(cpu, gpu):
+                assert b.voxels.is_cuda
+                assert torch.equal(a.voxels, b.voxels.cpu()) and torch.equal(a.values, b.values.cpu())
