@@ -8,7 +8,7 @@ Usage::
 
     python benchmarks/bench_drr.py                 # full sizes, CPU (and CUDA when available)
     python benchmarks/bench_drr.py --smoke         # tiny sizes, seconds (CI)
-    python benchmarks/bench_drr.py --json out.json --device cpu
+    python benchmarks/bench_drr.py --json out.json --device cpu --threads 2
 
 Timing: torch.utils.benchmark.Timer.blocked_autorange (warm-up, CUDA synchronization, median and IQR).
 The CT is seeded smooth random blobs inside an elliptic body, in 1/mm; the camera is the Cios-like
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -76,8 +77,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="cpu and/or cuda (default: cpu, and cuda if present)")
     parser.add_argument("--sizes", type=int, nargs="+", help="image sizes (default 256 512 1024)")
     parser.add_argument("--min-run-time", type=float, default=1.0, help="seconds per measurement")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    load_before = os.getloadavg()[0]
 
     if args.smoke:
         shape, spacing, sizes, min_run = (64, 64, 20), (5.6, 5.6, 16.6), args.sizes or [64], 0.05
@@ -114,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         "commit": commit(),
         "machine": machine(),
         "threads": torch.get_num_threads(),
+        # Other processes on the machine distort CPU timings: the 1-minute load average before and after.
+        "load_average": [load_before, os.getloadavg()[0]],
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "torch": torch.__version__,
         "dtype": "float32",

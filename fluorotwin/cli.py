@@ -9,6 +9,7 @@ stderr is a terminal; ``--quiet`` turns them off.
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import subprocess
@@ -101,14 +102,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if args.size == "smoke":
             command.append("--smoke")
         start = time.perf_counter()
-        completed = subprocess.run(command, capture_output=True, text=True, check=False)
+        print(f"## {script.stem}", flush=True)
+        # Stream the benchmark's table as it is printed (a full run takes minutes); keep the tail for errors.
+        tail: collections.deque[str] = collections.deque(maxlen=20)
+        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as process:
+            for line in process.stdout:
+                print(line.rstrip(), flush=True)
+                if line.strip():
+                    tail.append(line.strip())
         seconds = time.perf_counter() - start
-        print(f"## {script.stem} ({seconds:.1f} s)")
-        print(completed.stdout.rstrip())
-        if completed.returncode != 0:
-            last = (completed.stderr.strip().splitlines() or ["(no message)"])[-1]
-            raise CliError(f"{script.name} failed (exit {completed.returncode}): {last}; rerun it alone with "
+        if process.returncode != 0:
+            last = tail[-1] if tail else "(no message)"
+            raise CliError(f"{script.name} failed (exit {process.returncode}): {last}; rerun it alone with "
                            f"`{' '.join(command)}` to see the full output")
+        print(f"({script.stem}: {seconds:.1f} s)")
         summary.append({"benchmark": script.stem, "seconds": seconds, "json": str(json_path)})
     (out / "bench_summary.json").write_text(json.dumps({"size": args.size, "runs": summary}, indent=2))
     print(f"wrote {out / 'bench_summary.json'}")

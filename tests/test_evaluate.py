@@ -5,7 +5,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import torch
-from segment.spheres import GridSpheres, make_views
+from tests.segment.spheres import GridSpheres, make_views
 
 from fluorotwin import metrics
 from fluorotwin.backproject import backproject

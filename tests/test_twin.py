@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from segment.spheres import SPHERES, GridSpheres, make_views
+from tests.segment.spheres import SPHERES, GridSpheres, make_views
 
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction, localize_2d

@@ -247,7 +247,7 @@ def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off
                             k0 = ck * cell
                             k1 = min(k0 + cell, nk) - 1
                             c_id = (ci * ncj + cj) * nck + ck
-                            if settled:
+                            if settled or factor == 1:
                                 st_cell[:] = st_block
                                 skip_cell[:] = skip_block
                             else:
@@ -439,7 +439,12 @@ def half_tanh(s: torch.Tensor) -> torch.Tensor:
 def fuse(
     problem: FusionProblem, hierarchical: bool, cell: int = CELL
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per prompt: (voxels (N,) int64 sorted flat indices, values (N,) float32), CPU tensors."""
+    """Per prompt: (voxels (N,) int64 sorted flat indices, values (N,) float32), CPU tensors.
+
+    `cell` is the side of the cells of the per-voxel stage; the dense method culls cells of 2 * `cell`.
+    """
+    if not hierarchical:
+        cell *= 2
     n, c_count = problem.n_views, problem.n_prompts
     shape = np.array(problem.shape, dtype=np.int64)
     nci, ncj, nck = (math.ceil(s / cell) for s in problem.shape)

@@ -4,11 +4,14 @@
 that its PyPI package ships (nothing is downloaded at run time). Out of the box its general language
 model is poor on command speech (synthesized "take a shot" came out as "do us all"), so by default it
 decodes against a JSGF grammar built from the command vocabulary — the verbs and cues of
-`RuleInterpreter`, numbers, directions, and every `fluorotwin.anatomy.known_prompts()` prompt (digits
-spelled, "l4 vertebra" spoken "l four vertebra") — plus a *chatter* loop of common words, so that talk
-that is not a command is transcribed as chatter (and interpreted as `none`) instead of being forced into
-the nearest command. Words missing from the shipped dictionary get pronunciations from `_EXTRA_WORDS`;
-prompts with other unknown words are left out of the grammar.
+`RuleInterpreter`, numbers, directions, and the anatomy prompts of `SPEECH_PROMPTS` (digits spelled,
+"l4 vertebra" spoken "l four vertebra"). Words missing from the shipped dictionary get pronunciations
+from `_EXTRA_WORDS`; prompts with other unknown words are left out of the grammar.
+
+Limits (measured, see tests/data/command_speech/evaluate.py): a grammar forces speech into its
+commands, so talk that is not a command can come out as one — keep the confirmation hook on; a loop of
+common "chatter" words to absorb such talk made decoding 10-50x slower and was dropped. Phrasings
+outside the grammar come out truncated or empty (interpreted as `none`, or a prompt-less command).
 
 Audio is 16 kHz mono 16-bit PCM (`read_wav` resamples other rates).
 """
@@ -63,9 +66,18 @@ _PHRASES = {
 }
 _NUMBERS = ["five", "ten", "fifteen", "twenty", "twenty five", "thirty", "thirty five", "forty",
             "forty five", "fifty", "sixty", "seventy", "eighty", "ninety", "one", "two", "three", "four"]
-_CHATTER = """yes no okay ok thanks thank you good great fine looks the a is it that this we are i you can
-could pass me drill screw patient stable how what time nice work everyone done think let about doing today
-hold need more here there wait minute please now hello sorry just so well very much""".split()
+#: Anatomy of the default grammar: the structures of the paper's tables and the common organs and
+#: bones. The whole vocabulary (~230 prompts) makes decoding several times slower and less accurate.
+SPEECH_PROMPTS = (
+    "liver", "spleen", "heart", "stomach", "pancreas", "gallbladder", "urinary bladder", "colon", "aorta",
+    "esophagus", "trachea", "sternum", "sacrum", "pelvis", "spinal cord", "lungs", "left lung",
+    "right lung", "kidneys", "left kidney", "right kidney", "ribs", "left ribs", "right ribs",
+    "vertebrae", "cervical vertebrae", "thoracic vertebrae", "lumbar vertebrae",
+    "upper thoracic vertebrae", "lower thoracic vertebrae", "upper lumbar vertebrae",
+    "lower lumbar vertebrae", "l1 vertebra", "l2 vertebra", "l3 vertebra", "l4 vertebra", "l5 vertebra",
+    "t11 vertebra", "t12 vertebra", "left femur", "right femur", "left hip", "right hip", "left scapula",
+    "right scapula", "left clavicle", "right clavicle", "left lower lobe", "right lower lobe",
+)
 
 
 @runtime_checkable
@@ -138,7 +150,7 @@ def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[
     Parameters
     ----------
     prompts : sequence of str, optional
-        Anatomy prompts; default `fluorotwin.anatomy.known_prompts()`.
+        Anatomy prompts; default `SPEECH_PROMPTS` (any of `fluorotwin.anatomy.known_prompts()` work).
     known_words : iterable of str, optional
         Words the recognizer can pronounce; prompts with other words are left out. Default: no filter.
 
@@ -147,7 +159,7 @@ def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[
     str
         A JSGF V1.0 grammar whose public rule is ``<utterance>``.
     """
-    spoken = sorted({_spoken(p) for p in (anatomy.known_prompts() if prompts is None else prompts)})
+    spoken = sorted({_spoken(p) for p in (SPEECH_PROMPTS if prompts is None else prompts)})
     if known_words is not None:
         known = set(known_words)
         spoken = [p for p in spoken if set(p.split()) <= known]
@@ -169,7 +181,6 @@ def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[
         f"<unit> = {rules['unit']};",
         f"<number> = {_alternatives(_NUMBERS)};",
         f"<anatomy> = {_alternatives(spoken)};",
-        f"<chatter> = {_alternatives(_CHATTER)};",
     ]) + "\n"
 
 

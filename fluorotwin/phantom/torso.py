@@ -484,7 +484,8 @@ class _Outline:
         return np.array([-xmax, ymin, self.z_bottom]), np.array([xmax, ymax, self.kz[-1]])
 
 
-def _paint_outline(cv: _Canvas, outline: _Outline, fat: float, cavity_z: tuple[float, float]) -> np.ndarray:
+def _paint_outline(cv: _Canvas, outline: _Outline, fat: Callable[[np.ndarray], np.ndarray],
+                   cavity_z: tuple[float, float]) -> np.ndarray:
     """Fat, muscle and visceral-fat HU inside the outline, slab by slab; returns the 'deep' mask.
 
     A superellipse |x/a|^n + |(y - yc)/b|^n <= 1 is, per row (j, k), the interval |x| <= X(j, k): the
@@ -501,7 +502,8 @@ def _paint_outline(cv: _Canvas, outline: _Outline, fat: float, cavity_z: tuple[f
         a, yc, b, n = outline.trunk(z)
         x0, tyc, rx, ry = outline.thighs(z)
         level = np.zeros((cv.shape[0], cv.shape[1], len(z)), dtype=np.uint8)
-        for shrink in (0.0, fat, fat + 12.0):
+        fat_z = fat(z)
+        for shrink in (np.zeros_like(z), fat_z, fat_z + 12.0):
             an, bn = np.maximum(a - shrink, 1e-6), np.maximum(b - shrink, 1e-6)
             t = 1.0 - (np.abs(y[:, None] - yc[None, :]) / bn[None, :]) ** n[None, :]  # (J, K)
             x_trunk = np.where(t > 0, an[None, :] * np.clip(t, 0, 1) ** (1.0 / n[None, :]), -1.0)
@@ -564,16 +566,18 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     knots = [
         (c7_top + 8, 62 * ws + extra, yb["C7"] - 70 - extra, yb["C7"] + 62 + extra, 2.2),
         (zb["T1"], 125 * ws + extra, yb["T1"] - 88 - extra, yb["T1"] + 72 + extra, 2.6),
-        (zb["T2"], 178 * ws + extra, st_y(z_j) - 22 - extra, yb["T2"] + 78 + extra, 3.2),
-        (zb["T4"], 176 * ws + extra, st_y(zb["T4"] - 30) - 24 - extra, yb["T4"] + 84 + extra, 3.0),
-        (zb["T7"], 166 * ws + extra, st_y(zb["T7"] - 40) - 26 - extra, yb["T7"] + 80 + extra, 2.6),
-        (zb["T10"], 160 * ws + extra, st_y(z_tip) - 30 - extra, yb["T10"] + 76 + extra, 2.5),
-        (zb["L1"], 152 * ws + extra * 1.3, yb["L1"] - 150 * ds - extra * 1.6, yb["L1"] + 80 + extra, 2.5),
+        (zb["T2"], 165 * ws + extra * 0.5, st_y(z_j) - 20 - extra * 0.5, yb["T2"] + 76 + extra * 0.5, 2.7),
+        (zb["T4"], 150 * ws + extra * 0.5, st_y(zb["T4"] - 30) - 22 - extra * 0.5, yb["T4"] + 80 + extra * 0.5,
+         2.5),
+        (zb["T7"], 147 * ws + extra * 0.5, st_y(zb["T7"] - 40) - 24 - extra * 0.5, yb["T7"] + 76 + extra * 0.5,
+         2.4),
+        (zb["T10"], 150 * ws + extra * 0.7, st_y(z_tip) - 28 - extra * 0.7, yb["T10"] + 74 + extra * 0.7, 2.4),
+        (zb["L1"], 148 * ws + extra * 1.3, yb["L1"] - 150 * ds - extra * 1.6, yb["L1"] + 80 + extra, 2.5),
         (zb["L3"], 148 * ws + extra * 1.4, yb["L3"] - 160 * ds - extra * 1.8, yb["L3"] + 86 + extra, 2.6),
         (zb["L5"], 158 * ws + extra * 1.3, yb["L5"] - 158 * ds - extra * 1.6, yb["L5"] + 86 + extra, 2.6),
         (hip[2] + 60 * hs, 170 * ws + extra, hip[1] - 98 * ds - extra * 1.3, s1_top[1] + 105 + extra, 2.6),
-        (hip[2], 182 * ws + extra, hip[1] - 78 * ds - extra, hip[1] + 150 * ds + extra * 1.2, 2.6),
-        (crotch, 175 * ws + extra, hip[1] - 62 * ds - extra, hip[1] + 138 * ds + extra, 2.4),
+        (hip[2], 180 * ws + extra, hip[1] - 78 * ds - extra, hip[1] + 145 * ds + extra * 1.2, 2.6),
+        (crotch, 168 * ws + extra, hip[1] - 62 * ds - extra, hip[1] + 128 * ds + extra, 2.4),
     ]
     thigh = (hip_x + 20 * ws, hip[1] + 14, 86 * ws + extra * 0.8, 84 * ds + extra * 0.8)
     outline = _Outline(knots, crotch, thigh, 0.14, z_mid_femur - 10)
@@ -599,7 +603,14 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
             out.append(dome[2] - 72 * ((x - dome[0]) / (110 * ws)) ** 2 - 55 * ((y - dome[1]) / (95 * ds)) ** 2)
         return np.maximum(out[0], out[1])
 
-    deep = _paint_outline(cv, outline, body.fat, (hip[2] - 15, dome_r[2]))
+    # Subcutaneous fat: thin over the chest, thickest over the hips and buttocks.
+    fat_knots = ([z_mid_femur, crotch, hip[2], zb["L3"], zb["T12"], zb["T7"], c7_top],
+                 np.array([0.8, 1.2, 1.25, 1.0, 0.75, 0.5, 0.45]) * body.fat)
+
+    def fat_at(z: np.ndarray) -> np.ndarray:
+        return np.interp(z, *fat_knots)
+
+    deep = _paint_outline(cv, outline, fat_at, (crotch + 10, dome_r[2]))
 
     def world(hit: _Hit) -> np.ndarray:
         return cv.world(hit.idx)
@@ -693,7 +704,7 @@ def _paint_ribs(cv: _Canvas, ribs: dict, step: float) -> None:
         a, b = (3.5, 7.0) if n == 1 else (5.5, 3.2) if n < 11 else (4.5, 3.0)
         curve = _Curve.through(rib["control"], a, b, [0, 0, 1], step)
         hit = _tube(cv, curve)
-        cv.paint(f"rib_{'left' if side == 1 else 'right'}_{n}", hit, _bone_hu(hit, 1.3, 1000.0, 220.0, cv.h))
+        cv.paint(f"rib_{'left' if side == 1 else 'right'}_{n}", hit, _bone_hu(hit, 1.6, 1300.0, 320.0, cv.h))
         if n <= 10:
             end = rib["end"]
             direction = curve.tangent[-1]
@@ -740,14 +751,21 @@ def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tupl
     zz = z[0, 0]
     # Inner wall of the cage: the rib ellipses less ~14 mm (rib + intercostal muscle), narrowing to
     # the apex above rib 1.
-    a = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_a, 18.0]) - 14
-    b = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_b, 20.0]) - 12
+    a = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_a, 16.0]) - 8
+    b = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_b, 18.0]) - 7
     yc = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_yc, cage_yc[-1] + 20])
     in_cage = (x / a) ** 2 + ((y - yc) / b) ** 2 <= 1.0
     above = z > diaphragm(x, y) + 1.0
     spine_y = spine.y_at(zz)[None, None, :]
-    mediastinum = (np.abs(x - 6.0) < 24.0) & (y < spine_y + 10)
-    near_spine = (np.abs(x) < 30.0) & (y > spine_y - 25)
+    # Mediastinum: a rounded midline band in front of the spine (trachea and great vessels above, the
+    # heart's own shape below), narrowing posteriorly; the paravertebral gutters stay lung.
+    t_arch = np.clip((zz - v["T8"].center[2]) / max(v["T2"].center[2] - v["T8"].center[2], 1.0), 0, 1)
+    half = (26.0 + 10.0 * np.sin(np.pi * t_arch))[None, None, :]
+    front = np.asarray([st_y(float(q)) for q in zz])[None, None, :]
+    depth = np.clip((y - front) / np.maximum(spine_y - front, 1.0), 0, 1)
+    mediastinum = np.abs(x - 5.0) < half * (1.0 - 0.35 * depth**2)
+    mediastinum &= y < spine_y + 5
+    near_spine = (np.abs(x) < 24.0) & (y > spine_y - 22)
     lung = in_cage & above & ~mediastinum & ~near_spine & (z < apex_z)
     # Oblique fissure: from the posterior chest at T4/T5 to the anterior 6th costochondral junction.
     p_post = np.array([spine.y_at(v["T4"].center[2]) + 25, (v["T4"].center[2] + v["T5"].center[2]) / 2])
@@ -819,9 +837,13 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
     curve = _Curve.through(ctrl, radii, radii, [0, 0, 1], step)
     hit = _tube(cv, curve)
     # Gas where the colon is anterior/superior (transverse, flexures), stool elsewhere.
+    # Supine: gas rises to the anterior (-y) half of the lumen, mostly in the transverse colon and the
+    # flexures; stool elsewhere.
     frac = hit.param / max(len(curve.points) - 1, 1)
-    gas = np.where((frac > 0.22) & (frac < 0.58), -820.0, -180.0).astype(np.float32)
-    cv.paint("colon", hit, gas, in_deep(hit))
+    anterior = world(hit)[:, 1] < curve.points[hit.param, 1]
+    gas = ((frac > 0.22) & (frac < 0.62) & anterior) | ((frac > 0.05) & (frac < 0.2) & anterior & (hit.rho < 0.6))
+    hu = np.where(gas, -850.0, -150.0).astype(np.float32)
+    cv.paint("colon", hit, hu, in_deep(hit))
 
 
 # ---------------------------------------------------------------------------------------------- organs
@@ -1015,7 +1037,7 @@ def _paint_sacrum(cv: _Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, s1_fr
     down = sacral_dir
     ctrl = [s1_top - down * 2, s1_top + down * 30 * hs, s1_top + down * 60 * hs + np.array([0, 6, 0]),
             s1_top + down * 88 * hs + np.array([0, 4, -4]), s1_top + down * 110 * hs + np.array([0, -6, -14])]
-    half_width = np.array([52, 50, 38, 22, 9]) * ws * body.pelvis
+    half_width = np.array([52, 46, 33, 19, 8]) * ws * body.pelvis
     half_thick = np.array([19, 16, 12, 8, 4.5])
     curve = _Curve.through(ctrl, half_width, half_thick, [1, 0, 0], step)
     hit = _tube(cv, curve, n=3.0)
@@ -1045,7 +1067,7 @@ def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np
     lengths = np.linalg.norm(to_target, axis=1)
     mid = crest + to_target * 0.5
     ref = to_target / lengths[:, None]
-    wing = _Curve.through(mid, lengths * 0.5 + 4, 4.2, ref, step)
+    wing = _Curve.through(mid, lengths * 0.5 + 4, 5.0, ref, step)
     hits.append(_tube(cv, wing, n=4.0))
     rim = _Curve.through(crest, 6.5, 6.5, [0, 0, 1], step)
     hits.append(_tube(cv, rim))

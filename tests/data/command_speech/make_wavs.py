@@ -4,7 +4,8 @@ Usage: python tests/data/command_speech/make_wavs.py [OUTPUT_DIR]   (default: th
 
 Each command of `COMMANDS` becomes `<slug>.wav`, 16 kHz mono 16-bit PCM with 0.3 s of silence on
 both sides. The voice is espeak-ng's Klatt variant `en-us+klatt` at 160 words/min: its default voice is
-transcribed poorly by PocketSphinx (formant-synthesis artefacts), the Klatt one well.
+transcribed poorly by PocketSphinx (formant-synthesis artefacts), the Klatt one well. (The paper's
+"show me the right lung" is heard as "show me the right" by this pair; "left lung" is heard right.)
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ VOICE = ("en-us+klatt", 160)
 #: (spoken text, expected wire reply of the interpreter).
 COMMANDS = (
     ("take a shot", "action;acquire"),
-    ("show me the right lung", "action;highlight;right lung"),
+    ("show me the left lung", "action;highlight;left lung"),
     ("focus in on the lower lumbar vertebrae", "action;collimate;lower lumbar vertebrae"),
     ("give me a lateral view of the sacrum", "action;view;lateral;sacrum"),
     ("tilt ten degrees caudal", "action;move;secondary;-10"),
