@@ -157,12 +157,15 @@ def main() -> None:
         return
 
     torch.manual_seed(0)
-    scale = 0.4 if args.smoke else 1.0
+    scale = 0.25 if args.smoke else 1.0
     processes = args.processes or (1 if args.smoke else 5)
-    min_run = 0.05 if args.smoke else 0.3
+    min_run = 0.01 if args.smoke else 0.3
     rows = []
     print(f"{'case':<18}{'variant':<24}{'ms':>10}{'IQR ms':>9}{'voxel-view/s':>14}{'vs ref':>8}{'kept':>10}")
-    for spacing, views_list in ((3.0, (2, 3, 5)), (1.0, (2, 3, 5) if not args.smoke else (5,))):
+    for spacing, views_list in (
+        (3.0, (2, 3, 5) if not args.smoke else (5,)),
+        (1.0, (2, 3, 5) if not args.smoke else (5,)),
+    ):
         for n in views_list:
             lg, cams, g = workload(spacing, n, 1, scale=scale)
             ref_ms = None
@@ -236,7 +239,7 @@ def main() -> None:
     speedup_ref = per_process[0]["reference_3mm_n5"] / per_process[0]["3mm_n5"]
     memory = {}
     mem_variants = ["hierarchical (numba)", "dense (numba)"] if numba_available() else []
-    for variant in [*mem_variants, "hierarchical (torch)"]:
+    for variant in [*mem_variants, "hierarchical (torch)"][: 1 if args.smoke else None]:
         memory[variant] = run_json_subprocess(
             [
                 "benchmarks/bench_backproject.py",
@@ -252,21 +255,22 @@ def main() -> None:
                 str(scale),
             ]
         )
-    memory["numpy reference (3 mm)"] = run_json_subprocess(
-        [
-            "benchmarks/bench_backproject.py",
-            "--child",
-            "memory",
-            "--variant",
-            "numpy reference",
-            "--spacing",
-            "3",
-            "--views",
-            "5",
-            "--scale",
-            str(scale),
-        ]
-    )
+    if not args.smoke:
+        memory["numpy reference (3 mm)"] = run_json_subprocess(
+            [
+                "benchmarks/bench_backproject.py",
+                "--child",
+                "memory",
+                "--variant",
+                "numpy reference",
+                "--spacing",
+                "3",
+                "--views",
+                "5",
+                "--scale",
+                str(scale),
+            ]
+        )
     print()
     print(f"reference / hierarchical, 3 mm n=5: {speedup_ref:.1f}x   (target >= 50x; process 0)")
     print(

@@ -3,7 +3,7 @@
 fluorotwin's `Segmenter` protocol is one call, `segmenter(view, prompts) -> (len(prompts), h, w)` logits
 (probability = sigmoid; positive = logit > 0), at the image's resolution or a lower one over the same
 detector area. Real models read `view.image`. This example writes a tiny image-based "model" (bone is
-bright in a DRR: threshold the brightest pixels near the image's vertical midline as "vertebrae"),
+bright in a DRR: in each row, the brightest pixels near the image's vertical midline are "vertebrae"),
 validates it with `check_segmenter`, and lets the digital twin fuse it over three views.
 
     python examples/custom_segmenter.py
@@ -26,10 +26,14 @@ from fluorotwin.views import View
 
 
 class BrightSpine:
-    """A class-style segmenter: knows one prompt, "vertebrae", and reads the image's pixels."""
+    """A class-style segmenter: knows one prompt, "vertebrae", and reads the image's pixels.
 
-    def __init__(self, quantile: float = 0.9, band: float = 0.15) -> None:
-        self.quantile = quantile  # the brightest 10 % of the central band
+    In each image row, the pixels of a central band brighter than that row's `quantile` of the band are
+    called spine: in an AP-ish view of the lumbar spine the vertebrae are the brightest part of each row.
+    """
+
+    def __init__(self, quantile: float = 0.5, band: float = 0.12) -> None:
+        self.quantile = quantile
         self.band = band  # half-width of the central band, as a fraction of the image width
 
     def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
@@ -37,7 +41,7 @@ class BrightSpine:
         w = image.shape[-1]
         columns = (torch.arange(w) + 0.5) / w
         central = (columns - 0.5).abs() < self.band
-        threshold = torch.quantile(image[:, central], self.quantile)
+        threshold = torch.quantile(image[:, central], self.quantile, dim=1, keepdim=True)  # per row
         scale = 20.0 / (image.max() - image.min()).clamp_min(1e-6)  # about ±10 logits over the image
         logits = torch.where(central, (image - threshold) * scale, torch.full_like(image, -10.0))
         out = [logits if p == "vertebrae" else torch.full_like(image, -10.0) for p in prompts]
@@ -63,7 +67,7 @@ def main(argv: list[str] | None = None) -> float:
     phantom = torso(seed=0, spacing_mm=spacing)
     isocenter = tuple(phantom.centroid("lumbar vertebrae").tolist())
     twin = DigitalTwin(model)
-    for i, (alpha, beta) in enumerate(((0.0, 0.0), (90.0, 0.0), (45.0, 10.0))):
+    for i, (alpha, beta) in enumerate(((0.0, 0.0), (35.0, 0.0), (-35.0, 0.0))):  # the spine stays central
         pose = LOOP_X.replace(pixels=(pixels, pixels), alpha=alpha, beta=beta, isocenter=isocenter)
         camera = pose.camera()
         twin.add(View(phantom.drr(camera), camera, view_id=f"view {i}", pose=pose))

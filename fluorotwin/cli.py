@@ -62,6 +62,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     result = run_demo(_output(args.output), prompts=args.prompts, seed=args.seed, device=_device(args.device),
                       severity=args.severity, image_size=args.image_size, spacing_mm=args.spacing_mm,
+                      grid_mm=args.grid_mm,
                       figure=not args.no_figure, show_progress=not args.quiet)
     print(format_table(result.rows))
     print(f"{len(result.rows)} prompts localized in {result.seconds:.1f} s (one fused pass, {args.device})")
@@ -92,7 +93,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     out = _output(args.output)
     _device(args.device)
     summary = []
-    for script in progress(scripts, desc="benchmarks", enabled=not args.quiet):
+    for script in scripts:
         json_path = out / f"{script.stem}.json"
         # The benchmark scripts' shared interface: --smoke (CI size) and --json PATH; --device goes to
         # the scripts that declare it (a kernel benchmark may time every device it finds).
@@ -105,7 +106,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(f"## {script.stem}", flush=True)
         # Stream the benchmark's table as it is printed (a full run takes minutes); keep the tail for errors.
         tail: collections.deque[str] = collections.deque(maxlen=20)
-        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as process:
+        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True) as process:
             for line in process.stdout:
                 print(line.rstrip(), flush=True)
                 if line.strip():
@@ -195,19 +197,31 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
 # ---------------------------------------------------------------------------------------------- command
 def _cmd_command(args: argparse.Namespace) -> int:
-    from .demo import run_command_session
+    from .command import OpenAIInterpreter, run_session, simulated_assistant
 
     if args.model and not args.llm_url:
         raise CliError("--model needs --llm-url (the OpenAI-compatible endpoint, e.g. http://localhost:8000/v1)")
-    api_key = os.environ.get(args.api_key_env) if args.api_key_env else None
-    lines = None
+    _device(args.device)
+    out = _output(args.output)
+    lines: list[str] | None = None
     if args.script:
         script = Path(args.script)
         if not script.is_file():
             raise CliError(f"--script {args.script}: no such file")
-        lines = [line for line in script.read_text().splitlines() if line.strip()]
-    run_command_session(_output(args.output), llm_url=args.llm_url, model=args.model, api_key=api_key,
-                        seed=args.seed, device=_device(args.device), lines=lines)
+        lines = script.read_text().splitlines()
+    interpreter = None
+    if args.llm_url:
+        api_key = os.environ.get(args.api_key_env) if args.api_key_env else None
+        interpreter = OpenAIInterpreter(args.llm_url, args.model or "gpt-4o", api_key=api_key)
+    assistant = simulated_assistant(interpreter, seed=args.seed, severity=args.severity,
+                                    image_size=(args.image_size, args.image_size))
+    if lines is None:
+        print(f"fluorotwin command ({assistant.interpreter!r}, simulated Loop-X over the torso phantom): one "
+              f"command a line, e.g. 'acquire', 'rotate 30 degrees LAO', 'collimate on the liver'; 'quit' "
+              f"ends. Images go to {out}/", file=sys.stderr)
+    results = run_session(assistant, lines if lines is not None else sys.stdin, out)
+    failed = sum(not r.ok for r in results)
+    print(f"{len(results)} commands, {failed} not done; images in {out}/")
     return 0
 
 
@@ -233,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="segmentation error strength of the oracle (0 = exact masks; default: 0)")
     demo.add_argument("--image-size", type=int, default=256, help="image side in pixels (default: 256)")
     demo.add_argument("--spacing-mm", type=float, default=3.0, help="phantom voxel size in mm (default: 3)")
+    demo.add_argument("--grid-mm", type=float, default=3.0,
+                      help="voxel size of the twin's fusion grid in mm (default: 3, the paper's)")
     demo.add_argument("--no-figure", action="store_true", help="skip the figure (no matplotlib needed)")
     demo.set_defaults(func=_cmd_demo)
 
@@ -280,10 +296,13 @@ def build_parser() -> argparse.ArgumentParser:
     _common(command, "command_output")
     command.add_argument("--llm-url", metavar="URL", help="OpenAI-compatible endpoint (default: the embedded "
                                                            "rule-based interpreter)")
-    command.add_argument("--model", help="model name at --llm-url")
+    command.add_argument("--model", help="model name at --llm-url (default: gpt-4o)")
     command.add_argument("--api-key-env", metavar="VAR", default="OPENAI_API_KEY",
                          help="environment variable holding the API key (default: OPENAI_API_KEY)")
     command.add_argument("--script", metavar="FILE", help="read commands from FILE instead of the terminal")
+    command.add_argument("--severity", type=float, default=0.0, help="oracle segmentation error (default: 0)")
+    command.add_argument("--image-size", type=int, default=128,
+                         help="acquired image side, pixels (default: 128)")
     command.set_defaults(func=_cmd_command)
     return parser
 

@@ -102,6 +102,7 @@ def run_demo(
     severity: float = 0.0,
     image_size: int = 256,
     spacing_mm: float = 3.0,
+    grid_mm: float = 3.0,
     figure: bool = True,
     show_progress: bool = True,
 ) -> DemoResult:
@@ -122,7 +123,9 @@ def run_demo(
     image_size : int
         Detector pixels per side (the Loop-X panel, 432 mm, read out at this size).
     spacing_mm : float
-        Phantom voxel size.
+        Phantom voxel size, mm.
+    grid_mm : float
+        Voxel size of the twin's fusion grid, mm (the paper's 3 mm by default).
     figure : bool
         Draw the figure (needs matplotlib, the `viz` extra).
 
@@ -146,7 +149,7 @@ def run_demo(
     isocenter = tuple(centroids.mean(0).tolist())
     preset = LOOP_X.replace(pixels=(image_size, image_size), isocenter=isocenter)
     segmenter = OracleSegmenter(phantom, severity=severity, seed=seed, device=device)
-    twin = DigitalTwin(segmenter, device=device)
+    twin = DigitalTwin(segmenter, spacing_mm=grid_mm, device=device)
     views = []
     for i, (name, alpha, beta) in enumerate(progress(SEQUENCE, desc="acquire", enabled=show_progress)):
         pose = preset.replace(alpha=alpha, beta=beta)

@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy import ndimage
 
 from .geometry.camera import Camera
@@ -72,7 +71,8 @@ PAPER_TABLE1: dict[str, tuple[float, float, float, float]] = {
     "Left gluteus minimus": (0.38, 0.23, 45.63, 44.00), "Left gluteus maximus": (0.35, 0.21, 72.05, 36.12),
     "Sacrum": (0.35, 0.19, 62.85, 63.14), "Upper thoracic vertebrae": (0.35, 0.22, 141.87, 66.56),
     "Urinary bladder": (0.34, 0.16, 37.76, 30.95), "Heart": (0.33, 0.19, 58.55, 24.90),
-    "Left gluteus medius": (0.32, 0.19, 72.97, 61.26), "Lower thoracic vertebrae": (0.27, 0.19, 159.99, 63.95),
+    "Left gluteus medius": (0.32, 0.19, 72.97, 61.26),
+    "Lower thoracic vertebrae": (0.27, 0.19, 159.99, 63.95),
     "L5 vertebra bone": (0.25, 0.25, 50.71, 48.80), "Right clavicle bone": (0.25, 0.20, 46.99, 59.10),
     "L3 vertebra bone": (0.21, 0.21, 53.86, 41.80), "Right kidney": (0.19, 0.09, 51.06, 23.15),
     "Right gluteus minimus": (0.19, 0.19, 62.42, 41.89), "Left clavicle bone": (0.17, 0.18, 33.27, 24.40),
@@ -196,7 +196,8 @@ def build_scene(
     """
     prompts = check_prompts(prompts)
     if len(prompts) > 64:
-        raise ValueError(f"prompts: a scene packs positives of up to 64 prompts in one word, got {len(prompts)}")
+        raise ValueError(f"prompts: a scene packs positives of up to 64 prompts in one word, "
+                         f"got {len(prompts)}")
     grid = phantom.grid
     _axis_aligned(grid)
     maps, cameras = [], []
@@ -212,7 +213,8 @@ def build_scene(
         mask = phantom.mask(prompt)
         mask = mask.cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
         if mask.shape != grid.shape:
-            raise ValueError(f"phantom.mask({prompt!r}): expected the grid's shape {grid.shape}, got {mask.shape}")
+            raise ValueError(f"phantom.mask({prompt!r}): expected the grid's shape {grid.shape}, "
+                             f"got {mask.shape}")
         gt.append(np.packbits(mask.astype(bool).reshape(-1)))
     return Scene(name, grid, cameras, [v.view_id for v in views], prompts, logits, np.stack(gt),
                  positive_centroid(logits.astype(np.float32)))
@@ -257,7 +259,7 @@ class _Cached:
 
 
 def _bilinear(maps: np.ndarray, channel: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear samples of maps[channel] (C, h, w) at pixels (u, v): align_corners=False, border replicated."""
+    """Bilinear samples of maps[channel] (C, h, w) at pixels (u, v), align_corners=False, edges replicated."""
     _, h, w = maps.shape
     x = np.clip(u - 0.5, 0, w - 1)
     y = np.clip(v - 0.5, 0, h - 1)
@@ -621,8 +623,7 @@ class ProtocolResult:
         for prompt, d in self.single.items():
             dice = d["dice"][np.isfinite(d["dice"])]
             err = d["centroid_error_2d"][np.isfinite(d["centroid_error_2d"])]
-            out[prompt] = (float(dice.mean()) if dice.size else np.nan, float(dice.std()) if dice.size else np.nan,
-                           float(err.mean()) if err.size else np.nan, float(err.std()) if err.size else np.nan)
+            out[prompt] = (_mean(dice), _std(dice), _mean(err), _std(err))
         return out
 
     def to_dict(self) -> dict:
@@ -719,7 +720,7 @@ def paper_protocol(
     logits_size: int = 128,
     min_dice: float = 0.3,
     min_gt_voxels: int = 10,
-    calibration_views: int = 16,
+    calibration_views: int = 12,
     seed: int = 0,
     executor: Executor | None = None,
     max_workers: int | None = None,
@@ -754,7 +755,8 @@ def paper_protocol(
     min_gt_voxels : int
         A prompt is evaluated on a primary view when that many ground-truth voxels are in its view.
     calibration_views : int
-        With severity "paper": the first this many views of each session calibrate the oracle.
+        With severity "paper": per prompt, the first this many views of each session that show it
+        calibrate the oracle.
     seed : int
         Subsets, views and the oracle's draws.
     executor : Executor, optional
@@ -776,7 +778,8 @@ def paper_protocol(
     if len({c.name for c in configs}) != len(configs):
         raise ValueError(f"configs: expected unique names, got {[c.name for c in configs]}")
     if views is not None and len(views) != len(phantoms):
-        raise ValueError(f"views: expected one sequence of views per phantom ({len(phantoms)}), got {len(views)}")
+        raise ValueError(f"views: expected one sequence of views per phantom ({len(phantoms)}), "
+                         f"got {len(views)}")
     candidates = check_prompts(prompts) if prompts is not None else tuple(PAPER_TABLE1)
 
     scenes, sessions, calibrations, singles = [], [], [], []
@@ -798,8 +801,8 @@ def paper_protocol(
 
     all_prompts = tuple(dict.fromkeys(p for s in scenes for p in s.prompts))
     jobs = []
-    for index, scene in enumerate(scenes):
-        for primary, subs in enumerate(draw_subsets(len(sessions[index]), total_subsets, n_range, seed + index)):
+    for index, session in enumerate(sessions):
+        for primary, subs in enumerate(draw_subsets(len(session), total_subsets, n_range, seed + index)):
             if subs:
                 jobs.append((index, primary, subs))
 
@@ -839,9 +842,17 @@ def paper_protocol(
                           time.perf_counter() - t_start, workers if own else -1)
 
 
+def _mean(x: np.ndarray) -> float:
+    return float(x.mean()) if x.size else np.nan
+
+
+def _std(x: np.ndarray) -> float:
+    return float(x.std()) if x.size else np.nan
+
+
 def _knows(phantom: Any, prompt: str) -> bool:
     try:
-        return bool(np.asarray(phantom.mask(prompt)).any()) if not hasattr(phantom, "has") else phantom.has(prompt)
+        return bool(np.asarray(phantom.mask(prompt)).any())
     except (KeyError, ValueError):
         return False
 
@@ -860,10 +871,11 @@ def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size, cal
     base = OracleSegmenter(phantom, 0.0, seed + index, output_size=size, ground_truth=mode)
     if isinstance(severity, str):
         if severity != "paper":
-            raise ValueError(f"severity: expected 'paper', a number, a mapping or Calibrations, got {severity!r}")
+            raise ValueError(f"severity: expected 'paper', a number, a mapping or Calibrations, "
+                             f"got {severity!r}")
         targets = {p: PAPER_TABLE1.get(p, (0.5,))[0] for p in prompts}
-        cal = calibrate(phantom, prompts, views[:calibration_views], targets, seed=seed + index,
-                        output_size=size, iterations=8, oracle=base)
+        cal = calibrate(phantom, prompts, views, targets, seed=seed + index, output_size=size, iterations=8,
+                        oracle=base, max_views=calibration_views)
         return base.with_severity(cal.severity), cal
     if isinstance(severity, Sequence) and severity and isinstance(severity[0], Calibration):
         cal = severity[index]

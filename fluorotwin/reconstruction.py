@@ -21,14 +21,34 @@ from .geometry._checks import as_tensor, check_finite, check_image_size, check_s
 from .geometry.camera import Camera
 from .grid import VoxelGrid
 
-# Depth (mm, camera z) of the near plane a box is clipped against before projecting: points closer to
-# the source than 1 µm project beyond any detector, so the clipped rectangle is exact unless a ray meets
-# the box only within 1 µm of the source.
+# Depth (mm, the w of `Camera.project`) of the near plane a box is clipped against before projecting, so
+# that no vertex divides by a depth near 0: the rectangle is exact unless a ray meets the box only within
+# 1 µm of the source.
 _NEAR_PLANE_MM = 1e-6
 
-# The 12 edges of a box as pairs of `Box3D.corners()` rows (corner b takes hi along x if b & 4, along y
-# if b & 2, along z if b & 1): the pairs whose indices differ in one bit.
-_BOX_EDGES = tuple((a, a | bit) for a in range(8) for bit in (1, 2, 4) if not a & bit)
+# The 6 faces of a box as cycles of `Box3D.corners()` rows (corner b takes hi along x if b & 4, along y
+# if b & 2, along z if b & 1): x = lo, x = hi, y = lo, y = hi, z = lo, z = hi.
+_BOX_FACES = ((0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5))
+
+
+def _clip_polygon(
+    polygon: list[list[float]], normal: tuple[float, float, float], offset: float
+) -> list[list[float]]:
+    """Sutherland-Hodgman: the part of a convex polygon (vertices in cyclic order) where normal . p +
+    offset >= 0. Points are homogeneous pixel coordinates, an affine image of the world, so cutting
+    edges there cuts the world polygon at the same points."""
+    out: list[list[float]] = []
+    n = len(polygon)
+    for i in range(n):
+        p, q = polygon[i], polygon[(i + 1) % n]
+        fp = normal[0] * p[0] + normal[1] * p[1] + normal[2] * p[2] + offset
+        fq = normal[0] * q[0] + normal[1] * q[1] + normal[2] * q[2] + offset
+        if fp >= 0:
+            out.append(p)
+        if (fp >= 0) != (fq >= 0):
+            t = fp / (fp - fq)
+            out.append([p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1]), p[2] + t * (q[2] - p[2])])
+    return out
 
 
 class EmptyReconstructionError(ValueError):
@@ -88,8 +108,10 @@ class Rect:
     @classmethod
     def from_mask(cls, mask: torch.Tensor) -> Rect:
         """The smallest rectangle covering every True pixel of `mask` (H, W) bool (whole pixels)."""
-        if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or mask.ndim != 2:
+        if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
             raise TypeError(f"mask: expected a (H, W) bool tensor, got {_describe(mask)}")
+        if mask.ndim != 2:
+            raise ValueError(f"mask: expected shape (H, W), got {tuple(mask.shape)}")
         rows = torch.nonzero(mask.any(dim=1)).flatten()
         cols = torch.nonzero(mask.any(dim=0)).flatten()
         if rows.numel() == 0:
@@ -211,8 +233,9 @@ class Box3D:
                     f"{name}: expected shape (3,) (a world point in mm), got {tuple(value.shape)}"
                 )
             check_finite(value, name)
-        hi = hi.to(device=lo.device, dtype=torch.float64)
-        lo = lo.to(torch.float64)
+        # Own copies: the box is immutable, so a caller editing its tensors later must not move it.
+        hi = hi.to(device=lo.device, dtype=torch.float64, copy=True)
+        lo = lo.to(dtype=torch.float64, copy=True)
         if not bool((hi >= lo).all()):
             raise ValueError(f"hi: expected every coordinate >= lo = {lo.tolist()}, got {hi.tolist()}")
         object.__setattr__(self, "lo", lo)
@@ -305,21 +328,30 @@ class Box3D:
 
     # ----------------------------------------------------------------------------------- projection
     def project(self, camera: Camera) -> Rect:
-        """The tight rectangle (pixels) of the box's perspective image, clipped to the detector.
+        """The tight rectangle (pixels) of the part of the box's perspective image that falls on the detector.
 
-        The box is clipped to the half-space in front of the source (camera z >= 1 µm) before its
-        vertices are projected: the image of a convex solid in front of the source is the convex hull of
-        its vertices' images, so the rectangle is exact. A box entirely behind the source, or whose image
-        misses the image area, gives ``Rect.empty()``; a box with the source strictly inside it covers
-        the whole image, ``Rect(0, 0, W, H)``. An empty box gives ``Rect.empty()``.
+        Exactly: the bounding rectangle of the pixels (u, v) of the image area whose ray from the source
+        meets the box at a depth of at least 1 µm. Each of the box's six faces is clipped against the
+        visible frustum (depth >= 1 µm, 0 <= u <= W, 0 <= v <= H, five half-spaces that are linear in the
+        homogeneous pixel coordinates (u·w, v·w, w) = P (x, 1)) and the clipped vertices are projected.
+        Clipping before taking the rectangle matters for oblique views: the image of a long thin box can
+        be a diagonal band whose own bounding rectangle overlaps the image although the band misses it.
+
+        So: a box entirely behind the source, or whose image misses the image area, gives
+        ``Rect.empty()``; a box with the source strictly inside it covers the whole image,
+        ``Rect(0, 0, W, H)``; a box straddling the source plane projects to an unbounded region, whose
+        rectangle reaches the image border on that side. An empty box gives ``Rect.empty()``. Mirrored
+        cameras (negative K[0, 0] or K[1, 1]) and any image size need nothing special: u and v are those
+        of `camera.project`.
 
         Parameters
         ----------
-        camera : Camera, unbatched
+        camera : Camera, unbatched, on any device (the few numbers involved are computed on the CPU)
 
         Returns
         -------
-        Rect, pixels, within [0, W) x [0, H).
+        Rect, pixels (column, row), within [0, W] x [0, H]; ``Rect.empty()`` when the visible part has
+        no area.
         """
         if not isinstance(camera, Camera):
             raise TypeError(f"camera: expected a Camera, got {type(camera).__name__}")
@@ -329,28 +361,36 @@ class Box3D:
             )
         if self.is_empty:
             return Rect.empty()
-        source = camera.center.to(device="cpu", dtype=torch.float64)
-        lo, hi = self.lo.cpu(), self.hi.cpu()
-        if bool(((source > lo) & (source < hi)).all()):
-            return Rect.image(camera.image_size)
-        camera_from_world = camera.camera_from_world.to(device="cpu", dtype=torch.float64)
-        corners = Box3D(lo, hi).corners()
-        in_camera = corners @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
-        depth = in_camera[:, 2]
-        front = depth >= _NEAR_PLANE_MM
-        vertices = [in_camera[front]]
-        for a, b in _BOX_EDGES:
-            if bool(front[a]) != bool(front[b]):
-                t = (_NEAR_PLANE_MM - depth[a]) / (depth[b] - depth[a])
-                vertices.append((in_camera[a] + t * (in_camera[b] - in_camera[a]))[None])
-        points = torch.cat(vertices)
-        if points.shape[0] == 0:
+        h, w = camera.image_size
+        projection = camera.projection_matrix.to(device="cpu", dtype=torch.float64)
+        corners = Box3D(self.lo.cpu(), self.hi.cpu()).corners()
+        homogeneous = (corners @ projection[:, :3].T + projection[:, 3]).tolist()
+        # The visible frustum as half-spaces a . (u·w, v·w, w) + c >= 0.
+        frustum = (
+            ((0.0, 0.0, 1.0), -_NEAR_PLANE_MM),
+            ((1.0, 0.0, 0.0), 0.0),
+            ((-1.0, 0.0, float(w)), 0.0),
+            ((0.0, 1.0, 0.0), 0.0),
+            ((0.0, -1.0, float(h)), 0.0),
+        )
+        us: list[float] = []
+        vs: list[float] = []
+        for face in _BOX_FACES:
+            polygon = [homogeneous[b] for b in face]
+            for normal, offset in frustum:
+                polygon = _clip_polygon(polygon, normal, offset)
+                if not polygon:
+                    break
+            for x, y, depth in polygon:
+                us.append(x / depth)
+                vs.append(y / depth)
+        if not us:
             return Rect.empty()
-        homogeneous = points @ camera.intrinsic.to(device="cpu", dtype=torch.float64).T
-        uv = homogeneous[:, :2] / homogeneous[:, 2:]
-        lower, upper = uv.min(0).values, uv.max(0).values
-        rect = Rect(float(lower[0]), float(lower[1]), float(upper[0]), float(upper[1]))
-        return rect.clip(camera.image_size)
+        # Clipped vertices lie in [0, W] x [0, H] up to rounding of the last bit.
+        u0, u1 = min(max(min(us), 0.0), w), min(max(max(us), 0.0), w)
+        v0, v1 = min(max(min(vs), 0.0), h), min(max(max(vs), 0.0), h)
+        rect = Rect(u0, v0, u1, v1)
+        return Rect.empty() if rect.is_empty else rect
 
     def __repr__(self) -> str:
         lo = [round(v, 2) for v in self.lo.tolist()]
@@ -458,6 +498,8 @@ class Reconstruction:
                     f"score: expected a tensor of grid shape {grid.shape}, got {_describe(score)}"
                 )
             values = score.reshape(-1).to(mask.device)[voxels].to(torch.float32)
+            if not bool(((values >= 0) & (values <= 1)).all()):
+                raise ValueError("score: expected values in [0, 1] at the True voxels of mask (NaN is not)")
         return cls(grid, voxels, values, prompt=prompt, view_ids=view_ids)
 
     # ----------------------------------------------------------------------------------- basics

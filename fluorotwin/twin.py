@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from .geometry.camera import Camera
 from .geometry.carm import LOOP_X, CArmPose
 from .grid import VoxelGrid
-from .reconstruction import Box3D, EmptyReconstructionError, Fallback2D, Rect, Reconstruction, localize_2d
+from .reconstruction import Box3D, EmptyReconstructionError, Fallback2D, Reconstruction, Rect, localize_2d
 from .segment.protocol import check_prompts, logits_camera, validate_logits
 from .views import View, select_views
 
@@ -127,11 +127,14 @@ def config_from(rule: str | FusionConfig) -> FusionConfig:
             return CONFIGS[rule]
         if rule in ("mean", "vote"):
             return FusionConfig(rule, rule=rule)
-    raise ValueError(f"rule: expected a FusionConfig or one of {sorted(CONFIGS) + ['mean', 'vote']}, got {rule!r}")
+    names = [*sorted(CONFIGS), "best", "mean", "vote"]
+    raise ValueError(f"rule: expected a FusionConfig or one of {names}, got {rule!r}")
 
 
 # ============================================================================================ post-processing
-def sample_logits(logits: torch.Tensor, camera: Camera, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_logits(
+    logits: torch.Tensor, camera: Camera, points: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Logits of one view at world points, and whether the view sees them.
 
     Parameters
@@ -167,7 +170,9 @@ def consensus_weights(probabilities: torch.Tensor, seen: torch.Tensor, gamma: fl
     return (positive / seeing) ** gamma
 
 
-def weighted_box(points: torch.Tensor, weights: torch.Tensor, trim: float | None, half: torch.Tensor) -> Box3D:
+def weighted_box(
+    points: torch.Tensor, weights: torch.Tensor, trim: float | None, half: torch.Tensor
+) -> Box3D:
     """Box of weighted points (N, 3) mm: full extent, or the (trim, 1 - trim) weighted quantiles per axis.
 
     `half` (3,) mm is added on each side (half a voxel: boxes cover voxel faces, not centres).
@@ -311,8 +316,8 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
         rays = [(cam, positive_centroid_uv(lg)) for lg, cam in zip(logits, cameras)]
         rays = [cam.to(dtype=torch.float64, device="cpu").rays(uv) for cam, uv in rays if uv is not None]
         if len(rays) >= 2:
-            point = triangulate(np.stack([o.numpy() for o, _ in rays]), np.stack([d.numpy() for _, d in rays]),
-                                reject_mm=config.reject_mm)
+            origins = np.stack([o.numpy() for o, _ in rays])
+            point = triangulate(origins, np.stack([d.numpy() for _, d in rays]), reject_mm=config.reject_mm)
             if point is not None:
                 centroid = torch.from_numpy(point)
     half = 0.5 * keep.grid.world_from_index[:3, :3].abs().sum(1)
@@ -417,7 +422,8 @@ class DigitalTwin:
         device: torch.device | str | None = None,
     ) -> None:
         if not callable(segmenter):
-            raise TypeError(f"segmenter: expected a Segmenter (view, prompts) -> logits, got {type(segmenter).__name__}")
+            raise TypeError(f"segmenter: expected a Segmenter (view, prompts) -> logits, "
+                            f"got {type(segmenter).__name__}")
         if grid is not None and not isinstance(grid, VoxelGrid):
             raise TypeError(f"grid: expected a VoxelGrid or None, got {type(grid).__name__}")
         if not isinstance(cache_size, int) or isinstance(cache_size, bool) or cache_size < 1:
@@ -456,12 +462,13 @@ class DigitalTwin:
         return view.view_id if view.view_id is not None else id(view)
 
     def segment(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
-        """(len(prompts), h, w) logits of `view`, from the cache or one segmenter call for the missing ones."""
+        """(len(prompts), h, w) logits of `view`: cached, or from one segmenter call for the missing ones."""
         prompts = check_prompts(prompts)
         key = self._key(view)
         missing = [p for p in dict.fromkeys(prompts) if (key, p) not in self._cache]
         if missing:
-            out = validate_logits(self.segmenter(view, missing), view, missing, name=f"{self.segmenter!r} output")
+            out = validate_logits(self.segmenter(view, missing), view, missing,
+                                  name=f"{self.segmenter!r} output")
             for p, lg in zip(missing, out):
                 self._cache[(key, p)] = lg
                 self._cache.move_to_end((key, p))
@@ -537,8 +544,8 @@ class DigitalTwin:
         logits = [self.segment(v, prompts) for v in views]
         t1 = time.perf_counter()
         if len(views) < 2:
-            return [self._fallback(p, views[0], logits[0][i], t0, t1, "no second view >= "
-                                   f"{self.min_separation:g}° from the current one") for i, p in enumerate(prompts)]
+            reason = f"no second view >= {self.min_separation:g}° from the current one"
+            return [self._fallback(p, views[0], logits[0][i], t0, t1, reason) for i, p in enumerate(prompts)]
         cameras = [logits_camera(v, lg) for v, lg in zip(views, logits)]
         grid = self.grid if self.grid is not None else self.default_grid(views)
         cfg = self.config
@@ -566,11 +573,13 @@ class DigitalTwin:
                   reason: str) -> Localization:
         camera = logits_camera(view, logits)
         fb = localize_2d(logits.to(torch.float32), camera, self.isocenter(view))
-        rect = fb.rect if camera.image_size == view.camera.image_size else _rescale(fb.rect, camera, view.camera)
+        same = camera.image_size == view.camera.image_size
+        rect = fb.rect if same else _rescale(fb.rect, camera, view.camera)
         centroid = None if fb.is_empty else fb.point
         t2 = time.perf_counter()
         return Localization(prompt, "2d", (view.view_id,), self.config, None, centroid, None, rect, fb,
-                            timings={"segment": t1 - t0, "fuse": 0.0, "postprocess": t2 - t1, "total": t2 - t0},
+                            timings={"segment": t1 - t0, "fuse": 0.0, "postprocess": t2 - t1,
+                                     "total": t2 - t0},
                             reason=reason)
 
     # ------------------------------------------------------------------ actions
@@ -614,10 +623,13 @@ class DigitalTwin:
         """
         loc = self.localize(prompt)
         if loc.bbox is None:
-            raise EmptyReconstructionError(f"collimation_box: no 3D box for {prompt!r} ({loc.mode} mode: {loc.reason})")
+            raise EmptyReconstructionError(f"collimation_box: no 3D box for {prompt!r} "
+                                           f"({loc.mode} mode: {loc.reason})")
         return loc.bbox.expand(margin_mm)
 
-    def viewfinder(self, prompt: str, orientation: Orientation = "ap", preset: CArmPose | None = None) -> CArmPose:
+    def viewfinder(
+        self, prompt: str, orientation: Orientation = "ap", preset: CArmPose | None = None
+    ) -> CArmPose:
         """A C-arm pose that centres a structure, looking from `orientation`.
 
         Parameters
@@ -645,7 +657,9 @@ class DigitalTwin:
         if orientation not in ("ap", "lateral", "current"):
             raise ValueError(f"orientation: expected 'ap', 'lateral' or 'current', got {orientation!r}")
         current = self.current
-        base = preset if preset is not None else (current.pose if current.pose is not None else LOOP_X.binned(2))
+        base = preset if preset is not None else current.pose
+        if base is None:
+            base = LOOP_X.binned(2)
         if not isinstance(base, CArmPose):
             raise TypeError(f"preset: expected a CArmPose or None, got {type(preset).__name__}")
         if prompt.strip().lower() == "current":
@@ -689,8 +703,8 @@ __all__ = [
     "Localization",
     "config_from",
     "consensus_weights",
-    "postprocess",
     "positive_centroid_uv",
+    "postprocess",
     "sample_logits",
     "triangulate",
     "weighted_box",

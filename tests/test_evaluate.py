@@ -5,7 +5,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import torch
-from tests.segment.spheres import GridSpheres, make_views
 
 from fluorotwin import metrics
 from fluorotwin.backproject import backproject
@@ -13,6 +12,7 @@ from fluorotwin.evaluate import build_scene, draw_subsets, evaluate_primary, pap
 from fluorotwin.reconstruction import Reconstruction
 from fluorotwin.segment import OracleSegmenter
 from fluorotwin.twin import PAPER, FusionConfig, postprocess
+from tests.segment.spheres import GridSpheres, make_views
 
 PROMPTS = ["liver", "lower lumbar vertebrae", "L4"]
 CONFIGS = (PAPER, FusionConfig("mean", rule="mean"), FusionConfig("vote1", rule="vote", quorum=1.0),
@@ -124,7 +124,8 @@ def test_fast_fusion_matches_backproject_and_twin_postprocess(setup, truths):
             restricted = metrics.restrict_to_view(gt_mask, scene.grid, cameras[0])
             truth = metrics.mask_centroid(restricted, scene.grid)
             error = float(torch.linalg.norm(est.centroid - truth))
-            box = metrics.bbox_precision_recall(est.bbox, gt_mask, scene.grid, definition="box", camera=cameras[0])
+            box = metrics.bbox_precision_recall(est.bbox, gt_mask, scene.grid, definition="box",
+                                                camera=cameras[0])
             np.testing.assert_allclose(out["metrics"][0, p, c, :3], [error, *box], rtol=1e-6, atol=1e-6)
 
 
@@ -160,8 +161,9 @@ def test_protocol_on_a_local_dask_cluster(setup):
     kwargs = dict(views=[views], total_subsets=16, configs=CONFIGS[:2], severity=0.8, logits_size=32, seed=1,
                   progress=False, min_dice=0.0)
     reference = paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(1), **kwargs)
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            distributed.Client(cluster) as client:
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                       dashboard_address=None)
+    with cluster, distributed.Client(cluster) as client:
         result = paper_protocol([phantom], PROMPTS, executor=client.get_executor(), **kwargs)
     np.testing.assert_array_equal(reference.metrics, result.metrics)
 

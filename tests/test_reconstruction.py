@@ -11,6 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
+from scipy.optimize import linprog
 
 from fluorotwin.geometry.camera import Camera
 from fluorotwin.geometry.carm import CArmPose
@@ -211,82 +212,144 @@ def test_project_validation():
         Box3D([0, 0, 0], [1, 1, 1]).project(batch)
 
 
-def surface_points(box: Box3D, n: int) -> torch.Tensor:
-    """(6 n^2, 3) points on a regular n x n grid over each face, edges included."""
-    t = torch.linspace(0, 1, n, dtype=F64)
-    a, b = torch.meshgrid(t, t, indexing="ij")
-    out = []
-    for axis in range(3):
-        others = [d for d in range(3) if d != axis]
-        for side in (0.0, 1.0):
-            unit = torch.empty(n * n, 3, dtype=F64)
-            unit[:, axis] = side
-            unit[:, others[0]] = a.reshape(-1)
-            unit[:, others[1]] = b.reshape(-1)
-            out.append(box.lo + unit * box.size)
-    return torch.cat(out)
+def visible_rect_lp(box: Box3D, camera: Camera, min_depth: float = 1e-3) -> Rect:
+    """Reference, written independently of `Box3D.project`: the extremes of u and v over the points x of
+    the box with depth >= `min_depth` (mm) whose pixel lies in [0, W] x [0, H], as four linear programs.
+
+    With x' = x - source, (u, v) = (h0 / h2, h1 / h2) for h = K R x' is linear-fractional; the
+    Charnes-Cooper substitution y = x' s, s = 1 / h2 makes it linear: minimize ±(K R y)_0 (or _1) subject
+    to (K R y)_2 = 1, s (lo - source) <= y <= s (hi - source), 0 <= (K R y)_0 <= W, 0 <= (K R y)_1 <= H,
+    0 <= s <= 1 / min_depth. (The kernel's near plane is at 1 µm; the LP is better conditioned at 1e-3
+    mm, which moves nothing on the image unless a ray meets the box only within 1e-3 mm of the source.)
+    """
+    h, w = camera.image_size
+    m = (camera.intrinsic.to(F64) @ camera.rotation.to(F64)).numpy()
+    source = camera.center.to(F64).numpy()
+    lo, hi = box.lo.numpy() - source, box.hi.numpy() - source
+    a_ub, b_ub = [], []
+    for d in range(3):
+        a_ub.append(np.eye(4)[d] - hi[d] * np.eye(4)[3])  # y_d <= s hi_d
+        a_ub.append(lo[d] * np.eye(4)[3] - np.eye(4)[d])  # s lo_d <= y_d
+        b_ub += [0.0, 0.0]
+    rows = np.concatenate([m, np.zeros((3, 1))], 1)  # z = (y, s) -> h
+    for axis, size in ((0, w), (1, h)):
+        a_ub += [-rows[axis], rows[axis]]
+        b_ub += [0.0, float(size)]
+    bounds = [(None, None)] * 3 + [(0.0, 1.0 / min_depth)]
+    extremes = []
+    for axis, sign in ((0, 1.0), (1, 1.0), (0, -1.0), (1, -1.0)):
+        res = linprog(sign * rows[axis], A_ub=np.array(a_ub), b_ub=b_ub, A_eq=rows[2:3], b_eq=[1.0],
+                      bounds=bounds, method="highs")
+        if res.status == 2:  # infeasible: nothing of the box is visible
+            return Rect.empty()
+        assert res.status == 0, res.message
+        extremes.append(sign * res.fun)
+    u0, v0, u1, v1 = extremes
+    return Rect(u0, v0, max(u0, u1), max(v0, v1))
+
+
+def ray_hits(box: Box3D, camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """(n,) bool: the ray from the source through each pixel position meets the box in front of the source
+    (slab method, in numpy from K and camera_from_world alone)."""
+    k = camera.intrinsic.to(F64).numpy()
+    e = camera.camera_from_world.to(F64).numpy()
+    rotation, translation = e[:3, :3], e[:3, 3]
+    source = -rotation.T @ translation
+    directions = np.linalg.solve(k, np.concatenate([uv, np.ones((len(uv), 1))], 1).T).T @ rotation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (box.lo.numpy() - source) / directions
+        t2 = (box.hi.numpy() - source) / directions
+    inside_slab = (source >= box.lo.numpy()) & (source <= box.hi.numpy())
+    # A direction parallel to a slab: all t if the source is within it, none otherwise.
+    t_min = np.where(directions == 0, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
+    t_max = np.where(directions == 0, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
+    near, far = t_min.max(1), t_max.min(1)
+    return (far >= np.maximum(near, 0.0)) & (far > 0)
 
 
 @st.composite
 def box_and_camera(draw):
-    h, w = draw(st.integers(16, 48)), draw(st.integers(16, 48))
-    source = torch.tensor(draw(st.lists(st.floats(-300, 300, **_finite), min_size=3, max_size=3)), dtype=F64)
-    target = torch.tensor(draw(st.lists(st.floats(-50, 50, **_finite), min_size=3, max_size=3)), dtype=F64)
-    if float(torch.linalg.norm(target - source)) < 50:
-        target = source + torch.tensor([0.0, -100.0, 0.0], dtype=F64)
-    up = draw(st.sampled_from([(0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.3, -0.5, 0.8)]))
-    direction = (target - source) / torch.linalg.norm(target - source)
-    if abs(float(direction @ torch.tensor(up, dtype=F64))) > 0.95:
-        up = (0.0, 1.0, 0.0) if abs(float(direction[1])) < 0.9 else (1.0, 0.0, 0.0)
-    camera = Camera.look_at(source, target, up, image_size=(h, w), sdd=draw(st.floats(600, 1200)),
-                            pixel_spacing=(draw(st.floats(4, 10)), draw(st.floats(4, 10))))
-    # Boxes near the source too (partly behind it, or around it) as well as in front.
-    center = torch.tensor(draw(st.lists(st.floats(-300, 300, **_finite), min_size=3, max_size=3)), dtype=F64)
-    size = torch.tensor(draw(st.lists(st.floats(5, 400, **_finite), min_size=3, max_size=3)), dtype=F64)
+    """Random pinhole cameras (non-square images, anisotropic pixels, off-centre principal points, skew,
+    mirrored u and/or v) and boxes in front of, around, across and behind the source."""
+    h, w = draw(st.integers(8, 40)), draw(st.integers(8, 40))
+    source = np.array(draw(st.lists(st.floats(-300, 300, **_finite), min_size=3, max_size=3)))
+    target = np.array(draw(st.lists(st.floats(-50, 50, **_finite), min_size=3, max_size=3)))
+    if np.linalg.norm(target - source) < 50:
+        target = source + np.array([0.0, -100.0, 0.0])
+    up = np.array(draw(st.sampled_from([(0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.3, -0.5, 0.8)])))
+    direction = (target - source) / np.linalg.norm(target - source)
+    if abs(direction @ up) / np.linalg.norm(up) > 0.95:
+        up = np.array([0.0, 1.0, 0.0]) if abs(direction[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    fu, fv = draw(st.floats(60, 250)), draw(st.floats(60, 250))
+    fu *= draw(st.sampled_from([1.0, -1.0]))
+    fv *= draw(st.sampled_from([1.0, -1.0]))
+    cu, cv = draw(st.floats(-0.3, 1.3)) * w, draw(st.floats(-0.3, 1.3)) * h
+    skew = draw(st.sampled_from([0.0, 0.0, 7.5]))
+    k = [[fu, skew, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]]
+    camera = Camera.look_at(source, target, up, image_size=(h, w), intrinsic=k)
+    center = source + np.array(draw(st.lists(st.floats(-250, 250, **_finite), min_size=3, max_size=3)))
+    size = np.array(draw(st.lists(st.floats(5, 400, **_finite), min_size=3, max_size=3)))
     return Box3D(center - size / 2, center + size / 2), camera
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=70, deadline=None)
 @given(box_and_camera())
-def test_project_against_dense_surface_sampling(scene):
+def test_project_against_linear_programs_and_ray_casting(scene):
     box, camera = scene
     rect = box.project(camera)
-    uv, depth = camera.project(surface_points(box, 25))
-    # Points a hair in front of the source project to ±inf; any far value clips to the same border.
-    uv = uv[depth > 0].clamp(-1e12, 1e12)
-    if uv.shape[0] == 0:
-        sampled = Rect.empty()
+    expected = visible_rect_lp(box, camera)
+    if expected.is_empty:
+        assert rect.is_empty
+    elif rect.is_empty:
+        # Only a visible part of no area (a face touching the frustum) may give an empty rectangle.
+        assert expected.area < 1e-6
     else:
-        lo, hi = uv.min(0).values, uv.max(0).values
-        sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(camera.image_size)
-    # Sampled points lie in the exact image: sampled ⊆ rect (up to rounding).
-    if not sampled.is_empty:
+        assert rect.as_tuple() == pytest.approx(expected.as_tuple(), abs=1e-5)
+    # Dense ray casting through the image (4 x 4 rays a pixel): every ray that meets the box passes
+    # through the rectangle, and the rays that meet it reach the rectangle's edges to within a sample.
+    h, w = camera.image_size
+    step = 0.25
+    u, v = np.meshgrid(np.arange(0.125, w, step), np.arange(0.125, h, step), indexing="xy")
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    hits = uv[ray_hits(box, camera, uv)]
+    if hits.shape[0]:
         assert not rect.is_empty
-        assert rect.expand(1e-6).intersection(sampled) == sampled
-    else:
-        assert rect.is_empty or bool(((box.corners() - camera.center) @ camera.principal_axis < 0).any())
-    # A box wholly in front of the source has its image's extremes at its corners, which the sampling
-    # includes: there the two rectangles agree to rounding.
-    if bool(((box.corners() - camera.center) @ camera.principal_axis > 0).all()):
-        assert rect.as_tuple() == pytest.approx(sampled.as_tuple(), abs=1e-6)
+        assert bool(rect.expand(1e-6).contains(torch.from_numpy(hits)).all())
 
 
-def test_project_straddling_box_matches_fine_sampling():
-    # A box through the source plane (but not around the source): compare with a fine sampling of its
-    # surface on a coarse image.
-    # Lateral view (source at x = -500, looking along +x). The box's corners in front (depth 800)
-    # project inside the image, so its reach to the borders comes from the clipped edges alone.
+def test_project_oblique_band_that_misses_the_image():
+    # AP camera rolled by 45°: at the isocentre plane the image is the diamond |x| + |z| < 80 √2 ≈ 113 mm.
+    # A long thin box along x at z ~ 120 mm projects to a diagonal band beside the diamond's top corner:
+    # the band's own bounding rectangle overlaps the image, but no ray of the image meets the box.
+    camera = Camera.look_at((0.0, 500.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 1.0), image_size=(64, 64),
+                            sdd=1000.0, pixel_spacing=5.0)
+    u, v = np.meshgrid(np.arange(0.125, 64, 0.25), np.arange(0.125, 64, 0.25))
+    rays = np.stack([u.ravel(), v.ravel()], 1)
+    box = Box3D([-300.0, -2.0, 118.0], [300.0, 2.0, 122.0])
+    uv, _ = camera.project(box.corners())
+    lo, hi = uv.min(0).values, uv.max(0).values
+    assert Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip((64, 64)).area > 100
+    assert not ray_hits(box, camera, rays).any()
+    assert box.project(camera) == Rect.empty()
+    # Lowered to cross the corner, its visible part is a small triangle there.
+    box = Box3D([-300.0, -2.0, 104.0], [300.0, 2.0, 108.0])
+    rect = box.project(camera)
+    hits = rays[ray_hits(box, camera, rays)]
+    assert hits.shape[0] > 0 and 0 < rect.area < 0.05 * 64 * 64
+    assert bool(rect.contains(torch.from_numpy(hits)).all())
+    assert rect.as_tuple() == pytest.approx(visible_rect_lp(box, camera).as_tuple(), abs=1e-6)
+
+
+def test_project_straddling_box_reaches_the_border_by_its_clipped_edges():
+    # Lateral view (source at x = -500, looking along +x). The box's corners in front (depth 800) project
+    # inside the image, so its reach to the borders comes from the part just in front of the source.
     camera = POSE.replace(alpha=90).camera()
     box = Box3D([-600.0, 5.0, -10.0], [300.0, 50.0, 25.0])
     uv, depth = camera.project(box.corners())
     assert bool((depth < 0).any()) and bool(camera.contains(uv[depth > 0]).all())
     rect = box.project(camera)
-    uv, depth = camera.project(surface_points(box, 401))
-    uv = uv[depth > 0].clamp(-1e12, 1e12)
-    lo, hi = uv.min(0).values, uv.max(0).values
-    sampled = Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(camera.image_size)
-    assert rect.as_tuple() == pytest.approx(sampled.as_tuple(), abs=0.5)
-    assert not rect.is_empty
+    assert rect.as_tuple() == pytest.approx(visible_rect_lp(box, camera).as_tuple(), abs=1e-6)
+    assert 0.0 in rect.as_tuple() or 64.0 in rect.as_tuple()
 
 
 # ============================================================================================ Reconstruction

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 import torch
-from tests.segment.spheres import SPHERES, GridSpheres, make_views
 
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction, localize_2d
@@ -18,6 +17,7 @@ from fluorotwin.twin import (
     triangulate,
     weighted_box,
 )
+from tests.segment.spheres import SPHERES, GridSpheres, make_views
 
 L4 = np.array(SPHERES["vertebrae_L4"][0])
 LIVER = np.array(SPHERES["liver"][0])
@@ -145,7 +145,8 @@ def test_default_grid_is_isocentric_3mm_and_within_the_common_fov(phantom, views
     assert bool((lo <= iso).all() and (iso <= hi).all())
     # Narrower than the current view's frustum alone (the other views cut it).
     lo0, hi0 = twin.default_grid(views[:1]).bounds()
-    assert bool(((hi - lo) <= (hi0 - lo0) + 3.0).all()) and float(torch.prod(hi - lo)) < float(torch.prod(hi0 - lo0))
+    assert bool(((hi - lo) <= (hi0 - lo0) + 3.0).all())
+    assert float(torch.prod(hi - lo)) < float(torch.prod(hi0 - lo0))
 
 
 def test_triangulate_exact_and_with_an_outlier():
@@ -178,7 +179,8 @@ def test_postprocess_components():
     rec = Reconstruction.from_mask(grid, mask)
     est = postprocess(rec, FusionConfig("largest", component="largest"))
     assert est.reconstruction.count == 64
-    assert torch.allclose(est.centroid, grid.index_to_world(torch.tensor([3.5, 3.5, 3.5], dtype=torch.float64)))
+    middle = grid.index_to_world(torch.tensor([3.5, 3.5, 3.5], dtype=torch.float64))
+    assert torch.allclose(est.centroid, middle)
     # "consistent": a view positive only on the small blob makes it the best-supported component.
     cam = make_views(1, 32)[0].camera
     small = grid.index_to_world(torch.tensor([12.5, 12.5, 12.5], dtype=torch.float64))

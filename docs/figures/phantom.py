@@ -17,12 +17,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Patch
 
-from fluorotwin.geometry.carm import LOOP_X  # noqa: E402
-from fluorotwin.phantom import torso  # noqa: E402
+from fluorotwin.geometry.carm import LOOP_X
+from fluorotwin.phantom import torso
 
 OUT = Path(__file__).with_name("phantom_drr.png")
 PROMPTS = {

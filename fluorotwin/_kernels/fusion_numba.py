@@ -92,8 +92,33 @@ def _taps(lo_h, hi_h, d1, d2, size, e_r, e2):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _box(i0, i1, j0, j1, k0, k1, m, err, hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views,
-         need, bounds, st_out, skip_out, kmin, kmax, negpossible, irrelevant, none_v):  # pragma: no cover
+def _box(
+    i0,
+    i1,
+    j0,
+    j1,
+    k0,
+    k1,
+    m,
+    err,
+    hs,
+    ws,
+    sat_strict,
+    sat_safe,
+    sat_off,
+    n_prompts,
+    rule,
+    min_views,
+    need,
+    bounds,
+    st_out,
+    skip_out,
+    kmin,
+    kmax,
+    negpossible,
+    irrelevant,
+    none_v,
+):  # pragma: no cover
     """Classify the voxel box [i0, i1] x [j0, j1] x [k0, k1] (inclusive): st_out (C,), skip_out (n,)."""
     n = m.shape[0]
     ic, jc, kc = 0.5 * (i0 + i1), 0.5 * (j0 + j1), 0.5 * (k0 + k1)
@@ -200,8 +225,28 @@ def _box(i0, i1, j0, j1, k0, k1, m, err, hs, ws, sat_strict, sat_safe, sat_off, 
 
 
 @nb.njit(cache=True, nogil=True)
-def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views,
-              need, bounds, status, skip, col_ptr, active_ck, cap):  # pragma: no cover - compiled
+def _classify(
+    shape,
+    cell,
+    factor,
+    m,
+    err,
+    hs,
+    ws,
+    sat_strict,
+    sat_safe,
+    sat_off,
+    n_prompts,
+    rule,
+    min_views,
+    need,
+    bounds,
+    status,
+    skip,
+    col_ptr,
+    active_ck,
+    cap,
+):  # pragma: no cover - compiled
     """Statuses of the cells of `cell` voxels, settled first on blocks of `factor`^3 cells.
 
     A block whose prompts are all settled (rejected or accepted) passes its status and view-skip flags to
@@ -225,9 +270,33 @@ def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off
     for bi in range(0, ni, big):
         for bj in range(0, nj, big):
             for bk in range(0, nk, big):
-                _box(bi, min(bi + big, ni) - 1, bj, min(bj + big, nj) - 1, bk, min(bk + big, nk) - 1, m, err,
-                     hs, ws, sat_strict, sat_safe, sat_off, n_prompts, rule, min_views, need, bounds, st_block,
-                     skip_block, kmin, kmax, negpossible, irrelevant, none_v)
+                _box(
+                    bi,
+                    min(bi + big, ni) - 1,
+                    bj,
+                    min(bj + big, nj) - 1,
+                    bk,
+                    min(bk + big, nk) - 1,
+                    m,
+                    err,
+                    hs,
+                    ws,
+                    sat_strict,
+                    sat_safe,
+                    sat_off,
+                    n_prompts,
+                    rule,
+                    min_views,
+                    need,
+                    bounds,
+                    st_block,
+                    skip_block,
+                    kmin,
+                    kmax,
+                    negpossible,
+                    irrelevant,
+                    none_v,
+                )
                 settled = True
                 alive = False
                 for c in range(n_prompts):
@@ -237,7 +306,9 @@ def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off
                         alive = True
                 if not alive:
                     continue
-                for ci in range(bi // cell, min(bi + big, ni) // cell + (1 if min(bi + big, ni) % cell else 0)):
+                for ci in range(
+                    bi // cell, min(bi + big, ni) // cell + (1 if min(bi + big, ni) % cell else 0)
+                ):
                     i0 = ci * cell
                     i1 = min(i0 + cell, ni) - 1
                     for cj in range(bj // cell, (min(bj + big, nj) + cell - 1) // cell):
@@ -251,15 +322,39 @@ def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off
                                 st_cell[:] = st_block
                                 skip_cell[:] = skip_block
                             else:
-                                _box(i0, i1, j0, j1, k0, k1, m, err, hs, ws, sat_strict, sat_safe, sat_off,
-                                     n_prompts, rule, min_views, need, bounds, st_cell, skip_cell, kmin, kmax,
-                                     negpossible, irrelevant, none_v)
+                                _box(
+                                    i0,
+                                    i1,
+                                    j0,
+                                    j1,
+                                    k0,
+                                    k1,
+                                    m,
+                                    err,
+                                    hs,
+                                    ws,
+                                    sat_strict,
+                                    sat_safe,
+                                    sat_off,
+                                    n_prompts,
+                                    rule,
+                                    min_views,
+                                    need,
+                                    bounds,
+                                    st_cell,
+                                    skip_cell,
+                                    kmin,
+                                    kmax,
+                                    negpossible,
+                                    irrelevant,
+                                    none_v,
+                                )
                             nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
                             for c in range(n_prompts):
                                 status[c_id * n_prompts + c] = st_cell[c]
                                 if st_cell[c] != _REJECT:
                                     active[c_id] = True
-                                    cap[c] += nvox
+                                    cap[ci * n_prompts + c] += nvox
                             for v in range(n):
                                 skip[c_id * n + v] = skip_cell[v]
     p = 0
@@ -273,7 +368,8 @@ def _classify(shape, cell, factor, m, err, hs, ws, sat_strict, sat_safe, sat_off
 
 
 @nb.njit(cache=True, nogil=True)
-def _fuse_voxels(
+def _fuse_slab(
+    ci,
     shape,
     cell,
     m,
@@ -297,7 +393,6 @@ def _fuse_voxels(
     ni, nj, nk = shape[0], shape[1], shape[2]
     n = m.shape[0]
     ncj, nck = (nj + cell - 1) // cell, (nk + cell - 1) // cell
-    nci = (ni + cell - 1) // cell
     a = np.empty((n, 3), np.float32)
     b = np.empty((n, 3), np.float32)
     kc = np.zeros(n_prompts, np.int64)
@@ -309,114 +404,163 @@ def _fuse_voxels(
     for v in range(n):
         hf[v] = _F(hs[v])
         wf[v] = _F(ws[v])
-    for ci in range(nci):
-        for i in range(ci * cell, min(ci * cell + cell, ni)):
-            fi = _F(i)
-            for v in range(n):
-                for r in range(3):
-                    a[v, r] = fi * m[v, r, 0] + m[v, r, 3]
-            for cj in range(ncj):
-                col = ci * ncj + cj
-                p0, p1 = col_ptr[col], col_ptr[col + 1]
-                if p0 == p1:
-                    continue
-                for j in range(cj * cell, min(cj * cell + cell, nj)):
-                    fj = _F(j)
-                    for v in range(n):
-                        for r in range(3):
-                            b[v, r] = a[v, r] + fj * m[v, r, 1]
-                    for p in range(p0, p1):
-                        ck = active_ck[p]
-                        c_id = col * nck + ck
-                        sbase = c_id * n_prompts
-                        vbase = c_id * n
-                        for k in range(ck * cell, min(ck * cell + cell, nk)):
-                            fk = _F(k)
-                            seen = 0
-                            cand = True
-                            for c in range(n_prompts):
-                                kc[c] = 0
-                            # Pass 1: project, test, sample; count positives.
-                            for v in range(n):
-                                vis[v] = False
-                                if skip[vbase + v]:
-                                    continue
-                                h2 = b[v, 2] + fk * m[v, 2, 2]
-                                if not h2 > _ZERO:
-                                    if v == 0:
-                                        cand = False
-                                        break
-                                    continue
-                                u = (b[v, 0] + fk * m[v, 0, 2]) / h2
-                                y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
-                                hh, ww = hf[v], wf[v]
-                                if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
-                                    if v == 0:
-                                        cand = False
-                                        break
-                                    continue
-                                vis[v] = True
-                                seen += 1
-                                x = min(max(u - _HALF, _ZERO), ww - _ONE)
-                                y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
-                                x0 = np.floor(x)
-                                y0 = np.floor(y)
-                                wx = x - x0
-                                wy = y - y0
-                                omx = _ONE - wx
-                                omy = _ONE - wy
-                                w_int = ws[v]
-                                c0 = int(x0)
-                                r0 = int(y0)
-                                c1 = min(c0 + 1, w_int - 1)
-                                r1 = min(r0 + 1, hs[v] - 1)
-                                base = l_off[v]
-                                t00 = base + (r0 * w_int + c0) * n_prompts
-                                t01 = base + (r0 * w_int + c1) * n_prompts
-                                t10 = base + (r1 * w_int + c0) * n_prompts
-                                t11 = base + (r1 * w_int + c1) * n_prompts
-                                for c in range(n_prompts):
-                                    if status[sbase + c] == _REJECT:
-                                        continue
-                                    s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
-                                        omx * logits[t10 + c] + wx * logits[t11 + c]
-                                    )
-                                    sv[v, c] = s
-                                    if s > _ZERO:
-                                        kc[c] += 1
-                            if not cand:
+    for i in range(ci * cell, min(ci * cell + cell, ni)):
+        fi = _F(i)
+        for v in range(n):
+            for r in range(3):
+                a[v, r] = fi * m[v, r, 0] + m[v, r, 3]
+        for cj in range(ncj):
+            col = ci * ncj + cj
+            p0, p1 = col_ptr[col], col_ptr[col + 1]
+            if p0 == p1:
+                continue
+            for j in range(cj * cell, min(cj * cell + cell, nj)):
+                fj = _F(j)
+                for v in range(n):
+                    for r in range(3):
+                        b[v, r] = a[v, r] + fj * m[v, r, 1]
+                for p in range(p0, p1):
+                    ck = active_ck[p]
+                    c_id = col * nck + ck
+                    sbase = c_id * n_prompts
+                    vbase = c_id * n
+                    for k in range(ck * cell, min(ck * cell + cell, nk)):
+                        fk = _F(k)
+                        seen = 0
+                        cand = True
+                        for c in range(n_prompts):
+                            kc[c] = 0
+                        # Pass 1: project, test, sample; count positives.
+                        for v in range(n):
+                            vis[v] = False
+                            if skip[vbase + v]:
                                 continue
-                            # Pass 2: decide; probabilities only where needed (mean rule, kept voxels).
-                            flat = (i * nj + j) * nk + k
+                            h2 = b[v, 2] + fk * m[v, 2, 2]
+                            if not h2 > _ZERO:
+                                if v == 0:
+                                    cand = False
+                                    break
+                                continue
+                            u = (b[v, 0] + fk * m[v, 0, 2]) / h2
+                            y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
+                            hh, ww = hf[v], wf[v]
+                            if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
+                                if v == 0:
+                                    cand = False
+                                    break
+                                continue
+                            vis[v] = True
+                            seen += 1
+                            x = min(max(u - _HALF, _ZERO), ww - _ONE)
+                            y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
+                            x0 = np.floor(x)
+                            y0 = np.floor(y)
+                            wx = x - x0
+                            wy = y - y0
+                            omx = _ONE - wx
+                            omy = _ONE - wy
+                            w_int = ws[v]
+                            c0 = int(x0)
+                            r0 = int(y0)
+                            c1 = min(c0 + 1, w_int - 1)
+                            r1 = min(r0 + 1, hs[v] - 1)
+                            base = l_off[v]
+                            t00 = base + (r0 * w_int + c0) * n_prompts
+                            t01 = base + (r0 * w_int + c1) * n_prompts
+                            t10 = base + (r1 * w_int + c0) * n_prompts
+                            t11 = base + (r1 * w_int + c1) * n_prompts
                             for c in range(n_prompts):
-                                st = status[sbase + c]
-                                if st == _REJECT:
+                                if status[sbase + c] == _REJECT:
                                     continue
-                                keep = st == _ACCEPT
-                                have_q = False
-                                if not keep and kc[c] >= min_views:
-                                    if rule == _PAPER:
-                                        keep = True
-                                    elif rule == _VOTE:
-                                        keep = kc[c] >= need[seen]
-                                    else:
-                                        qsum = _ZERO
-                                        for v in range(n):
-                                            if vis[v]:
-                                                qv[v] = _half_tanh(sv[v, c])
-                                                qsum += qv[v]
-                                        have_q = True
-                                        keep = qsum >= _ZERO
-                                if keep:
-                                    psum = _ZERO
+                                s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
+                                    omx * logits[t10 + c] + wx * logits[t11 + c]
+                                )
+                                sv[v, c] = s
+                                if s > _ZERO:
+                                    kc[c] += 1
+                        if not cand:
+                            continue
+                        # Pass 2: decide; probabilities only where needed (mean rule, kept voxels).
+                        flat = (i * nj + j) * nk + k
+                        for c in range(n_prompts):
+                            st = status[sbase + c]
+                            if st == _REJECT:
+                                continue
+                            keep = st == _ACCEPT
+                            have_q = False
+                            if not keep and kc[c] >= min_views:
+                                if rule == _PAPER:
+                                    keep = True
+                                elif rule == _VOTE:
+                                    keep = kc[c] >= need[seen]
+                                else:
+                                    qsum = _ZERO
                                     for v in range(n):
-                                        if vis[v] and sv[v, c] > _ZERO:
-                                            q = qv[v] if have_q else _half_tanh(sv[v, c])
-                                            psum += _HALF + q
-                                    pos = out_off[c] + counts[c]
-                                    out_idx[pos] = flat
-                                    out_val[pos] = psum / _F(kc[c])
-                                    counts[c] += 1
+                                        if vis[v]:
+                                            qv[v] = _half_tanh(sv[v, c])
+                                            qsum += qv[v]
+                                    have_q = True
+                                    keep = qsum >= _ZERO
+                            if keep:
+                                psum = _ZERO
+                                for v in range(n):
+                                    if vis[v] and sv[v, c] > _ZERO:
+                                        q = qv[v] if have_q else _half_tanh(sv[v, c])
+                                        psum += _HALF + q
+                                slot = ci * n_prompts + c
+                                pos = out_off[slot] + counts[slot]
+                                out_idx[pos] = flat
+                                out_val[pos] = psum / _F(kc[c])
+                                counts[slot] += 1
+
+
+@nb.njit(cache=True, parallel=True)
+def _fuse_voxels(
+    shape,
+    cell,
+    m,
+    logits,
+    l_off,
+    hs,
+    ws,
+    n_prompts,
+    rule,
+    min_views,
+    need,
+    status,
+    skip,
+    col_ptr,
+    active_ck,
+    out_idx,
+    out_val,
+    out_off,
+    counts,
+):  # pragma: no cover - compiled
+    """Slabs (one cell layer along i) in parallel; each writes its own region of the output buffers."""
+    nci = (shape[0] + cell - 1) // cell
+    for ci in nb.prange(nci):
+        _fuse_slab(
+            ci,
+            shape,
+            cell,
+            m,
+            logits,
+            l_off,
+            hs,
+            ws,
+            n_prompts,
+            rule,
+            min_views,
+            need,
+            status,
+            skip,
+            col_ptr,
+            active_ck,
+            out_idx,
+            out_val,
+            out_off,
+            counts,
+        )
 
 
 def _summed_area_tables(logits: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -466,7 +610,7 @@ def fuse(
     skip = np.zeros(ncells * n, dtype=np.bool_)
     col_ptr = np.zeros(nci * ncj + 1, dtype=np.int64)
     active_ck = np.empty(ncells, dtype=np.int64)
-    cap = np.zeros(c_count, dtype=np.int64)
+    cap = np.zeros(nci * c_count, dtype=np.int64)  # per (slab, prompt)
     _classify(
         shape,
         cell,
@@ -492,42 +636,46 @@ def fuse(
     flat_logits = [t.reshape(-1).numpy() for t in problem.logits]
     logits = flat_logits[0] if n == 1 else np.concatenate(flat_logits)
     l_off = np.concatenate([[0], np.cumsum([t.size for t in flat_logits])[:-1]]).astype(np.int64)
-    out_off = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
+    # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
+    cap_by_prompt = cap.reshape(nci, c_count).T.reshape(-1)
+    out_off = np.zeros(nci * c_count, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(cap_by_prompt)[:-1]]).astype(np.int64)
+    out_off[:] = starts.reshape(c_count, nci).T.reshape(-1)
     total = int(cap.sum())
     out_idx = np.empty(total, dtype=np.int64)
     out_val = np.empty(total, dtype=np.float32)
-    counts = np.zeros(c_count, dtype=np.int64)
-    _fuse_voxels(
-        shape,
-        cell,
-        problem.m32.numpy(),
-        logits,
-        l_off,
-        hs,
-        ws,
-        c_count,
-        problem.rule,
-        problem.min_views,
-        need,
-        status,
-        skip,
-        col_ptr,
-        active_ck,
-        out_idx,
-        out_val,
-        out_off,
-        counts,
-    )
+    counts = np.zeros(nci * c_count, dtype=np.int64)
+    with nb.parallel_chunksize(1):
+        _fuse_voxels(
+            shape,
+            cell,
+            problem.m32.numpy(),
+            logits,
+            l_off,
+            hs,
+            ws,
+            c_count,
+            problem.rule,
+            problem.min_views,
+            need,
+            status,
+            skip,
+            col_ptr,
+            active_ck,
+            out_idx,
+            out_val,
+            out_off,
+            counts,
+        )
     out = []
     for c in range(c_count):
-        start, count = int(out_off[c]), int(counts[c])
-        if c_count == 1 and count == total:
-            out.append((torch.from_numpy(out_idx), torch.from_numpy(out_val)))
-        else:
-            out.append(
-                (
-                    torch.from_numpy(out_idx[start : start + count].copy()),
-                    torch.from_numpy(out_val[start : start + count].copy()),
-                )
+        slots = [ci * c_count + c for ci in range(nci) if counts[ci * c_count + c]]
+        idx = [out_idx[out_off[q] : out_off[q] + counts[q]] for q in slots]
+        val = [out_val[out_off[q] : out_off[q] + counts[q]] for q in slots]
+        out.append(
+            (
+                torch.from_numpy(np.concatenate(idx) if idx else np.zeros(0, np.int64)),
+                torch.from_numpy(np.concatenate(val) if val else np.zeros(0, np.float32)),
             )
+        )
     return out

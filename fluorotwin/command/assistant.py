@@ -355,7 +355,8 @@ class Assistant:
             angles = {"ap": (0.0, 0.0), "lateral": (90.0, 0.0),
                       "current": (pose.alpha, pose.beta)}[orientation]
             target = pose.replace(alpha=angles[0], beta=angles[1])
-            return self._moved(action, self.device.move_to(target), f"{orientation.upper()} view")
+            name = {"ap": "AP view", "lateral": "Lateral view", "current": "Current view kept"}[orientation]
+            return self._moved(action, self.device.move_to(target), name)
         if self._no_image():
             return Step(action, False, "No image yet: take a shot first.")
         loc = self.twin.localize(action.prompt)

@@ -10,7 +10,7 @@ How `RuleInterpreter` reads an utterance
    "collimate", "lumber" -> "lumbar", "sake rum" -> "sacrum", "l a o" -> "lao"); number words become
    digits ("twenty five" -> 25, "a hundred and twenty" -> 120); "30°" -> "30 degrees", "2cm" -> "2 cm";
    misspelled command and anatomy words are corrected by closest match (difflib ratio >= 0.8).
-2. Split into clauses at punctuation and at "and"/"then"; a clause with no command cue of its own
+2. Split into clauses at sentence ends (. ? ! ;) and at "and"/"then"; a clause with no command cue of its own
    ("... the liver and the spleen") is joined back to the one before.
 3. Per clause, the first matching intent wins, in the order stop > open_collimation > reset > collimate
    > view > highlight > move; an acquire cue ("take a shot", "fluoro", "shoot", "x-ray") adds an
@@ -263,6 +263,7 @@ def _normalize(text: str) -> list[str]:
         text = re.sub(pattern, replacement, text)
     text = re.sub(r"(\d)\s*(degrees|mm|cm|deg)\b", r"\1 \2", text)
     text = re.sub(r"(?<![\w.])-\s*(\d)", r"minus \1", text)
+    text = re.sub(r"[?!;]", " | ", text)  # sentence ends split clauses; commas do not ("20 degrees, LAO")
     text = re.sub(r"[^a-z0-9.'=\s|]", " ", text.replace("-", " "))
     text = re.sub(r"(?<!\d)\.|\.(?!\d)", " | ", text)  # sentence stops (not decimal points) split clauses
     tokens = [t.strip("'") for t in text.split()]

@@ -55,15 +55,17 @@ def _gray(image: torch.Tensor) -> torch.Tensor:
     return (scaled * 255).round().to(torch.uint8)
 
 
-def save_images(result: Result, output_dir: str | os.PathLike, stem: str) -> list[Path]:
+def save_images(result: Result, output_dir: str | os.PathLike, stem: str,
+                background: torch.Tensor | None = None) -> list[Path]:
     """Save a result's acquired images (`{stem}_image.png`) and overlays (`{stem}_overlay.png`).
 
-    Overlays tint the segmented pixels red on the current image. Returns the paths written.
+    Overlays tint the segmented pixels red on the latest image: one acquired earlier in the same
+    result, else `background` ((H, W) image of the current view), else black. Returns the paths written.
     """
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    last_image: torch.Tensor | None = None
+    last_image = None if background is None else _gray(background)
     for i, step in enumerate(result.steps):
         suffix = f"_{i}" if len(result.steps) > 1 else ""
         if step.view is not None and step.view.image is not None:
@@ -125,7 +127,10 @@ def run_session(assistant: Assistant, input_stream: TextIO | Iterable[str] | Non
             status = "ok" if result.ok else "!!"
             out.write(f"[{len(results):03d} {status}] {result.message}\n")
             if output_dir is not None:
-                for path in save_images(result, output_dir, f"{len(results):03d}"):
+                history = getattr(assistant.twin, "history", None)
+                before = [v for v in (history or []) if v not in result.views]
+                background = before[-1].image if before else None
+                for path in save_images(result, output_dir, f"{len(results):03d}", background):
                     out.write(f"      saved {path}\n")
         if interactive:
             out.write(prompt)

@@ -29,8 +29,6 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .. import anatomy
-
 SAMPLE_RATE = 16000
 
 # ARPAbet pronunciations of our words that the shipped cmudict lacks.

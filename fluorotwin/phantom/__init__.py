@@ -7,5 +7,6 @@ sequences around a phantom's anatomy.
 
 from .phantom import Phantom
 from .torso import LABEL_IDS, torso
+from .views import random_views
 
-__all__ = ["LABEL_IDS", "Phantom", "torso"]
+__all__ = ["LABEL_IDS", "Phantom", "random_views", "torso"]

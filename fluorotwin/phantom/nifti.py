@@ -247,7 +247,8 @@ def _header_label_table(img) -> dict[int, str] | None:
             content = content.decode("utf-8", errors="replace")
         if "<LabelTable" not in str(content):
             continue
-        root = ET.fromstring(str(content).strip())
+        # nibabel pads extensions to 16 bytes with NULs.
+        root = ET.fromstring(str(content).strip("\x00 \t\r\n"))
         table = {int(label.get("Key")): (label.text or "").strip() for label in root.iter("Label")}
         return _check_table({k: v for k, v in table.items() if k > 0})
     return None

@@ -39,7 +39,8 @@ def _as_volume(value: object, name: str) -> torch.Tensor:
     if isinstance(value, np.ndarray):
         value = torch.from_numpy(np.ascontiguousarray(value))
     if not isinstance(value, torch.Tensor):
-        raise TypeError(f"{name}: expected a tensor or numpy array of shape (I, J, K), got {type(value).__name__}")
+        raise TypeError(f"{name}: expected a tensor or numpy array of shape (I, J, K), "
+                        f"got {type(value).__name__}")
     if value.ndim != 3:
         raise ValueError(f"{name}: expected shape (I, J, K), got {tuple(value.shape)}")
     return value
@@ -60,6 +61,9 @@ class Phantom:
     names : mapping int -> str
         Label id -> TotalSegmentator structure name (`fluorotwin.anatomy.STRUCTURES`); several ids may
         share a name. Every non-zero id in `labels` needs an entry; entries for absent ids are dropped.
+
+    The constructor keeps tensors that already have the stored dtype without copying them (the torso
+    builder hands over fresh volumes); `from_volumes` always copies.
 
     Attributes
     ----------
@@ -128,9 +132,9 @@ class Phantom:
         world_from_index : (4, 4) float, voxel-centre index -> world LPS mm (oblique allowed)
         names : mapping int -> str, label id -> TotalSegmentator structure name
         """
-        labels_t = _as_volume(labels, "labels")
+        labels_t = _as_volume(labels, "labels").clone()
         grid = VoxelGrid(tuple(labels_t.shape), world_from_index)
-        return cls(_as_volume(ct, "ct"), labels_t, grid, names)
+        return cls(_as_volume(ct, "ct").clone(), labels_t, grid, names)
 
     @classmethod
     def from_nifti(

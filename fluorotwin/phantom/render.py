@@ -14,8 +14,9 @@ mu in 1/mm, so the result is a dimensionless optical depth. Two samplers of that
   *dominant* index axis (the axis it advances fastest along), where trilinear interpolation reduces to
   bilinear interpolation in that slice; the step along the ray is one voxel along the dominant axis,
   1 / |(M d)_dominant| mm (for a 0.7 x 0.7 x 2.5 mm CT seen AP: 0.7 mm). The slices are sampled by
-  2D ``grid_sample`` with the slice index as the batch dimension, which on CPU is vectorized and
-  multi-threaded and measured 12-30x faster than 3D ``grid_sample`` on this machine.
+  2D ``grid_sample`` with the slice index as the batch dimension, which on CPU runs 12-30x more
+  samples per second than 3D ``grid_sample`` (whole DRRs: about 10x faster than "march" at half a
+  voxel; docs/benchmarks_drr.md).
 * ``method="march"``: midpoint-rule samples every ``step_mm`` (default half the smallest voxel size) by
   3D ``grid_sample``; slower, but the step is free. Used when ``step_mm`` is given.
 
@@ -34,8 +35,8 @@ interior of any mask voxel's box. Each ray is cut into its pieces inside the sla
 axes, so it meets at most three voxels: those of its entry and exit points and, when these are diagonal
 neighbours, the one on the side of their shared edge that the ray passes. That exact test runs only
 for the rays a first, cheap pass leaves undecided: Joseph's sampler on the mask as a float volume,
-whose peak is 0 for rays that meet no mask voxel and above 3/4 only for rays through one (see
-`project_mask`), so it is needed in a band about a voxel wide along the silhouette. Only rays through
+whose peak is 0 for rays that meet no mask voxel and above 3/4 only for rays through one (argued in
+`_mask_block`), so it is needed in a band about a voxel wide along the silhouette. Only rays through
 the projected bounding box of the mask are traced, through the mask's bounding box only.
 
 Kernels run in float32 on the chosen device (same code on CPU and CUDA); ray set-up is float64.

@@ -63,7 +63,7 @@ _BODY_D = [35, 35, 34, 33, 32, 30, 29, 28, 27, 26, 25, 24, 23, 21, 19, 17, 16, 1
 # Disc below each level (L5/S1, L4/L5, ..., C7/T1), mm.
 _DISC_H = [11, 11, 10, 10, 9, 7, 6, 6, 5, 5, 5, 5, 4.5, 4.5, 4.5, 4, 4, 5]
 # Rib ellipse half-widths (lateral), mm, ribs 1..12.
-_RIB_A = [58, 80, 96, 108, 117, 124, 129, 132, 133, 131, 124, 113]
+_RIB_A = [62, 86, 104, 116, 125, 132, 137, 140, 141, 139, 131, 120]
 _RIB_COSTOCHONDRAL_X = [30, 42, 52, 60, 67, 74, 80, 86, 91, 96]
 
 
@@ -147,8 +147,8 @@ def _rot(axis: str, degrees: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ primitives
-def _superquadric(cv: _Canvas, center: Sequence[float], axes: Sequence[float], rotation: np.ndarray | None = None,
-                  n_xy: float = 2.0, n_z: float = 2.0) -> _Hit:
+def _superquadric(cv: _Canvas, center: Sequence[float], axes: Sequence[float],
+                  rotation: np.ndarray | None = None, n_xy: float = 2.0, n_z: float = 2.0) -> _Hit:
     """Voxels with ((|u/a|^n_xy + |v/b|^n_xy)^(n_z/n_xy) + |w/c|^n_z)^(1/n_z) <= 1 in the local frame."""
     c = np.asarray(center, dtype=float)
     a = np.asarray(axes, dtype=float)
@@ -190,15 +190,19 @@ class _Curve:
     step: float
 
     @classmethod
-    def through(cls, control: Sequence[Sequence[float]], a: Sequence[float] | float, b: Sequence[float] | float,
-                reference: Sequence[float] | Sequence[Sequence[float]], step: float) -> _Curve:
+    def through(cls, control: Sequence[Sequence[float]], a: Sequence[float] | float,
+                b: Sequence[float] | float, reference: Sequence[float] | Sequence[Sequence[float]],
+                step: float) -> _Curve:
         ctrl = np.asarray(control, dtype=float)
         chord = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ctrl, axis=0), axis=1))]
         spline = CubicSpline(chord, ctrl, bc_type="natural") if len(ctrl) > 2 else None
         fine = np.linspace(0.0, chord[-1], max(int(chord[-1] / (step / 4)), 8))
-        pts = spline(fine) if spline is not None else ctrl[0] + (fine / chord[-1])[:, None] * (ctrl[1] - ctrl[0])
+        if spline is not None:
+            pts = spline(fine)
+        else:
+            pts = ctrl[0] + (fine / chord[-1])[:, None] * (ctrl[1] - ctrl[0])
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
-        s = np.linspace(0.0, arc[-1], max(int(math.ceil(arc[-1] / step)) + 1, 2))
+        s = np.linspace(0.0, arc[-1], max(math.ceil(arc[-1] / step) + 1, 2))
         t_of_s = np.interp(s, arc, fine)
         points = spline(t_of_s) if spline is not None else ctrl[0] + (t_of_s / chord[-1])[:, None] * (
             ctrl[1] - ctrl[0])
@@ -218,7 +222,7 @@ class _Curve:
         return cls(points, tangent, normal, binormal, per_sample(a), per_sample(b), float(s[1] - s[0]))
 
     def at(self, fraction: float) -> np.ndarray:
-        return self.points[int(round(fraction * (len(self.points) - 1)))]
+        return self.points[round(fraction * (len(self.points) - 1))]
 
 
 def _tube(cv: _Canvas, curve: _Curve, n: float = 2.0) -> _Hit:
@@ -304,7 +308,7 @@ def _match_edt(curve: _Curve, origin: np.ndarray, shape: tuple[int, ...], h: flo
     # The nearest sample *voxel* can sit several samples along the curve from the nearest sample (the
     # distance to a curve is flat along it far from the axis): refine over a window of samples.
     pts = origin + h * np.stack(local, axis=1)
-    window = int(math.ceil(2 * h / curve.step)) + 1
+    window = math.ceil(2 * h / curve.step) + 1
     best = np.full(len(j), np.inf)
     best_j = j.copy()
     for k in range(-window, window + 1):
@@ -449,8 +453,8 @@ class _Outline:
         front = np.interp(z, self.kz, self.kf)
         back = np.interp(z, self.kz, self.kb)
         n = np.interp(z, self.kz, self.kn)
-        # Round off the bottom of the buttocks over 45 mm above the crotch.
-        t = np.clip((z - self.crotch) / 45.0, 0.0, 1.0)
+        # Round off the bottom of the buttocks over 70 mm above the crotch.
+        t = np.clip((z - self.crotch) / 70.0, 0.0, 1.0)
         shrink = np.sqrt(np.clip(1 - (1 - t) ** 2, 0.0, 1.0))
         shrink = np.where(z < self.crotch, 0.0, np.maximum(shrink, 0.0))
         yc, b = (front + back) / 2, (back - front) / 2 * np.maximum(shrink, 1e-6)
@@ -557,8 +561,9 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     cage_a = np.array([r["A"] for r in ribs.values() if r["side"] == 1])
     cage_b = np.array([r["B"] for r in ribs.values() if r["side"] == 1])
     cage_yc = np.array([r["yc"] for r in ribs.values() if r["side"] == 1])
+    cage_cx = np.array([r["cx"] for r in ribs.values() if r["side"] == 1])
     order = np.argsort(cage_z)
-    cage_z, cage_a, cage_b, cage_yc = cage_z[order], cage_a[order], cage_b[order], cage_yc[order]
+    cage = tuple(c[order] for c in (cage_z, cage_a, cage_b, cage_yc, cage_cx))
 
     # ---- outline knots (z, half-width, y front, y back, exponent)
     extra = body.fat - 18.0
@@ -567,17 +572,18 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
         (c7_top + 8, 62 * ws + extra, yb["C7"] - 70 - extra, yb["C7"] + 62 + extra, 2.2),
         (zb["T1"], 125 * ws + extra, yb["T1"] - 88 - extra, yb["T1"] + 72 + extra, 2.6),
         (zb["T2"], 165 * ws + extra * 0.5, st_y(z_j) - 20 - extra * 0.5, yb["T2"] + 76 + extra * 0.5, 2.7),
-        (zb["T4"], 150 * ws + extra * 0.5, st_y(zb["T4"] - 30) - 22 - extra * 0.5, yb["T4"] + 80 + extra * 0.5,
-         2.5),
-        (zb["T7"], 147 * ws + extra * 0.5, st_y(zb["T7"] - 40) - 24 - extra * 0.5, yb["T7"] + 76 + extra * 0.5,
-         2.4),
-        (zb["T10"], 150 * ws + extra * 0.7, st_y(z_tip) - 28 - extra * 0.7, yb["T10"] + 74 + extra * 0.7, 2.4),
+        (zb["T4"], 150 * ws + extra * 0.5, st_y(zb["T4"] - 30) - 22 - extra * 0.5,
+         yb["T4"] + 80 + extra * 0.5, 2.5),
+        (zb["T7"], 147 * ws + extra * 0.5, st_y(zb["T7"] - 40) - 24 - extra * 0.5,
+         yb["T7"] + 76 + extra * 0.5, 2.4),
+        (zb["T10"], 150 * ws + extra * 0.7, st_y(z_tip) - 28 - extra * 0.7,
+         yb["T10"] + 74 + extra * 0.7, 2.4),
         (zb["L1"], 148 * ws + extra * 1.3, yb["L1"] - 150 * ds - extra * 1.6, yb["L1"] + 80 + extra, 2.5),
         (zb["L3"], 148 * ws + extra * 1.4, yb["L3"] - 160 * ds - extra * 1.8, yb["L3"] + 86 + extra, 2.6),
         (zb["L5"], 158 * ws + extra * 1.3, yb["L5"] - 158 * ds - extra * 1.6, yb["L5"] + 86 + extra, 2.6),
         (hip[2] + 60 * hs, 170 * ws + extra, hip[1] - 98 * ds - extra * 1.3, s1_top[1] + 105 + extra, 2.6),
         (hip[2], 180 * ws + extra, hip[1] - 78 * ds - extra, hip[1] + 145 * ds + extra * 1.2, 2.6),
-        (crotch, 168 * ws + extra, hip[1] - 62 * ds - extra, hip[1] + 128 * ds + extra, 2.4),
+        (crotch, 150 * ws + extra, hip[1] - 62 * ds - extra, hip[1] + 118 * ds + extra, 2.2),
     ]
     thigh = (hip_x + 20 * ws, hip[1] + 14, 86 * ws + extra * 0.8, 84 * ds + extra * 0.8)
     outline = _Outline(knots, crotch, thigh, 0.14, z_mid_femur - 10)
@@ -585,7 +591,7 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     # ---- canvas
     lo, hi = outline.bounds()
     lo, hi = lo - 10.0, hi + 10.0
-    shape = tuple(int(math.ceil((hi[d] - lo[d]) / spacing)) for d in range(3))
+    shape = tuple(math.ceil((hi[d] - lo[d]) / spacing) for d in range(3))
     cv = _Canvas(lo + spacing / 2, shape, spacing)  # type: ignore[arg-type]
     h = spacing
     # Curve samples every 0.75 voxel (at most 1.5 mm): the nearest sample is then within 0.4 voxel
@@ -600,7 +606,8 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     def diaphragm(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         out = []
         for dome in (dome_r, dome_l):
-            out.append(dome[2] - 72 * ((x - dome[0]) / (110 * ws)) ** 2 - 55 * ((y - dome[1]) / (95 * ds)) ** 2)
+            lateral = ((x - dome[0]) / (110 * ws)) ** 2
+            out.append(dome[2] - 72 * lateral - 55 * ((y - dome[1]) / (95 * ds)) ** 2)
         return np.maximum(out[0], out[1])
 
     # Subcutaneous fat: thin over the chest, thickest over the hips and buttocks.
@@ -619,7 +626,7 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
         return deep[hit.idx]
 
     # ---- lungs (five lobes)
-    _paint_lungs(cv, spine, body, ribs, (cage_z, cage_a, cage_b, cage_yc), diaphragm, st_y, z_j)
+    _paint_lungs(cv, spine, body, ribs, cage, diaphragm, st_y, z_j)
 
     # ---- abdominal and pelvic organs
     sym = np.array([0.0, hip[1] - 55 * ds, hip[2] - 30 * hs])
@@ -635,7 +642,7 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     # ---- spinal cord
     top = v["C7"]
     canal_pts = [v[level].canal for level in ["L2", "L1", "T12", "T10", "T8", "T6", "T4", "T2", "T1", "C7"]]
-    canal_pts = [canal_pts[0] - v["L2"].frame[:, 2] * 10] + canal_pts + [top.canal + top.frame[:, 2] * 20]
+    canal_pts = [canal_pts[0] - v["L2"].frame[:, 2] * 10, *canal_pts, top.canal + top.frame[:, 2] * 20]
     cord = _Curve.through(canal_pts, 5.5 * ws, 4.5 * ds, [0, 1, 0], step)
     cv.paint("spinal_cord", _tube(cv, cord), 35.0)
 
@@ -643,9 +650,9 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     _paint_spine(cv, spine, body, step)
     _paint_sacrum(cv, s1_top, sacral_dir, s1_frame, body, step)
     for side in (1, -1):
-        _paint_hip(cv, side, hip_centers[side], head_r, s1_top, sacral_dir, sym, body, step)
+        _paint_hip(cv, side, hip_centers[side], head_r, s1_top, sym, body, step)
         _paint_femur(cv, side, hip_centers[side], head_r, z_mid_femur, body, step)
-    _paint_scapulae_clavicles(cv, spine, body, (cage_z, cage_a, cage_b, cage_yc), st_y, z_j, step)
+    _paint_scapulae_clavicles(cv, spine, body, cage, st_y, z_j, step)
     _paint_ribs(cv, ribs, step)
     _paint_sternum(cv, st_y, z_j, z_xs, z_tip, ws, step)
     return cv.labels, cv.ct, cv.lo
@@ -655,7 +662,7 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
 def _rib_geometry(spine: _Spine, body: _Body, st_y: Callable[[float], float], z_j: float,
                   z_xs: float) -> dict[tuple[int, int], dict]:
     """Per rib (side, n): control points of the bony rib, its cartilage target and its ellipse."""
-    ws, ds = body.width, body.depth
+    ws = body.width
     out: dict[tuple[int, int], dict] = {}
     # Sternal attachment heights: rib 1 below the notch, rib 2 at the sternal angle, 3..7 down the body.
     angle = z_j - 48 * body.height
@@ -664,9 +671,13 @@ def _rib_geometry(spine: _Spine, body: _Body, st_y: Callable[[float], float], z_
         vert = spine.vertebrae[f"T{n}"]
         u, vv, w = vert.frame[:, 0], vert.frame[:, 1], vert.frame[:, 2]
         for side in (1, -1):
-            head = vert.center + side * u * (vert.width / 2 + 1) + vv * (vert.depth * 0.3) + w * (vert.height * 0.3)
+            head = (vert.center + side * u * (vert.width / 2 + 1) + vv * (vert.depth * 0.3)
+                    + w * (vert.height * 0.3))
             tub = vert.canal + side * u * (vert.canal_axes[0] + 20) + vv * 6 + w * 2
-            A = _RIB_A[n - 1] * ws
+            # Each hemithorax's rib runs on an ellipse centred cx lateral of the midline (a "stadium"
+            # cross-section: flat back, the rib angle the most posterior point), reaching |x| = A.
+            cx = (24.0 if n == 1 else 34.0) * ws
+            A = _RIB_A[n - 1] * ws - cx
             if n <= 7:
                 z_end = attach[n - 1] - 6
                 y_front = st_y(attach[n - 1])
@@ -676,9 +687,10 @@ def _rib_geometry(spine: _Spine, body: _Body, st_y: Callable[[float], float], z_
             y_back = tub[1] + 14
             B = (y_back - y_front) / 2
             yc = y_back - B
-            phi0 = math.asin(min((abs(tub[0]) + 10) / A, 0.95))
+            phi0 = math.asin(float(np.clip((abs(tub[0]) + 10 - cx) / A, 0.0, 0.95)))
             if n <= 10:
-                phi1 = math.pi - math.asin(min(_RIB_COSTOCHONDRAL_X[n - 1] * ws / A, 0.95))
+                junction = _RIB_COSTOCHONDRAL_X[n - 1] * ws
+                phi1 = math.pi - math.asin(float(np.clip((junction - cx) / A, 0.0, 0.95)))
             else:
                 phi1 = {11: 0.60, 12: 0.46}[n] * math.pi
             drop_full = tub[2] - z_end
@@ -687,10 +699,10 @@ def _rib_geometry(spine: _Spine, body: _Body, st_y: Callable[[float], float], z_
             phis = np.linspace(phi0, phi1, 9)
             tau = (phis - phi0) / (math.pi - phi0)
             z = tub[2] - drop_full * tau**1.25
-            arc = np.stack([side * A * np.sin(phis), yc + B * np.cos(phis), z], axis=1)
+            arc = np.stack([side * (cx + A * np.sin(phis)), yc + B * np.cos(phis), z], axis=1)
             ctrl = np.vstack([head, tub, arc])
             out[side, n] = {
-                "side": side, "n": n, "control": ctrl, "A": A, "B": B, "yc": yc,
+                "side": side, "n": n, "control": ctrl, "A": A, "B": B, "yc": yc, "cx": cx,
                 "mid_z": float(tub[2] - 0.45 * drop_full), "end": arc[-1],
                 "attach": (side * (14.0 if n > 1 else 20.0) * ws, st_y(attach[min(n, 7) - 1]),
                            attach[min(n, 7) - 1]),
@@ -737,11 +749,12 @@ def _paint_sternum(cv: _Canvas, st_y: Callable[[float], float], z_j: float, z_xs
 # ----------------------------------------------------------------------------------------------- lungs
 def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tuple[np.ndarray, ...],
                  diaphragm: Callable, st_y: Callable[[float], float], z_j: float) -> None:
-    cage_z, cage_a, cage_b, cage_yc = cage
+    cage_z, cage_a, cage_b, cage_yc, cage_cx = cage
     v = spine.vertebrae
     apex_z = v["T1"].center[2] + 12 + 4 * body.jitter["lung"][0]
-    lo = np.array([-cage_a.max(), (cage_yc - cage_b).min(), cage_z.min() - 80])
-    hi = np.array([cage_a.max(), (cage_yc + cage_b).max(), apex_z + 5])
+    width = (cage_a + cage_cx).max()
+    lo = np.array([-width, (cage_yc - cage_b).min(), cage_z.min() - 80])
+    hi = np.array([width, (cage_yc + cage_b).max(), apex_z + 5])
     sl = cv.box(lo, hi)
     if sl is None:
         return
@@ -754,7 +767,8 @@ def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tupl
     a = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_a, 16.0]) - 8
     b = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_b, 18.0]) - 7
     yc = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_yc, cage_yc[-1] + 20])
-    in_cage = (x / a) ** 2 + ((y - yc) / b) ** 2 <= 1.0
+    cx = np.interp(zz, cage_z, cage_cx)
+    in_cage = (np.maximum(np.abs(x) - cx, 0.0) / a) ** 2 + ((y - yc) / b) ** 2 <= 1.0
     above = z > diaphragm(x, y) + 1.0
     spine_y = spine.y_at(zz)[None, None, :]
     # Mediastinum: a rounded midline band in front of the spine (trachea and great vessels above, the
@@ -841,7 +855,9 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
     # flexures; stool elsewhere.
     frac = hit.param / max(len(curve.points) - 1, 1)
     anterior = world(hit)[:, 1] < curve.points[hit.param, 1]
-    gas = ((frac > 0.22) & (frac < 0.62) & anterior) | ((frac > 0.05) & (frac < 0.2) & anterior & (hit.rho < 0.6))
+    transverse = (frac > 0.22) & (frac < 0.62)
+    ascending = (frac > 0.05) & (frac < 0.2) & (hit.rho < 0.6)
+    gas = (transverse | ascending) & anterior
     hu = np.where(gas, -850.0, -150.0).astype(np.float32)
     cv.paint("colon", hit, hu, in_deep(hit))
 
@@ -1048,7 +1064,7 @@ def _paint_sacrum(cv: _Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, s1_fr
     cv.paint("vertebrae_S1", hit, _bone_hu(hit, 1.5, 800.0, 240.0, cv.h))
 
 
-def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np.ndarray, sacral_dir: np.ndarray,
+def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np.ndarray,
                sym: np.ndarray, body: _Body, step: float) -> None:
     name = "hip_left" if side == 1 else "hip_right"
     ws, ds, hs = body.width, body.depth, body.height * body.pelvis
@@ -1125,7 +1141,7 @@ def _paint_femur(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, z_end: f
 
 def _paint_scapulae_clavicles(cv: _Canvas, spine: _Spine, body: _Body, cage: tuple[np.ndarray, ...],
                               st_y: Callable[[float], float], z_j: float, step: float) -> None:
-    cage_z, cage_a, cage_b, cage_yc = cage
+    cage_z, cage_a, cage_b, cage_yc, cage_cx = cage
     v = spine.vertebrae
     ws = body.width
     zb = {k: float(x.center[2]) for k, x in v.items()}
@@ -1134,7 +1150,8 @@ def _paint_scapulae_clavicles(cv: _Canvas, spine: _Spine, body: _Body, cage: tup
         a = np.interp(z, cage_z, cage_a)
         b = np.interp(z, cage_z, cage_b)
         yc = np.interp(z, cage_z, cage_yc)
-        return yc + b * np.sqrt(np.clip(1 - (x / a) ** 2, 0, 1))
+        cx = np.interp(z, cage_z, cage_cx)
+        return yc + b * np.sqrt(np.clip(1 - (np.maximum(np.abs(x) - cx, 0) / a) ** 2, 0, 1))
 
     for side in (1, -1):
         s = side
@@ -1168,10 +1185,10 @@ def _paint_scapulae_clavicles(cv: _Canvas, spine: _Spine, body: _Body, cage: tup
         hits.append(_superquadric(cv, glenoid, (12, 18, 20)))
         medial = grid[4, 0] + np.array([0, 2, 0])
         acromion = np.array([s * 150 * ws, glenoid[1] + 24, glenoid[2] + 30])
-        hits.append(_tube(cv, _Curve.through([medial, (medial + acromion) / 2 + np.array([0, 14, 8]), acromion],
-                                             7, 5, [0, 0, 1], step)))
-        hits.append(_tube(cv, _Curve.through([glenoid + np.array([-s * 6, -8, 18]),
-                                              glenoid + np.array([-s * 16, -34, 22])], 6, 6, [0, 0, 1], step)))
+        spine_of_scapula = [medial, (medial + acromion) / 2 + np.array([0, 14, 8]), acromion]
+        hits.append(_tube(cv, _Curve.through(spine_of_scapula, 7, 5, [0, 0, 1], step)))
+        coracoid = [glenoid + np.array([-s * 6, -8, 18]), glenoid + np.array([-s * 16, -34, 22])]
+        hits.append(_tube(cv, _Curve.through(coracoid, 6, 6, [0, 0, 1], step)))
         for hit in hits:
             cv.paint(f"scapula_{sname}", hit, _bone_hu(hit, 1.2, 750.0, 300.0, cv.h))
         # Clavicle: S-shaped, from the sternal notch to the acromion.

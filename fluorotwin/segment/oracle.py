@@ -194,6 +194,20 @@ class _Draws:
         )
 
 
+@dataclass(frozen=True)
+class _Fields:
+    """Severity-independent arrays of one (view, prompt) error draw, float32 (h, w)."""
+
+    distance: np.ndarray
+    scale: float
+    rows: np.ndarray
+    cols: np.ndarray
+    warp: np.ndarray
+    noise: np.ndarray
+    missed: list
+    false: list
+
+
 class OracleSegmenter:
     """Logits from a phantom's projected ground truth, with seeded failure modes.
 
@@ -238,7 +252,8 @@ class OracleSegmenter:
     ) -> None:
         if ground_truth not in ("exact", "sampled"):
             raise ValueError(f"ground_truth: expected 'exact' or 'sampled', got {ground_truth!r}")
-        if ground_truth == "sampled" and not all(hasattr(phantom, a) for a in ("labels", "grid", "label_ids")):
+        needs = ("labels", "grid", "label_ids")
+        if ground_truth == "sampled" and not all(hasattr(phantom, a) for a in needs):
             raise TypeError("phantom: ground_truth='sampled' needs .labels, .grid and .label_ids(prompt)")
         if not callable(getattr(phantom, "project_mask", None)):
             raise TypeError(f"phantom: expected an object with project_mask(prompt, camera), "
@@ -272,6 +287,7 @@ class OracleSegmenter:
         self.device = torch.device("cpu") if device is None else torch.device(device)
         self._masks: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._bits: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._field_cache: OrderedDict[tuple, _Fields] = OrderedDict()
         self._labels_np: np.ndarray | None = None
 
     def __repr__(self) -> str:
@@ -284,7 +300,7 @@ class OracleSegmenter:
                                 default_severity=self.default_severity, resolve=self._resolve,
                                 cache_size=self.cache_size, ground_truth=self.ground_truth_mode,
                                 device=self.device)
-        other._masks, other._bits = self._masks, self._bits
+        other._masks, other._bits, other._field_cache = self._masks, self._bits, self._field_cache
         return other
 
     def severity_of(self, prompt: str) -> float:
@@ -327,7 +343,8 @@ class OracleSegmenter:
         if bkey not in self._bits:
             if self._labels_np is None:
                 labels = self.phantom.labels
-                self._labels_np = labels.cpu().numpy() if isinstance(labels, torch.Tensor) else np.asarray(labels)
+                self._labels_np = (labels.cpu().numpy() if isinstance(labels, torch.Tensor)
+                                   else np.asarray(labels))
             self._bits[bkey] = ray_label_bits(self._labels_np, self.phantom.grid, camera)
             while len(self._bits) > 64:
                 self._bits.popitem(last=False)
@@ -335,7 +352,8 @@ class OracleSegmenter:
         words = np.zeros(2, dtype=np.uint64)
         for i in self.phantom.label_ids(target):
             if not 0 < i < 128:
-                raise ValueError(f"ground_truth='sampled': label ids must lie in 1..127, got {i} for {target!r}")
+                raise ValueError(f"ground_truth='sampled': label ids must lie in 1..127, "
+                                 f"got {i} for {target!r}")
             words[i >> 6] |= np.uint64(1) << np.uint64(i & 63)
         return ((bits & words) != 0).any(-1)
 
@@ -374,36 +392,60 @@ class OracleSegmenter:
         if s == 0:
             return np.clip(signed_distance(mask), -LOGIT_CLIP, LOGIT_CLIP)
         draws = self._draws(view, prompt)
-        if draws.confuse_u < min(1.0, 0.3 * s):
-            confused = self._neighbour_mask(view, prompt, draws.confuse_offset, size)
-            if confused is not None:
-                mask = confused
+        confused = draws.confuse_u < min(1.0, 0.3 * s)
+        f = self._fields(view, prompt, size, draws, confused)
+        scale = f.scale
+        # Shift and warp: resample d at displaced pixel positions.
+        displacement = s * scale * (0.06 * draws.shift[:, None, None] + 0.05 * f.warp)
+        coordinates = [f.rows - displacement[0], f.cols - displacement[1]]
+        d = ndimage.map_coordinates(f.distance, coordinates, order=1, mode="nearest")
+        # Erosion/dilation and a ragged boundary: offsets of the distance level set.
+        d = d + s * scale * (0.1 * draws.dilate + 0.06 * f.noise)
+        for k in range(3):
+            if f.missed[k] is not None and draws.missed_u[k] < min(1.0, 0.25 * s):
+                d = np.minimum(d, f.missed[k] - draws.missed_radius[k] * scale)
+            if draws.false_u[k] < min(1.0, 0.2 * s):
+                d = np.maximum(d, draws.false_radius[k] * scale - f.false[k])
+        return np.clip(d / (1.0 + 2.0 * s), -LOGIT_CLIP, LOGIT_CLIP).astype(np.float32)
+
+    def _fields(
+        self, view: View, prompt: str, size: tuple[int, int], draws: _Draws, confused: bool
+    ) -> _Fields:
+        """The severity-independent parts of the error model (cached: calibration re-scales them)."""
+        key = (self._view_key(view), prompt, size, confused)
+        if key in self._field_cache:
+            self._field_cache.move_to_end(key)
+            return self._field_cache[key]
+        mask = self.ground_truth(view, prompt, size)
+        if confused:
+            other = self._neighbour_mask(view, prompt, draws.confuse_offset, size)
+            if other is not None:
+                mask = other
         h, w = size
         area = int(mask.sum())
         scale = float(np.sqrt(area)) if area >= 16 else 0.1 * min(h, w)
-        d = signed_distance(mask).astype(np.float64)
-        # Shift and warp: resample d at displaced pixel positions.
+        rows, cols = np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32),
+                                 indexing="ij")
         warp_rng = np.random.default_rng(draws.warp_seed)
         warp = np.stack([_smooth_field(warp_rng, 5, size), _smooth_field(warp_rng, 5, size)])
-        displacement = s * scale * (0.06 * draws.shift[:, None, None] + 0.05 * warp)
-        rows, cols = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64),
-                                 indexing="ij")
-        d = ndimage.map_coordinates(d, [rows - displacement[0], cols - displacement[1]], order=1,
-                                    mode="nearest")
-        # Erosion/dilation and a ragged boundary: offsets of the distance level set.
-        noise = _smooth_field(np.random.default_rng(draws.noise_seed), 12, size)
-        d = d + s * scale * (0.1 * draws.dilate + 0.06 * noise)
+        warp = warp.astype(np.float32)
+        noise = _smooth_field(np.random.default_rng(draws.noise_seed), 12, size).astype(np.float32)
         inside = np.flatnonzero(mask)
+        missed: list[np.ndarray | None] = []
+        false: list[np.ndarray] = []
         for k in range(3):
-            if inside.size and draws.missed_u[k] < min(1.0, 0.25 * s):
+            if inside.size:
                 r0, c0 = divmod(int(inside[int(draws.missed_pos[k] * inside.size) % inside.size]), w)
-                disc = draws.missed_radius[k] * scale - np.hypot(rows - r0, cols - c0)
-                d = np.minimum(d, -disc)
-            if draws.false_u[k] < min(1.0, 0.2 * s):
-                r0, c0 = draws.false_pos[k, 0] * h, draws.false_pos[k, 1] * w
-                disc = draws.false_radius[k] * scale - np.hypot(rows + 0.5 - r0, cols + 0.5 - c0)
-                d = np.maximum(d, disc)
-        return np.clip(d / (1.0 + 2.0 * s), -LOGIT_CLIP, LOGIT_CLIP).astype(np.float32)
+                missed.append(np.hypot(rows - r0, cols - c0))
+            else:
+                missed.append(None)
+            r0, c0 = draws.false_pos[k, 0] * h, draws.false_pos[k, 1] * w
+            false.append(np.hypot(rows + 0.5 - r0, cols + 0.5 - c0))
+        fields = _Fields(signed_distance(mask), scale, rows, cols, warp, noise, missed, false)
+        self._field_cache[key] = fields
+        while len(self._field_cache) > 64:
+            self._field_cache.popitem(last=False)
+        return fields
 
     def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
         """(len(prompts), h, w) float32 logits on `device`; h, w = `output_size` or the view's (H, W)."""
@@ -475,6 +517,7 @@ def calibrate(
     max_severity: float = 8.0,
     iterations: int = 12,
     oracle: OracleSegmenter | None = None,
+    max_views: int | None = None,
 ) -> Calibration:
     """Find, per prompt, the severity whose mean 2D DICE over `views` is the target.
 
@@ -494,6 +537,8 @@ def calibrate(
         Bisection steps (the bracket shrinks by 2^iterations).
     oracle : OracleSegmenter, optional
         Reuse an oracle (and its ground-truth cache) instead of building one from `phantom`.
+    max_views : int, optional
+        Per prompt, use only the first this many views in which it shows (bounds the cost).
 
     Returns
     -------
@@ -518,7 +563,11 @@ def calibrate(
     if oracle is None:
         oracle = OracleSegmenter(phantom, 0.0, seed, output_size=output_size)
     severity, achieved, notes = {}, {}, {}
+    all_views = views
     for p in prompts:
+        views = all_views
+        if max_views is not None:
+            views = [v for v in all_views if oracle.ground_truth(v, p).any()][:max_views]
         lo, hi = 0.0, float(max_severity)
         d_lo = mean_dice(oracle, views, p, lo)
         if not np.isfinite(d_lo):
@@ -541,4 +590,4 @@ def calibrate(
             else:
                 hi = mid
         severity[p], achieved[p] = best[1], best[2]
-    return Calibration(severity, targets, achieved, len(views), notes)
+    return Calibration(severity, targets, achieved, len(all_views) if max_views is None else max_views, notes)

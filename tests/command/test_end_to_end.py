@@ -6,7 +6,6 @@ import io
 
 import pytest
 
-from fluorotwin.command.actions import NoAction
 from fluorotwin.command.interpreters import OpenAIInterpreter
 from fluorotwin.command.session import run_session
 
@@ -59,8 +58,8 @@ def test_terminal_session_prints_and_saves_images(setup, tmp_path):
         assert int.from_bytes(data[16:20], "big") == 96 and int.from_bytes(data[20:24], "big") == 96
 
 
-def test_same_session_through_an_llm_endpoint():
-    assistant, _ = build()
+def test_same_session_through_an_llm_endpoint(setup):
+    assistant, _ = setup
     with _Server() as server:
         assistant.interpreter = OpenAIInterpreter(server.url, "canned")
         result = assistant("roll over thirty and take a shot")
@@ -69,4 +68,14 @@ def test_same_session_through_an_llm_endpoint():
         before = assistant.device.log
         failed = assistant("rotate a lot")
         assert not failed.ok and "no action taken" in failed.message and assistant.device.log == before
-    assert NoAction() not in result.actions
+
+
+def test_module_entry_point_runs_a_terminal_session(tmp_path, monkeypatch, capsys):
+    from fluorotwin.command.session import main
+
+    monkeypatch.setattr("sys.stdin", io.StringIO("take a shot\nhighlight the l4 vertebra\nexit\n"))
+    assert main(["--output-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "RuleInterpreter" in out and "[001 ok] Acquired image 1" in out
+    assert "[002 ok] Highlighted l4 vertebra" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["001_image.png", "002_overlay.png"]

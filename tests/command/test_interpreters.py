@@ -8,6 +8,8 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fluorotwin.command.actions import Acquire, Collimate, Highlight, Move, NoAction, Stop, ViewAction
 from fluorotwin.command.interpreters import (
@@ -17,6 +19,7 @@ from fluorotwin.command.interpreters import (
     OpenAIInterpreter,
     RuleInterpreter,
 )
+from fluorotwin.command.protocol import format_actions, parse_actions
 
 from .corpus import load_corpus, score
 
@@ -118,11 +121,14 @@ class _Server:
                 self._send(200, json.dumps(payload).encode())
 
             def _send(self, status, data):
-                self.send_response(status)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(data)))
-                self.end_headers()
-                self.wfile.write(data)
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (the timeout test): nobody is left to answer
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
@@ -206,3 +212,30 @@ def test_server_error_fails_clearly(server):
 def test_unreachable_server_fails_clearly():
     with pytest.raises(InterpreterError, match="failed: ConnectError"):
         OpenAIInterpreter("http://127.0.0.1:9/v1", "m", timeout=1)("take a shot")
+
+
+@pytest.mark.parametrize(("spoken", "value"), [
+    ("one hundred and twenty", 120), ("a hundred", 100), ("twenty five", 25), ("ninety nine", 99),
+    ("forty", 40), ("zero", 0), ("12", 12), ("7.5", 7.5),
+])
+def test_number_words(spoken, value):
+    assert RuleInterpreter()(f"roll over {spoken} degrees") == [Move(axis="primary", amount=value)]
+
+
+@given(st.text(max_size=80))
+@settings(max_examples=200, deadline=None)
+def test_any_text_gives_valid_actions(text):
+    actions = RuleInterpreter()(text)
+    assert actions and parse_actions(format_actions(actions)) == actions
+
+
+def test_rules_agree_with_the_llm_instruction_examples():
+    from fluorotwin.command.actions import ACTION_MODELS
+    from fluorotwin.command.protocol import _SEQUENCE_EXAMPLES
+
+    from .corpus import same_actions
+
+    examples = [e for model in ACTION_MODELS for e in model.examples] + list(_SEQUENCE_EXAMPLES)
+    rules = RuleInterpreter()
+    wrong = [(u, r) for u, r in examples if not same_actions(rules(u), parse_actions(r))]
+    assert not wrong

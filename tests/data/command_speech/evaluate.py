@@ -43,7 +43,8 @@ def main(n: int) -> None:
             ok += good
             print(f"{'ok ' if good else 'BAD'} {r['text']!r} -> heard {heard!r} -> "
                   f"{format_actions(rules(heard))!r}")
-    print(f"{ok}/{len(chosen)} = {ok / len(chosen):.1%} end to end; mean decode {seconds / len(chosen):.2f} s")
+    n = len(chosen)
+    print(f"{ok}/{n} = {ok / n:.1%} end to end; mean decode {seconds / n:.2f} s")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,135 @@
+"""Full paper protocol on torso phantoms: wall time, and every fusion configuration on the same subsets.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_eval.py                      # 1 phantom, ~2000 subsets (timing run)
+    .venv/bin/python benchmarks/bench_eval.py --seeds 0 1 2 --subsets 600 --output docs/data/eval.json
+    .venv/bin/python benchmarks/bench_eval.py --smoke              # CI: tiny, no assertions on speed
+
+Prints the per-configuration average rows (the paper's "Avg.") on the subsets where every configuration
+is non-empty, the single-image table, and writes JSON (commit, machine, torch version, sizes, wall time,
+per-prompt tables) for docs/evaluation.md and its figures (benchmarks/plot_eval.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+
+import numpy as np
+import torch
+
+from fluorotwin.evaluate import PAPER_AVERAGE, paper_protocol
+from fluorotwin.phantom import torso
+from fluorotwin.twin import BEST, PAPER, FusionConfig
+
+#: The configurations compared in docs/evaluation.md.
+CONFIGS = (
+    PAPER,
+    FusionConfig("mean", rule="mean"),
+    FusionConfig("vote 0.5", rule="vote", quorum=0.5),
+    FusionConfig("vote 0.67", rule="vote", quorum=0.67),
+    FusionConfig("vote 1.0", rule="vote", quorum=1.0),
+    FusionConfig("largest", component="largest"),
+    FusionConfig("consistent", component="consistent"),
+    FusionConfig("trim 0.02", trim=0.02),
+    FusionConfig("trim 0.05", trim=0.05),
+    FusionConfig("trim 0.10", trim=0.10),
+    FusionConfig("score", weight="score"),
+    FusionConfig("consensus 2", weight="consensus", gamma=2.0),
+    FusionConfig("consensus 4", weight="consensus", gamma=4.0),
+    FusionConfig("triangulate", centroid="triangulate"),
+    FusionConfig("consensus 4 + trim 0.10", weight="consensus", gamma=4.0, trim=0.10),
+    FusionConfig("vote 0.67 + consensus 4 + trim 0.10", rule="vote", quorum=0.67, weight="consensus", gamma=4.0,
+                 trim=0.10),
+    BEST,
+)
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="torso phantom seeds")
+    parser.add_argument("--subsets", type=int, default=2000, help="subsets per phantom")
+    parser.add_argument("--views", type=int, default=46, help="unique views per phantom")
+    parser.add_argument("--workers", type=int, default=os.cpu_count(), help="process-pool workers")
+    parser.add_argument("--configs", choices=["all", "paper+best"], default="all")
+    parser.add_argument("--smoke", action="store_true", help="tiny run for CI")
+    parser.add_argument("--output", default="benchmarks/bench_eval.json")
+    args = parser.parse_args()
+    if args.smoke:
+        args.seeds, args.subsets, args.views = [0], 24, 8
+    configs = CONFIGS if args.configs == "all" else (PAPER, BEST)
+    torch.manual_seed(0)
+    t0 = time.perf_counter()
+    phantoms = [torso(seed, 3.0) for seed in args.seeds]
+    t_phantoms = time.perf_counter() - t0
+    result = paper_protocol(phantoms, n_views=args.views, total_subsets=args.subsets, configs=configs,
+                            max_workers=args.workers, progress=True)
+    wall = time.perf_counter() - t0
+    names = [c.name for c in configs]
+    print(f"\n{len(phantoms)} phantom(s), {result.n_subsets} subsets, {len(result.prompts)} prompts, "
+          f"{len(configs)} configs, {args.workers} workers: protocol {result.wall_time_s:.1f} s "
+          f"(+ {t_phantoms:.1f} s building phantoms), load average {os.getloadavg()[0]:.1f}")
+    header = f"{'config':40s} {'centroid mm':>12s} {'P box':>6s} {'R box':>6s} {'P vox':>6s} {'R vox':>6s} {'empty':>6s}"
+    print(header)
+    print(f"{'paper (published, real cadaver)':40s} {PAPER_AVERAGE['centroid_error'][0]:12.1f} "
+          f"{PAPER_AVERAGE['precision_box'][0]:6.2f} {PAPER_AVERAGE['recall_box'][0]:6.2f}")
+    for name in names:
+        s = result.summary(name, common=names)
+        print(f"{name:40s} {s['centroid_error'][0]:12.1f} {s['precision_box'][0]:6.3f} {s['recall_box'][0]:6.3f} "
+              f"{s['precision_voxel'][0]:6.3f} {s['recall_voxel'][0]:6.3f} {s['empty']:6.3f}")
+    report = {
+        "benchmark": "bench_eval",
+        "commit": _commit(),
+        "machine": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "load_average_end": os.getloadavg(),
+        "torch": torch.__version__,
+        "dtype": "logits float16 (stored), fusion float32/float64",
+        "seeds": args.seeds,
+        "views_per_phantom": args.views,
+        "subsets_per_phantom": args.subsets,
+        "workers": args.workers,
+        "wall_time_s": wall,
+        "protocol_time_s": result.wall_time_s,
+        "phantom_build_s": t_phantoms,
+        "per_phantom": {str(seed): _per_phantom(result, i, names) for i, seed in enumerate(args.seeds)},
+        **result.to_dict(),
+    }
+    os.makedirs(os.path.dirname(args.output) or ".", exist_ok=True)
+    with open(args.output, "w") as f:
+        json.dump(report, f, indent=1, default=float)
+    print(f"wrote {args.output}")
+
+
+def _per_phantom(result, index: int, names: list[str]) -> dict:
+    """Average rows of one phantom (its subsets only), on the subsets where every config is non-empty."""
+    keep = result.phantom == index
+    sub = type(result)(result.prompts, result.configs, result.metrics[keep], result.empty[keep],
+                       result.n_views[keep], result.phantom[keep], result.single)
+    return {n: sub.summary(n, common=names) for n in names} | {
+        "by_n_views": {int(k): {n: _by_n(sub, n, k, names) for n in ("paper", BEST.name) if n in names}
+                       for k in np.unique(sub.n_views)}}
+
+
+def _by_n(sub, name: str, k: int, names: list[str]) -> float:
+    keep = sub.n_views == k
+    part = type(sub)(sub.prompts, sub.configs, sub.metrics[keep], sub.empty[keep], sub.n_views[keep],
+                     sub.phantom[keep], sub.single)
+    return part.summary(name, common=names)["centroid_error"][0]
+
+
+if __name__ == "__main__":
+    main()
