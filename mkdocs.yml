@@ -21,6 +21,11 @@ plugins:
         python:
           options:
             docstring_style: numpy
+            docstring_options:
+              # Dataclass and pydantic fields are documented as class "Parameters"; prose after a section
+              # is kept as prose. Neither is an error worth failing a strict build for.
+              warn_unknown_params: false
+              warn_missing_types: false
             show_source: false
             show_root_heading: true
             members_order: source
@@ -32,9 +37,11 @@ nav:
   - Getting started: getting-started.md
   - Conventions: conventions.md
   - Method:
-      - Fusion and view selection: method.md
-      - Metrics and view selection details: method_selection.md
-  - Benchmarks: benchmarks.md
+      - Fusion rules and evidence: method.md
+      - View selection and metrics: method_selection.md
+  - Benchmarks:
+      - Fusion: benchmarks.md
+      - DRR rendering: benchmarks_drr.md
   - Evaluation: evaluation.md
   - API reference:
       - Geometry: api/geometry.md

@@ -326,5 +326,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
+__all__ = ["EVAL_METRICS", "CliError", "build_parser", "main"]
+
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -89,10 +89,6 @@ class DemoResult:
     seconds: float = 0.0
 
 
-def _slug(text: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in text.lower()).strip("_")
-
-
 def run_demo(
     output: str | Path | None = "demo_output",
     *,
@@ -239,3 +235,7 @@ def demo_figure(phantom: Any, twin: Any, views: Sequence[Any], localizations: Se
                          "(world LPS, mm; seen from the patient's right, behind)")
     fig.suptitle("fluorotwin demo: 3D localization from three simulated C-arm views of the synthetic torso")
     return fig
+
+
+__all__ = ["COLUMNS", "DEFAULT_PROMPTS", "NOVEL", "SEQUENCE", "DemoResult", "demo_figure", "format_table",
+           "progress", "run_demo"]

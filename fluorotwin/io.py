@@ -805,3 +805,33 @@ def export_mesh(meshes: trimesh.Trimesh | Sequence[trimesh.Trimesh], path: str |
     else:
         (items[0] if len(items) == 1 else trimesh.util.concatenate(items)).export(str(path))
     return path
+
+
+__all__ = [
+    "FORMAT",
+    "CameraModel",
+    "Document",
+    "FallbackModel",
+    "GridModel",
+    "HistoryModel",
+    "ImageRef",
+    "LocalizationModel",
+    "PoseModel",
+    "ReconstructionModel",
+    "RectModel",
+    "SessionModel",
+    "ViewModel",
+    "box_mesh",
+    "camera_from_json",
+    "camera_to_json",
+    "export_mesh",
+    "from_json",
+    "load_json",
+    "load_session",
+    "reconstruction_mesh",
+    "save_json",
+    "save_nifti",
+    "save_session",
+    "to_json",
+    "view_from_dicom",
+]

@@ -250,10 +250,6 @@ def plot_scene(
         Ground-truth points (e.g. the phantom's mask voxel centres), drawn small and translucent.
     box, truth_box : Box3D, or mapping label -> Box3D, optional
         Reconstructed (solid) and true (dashed) bounding boxes.
-
-    One unlabelled structure is drawn orange (reconstruction) against blue (truth); labelled ones
-    (e.g. per prompt) take one `PALETTE` colour each for the reconstruction and its boxes, with the
-    truth voxels in grey and the true boxes dashed.
     frustum_depth : float, mm, optional
         Default: the depth of the points' centroid along each principal axis (or 1000 mm).
     max_points : int
@@ -266,6 +262,12 @@ def plot_scene(
     Returns
     -------
     matplotlib.figure.Figure
+
+    Notes
+    -----
+    One unlabelled structure is drawn orange (reconstruction) against blue (truth); labelled ones (e.g.
+    per prompt) take one `PALETTE` colour each for the reconstruction and its boxes, with the truth
+    voxels in grey and the true boxes dashed.
     """
     mpl = _mpl()
     cams = _camera_list(cameras) if cameras is not None else []
@@ -473,3 +475,7 @@ def _mean_std(values: Any, name: str) -> tuple[float, float]:
     if array.size == 0:
         return float("nan"), float("nan")
     return float(array.mean()), float(array.std())
+
+
+__all__ = ["PALETTE", "PAPER_TABLES", "box_corners", "overlay", "paper_table", "plot_per_prompt",
+           "plot_scene"]

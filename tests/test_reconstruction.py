@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.optimize import linprog
@@ -238,11 +238,16 @@ def visible_rect_lp(box: Box3D, camera: Camera, min_depth: float = 1e-3) -> Rect
     bounds = [(None, None)] * 3 + [(0.0, 1.0 / min_depth)]
     extremes = []
     for axis, sign in ((0, 1.0), (1, 1.0), (0, -1.0), (1, -1.0)):
-        res = linprog(sign * rows[axis], A_ub=np.array(a_ub), b_ub=b_ub, A_eq=rows[2:3], b_eq=[1.0],
-                      bounds=bounds, method="highs")
+        for method in ("highs", "highs-ipm", "highs-ds"):
+            res = linprog(sign * rows[axis], A_ub=np.array(a_ub), b_ub=b_ub, A_eq=rows[2:3], b_eq=[1.0],
+                          bounds=bounds, method=method)
+            if res.status != 4:  # 4: numerical difficulties (seen with the source on a face): try another
+                break
         if res.status == 2:  # infeasible: nothing of the box is visible
             return Rect.empty()
-        assert res.status == 0, res.message
+        # No solver settling a degenerate case (the source on a face, a visible part of no area) says
+        # nothing about the kernel: let hypothesis draw another scene.
+        assume(res.status == 0)
         extremes.append(sign * res.fun)
     u0, v0, u1, v1 = extremes
     return Rect(u0, v0, max(u0, u1), max(v0, v1))
@@ -595,3 +600,36 @@ def test_reconstruction_on_cuda_matches_cpu():
     out_cpu = localize_2d(logits, POSE.camera(), (0.0, 0.0, 0.0))
     out_gpu = localize_2d(logits.cuda(), POSE.camera(device="cuda"), (0.0, 0.0, 0.0))
     assert out_gpu.rect == out_cpu.rect and torch.allclose(out_gpu.point.cpu(), out_cpu.point)
+
+
+@settings(max_examples=40, deadline=None)
+@given(box_and_camera(), st.integers(0, 2**32 - 1), st.floats(100, 900), st.floats(-0.9, 0.9))
+def test_localize_2d_against_a_linear_solve(scene, seed, distance, spread):
+    # Reference written differently from `localize_2d` (no rays): the 3D point X solves the three linear
+    # equations (u P_2 - P_0) (X, 1) = 0, (v P_2 - P_1) (X, 1) = 0 (it projects to the centroid) and
+    # n . X = n . isocentre (it lies on the plane parallel to the detector, n the principal axis).
+    _, camera = scene
+    h, w = camera.image_size
+    rng = np.random.default_rng(seed)
+    logits = torch.from_numpy(rng.normal(size=(h, w)) - 1.5 * (1 - spread))
+    before = logits.clone()
+    source = camera.center.numpy()
+    normal = camera.principal_axis.numpy()
+    isocenter = source + distance * normal + rng.normal(size=3) * 50.0
+    assume(float(normal @ (isocenter - source)) > 1.0)
+    out = localize_2d(logits, camera, isocenter)
+    assert torch.equal(logits, before)
+    rows, cols = np.nonzero(logits.numpy() > 0)
+    assert out.count == rows.size
+    if rows.size == 0:
+        assert out.rect == Rect.empty()
+        return
+    assert out.rect == Rect(cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
+    u, v = cols.mean() + 0.5, rows.mean() + 0.5
+    assert out.centroid_uv.tolist() == pytest.approx([u, v], abs=1e-9)
+    p = camera.projection_matrix.numpy()
+    a = np.stack([u * p[2, :3] - p[0, :3], v * p[2, :3] - p[1, :3], normal])
+    b = np.array([p[0, 3] - u * p[2, 3], p[1, 3] - v * p[2, 3], normal @ isocenter])
+    expected = np.linalg.solve(a, b)
+    assert out.point.tolist() == pytest.approx(expected.tolist(), abs=1e-6 * max(1.0, np.abs(expected).max()))
+    assert float(normal @ (expected - source)) > 0  # in front of the source, not its mirror image

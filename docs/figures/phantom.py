@@ -46,12 +46,17 @@ def main() -> None:
     fig, axes = plt.subplots(1, 2, figsize=(9, 9.6))
     for ax, (title, pose) in zip(axes, views.items()):
         camera = pose.camera()
-        image = phantom.drr(camera).numpy()
+        # Window the log-converted radiograph on the body (air excluded), as a viewing station would.
+        line = phantom.drr(camera, output="line_integral").numpy()
+        lo, hi = np.percentile(line[line > 0.3], [1.0, 99.7])
+        image = np.clip((line - lo) / (hi - lo), 0.0, 1.0)
         rgb = np.repeat(image[..., None], 3, axis=-1)
-        for prompt, color in PROMPTS.items():
-            mask = phantom.project_mask(prompt, camera).numpy()
-            rgb[mask] = 0.55 * rgb[mask] + 0.45 * np.asarray(color)
+        masks = {prompt: phantom.project_mask(prompt, camera).numpy() for prompt in PROMPTS}
+        for prompt, mask in masks.items():
+            rgb[mask] = 0.75 * rgb[mask] + 0.25 * np.asarray(PROMPTS[prompt])
         ax.imshow(rgb, interpolation="bilinear")
+        for prompt, mask in masks.items():
+            ax.contour(mask.astype(float), levels=[0.5], colors=[PROMPTS[prompt]], linewidths=1.2)
         ax.set_title(title, fontsize=10)
         ax.set_xticks([])
         ax.set_yticks([])

@@ -306,19 +306,32 @@ def _match_edt(curve: _Curve, origin: np.ndarray, shape: tuple[int, ...], h: flo
     local = np.nonzero(dist <= reach + h)  # a sample voxel is within 0.87 h of its sample
     j = ids[inds[0][local], inds[1][local], inds[2][local]]
     # The nearest sample *voxel* can sit several samples along the curve from the nearest sample (the
-    # distance to a curve is flat along it far from the axis): refine over a window of samples.
-    pts = origin + h * np.stack(local, axis=1)
-    window = math.ceil(2 * h / curve.step) + 1
-    best = np.full(len(j), np.inf)
-    best_j = j.copy()
-    for k in range(-window, window + 1):
-        jk = np.clip(j + k, 0, len(curve.points) - 1)
-        d2 = np.sum((pts - curve.points[jk]) ** 2, axis=1)
-        better = d2 < best
-        best[better] = d2[better]
-        best_j[better] = jk[better]
+    # distance to a curve is flat along it far from the axis): walk to the nearest sample, one sample at
+    # a time (the squared distance is unimodal along a smooth curve within a tube radius).
+    pts = (origin + h * np.stack(local, axis=1)).astype(np.float32)
+    samples = curve.points.astype(np.float32)
+    last = len(samples) - 1
+
+    def dist2(jj: np.ndarray, where: np.ndarray) -> np.ndarray:
+        d = pts[where] - samples[jj]
+        return d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+
+    active = np.arange(len(j))
+    best = dist2(j, active)
+    for _ in range(math.ceil(3 * h / curve.step) + 1):
+        moved = np.zeros(len(active), dtype=bool)
+        for step in (-1, 1):
+            jj = np.clip(j[active] + step, 0, last)
+            d2 = dist2(jj, active)
+            better = d2 < best[active]
+            j[active[better]] = jj[better]
+            best[active[better]] = d2[better]
+            moved |= better
+        active = active[moved]
+        if len(active) == 0:
+            break
     keep = best <= reach * reach
-    return tuple(i[keep] for i in local), best_j[keep]
+    return tuple(i[keep] for i in local), j[keep]
 
 
 # ----------------------------------------------------------------------------------------- parameters
@@ -1217,7 +1230,7 @@ def torso(seed: int = 0, spacing_mm: float = 2.0, *, variation: float = 1.0, cac
         Body draw (size, proportions, fat, spinal curvature, organ positions, sizes and orientations).
         Same arguments -> bit-identical volumes; the anatomy of a seed does not depend on the spacing.
     spacing_mm : float, mm
-        Isotropic voxel size (0.5 to 10). 2 mm gives ~190 x 150 x 430 voxels.
+        Isotropic voxel size (0.5 to 10). 2 mm gives about 190 x 165 x 410 voxels.
     variation : float
         Scale of the random variation: 0 gives the nominal body for every seed, 1 the realistic ranges
         (module docstring), up to 2.
