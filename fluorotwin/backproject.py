@@ -200,11 +200,17 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
                 f"logits[{i}]: expected (H, W) = {cam.image_size} to match cameras[{i}].image_size, "
                 f"got {size}"
             )
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
-        image = t.detach().to(device=dev, dtype=torch.float32)
-        # (H * W, C), channels last; it may share memory with the caller's tensor, which is never written.
-        image = image.reshape(n_prompts, -1).T.contiguous()
+        # (H * W, C) float32, channels last; it may share memory with the caller's tensor (never written).
+        # On CPU numpy does this: torch's intra-op threads cost more than these small images on 2 cores.
+        if t.device.type == "cpu" and dev.type == "cpu":
+            array = t.detach().numpy()
+            if not np.isfinite(array).all():
+                raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
+            image = torch.from_numpy(np.ascontiguousarray(array.reshape(n_prompts, -1).T, dtype=np.float32))
+        else:
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
+            image = t.detach().to(device=dev, dtype=torch.float32).reshape(n_prompts, -1).T.contiguous()
         prepared.append(image)
         sizes.append(size)
     world_from_index = grid.world_from_index.to(torch.float64)

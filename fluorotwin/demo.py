@@ -108,7 +108,8 @@ def run_demo(
     ----------
     output : folder, or None to write nothing
         Receives ``demo.png`` (the figure), ``results.json`` (the table) and ``session.json`` +
-        ``session.npz`` (the twin's views, reloadable with `fluorotwin.io.load_session`).
+        ``session.npz`` (the twin's views and their images, reloadable with
+        `fluorotwin.io.load_session`).
     prompts : sequence of str
         Anatomy to localize (anything `fluorotwin.anatomy.resolve` knows).
     seed : int
@@ -181,7 +182,7 @@ def run_demo(
         out.mkdir(parents=True, exist_ok=True)
         summary = {"seed": seed, "severity": severity, "localize_seconds": seconds, "rows": rows}
         (out / "results.json").write_text(json.dumps(summary, indent=2))
-        files += [out / "results.json", io.save_session(twin, out / "session.json")]
+        files += [out / "results.json", io.save_session(twin, out / "session.json"), out / "session.npz"]
         if figure:
             fig = demo_figure(phantom, twin, views, localizations, truths, preset,
                               show_progress=show_progress)

@@ -1,12 +1,13 @@
 """Files: JSON for geometry and sessions; NIfTI, DICOM and meshes behind optional extras.
 
 * **JSON** (pydantic, core): cameras (batched too), C-arm poses, voxel grids, views and view histories,
-  reconstructions and localization results. `save_json(obj, path)` / `load_json(path)` handle every
-  type; `to_json(obj)` / `from_json(text)` work on strings. Floats are written in their shortest
-  round-trip form, so a float64 camera reloads bit for bit (the same projection matrix, not a close one)
-  and a reloaded view history gives the twin identical results. Images of views are not JSON: `save_json`
-  writes them beside the JSON file as one ``.npz`` archive (``session.json`` -> ``session.npz``) and
-  the JSON names the archive and key, so geometry stays readable and diffable.
+  reconstructions, localization results and whole twin sessions. `save_json(obj, path)` /
+  `load_json(path)` handle every type; `to_json(obj)` / `from_json(text)` work on strings;
+  `save_session(twin, path)` / `load_session(path, segmenter)` give back a live `DigitalTwin`.
+  Floats are written in their shortest round-trip form, so a float64 camera reloads bit for bit (the
+  same projection matrix, not a close one) and a reloaded session localizes to identical results.
+  Images are not JSON: `save_json` writes them beside the file as one ``.npz`` archive
+  (``session.json`` -> ``session.npz``) that the JSON names, so geometry stays readable and diffable.
 * **NIfTI** (`io` extra, nibabel): reconstructions and masks with the grid's affine converted from LPS to
   RAS, so they overlay the CT in 3D Slicer or ITK-SNAP.
 * **DICOM** (`io` extra, pydicom): an X-ray image with its standard geometry attributes -> `View`.
@@ -241,7 +242,7 @@ class _Images:
         array = image.detach().cpu()
         # numpy has no bfloat16: store it as float32, which holds every bfloat16 value exactly.
         self.arrays[key] = (array.float() if array.dtype == torch.bfloat16 else array).numpy()
-        return ImageRef(file=self.file or "", key=key, shape=list(array.shape), dtype=str(array.dtype))
+        return ImageRef(file=str(self.file), key=key, shape=list(array.shape), dtype=str(array.dtype))
 
 
 def _view_model(view: View, images: _Images | None, where: str) -> ViewModel:
@@ -385,6 +386,14 @@ def _reconstruction_from_model(m: ReconstructionModel, device: torch.device | st
 
 def _from_model(m: BaseModel, base: Path | None, device: torch.device | str | None) -> object:
     cache: dict[Path, Any] = {}
+    try:
+        return _convert(m, base, cache, device)
+    finally:
+        for archive in cache.values():
+            archive.close()
+
+
+def _convert(m: BaseModel, base: Path | None, cache: dict, device: torch.device | str | None) -> object:
     if isinstance(m, CameraModel):
         return m.to_camera(device)
     if isinstance(m, PoseModel):

@@ -204,7 +204,8 @@ def bbox_precision_recall(
     definition : "box" (default) or "voxel"
         "voxel": precision = |T ∩ box| / |box| and recall = |T ∩ box| / |T|, where |·| counts voxels of
         `grid` and a voxel belongs to the box when its centre lies in the (closed) box; the parts of the
-        box outside the grid count for nothing. "box": precision = vol(box ∩ B) / vol(box) and recall =
+        box outside the grid count for nothing (a box holding no centre of the grid has precision
+        `zero_division`). "box": precision = vol(box ∩ B) / vol(box) and recall =
         vol(box ∩ B) / vol(B) in mm^3, B the bounding box of T's voxels (their faces, as
         `Reconstruction.bbox`). The paper's 0.26 precision most likely follows "box".
     camera : Camera, optional
@@ -249,9 +250,18 @@ def bbox_precision_recall(
 
 def _count_voxels_in_box(box: Box3D, grid: VoxelGrid) -> int:
     """Number of voxels of `grid` whose centres lie in the closed `box`."""
-    # The box's corners in index space bound the candidate indices; only that sub-range is tested, in
-    # slabs along i. The 1e-9 widening keeps a centre lying on a face a candidate despite rounding in the
-    # inverse affine; `box.contains` then decides exactly.
+    block = grid.world_from_index[:3, :3]
+    if bool((block == torch.diag(torch.diagonal(block))).all()):
+        # Axis-aligned grid (flips and anisotropy allowed): world axis d depends on index d alone, so the
+        # count is the product of three 1D counts (O(I + J + K) instead of one test per voxel).
+        count = 1
+        for d, n in enumerate(grid.shape):
+            x = torch.arange(n, dtype=torch.float64) * block[d, d] + grid.world_from_index[d, 3]
+            count *= int(((x >= box.lo[d].cpu()) & (x <= box.hi[d].cpu())).sum())
+        return count
+    # Oblique grid: the box's corners in index space bound the candidate indices; only that sub-range is
+    # tested, in slabs along i. The 1e-9 widening keeps a centre lying on a face a candidate despite
+    # rounding in the inverse affine; `box.contains` then decides exactly.
     corners = grid.world_to_index(box.corners().cpu())
     lo = torch.ceil(corners.min(0).values - 1e-9).clamp_min(0).to(torch.int64)
     hi = torch.floor(corners.max(0).values + 1e-9).to(torch.int64)

@@ -273,6 +273,7 @@ class Box3D:
 
     @property
     def device(self) -> torch.device:
+        """The device of `lo` and `hi`."""
         return self.lo.device
 
     def to(self, device: torch.device | str | None) -> Box3D:
@@ -510,10 +511,12 @@ class Reconstruction:
 
     @property
     def is_empty(self) -> bool:
+        """True when no voxel is kept (`count` == 0)."""
         return self.count == 0
 
     @property
     def device(self) -> torch.device:
+        """The device of `voxels` and `values` (and of the volumes built from them)."""
         return self.voxels.device
 
     def to(self, device: torch.device | str | None) -> Reconstruction:
@@ -667,12 +670,15 @@ class Reconstruction:
     def largest_component(self, connectivity: int = 26) -> Reconstruction:
         """The connected component with the most voxels (ties: the one whose first voxel comes first).
 
-        An empty reconstruction returns an empty reconstruction. See `components` for `connectivity`.
+        An empty reconstruction, or one that is a single component, is returned as it is. See
+        `components` for `connectivity`.
         """
         _check_connectivity(connectivity)
         if self.is_empty:
             return self
-        labels, _ = self._labels(connectivity)
+        labels, n = self._labels(connectivity)
+        if n == 1:  # the common case after fusion: no copy of the voxels
+            return self
         counts = np.bincount(labels)
         counts[0] = -1
         best = int(np.argmax(counts))  # argmax takes the lowest label among ties: labels follow voxel order
@@ -719,6 +725,7 @@ class Fallback2D:
 
     @property
     def is_empty(self) -> bool:
+        """True when the mask has no positive pixel (`count` == 0)."""
         return self.count == 0
 
     @property

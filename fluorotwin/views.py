@@ -61,8 +61,10 @@ class View:
                     f"image: expected (H, W) = {self.camera.image_size} to match camera.image_size, "
                     f"got {tuple(self.image.shape[-2:])}"
                 )
-        if self.timestamp is not None and not (
-            isinstance(self.timestamp, int | float) and math.isfinite(self.timestamp)
+        if self.timestamp is not None and (
+            isinstance(self.timestamp, bool)
+            or not isinstance(self.timestamp, numbers.Real)
+            or not math.isfinite(self.timestamp)
         ):
             raise ValueError(
                 f"timestamp: expected a finite number of seconds or None, got {self.timestamp!r}"
@@ -72,6 +74,7 @@ class View:
 
     @property
     def image_size(self) -> tuple[int, int]:
+        """(H, W), pixels: the camera's image size."""
         return self.camera.image_size
 
 

@@ -100,7 +100,6 @@ def test_debug_shows_the_traceback(tmp_path):
 
 
 def test_demo_prints_the_table_and_writes_the_figure(tmp_path, capsys):
-    pytest.importorskip("fluorotwin.phantom")
     pytest.importorskip("matplotlib")
     out = tmp_path / "demo"
     code = cli.main(["demo", "--output", str(out), "--image-size", "96", "--spacing-mm", "6",

@@ -319,7 +319,6 @@ def _sphere_segmenter(view, prompts):
 
 
 def test_session_reloads_to_identical_localizations(tmp_path):
-    pytest.importorskip("fluorotwin.backproject")
     from fluorotwin.twin import DigitalTwin
 
     twin = DigitalTwin(_sphere_segmenter, spacing_mm=4.0, depth_mm=80.0)

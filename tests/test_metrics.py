@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from fluorotwin import metrics
+from fluorotwin.geometry.camera import Camera
 from fluorotwin.geometry.carm import CArmPose
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.metrics import (
@@ -158,11 +160,33 @@ def test_count_in_box_on_an_oblique_grid_against_brute_force(monkeypatch):
     grid = VoxelGrid((9, 11, 13), affine)
     everything = torch.ones(grid.shape, dtype=torch.bool)
     box = Box3D([0.0, -4.0, 2.0], [7.0, 9.0, 10.5])
-    inside = int(box.contains(grid.centers(dtype=F64)).sum())
+    # Brute force in numpy over every voxel centre of the grid.
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1).reshape(-1, 3)
+    centres = ijk @ affine[:3, :3].numpy().T + affine[:3, 3].numpy()
+    inside = int(((centres >= [0.0, -4.0, 2.0]) & (centres <= [7.0, 9.0, 10.5])).all(1).sum())
     assert 0 < inside < grid.num_voxels
     monkeypatch.setattr(metrics, "_CHUNK_VOXELS", 50)  # several slabs along i
     precision, recall = bbox_precision_recall(box, everything, grid, definition="voxel")
     assert precision == 1.0 and recall == pytest.approx(inside / grid.num_voxels)
+
+
+@pytest.mark.parametrize("flip", [1.0, -1.0])
+def test_count_in_box_on_an_axis_aligned_grid_against_brute_force(flip):
+    # Anisotropic spacing, a flipped axis (as LPS grids read from RAS files), box faces exactly on centres.
+    affine = torch.diag(torch.tensor([0.5, 2.0 * flip, 1.25, 1.0], dtype=F64))
+    affine[:3, 3] = torch.tensor([-3.0, 10.0, 0.25], dtype=F64)
+    grid = VoxelGrid((17, 12, 9), affine)
+    box = Box3D([-1.0, 4.0, 1.5], [2.5, 14.0, 30.0])
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1).reshape(-1, 3)
+    centres = ijk @ affine[:3, :3].numpy().T + affine[:3, 3].numpy()
+    inside = int(((centres >= [-1.0, 4.0, 1.5]) & (centres <= [2.5, 14.0, 30.0])).all(1).sum())
+    assert 0 < inside < grid.num_voxels
+    everything = torch.ones(grid.shape, dtype=torch.bool)
+    precision, recall = bbox_precision_recall(box, everything, grid, definition="voxel")
+    assert precision == 1.0 and recall == pytest.approx(inside / grid.num_voxels)
+    # A box beside the grid holds none of its voxels: no prediction to score.
+    far = Box3D([100.0, 100.0, 100.0], [101.0, 101.0, 101.0])
+    assert math.isnan(bbox_precision_recall(far, everything, grid, definition="voxel").precision)
 
 
 def test_validation():
@@ -233,3 +257,24 @@ def test_metrics_on_cuda_match_cpu():
                                     camera=camera.to("cuda"))
         assert got == pytest.approx(expected)
     assert dice(target.cuda(), target.cuda()) == 1.0
+
+
+def test_field_of_view_uses_the_half_open_image_area():
+    # Camera at the origin looking along +z (world = camera frame shifted by 500 mm): u = 200 x / (z + 500)
+    # + 32 and v = 200 y / (z + 500) + 32, exactly. Centres at x, y in {-80, 0, 80} project to u, v in
+    # {0, 32, 64}: 0 is inside the image area [0, 64), 64 is not, like `Camera.contains` and the
+    # back-projection's "sees". Centres at z = -1000 are behind the source (depth -500): never kept.
+    k = torch.tensor([[200.0, 0.0, 32.0], [0.0, 200.0, 32.0], [0.0, 0.0, 1.0]], dtype=F64)
+    camera_from_world = torch.eye(4, dtype=F64)
+    camera_from_world[2, 3] = 500.0
+    camera = Camera(k, camera_from_world, (64, 64))
+    affine = torch.diag(torch.tensor([80.0, 80.0, 1000.0, 1.0], dtype=F64))
+    affine[:3, 3] = torch.tensor([-80.0, -80.0, -1000.0], dtype=F64)
+    grid = VoxelGrid((3, 3, 2), affine)
+    target = torch.ones(grid.shape, dtype=torch.bool)
+    seen = restrict_to_view(target, grid, camera)
+    expected = torch.zeros(grid.shape, dtype=torch.bool)
+    expected[0:2, 0:2, 1] = True  # x, y in {-80, 0}, z = 0
+    assert torch.equal(seen, expected)
+    assert bbox_precision_recall(Box3D([-80.0, -80.0, 0.0], [0.0, 0.0, 0.0]).expand(0.5), target, grid,
+                                 definition="voxel", camera=camera) == (1.0, 1.0)

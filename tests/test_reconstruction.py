@@ -247,7 +247,8 @@ def visible_rect_lp(box: Box3D, camera: Camera, min_depth: float = 1e-3) -> Rect
             return Rect.empty()
         # No solver settling a degenerate case (the source on a face, a visible part of no area) says
         # nothing about the kernel: let hypothesis draw another scene.
-        assume(res.status == 0)
+        if res.status != 0:
+            assume(False)
         extremes.append(sign * res.fun)
     u0, v0, u1, v1 = extremes
     return Rect(u0, v0, max(u0, u1), max(v0, v1))
@@ -600,6 +601,9 @@ def test_reconstruction_on_cuda_matches_cpu():
     out_cpu = localize_2d(logits, POSE.camera(), (0.0, 0.0, 0.0))
     out_gpu = localize_2d(logits.cuda(), POSE.camera(device="cuda"), (0.0, 0.0, 0.0))
     assert out_gpu.rect == out_cpu.rect and torch.allclose(out_gpu.point.cpu(), out_cpu.point)
+    box = Box3D([-40.0, -30.0, 10.0], [20.0, 60.0, 90.0])
+    camera = POSE.replace(alpha=20, beta=-10).camera()
+    assert box.to("cuda").project(camera.to("cuda")) == box.project(camera)
 
 
 @settings(max_examples=40, deadline=None)
@@ -633,3 +637,82 @@ def test_localize_2d_against_a_linear_solve(scene, seed, distance, spread):
     expected = np.linalg.solve(a, b)
     assert out.point.tolist() == pytest.approx(expected.tolist(), abs=1e-6 * max(1.0, np.abs(expected).max()))
     assert float(normal @ (expected - source)) > 0  # in front of the source, not its mirror image
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_components_on_random_masks_match_scipy_on_the_whole_grid(seed):
+    # Sparse random voxels, with many at the grid's faces, edges and corners so that the bounding
+    # sub-volume the labelling runs on is cut right at kept voxels; the reference labels the whole grid.
+    rng = np.random.default_rng(seed)
+    grid = VoxelGrid((7, 9, 8), torch.eye(4, dtype=F64))
+    dense = rng.random(grid.shape) < 0.12
+    dense[0, rng.integers(9), rng.integers(8)] = dense[-1, rng.integers(9), rng.integers(8)] = True
+    dense[rng.integers(7), 0, 0] = dense[rng.integers(7), -1, -1] = True
+    rec = Reconstruction.from_mask(grid, torch.from_numpy(dense))
+    flat_index = np.arange(grid.num_voxels).reshape(grid.shape)
+    for connectivity, rank in ((6, 1), (18, 2), (26, 3)):
+        labels, n = ndimage.label(dense, structure=ndimage.generate_binary_structure(3, rank))
+        expected = [np.sort(flat_index[labels == c]) for c in range(1, n + 1)]
+        # Largest first; equal sizes by their first voxel (the smallest flat index).
+        expected.sort(key=lambda members: (-members.size, members[0]))
+        parts = rec.components(connectivity)
+        assert [p.voxels.tolist() for p in parts] == [e.tolist() for e in expected]
+        assert rec.largest_component(connectivity).voxels.tolist() == expected[0].tolist()
+
+
+def test_largest_component_of_one_component_is_itself():
+    grid = VoxelGrid((4, 4, 4), torch.eye(4, dtype=F64))
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[1, 1, 1] = mask[2, 2, 2] = True  # corner neighbours: one component at 26, two at 6
+    rec = Reconstruction.from_mask(grid, mask)
+    assert rec.largest_component(26) is rec
+    assert rec.largest_component(6).count == 1
+
+
+def test_centroid_is_exact_for_a_large_symmetric_set():
+    # 1.2 M voxels symmetric about the index (50.5, 40, 60.5) on a grid with a spacing float64 cannot
+    # represent (0.1 mm): their mean is that index's world point, to rounding of the last bits.
+    affine = torch.eye(4, dtype=F64)
+    affine[:3, :3] = torch.diag(torch.tensor([0.1, 0.3, 0.7], dtype=F64))
+    affine[:3, 3] = torch.tensor([-123.4, 56.7, 890.1], dtype=F64)
+    grid = VoxelGrid((120, 90, 130), affine)
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[1:101, 0:81, 1:121] = True
+    rec = Reconstruction.from_mask(grid, mask)
+    expected = [-123.4 + 0.1 * 50.5, 56.7 + 0.3 * 40, 890.1 + 0.7 * 60.5]
+    assert rec.centroid.tolist() == pytest.approx(expected, rel=1e-14, abs=1e-12)
+
+
+def test_inputs_are_not_modified_and_not_aliased():
+    lo, hi = torch.tensor([0.0, 1.0, 2.0], dtype=F64), torch.tensor([3.0, 4.0, 5.0], dtype=F64)
+    box = Box3D(lo, hi)
+    lo += 100.0  # a caller reusing its tensor must not move the (immutable) box
+    assert box.lo.tolist() == [0.0, 1.0, 2.0] and hi.tolist() == [3.0, 4.0, 5.0]
+    grid = small_grid()
+    mask = torch.rand(grid.shape, generator=torch.Generator().manual_seed(3)) > 0.5
+    score = torch.rand(grid.shape, generator=torch.Generator().manual_seed(4))
+    mask_before, score_before = mask.clone(), score.clone()
+    rec = Reconstruction.from_mask(grid, mask, score)
+    rec.largest_component(6), rec.components(), rec.bbox, rec.centroid, rec.filter(mask)
+    assert torch.equal(mask, mask_before) and torch.equal(score, score_before)
+    camera = POSE.camera()
+    logits = torch.randn(64, 64, generator=torch.Generator().manual_seed(5))
+    logits_before = logits.clone()
+    Box3D([-50, -50, -50], [50, 50, 50]).project(camera)
+    localize_2d(logits, camera, (0.0, 0.0, 0.0))
+    assert torch.equal(logits, logits_before)
+
+
+def test_from_mask_validates_score():
+    grid = small_grid()
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[0, 0, 0] = True
+    score = torch.zeros(grid.shape)
+    score[0, 0, 0] = 1.5
+    with pytest.raises(ValueError, match=r"score: expected values in \[0, 1\]"):
+        Reconstruction.from_mask(grid, mask, score)
+    score[0, 0, 0] = 0.25
+    score[1, 1, 1] = 7.0  # outside the mask: not kept, not checked
+    assert Reconstruction.from_mask(grid, mask, score).values.tolist() == [0.25]
+    with pytest.raises(ValueError, match=r"mask: expected shape \(H, W\)"):
+        Rect.from_mask(torch.zeros(2, 3, 4, dtype=torch.bool))

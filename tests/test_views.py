@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -19,7 +20,7 @@ POSE = CArmPose(sid=530.0, sdd=1020.0, detector_size=(300.0, 300.0), pixels=(8, 
 
 def view(alpha: float, beta: float = 0.0, timestamp: float | None = None, view_id=None, **pose) -> View:
     camera = POSE.replace(alpha=alpha, beta=beta, **pose).camera()
-    return View(None, camera, timestamp=timestamp, view_id=view_id)
+    return View(None, camera, timestamp=timestamp, view_id=view_id, metadata={"angles": (alpha, beta)})
 
 
 def alphas(views: list[View]) -> list[float]:
@@ -180,16 +181,31 @@ def test_bad_types():
 # ---------------------------------------------------------------------------------------- properties
 @st.composite
 def scenes(draw):
+    """Histories built to break the rule: coarse 5° angles (exact ties at the thresholds), near-duplicates
+    a few degrees apart, repeated timestamps, repeated objects, the current view itself (or an equal
+    `view_id`) inside the history, and `max_views` down to 1."""
     n = draw(st.integers(0, 9))
     timed = draw(st.booleans())
-    # Coarse angles make exact ties at the threshold and repeated timestamps likely.
     angle = st.integers(-36, 36).map(lambda a: 5.0 * a)
     tilt = st.integers(-12, 12).map(lambda b: 5.0 * b)
-    history = []
+    history, specs = [], []
     for i in range(n):
         t = float(draw(st.integers(0, 5))) if timed else None
-        history.append(view(draw(angle), draw(tilt), timestamp=t, view_id=i))
+        if specs and draw(st.integers(0, 3)) == 0:  # a near-duplicate of an earlier view, 1-4° away
+            a, b = specs[draw(st.integers(0, len(specs) - 1))]
+            a += draw(st.sampled_from([-4.0, -2.5, -1.0, 1.0, 2.5, 4.0]))
+        else:
+            a, b = draw(angle), draw(tilt)
+        specs.append((a, b))
+        history.append(view(a, b, timestamp=t, view_id=i))
     current = view(draw(angle), draw(tilt), timestamp=None, view_id="current")
+    if history and draw(st.booleans()):  # the same object listed twice
+        history.insert(draw(st.integers(0, len(history))), history[draw(st.integers(0, len(history) - 1))])
+    inserted = draw(st.sampled_from(["no", "object", "view_id"]))
+    if inserted != "no":
+        t = float(draw(st.integers(0, 5))) if timed else None
+        twin = current if inserted == "object" else View(None, current.camera, timestamp=t, view_id="current")
+        history.insert(draw(st.integers(0, len(history))), twin)
     params = {
         "min_separation": draw(st.sampled_from([0.0, 10.0, 25.0, 30.0, 45.0])),
         "dedupe": draw(st.sampled_from([0.0, 10.0, 20.0])),
@@ -198,18 +214,55 @@ def scenes(draw):
     return history, current, params
 
 
-def newest_first(history: list[View]) -> list[View]:
-    """Reference recency order, written independently: sort positions by (timestamp, position)."""
-    positions = range(len(history))
-    if history and history[0].timestamp is not None:
-        order = sorted(positions, key=lambda i: (history[i].timestamp, i), reverse=True)
+def line_angle(a: View, b: View) -> float:
+    """Acute angle (degrees) between two C-arm views' lines, from their poses' DICOM angles alone: the
+    isocentre-to-detector direction is (sin α cos β, -cos α cos β, sin β) (a detector-centred principal
+    point, so the image-centre ray is this line)."""
+    def direction(v: View) -> np.ndarray:
+        alpha, beta = (math.radians(x) for x in v.metadata["angles"])
+        return np.array([math.sin(alpha) * math.cos(beta), -math.cos(alpha) * math.cos(beta), math.sin(beta)])
+
+    cosine = min(1.0, abs(float(direction(a) @ direction(b))))
+    return math.degrees(math.acos(cosine))
+
+
+def reference_selection(history: list[View], current: View, min_separation, dedupe, max_views) -> list[View]:
+    """The documented rule, written as plainly as possible (independent angles, explicit sort keys)."""
+    kept: dict[object, tuple[int, View]] = {}  # identity -> (last position, view)
+    for position, v in enumerate(history):
+        if v is current or (v.view_id is not None and v.view_id == current.view_id):
+            continue
+        key = ("id", v.view_id) if v.view_id is not None else ("object", id(v))
+        kept[key] = (position, v)
+    entries = list(kept.values())
+    if entries and entries[0][1].timestamp is not None:
+        entries.sort(key=lambda e: (e[1].timestamp, e[0]), reverse=True)
     else:
-        order = sorted(positions, reverse=True)
-    return [history[i] for i in order]
+        entries.sort(key=lambda e: e[0], reverse=True)
+    threshold = max(min_separation, dedupe)
+    chosen = [current]
+    for _, v in entries:
+        if len(chosen) == max_views:
+            break
+        if min(line_angle(v, c) for c in chosen) >= threshold - 1e-6:
+            chosen.append(v)
+    return chosen
 
 
-def angle(a: View, b: View) -> float:
-    return float(angle_between(a.camera, b.camera))
+def candidates(history: list[View], current: View) -> list[View]:
+    """Reference recency order of the distinct candidates (most recent first)."""
+    return reference_selection(history, current, 0.0, 0.0, 10**6)[1:]
+
+
+@settings(max_examples=60, deadline=None)
+@given(scenes())
+def test_selection_matches_the_plain_reference(scene):
+    history, current, params = scene
+    listed = list(history)
+    selected = select_views(history, current, **params)
+    assert history == listed and all(a is b for a, b in zip(history, listed))  # history not reordered
+    expected = reference_selection(history, current, **params)
+    assert [id(v) for v in selected] == [id(v) for v in expected]
 
 
 @settings(max_examples=60, deadline=None)
@@ -219,17 +272,18 @@ def test_selection_properties(scene):
     threshold = max(params["min_separation"], params["dedupe"])
     tol = 1e-6
     selected = select_views(history, current, **params)
-    order = newest_first(history)
+    order = candidates(history, current)
     rank = {id(v): r for r, v in enumerate(order)}
 
     assert selected[0] is current
     assert 1 <= len(selected) <= params["max_views"]
     assert len({id(v) for v in selected}) == len(selected)
-    assert all(v in history for v in selected[1:])
+    assert len({v.view_id for v in selected}) == len(selected)  # the current view is never repeated
+    assert all(any(v is h for h in history) for v in selected[1:])
     # Pairwise separation.
     for i in range(len(selected)):
         for j in range(i):
-            assert angle(selected[i], selected[j]) >= threshold - tol
+            assert line_angle(selected[i], selected[j]) >= threshold - tol
     # Newest first among the selected.
     ranks = [rank[id(v)] for v in selected[1:]]
     assert ranks == sorted(ranks)
@@ -239,23 +293,13 @@ def test_selection_properties(scene):
         if any(cand is s for s in selected):
             continue
         newer_selected = [current] + [s for s in selected[1:] if rank[id(s)] < rank[id(cand)]]
-        blocked = any(angle(cand, s) < threshold + tol for s in newer_selected)
+        blocked = any(line_angle(cand, s) < threshold + tol for s in newer_selected)
         # Recency: a dropped view is within the threshold of a newer selected view, or came after the
         # selection was full.
         assert blocked or (full and rank[id(cand)] > last_rank)
         # Maximality: nothing dropped could still be added.
         if not full:
-            assert any(angle(cand, s) < threshold + tol for s in selected)
-
-
-@settings(max_examples=30, deadline=None)
-@given(scenes())
-def test_near_duplicates_never_both_selected(scene):
-    history, current, params = scene
-    selected = select_views(history, current, **params)
-    for i in range(len(selected)):
-        for j in range(i):
-            assert angle(selected[i], selected[j]) >= params["dedupe"] - 1e-6
+            assert any(line_angle(cand, s) < threshold + tol for s in selected)
 
 
 @settings(max_examples=30, deadline=None)
@@ -282,3 +326,25 @@ def _rotation(yaw: float, pitch: float) -> list[list[float]]:
     rz = [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
     rx = [[1.0, 0.0, 0.0], [0.0, math.cos(b), -math.sin(b)], [0.0, math.sin(b), math.cos(b)]]
     return [[sum(rz[i][k] * rx[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+
+
+def test_view_validation():
+    camera = POSE.camera()
+    with pytest.raises(TypeError, match="camera: expected a Camera"):
+        View(None, "AP")
+    with pytest.raises(ValueError, match="camera: expected an unbatched Camera"):
+        View(None, type(camera).stack([camera, camera]))
+    with pytest.raises(TypeError, match=r"image: expected a torch.Tensor"):
+        View([[0.0]], camera)
+    with pytest.raises(ValueError, match=r"image: expected shape \(H, W\) or \(C, H, W\)"):
+        View(torch.zeros(8), camera)
+    with pytest.raises(ValueError, match=r"image: expected \(H, W\) = \(8, 8\) to match camera.image_size"):
+        View(torch.zeros(3, 8, 9), camera)
+    for bad in (float("nan"), float("inf"), True, "12:00"):
+        with pytest.raises(ValueError, match="timestamp: expected a finite number of seconds or None"):
+            View(None, camera, timestamp=bad)
+    assert View(None, camera, timestamp=np.float32(2.5)).timestamp == 2.5  # numpy scalars are numbers
+    with pytest.raises(TypeError, match="pose: expected a CArmPose or None"):
+        View(None, camera, pose="AP")
+    image = torch.rand(2, 8, 8)
+    assert View(image, camera).image is image and View(image, camera).image_size == (8, 8)

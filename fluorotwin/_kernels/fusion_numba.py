@@ -34,6 +34,7 @@ from .problem import (
 
 CELL = 4  # voxels per cell side (the unit of the per-voxel stage)
 BLOCK = 4  # cells per block side (the first, coarse classification)
+PARALLEL_MIN_VOXELS = 1 << 20  # voxel-prompt pairs to evaluate before the voxel stage goes parallel
 
 _F = np.float32
 _ZERO, _HALF, _ONE = _F(0.0), _F(0.5), _F(1.0)
@@ -71,12 +72,12 @@ def _half_tanh_array(s):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _rect(sat, base, stride, r0, r1, c0, c1):  # pragma: no cover - compiled
+def _rect(sat, base, stride, n_prompts, r0, r1, c0, c1):  # pragma: no cover - compiled
     return (
-        np.int64(sat[base + (r1 + 1) * stride + c1 + 1])
-        - sat[base + r0 * stride + c1 + 1]
-        - sat[base + (r1 + 1) * stride + c0]
-        + sat[base + r0 * stride + c0]
+        np.int64(sat[base + ((r1 + 1) * stride + c1 + 1) * n_prompts])
+        - sat[base + (r0 * stride + c1 + 1) * n_prompts]
+        - sat[base + ((r1 + 1) * stride + c0) * n_prompts]
+        + sat[base + (r0 * stride + c0) * n_prompts]
     )
 
 
@@ -118,8 +119,14 @@ def _box(
     negpossible,
     irrelevant,
     none_v,
+    prior,
+    prior_irrelevant,
 ):  # pragma: no cover
-    """Classify the voxel box [i0, i1] x [j0, j1] x [k0, k1] (inclusive): st_out (C,), skip_out (n,)."""
+    """Classify the voxel box [i0, i1] x [j0, j1] x [k0, k1] (inclusive): st_out (C,), skip_out (n,).
+
+    Prompts whose `prior` status (that of an enclosing box) is settled keep it, with its per-view
+    `prior_irrelevant` flags: bounds that hold on a box hold on its sub-boxes.
+    """
     n = m.shape[0]
     ic, jc, kc = 0.5 * (i0 + i1), 0.5 * (j0 + j1), 0.5 * (k0 + k1)
     ir, jr, kr = 0.5 * (i1 - i0), 0.5 * (j1 - j0), 0.5 * (k1 - k0)
@@ -183,12 +190,15 @@ def _box(
         area = (r1 - r0 + 1) * (c1 - c0 + 1)
         stride = w + 1
         for c in range(n_prompts):
+            if prior[c] != _BOUNDARY:
+                irrelevant[v, c] = prior_irrelevant[v, c]
+                continue
             pos_all = False
             pos_none = False
             if front:
-                base = sat_off[v] + c * (h + 1) * stride
-                pos_all = _rect(sat_safe, base, stride, r0, r1, c0, c1) == area
-                pos_none = _rect(sat_strict, base, stride, r0, r1, c0, c1) == 0
+                base = sat_off[v] + c
+                pos_all = _rect(sat_safe, base, stride, n_prompts, r0, r1, c0, c1) == area
+                pos_none = _rect(sat_strict, base, stride, n_prompts, r0, r1, c0, c1) == 0
             if all_seen and pos_all:
                 kmin[c] += 1
             if not pos_none:
@@ -197,6 +207,9 @@ def _box(
                 negpossible[c] = True
             irrelevant[v, c] = pos_none
     for c in range(n_prompts):
+        if prior[c] != _BOUNDARY:
+            st_out[c] = prior[c]
+            continue
         st = _BOUNDARY
         if kmax[c] < min_views or (rule == _VOTE and kmax[c] < need[smin]):
             st = _REJECT
@@ -266,6 +279,8 @@ def _classify(
     st_cell = np.zeros(n_prompts, np.int8)
     skip_cell = np.zeros(n, np.bool_)
     active = np.zeros(nci * ncj * nck, np.bool_)
+    unsettled = np.full(n_prompts, _BOUNDARY, np.int8)
+    irr_block = np.zeros((n, n_prompts), np.bool_)
     big = cell * factor
     for bi in range(0, ni, big):
         for bj in range(0, nj, big):
@@ -296,7 +311,10 @@ def _classify(
                     negpossible,
                     irrelevant,
                     none_v,
+                    unsettled,
+                    irr_block,
                 )
+                irr_block[:, :] = irrelevant
                 settled = True
                 alive = False
                 for c in range(n_prompts):
@@ -348,6 +366,8 @@ def _classify(
                                     negpossible,
                                     irrelevant,
                                     none_v,
+                                    st_block,
+                                    irr_block,
                                 )
                             nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
                             for c in range(n_prompts):
@@ -396,7 +416,8 @@ def _fuse_slab(
     a = np.empty((n, 3), np.float32)
     b = np.empty((n, 3), np.float32)
     kc = np.zeros(n_prompts, np.int64)
-    sv = np.zeros((n, n_prompts), np.float32)  # this voxel's samples
+    sv = np.zeros((n, n_prompts), np.float32)  # this voxel's samples, per view and active prompt
+    act = np.zeros(n_prompts, np.int64)
     qv = np.zeros(n, np.float32)
     vis = np.zeros(n, np.bool_)
     hf = np.empty(n, np.float32)
@@ -424,12 +445,18 @@ def _fuse_slab(
                     c_id = col * nck + ck
                     sbase = c_id * n_prompts
                     vbase = c_id * n
+                    # The cell's non-rejected prompts: with many prompts, most are rejected in most cells.
+                    n_act = 0
+                    for c in range(n_prompts):
+                        if status[sbase + c] != _REJECT:
+                            act[n_act] = c
+                            n_act += 1
                     for k in range(ck * cell, min(ck * cell + cell, nk)):
                         fk = _F(k)
                         seen = 0
                         cand = True
-                        for c in range(n_prompts):
-                            kc[c] = 0
+                        for a in range(n_act):
+                            kc[a] = 0
                         # Pass 1: project, test, sample; count positives.
                         for v in range(n):
                             vis[v] = False
@@ -469,48 +496,47 @@ def _fuse_slab(
                             t01 = base + (r0 * w_int + c1) * n_prompts
                             t10 = base + (r1 * w_int + c0) * n_prompts
                             t11 = base + (r1 * w_int + c1) * n_prompts
-                            for c in range(n_prompts):
-                                if status[sbase + c] == _REJECT:
-                                    continue
+                            for a in range(n_act):
+                                c = act[a]
                                 s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
                                     omx * logits[t10 + c] + wx * logits[t11 + c]
                                 )
-                                sv[v, c] = s
-                                if s > _ZERO:
-                                    kc[c] += 1
+                                sv[v, a] = s
+                                kc[a] += s > _ZERO
                         if not cand:
                             continue
                         # Pass 2: decide; probabilities only where needed (mean rule, kept voxels).
                         flat = (i * nj + j) * nk + k
-                        for c in range(n_prompts):
+                        for a in range(n_act):
+                            c = act[a]
                             st = status[sbase + c]
-                            if st == _REJECT:
+                            if st == _BOUNDARY and kc[a] < min_views:
                                 continue
                             keep = st == _ACCEPT
                             have_q = False
-                            if not keep and kc[c] >= min_views:
+                            if not keep and kc[a] >= min_views:
                                 if rule == _PAPER:
                                     keep = True
                                 elif rule == _VOTE:
-                                    keep = kc[c] >= need[seen]
+                                    keep = kc[a] >= need[seen]
                                 else:
                                     qsum = _ZERO
                                     for v in range(n):
                                         if vis[v]:
-                                            qv[v] = _half_tanh(sv[v, c])
+                                            qv[v] = _half_tanh(sv[v, a])
                                             qsum += qv[v]
                                     have_q = True
                                     keep = qsum >= _ZERO
                             if keep:
                                 psum = _ZERO
                                 for v in range(n):
-                                    if vis[v] and sv[v, c] > _ZERO:
-                                        q = qv[v] if have_q else _half_tanh(sv[v, c])
+                                    if vis[v] and sv[v, a] > _ZERO:
+                                        q = qv[v] if have_q else _half_tanh(sv[v, a])
                                         psum += _HALF + q
                                 slot = ci * n_prompts + c
                                 pos = out_off[slot] + counts[slot]
                                 out_idx[pos] = flat
-                                out_val[pos] = psum / _F(kc[c])
+                                out_val[pos] = psum / _F(kc[a])
                                 counts[slot] += 1
 
 
@@ -563,16 +589,78 @@ def _fuse_voxels(
         )
 
 
-def _summed_area_tables(logits: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """`problem.summed_area_tables` in numpy (single-threaded: cheaper than torch at this size), flattened."""
-    h, w = size
-    image = logits.T.reshape(-1, h, w)
-    out = []
-    for positive in (image > 0, image >= SAFE_POSITIVE):
-        table = np.zeros((image.shape[0], h + 1, w + 1), dtype=np.int32)
-        np.cumsum(np.cumsum(positive, axis=2, dtype=np.int32), axis=1, dtype=np.int32, out=table[:, 1:, 1:])
-        out.append(table.reshape(-1))
-    return out[0], out[1]
+@nb.njit(cache=True, nogil=True)
+def _fuse_voxels_serial(
+    shape,
+    cell,
+    m,
+    logits,
+    l_off,
+    hs,
+    ws,
+    n_prompts,
+    rule,
+    min_views,
+    need,
+    status,
+    skip,
+    col_ptr,
+    active_ck,
+    out_idx,
+    out_val,
+    out_off,
+    counts,
+):  # pragma: no cover - compiled
+    """`_fuse_voxels` on one thread: small grids, where waking a thread pool costs more than it saves."""
+    nci = (shape[0] + cell - 1) // cell
+    for ci in range(nci):
+        _fuse_slab(
+            ci,
+            shape,
+            cell,
+            m,
+            logits,
+            l_off,
+            hs,
+            ws,
+            n_prompts,
+            rule,
+            min_views,
+            need,
+            status,
+            skip,
+            col_ptr,
+            active_ck,
+            out_idx,
+            out_val,
+            out_off,
+            counts,
+        )
+
+
+@nb.njit(cache=True, nogil=True)
+def _summed_area_tables(logits, h, w, n_prompts, safe_positive):  # pragma: no cover - compiled
+    """`problem.summed_area_tables` of one view, channels last: flattened (H + 1, W + 1, C) int32."""
+    stride = w + 1
+    plane = (h + 1) * stride
+    strict = np.zeros(n_prompts * plane, np.int32)
+    safe = np.zeros(n_prompts * plane, np.int32)
+    row_strict = np.zeros(n_prompts, np.int32)
+    row_safe = np.zeros(n_prompts, np.int32)
+    up = stride * n_prompts
+    for r in range(h):
+        row_strict[:] = 0
+        row_safe[:] = 0
+        for col in range(w):
+            at = ((r + 1) * stride + col + 1) * n_prompts
+            src = (r * w + col) * n_prompts
+            for c in range(n_prompts):
+                x = logits[src + c]
+                row_strict[c] += x > 0
+                row_safe[c] += x >= safe_positive
+                strict[at + c] = strict[at + c - up] + row_strict[c]
+                safe[at + c] = safe[at + c - up] + row_safe[c]
+    return strict, safe
 
 
 def half_tanh(s: torch.Tensor) -> torch.Tensor:
@@ -598,7 +686,12 @@ def fuse(
     need = np.array(problem.need, dtype=np.int64)
     m64 = problem.m64.numpy()
     if hierarchical:
-        tables = [_summed_area_tables(problem.logits[v].numpy(), problem.sizes[v]) for v in range(n)]
+        tables = [
+            _summed_area_tables(
+                problem.logits[v].numpy().reshape(-1), *problem.sizes[v], c_count, SAFE_POSITIVE
+            )
+            for v in range(n)
+        ]
         sat_strict = np.concatenate([t[0] for t in tables])
         sat_safe = np.concatenate([t[1] for t in tables])
         sizes = [t[0].size for t in tables]
@@ -645,8 +738,10 @@ def fuse(
     out_idx = np.empty(total, dtype=np.int64)
     out_val = np.empty(total, dtype=np.float32)
     counts = np.zeros(nci * c_count, dtype=np.int64)
+    # Slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
+    kernel = _fuse_voxels if total >= PARALLEL_MIN_VOXELS else _fuse_voxels_serial
     with nb.parallel_chunksize(1):
-        _fuse_voxels(
+        kernel(
             shape,
             cell,
             problem.m32.numpy(),

@@ -98,7 +98,7 @@ class Phantom:
         if not bool(torch.isfinite(ct).all()):
             raise ValueError("ct: expected finite Hounsfield units, got NaN or inf")
         labels = labels.detach().cpu()
-        present = [int(i) for i in torch.unique(labels).tolist()]
+        present = _present_ids(labels)
         if present and present[0] < 0:
             raise ValueError(f"labels: expected non-negative ids, got minimum {present[0]}")
         table = _check_names(self.names)
@@ -263,6 +263,22 @@ class Phantom:
 
     def __repr__(self) -> str:
         return f"Phantom({self.grid!r}, {len(self.structures)} structures)"
+
+
+def _present_ids(labels: torch.Tensor) -> list[int]:
+    """Sorted distinct values of a label map.
+
+    Counting in slabs (bincount) avoids the full sort of `torch.unique`, whose int64 temporaries reach
+    several times the size of a 100 M-voxel map.
+    """
+    flat = labels.reshape(-1)
+    lo, hi = int(flat.min()), int(flat.max())
+    if lo < 0 or hi >= 1 << 16:
+        return [int(i) for i in torch.unique(flat).tolist()]
+    counts = torch.zeros(hi + 1, dtype=torch.int64)
+    for start in range(0, flat.numel(), 1 << 23):
+        counts += torch.bincount(flat[start : start + (1 << 23)].to(torch.int32), minlength=hi + 1)
+    return torch.nonzero(counts).reshape(-1).tolist()
 
 
 def _check_names(names: object) -> dict[int, str]:

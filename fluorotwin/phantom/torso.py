@@ -361,7 +361,8 @@ class _Body:
         lordosis, kyphosis, pelvis = 1 + n(0.18), 1 + n(0.18), 1 + n(0.05)
         names = ["liver", "spleen", "stomach", "kidney_left", "kidney_right", "heart", "bladder", "bowel",
                  "colon", "diaphragm", "lung", "aorta"]
-        # Per organ: offset (3, mm), log-size (3), rotation angles (3, degrees), 3 spare shape draws.
+        # Per organ: offset (3, mm), log-size (3), rotation angles (3, degrees); 3 draws kept unused so
+        # that adding a shape parameter later leaves the other draws of a seed unchanged.
         jitter = {name: n(1.0, 12) for name in names}
         return cls(float(height), float(width), float(depth), fat, float(lordosis), float(kyphosis),
                    float(pelvis), jitter, seed if variation > 0 else 0)
@@ -374,9 +375,6 @@ class _Body:
 
     def angle(self, organ: str, degrees: float) -> np.ndarray:
         return degrees * self.jitter[organ][6:9]
-
-    def extra(self, organ: str) -> np.ndarray:
-        return self.jitter[organ][9:12]
 
 
 @dataclass
@@ -549,7 +547,7 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     zb = {k: float(x.center[2]) for k, x in v.items()}
 
     # ---- landmarks
-    s1_top, s1_frame = spine.frame_at(spine.s1_top)
+    s1_top, _ = spine.frame_at(spine.s1_top)
     # Sacral axis: down and back, ~40 deg from vertical (the sacral slope), steeper with more lordosis.
     sacral_dir = np.array([0.0, 0.64 * body.lordosis, -0.77])
     sacral_dir /= np.linalg.norm(sacral_dir)
@@ -639,18 +637,18 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
         return deep[hit.idx]
 
     # ---- lungs (five lobes)
-    _paint_lungs(cv, spine, body, ribs, cage, diaphragm, st_y, z_j)
+    _paint_lungs(cv, spine, body, ribs, cage, diaphragm, st_y)
 
     # ---- abdominal and pelvic organs
     sym = np.array([0.0, hip[1] - 55 * ds, hip[2] - 30 * hs])
     _paint_bowel(cv, spine, body, hip, sym, in_deep, world, step)
-    _paint_organs(cv, spine, body, dome_r, dome_l, diaphragm, sym, in_deep, world, st_y)
+    _paint_organs(cv, spine, body, dome_r, dome_l, diaphragm, sym, in_deep, world)
 
     # ---- muscles
-    _paint_muscles(cv, spine, body, hip_centers, s1_top, in_deep, world, step)
+    _paint_muscles(cv, spine, body, hip_centers, s1_top, in_deep, step)
 
     # ---- thoracic soft tissue: heart, great vessels, airway
-    _paint_mediastinum(cv, spine, body, dome_l, diaphragm, st_y, z_j, world, step, c7_top)
+    _paint_mediastinum(cv, spine, body, dome_l, diaphragm, st_y, world, step, c7_top)
 
     # ---- spinal cord
     top = v["C7"]
@@ -660,11 +658,11 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     cv.paint("spinal_cord", _tube(cv, cord), 35.0)
 
     # ---- bones
-    _paint_spine(cv, spine, body, step)
-    _paint_sacrum(cv, s1_top, sacral_dir, s1_frame, body, step)
+    _paint_spine(cv, spine, step)
+    _paint_sacrum(cv, s1_top, sacral_dir, body, step)
     for side in (1, -1):
         _paint_hip(cv, side, hip_centers[side], head_r, s1_top, sym, body, step)
-        _paint_femur(cv, side, hip_centers[side], head_r, z_mid_femur, body, step)
+        _paint_femur(cv, side, hip_centers[side], head_r, z_mid_femur, step)
     _paint_scapulae_clavicles(cv, spine, body, cage, st_y, z_j, step)
     _paint_ribs(cv, ribs, step)
     _paint_sternum(cv, st_y, z_j, z_xs, z_tip, ws, step)
@@ -761,39 +759,16 @@ def _paint_sternum(cv: _Canvas, st_y: Callable[[float], float], z_j: float, z_xs
 
 # ----------------------------------------------------------------------------------------------- lungs
 def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tuple[np.ndarray, ...],
-                 diaphragm: Callable, st_y: Callable[[float], float], z_j: float) -> None:
+                 diaphragm: Callable, st_y: Callable[[float], float]) -> None:
     cage_z, cage_a, cage_b, cage_yc, cage_cx = cage
     v = spine.vertebrae
     apex_z = v["T1"].center[2] + 12 + 4 * body.jitter["lung"][0]
     width = (cage_a + cage_cx).max()
     lo = np.array([-width, (cage_yc - cage_b).min(), cage_z.min() - 80])
     hi = np.array([width, (cage_yc + cage_b).max(), apex_z + 5])
-    sl = cv.box(lo, hi)
-    if sl is None:
+    box = cv.box(lo, hi)
+    if box is None:
         return
-    x = cv.axes[0][sl[0]][:, None, None]
-    y = cv.axes[1][sl[1]][None, :, None]
-    z = cv.axes[2][sl[2]][None, None, :]
-    zz = z[0, 0]
-    # Inner wall of the cage: the rib ellipses less ~14 mm (rib + intercostal muscle), narrowing to
-    # the apex above rib 1.
-    a = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_a, 16.0]) - 8
-    b = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_b, 18.0]) - 7
-    yc = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_yc, cage_yc[-1] + 20])
-    cx = np.interp(zz, cage_z, cage_cx)
-    in_cage = (np.maximum(np.abs(x) - cx, 0.0) / a) ** 2 + ((y - yc) / b) ** 2 <= 1.0
-    above = z > diaphragm(x, y) + 1.0
-    spine_y = spine.y_at(zz)[None, None, :]
-    # Mediastinum: a rounded midline band in front of the spine (trachea and great vessels above, the
-    # heart's own shape below), narrowing posteriorly; the paravertebral gutters stay lung.
-    t_arch = np.clip((zz - v["T8"].center[2]) / max(v["T2"].center[2] - v["T8"].center[2], 1.0), 0, 1)
-    half = (26.0 + 10.0 * np.sin(np.pi * t_arch))[None, None, :]
-    front = np.asarray([st_y(float(q)) for q in zz])[None, None, :]
-    depth = np.clip((y - front) / np.maximum(spine_y - front, 1.0), 0, 1)
-    mediastinum = np.abs(x - 5.0) < half * (1.0 - 0.35 * depth**2)
-    mediastinum &= y < spine_y + 5
-    near_spine = (np.abs(x) < 24.0) & (y > spine_y - 22)
-    lung = in_cage & above & ~mediastinum & ~near_spine & (z < apex_z)
     # Oblique fissure: from the posterior chest at T4/T5 to the anterior 6th costochondral junction.
     p_post = np.array([spine.y_at(v["T4"].center[2]) + 25, (v["T4"].center[2] + v["T5"].center[2]) / 2])
     rib6 = ribs[1, 6]["end"]
@@ -802,23 +777,48 @@ def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tupl
     normal = np.array([-d[1], d[0]])  # in the (y, z) plane; positive side = anterior-superior
     if normal[1] < 0:
         normal = -normal
-    upper_side = (y - p_post[0]) * normal[0] + (z - p_post[1]) * normal[1] > 0
     z_horizontal = ribs[-1, 4]["end"][2] + 5
-    ct = cv.ct[sl]
-    labels = cv.labels[sl]
-    for side, name_upper, name_lower in ((1, "lung_upper_lobe_left", "lung_lower_lobe_left"),
-                                         (-1, "lung_upper_lobe_right", "lung_lower_lobe_right")):
-        this = lung & (side * x > 0)
-        lower = this & ~upper_side
-        upper = this & upper_side
-        labels[lower] = LABEL_IDS[name_lower]
-        if side == 1:
-            labels[upper] = LABEL_IDS[name_upper]
-        else:
-            middle = upper & (z < z_horizontal)
-            labels[upper & ~middle] = LABEL_IDS[name_upper]
-            labels[middle] = LABEL_IDS["lung_middle_lobe_right"]
-        ct[this] = -850.0
+    x = cv.axes[0][box[0]][:, None, None]
+    y = cv.axes[1][box[1]][None, :, None]
+    # Slabs of slices bound the full-block temporaries (a few hundred MB at 1 mm otherwise).
+    chunk = max(1, 2_000_000 // (x.size * y.size))
+    for k0 in range(box[2].start, box[2].stop, chunk):
+        sl = (box[0], box[1], slice(k0, min(k0 + chunk, box[2].stop)))
+        z = cv.axes[2][sl[2]][None, None, :]
+        zz = z[0, 0]
+        # Inner wall of the cage: the rib stadium less ~8 mm (rib and intercostal muscle), narrowing to
+        # the apex above rib 1.
+        a = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_a, 16.0]) - 8
+        b = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_b, 18.0]) - 7
+        yc = np.interp(zz, np.r_[cage_z, apex_z], np.r_[cage_yc, cage_yc[-1] + 20])
+        cx = np.interp(zz, cage_z, cage_cx)
+        in_cage = (np.maximum(np.abs(x) - cx, 0.0) / a) ** 2 + ((y - yc) / b) ** 2 <= 1.0
+        above = z > diaphragm(x, y) + 1.0
+        spine_y = spine.y_at(zz)[None, None, :]
+        # Mediastinum: a rounded midline band in front of the spine (trachea and great vessels above,
+        # the heart's own shape below), narrowing posteriorly; the paravertebral gutters stay lung.
+        t_arch = np.clip((zz - v["T8"].center[2]) / max(v["T2"].center[2] - v["T8"].center[2], 1.0), 0, 1)
+        half = (26.0 + 10.0 * np.sin(np.pi * t_arch))[None, None, :]
+        front = np.asarray([st_y(float(q)) for q in zz])[None, None, :]
+        depth = np.clip((y - front) / np.maximum(spine_y - front, 1.0), 0, 1)
+        mediastinum = (np.abs(x - 5.0) < half * (1.0 - 0.35 * depth**2)) & (y < spine_y + 5)
+        near_spine = (np.abs(x) < 24.0) & (y > spine_y - 22)
+        lung = in_cage & above & ~mediastinum & ~near_spine & (z < apex_z)
+        upper_side = (y - p_post[0]) * normal[0] + (z - p_post[1]) * normal[1] > 0
+        ct = cv.ct[sl]
+        labels = cv.labels[sl]
+        for side, name_upper, name_lower in ((1, "lung_upper_lobe_left", "lung_lower_lobe_left"),
+                                             (-1, "lung_upper_lobe_right", "lung_lower_lobe_right")):
+            this = lung & (side * x > 0)
+            upper = this & upper_side
+            labels[this & ~upper_side] = LABEL_IDS[name_lower]
+            if side == 1:
+                labels[upper] = LABEL_IDS[name_upper]
+            else:
+                middle = upper & (z < z_horizontal)
+                labels[upper & ~middle] = LABEL_IDS[name_upper]
+                labels[middle] = LABEL_IDS["lung_middle_lobe_right"]
+            ct[this] = -850.0
 
 
 # ----------------------------------------------------------------------------------------------- bowel
@@ -877,8 +877,7 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
 
 # ---------------------------------------------------------------------------------------------- organs
 def _paint_organs(cv: _Canvas, spine: _Spine, body: _Body, dome_r: np.ndarray, dome_l: np.ndarray,
-                  diaphragm: Callable, sym: np.ndarray, in_deep: Callable, world: Callable,
-                  st_y: Callable[[float], float]) -> None:
+                  diaphragm: Callable, sym: np.ndarray, in_deep: Callable, world: Callable) -> None:
     v = spine.vertebrae
     ws, ds = body.width, body.depth
     yb = {k: float(x.center[1]) for k, x in v.items()}
@@ -929,8 +928,7 @@ def _paint_organs(cv: _Canvas, spine: _Spine, body: _Body, dome_r: np.ndarray, d
 
 
 def _paint_mediastinum(cv: _Canvas, spine: _Spine, body: _Body, dome_l: np.ndarray, diaphragm: Callable,
-                       st_y: Callable[[float], float], z_j: float, world: Callable, step: float,
-                       c7_top: float) -> None:
+                       st_y: Callable[[float], float], world: Callable, step: float, c7_top: float) -> None:
     v = spine.vertebrae
     ws = body.width
     yb = {k: float(x.center[1]) for k, x in v.items()}
@@ -975,7 +973,7 @@ def _paint_mediastinum(cv: _Canvas, spine: _Spine, body: _Body, dome_l: np.ndarr
 
 # --------------------------------------------------------------------------------------------- muscles
 def _paint_muscles(cv: _Canvas, spine: _Spine, body: _Body, hip_centers: dict, s1_top: np.ndarray,
-                   in_deep: Callable, world: Callable, step: float) -> None:
+                   in_deep: Callable, step: float) -> None:
     v = spine.vertebrae
     ws, ds, hs = body.width, body.depth, body.height
     yb = {k: float(x.center[1]) for k, x in v.items()}
@@ -1019,7 +1017,7 @@ def _paint_muscles(cv: _Canvas, spine: _Spine, body: _Body, hip_centers: dict, s
 
 
 # ----------------------------------------------------------------------------------------------- spine
-def _paint_spine(cv: _Canvas, spine: _Spine, body: _Body, step: float) -> None:
+def _paint_spine(cv: _Canvas, spine: _Spine, step: float) -> None:
     for c, frame, height, width, depth in spine.discs:
         hit = _superquadric(cv, c, (width / 2 * 0.97, depth / 2 * 0.96, height / 2 + 0.8), frame, 2.3, 4.0)
         cv.paint(None, hit, 90.0, cv.labels[hit.idx] == 0)
@@ -1059,8 +1057,7 @@ def _paint_spine(cv: _Canvas, spine: _Spine, body: _Body, step: float) -> None:
             cv.paint(vert.name, hit, _bone_hu(hit, 1.2, 850.0, 300.0, cv.h))
 
 
-def _paint_sacrum(cv: _Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, s1_frame: np.ndarray,
-                  body: _Body, step: float) -> None:
+def _paint_sacrum(cv: _Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, body: _Body, step: float) -> None:
     ws, hs = body.width, body.height
     # Sacral axis: from the S1 endplate down and back, curving forward at the coccyx.
     down = sacral_dir
@@ -1132,8 +1129,7 @@ def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np
         cv.paint(name, hit, _bone_hu(hit, 1.4, 900.0, 280.0, cv.h))
 
 
-def _paint_femur(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, z_end: float, body: _Body,
-                 step: float) -> None:
+def _paint_femur(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, z_end: float, step: float) -> None:
     name = "femur_left" if side == 1 else "femur_right"
     s = side
     hits: list[_Hit] = []
@@ -1235,7 +1231,8 @@ def torso(seed: int = 0, spacing_mm: float = 2.0, *, variation: float = 1.0, cac
         Scale of the random variation: 0 gives the nominal body for every seed, 1 the realistic ranges
         (module docstring), up to 2.
     cache : bool
-        Keep the last four generated volumes in memory (returned phantoms hold copies).
+        Keep the last four generated volumes of spacings >= 1.5 mm in memory (returned phantoms hold
+        copies); finer phantoms (0.8 GB at 1 mm) are always built afresh.
 
     Returns
     -------
@@ -1252,7 +1249,7 @@ def torso(seed: int = 0, spacing_mm: float = 2.0, *, variation: float = 1.0, cac
     if isinstance(variation, bool) or not isinstance(variation, int | float) or not 0.0 <= variation <= 2.0:
         raise ValueError(f"variation: expected a factor in [0, 2], got {variation!r}")
     key = (int(seed), float(spacing_mm), float(variation))
-    if cache:
+    if cache and spacing_mm >= 1.5:
         labels, ct, lo = _cached(*key)
         labels, ct = labels.copy(), ct.copy()
     else:

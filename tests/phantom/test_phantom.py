@@ -183,3 +183,15 @@ def test_from_nifti_reads_ras_files_into_lps(tmp_path):
     assert torch.allclose(phantom.grid.world_from_index, reference.grid.world_from_index)
     assert torch.equal(phantom.labels, reference.labels) and torch.equal(phantom.ct, reference.ct)
     assert torch.allclose(phantom.centroid("left femur"), reference.centroid("left femur"))
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_rendering_matches_cpu(toy):
+    camera = _side_camera()
+    cpu = toy.drr(camera, output="line_integral")
+    gpu = toy.drr(camera, device="cuda", output="line_integral")
+    assert gpu.device.type == "cuda"
+    assert torch.allclose(gpu.cpu(), cpu, rtol=1e-4, atol=1e-5)
+    mask = toy.project_mask("femurs", camera, device="cuda")
+    assert torch.equal(mask.cpu(), toy.project_mask("femurs", camera))
