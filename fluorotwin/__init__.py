@@ -1,21 +1,70 @@
 """fluorotwin: 3D knowledge of named anatomy from a few C-arm X-ray images.
 
-Import as ``import fluorotwin as ft``. The public names below are the library's contract
-(docs/index.md); conventions are in docs/conventions.md.
+Import as ``import fluorotwin as ft``. The names in ``__all__`` are the library's public contract;
+frames, units and pixel conventions are written once in docs/conventions.md.
+
+Submodules: ``ft.carm`` (C-arm poses, presets), ``ft.interop`` (OpenCV, projection matrices,
+killeengeo/DeepDRR, DiffDRR, ASTRA, TIGRE), ``ft.anatomy`` (prompt vocabulary), ``ft.phantom``
+(parametric torso, CT import, DRRs), ``ft.segment`` (segmenter plug-ins), ``ft.metrics``,
+``ft.evaluate`` (the paper's protocol), ``ft.io`` (JSON, NIfTI, DICOM, meshes); ``ft.viz`` (matplotlib)
+and ``ft.command`` (language and device layer) load on first use, so that ``import fluorotwin`` stays
+light and the core never imports the command layer.
 """
 
-from .geometry import carm
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from . import anatomy, evaluate, io, metrics, phantom, segment
+from .backproject import backproject
+from .geometry import carm, interop
 from .geometry.camera import Camera, angle_between
 from .geometry.carm import CArmPose
 from .grid import VoxelGrid
+from .reconstruction import Box3D, EmptyReconstructionError, Fallback2D, Reconstruction, Rect, localize_2d
+from .twin import DigitalTwin, FusionConfig, Localization
+from .views import View, select_views
 
 __version__ = "0.1.0"
 
+_LAZY_SUBMODULES = ("viz", "command")
+
 __all__ = [
+    "Box3D",
     "CArmPose",
     "Camera",
+    "DigitalTwin",
+    "EmptyReconstructionError",
+    "Fallback2D",
+    "FusionConfig",
+    "Localization",
+    "Reconstruction",
+    "Rect",
+    "View",
     "VoxelGrid",
     "__version__",
+    "anatomy",
     "angle_between",
+    "backproject",
     "carm",
+    "command",
+    "evaluate",
+    "interop",
+    "io",
+    "localize_2d",
+    "metrics",
+    "phantom",
+    "segment",
+    "select_views",
+    "viz",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # PEP 562: matplotlib (viz) and the command layer are imported only when first used.
+    if name in _LAZY_SUBMODULES:
+        module = importlib.import_module(f".{name}", __name__)
+        globals()[name] = module
+        return module
+    raise AttributeError(f"module 'fluorotwin' has no attribute {name!r}")

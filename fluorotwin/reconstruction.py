@@ -633,8 +633,13 @@ class Reconstruction:
         sub = np.zeros(tuple(local.max(0) + 1), dtype=bool)
         sub[local[:, 0], local[:, 1], local[:, 2]] = True
         structure = ndimage.generate_binary_structure(3, _CONNECTIVITY_RANK[connectivity])
-        labels, n = ndimage.label(sub, structure=structure)
-        return labels[local[:, 0], local[:, 1], local[:, 2]], int(n)
+        # 16-bit labels halve the label volume (340 -> 170 MB for a whole 1 mm torso grid); scipy raises
+        # RuntimeError when there are more than 65535 components, and then 32 bits are used.
+        try:
+            labels, n = ndimage.label(sub, structure=structure, output=np.uint16)
+        except RuntimeError:
+            labels, n = ndimage.label(sub, structure=structure, output=np.int32)
+        return labels[local[:, 0], local[:, 1], local[:, 2]].astype(np.int64), int(n)
 
     def components(self, connectivity: int = 26) -> list[Reconstruction]:
         """Connected components of the kept voxels, largest first.

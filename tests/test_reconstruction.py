@@ -716,3 +716,13 @@ def test_from_mask_validates_score():
     assert Reconstruction.from_mask(grid, mask, score).values.tolist() == [0.25]
     with pytest.raises(ValueError, match=r"mask: expected shape \(H, W\)"):
         Rect.from_mask(torch.zeros(2, 3, 4, dtype=torch.bool))
+
+
+def test_largest_component_with_more_components_than_16_bit_labels():
+    # 67,600 isolated voxels (every other one along j and k): labels no longer fit in 16 bits.
+    grid = VoxelGrid((1, 520, 520), torch.eye(4, dtype=F64))
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[0, ::2, ::2] = True
+    mask[0, 10, 11] = True  # joins (0, 10, 10) and (0, 10, 12): the one component of 3 voxels
+    rec = Reconstruction.from_mask(grid, mask)
+    assert rec.largest_component(6).indices.tolist() == [[0, 10, 10], [0, 10, 11], [0, 10, 12]]

@@ -455,8 +455,8 @@ def _fuse_slab(
                         fk = _F(k)
                         seen = 0
                         cand = True
-                        for a in range(n_act):
-                            kc[a] = 0
+                        for ia in range(n_act):
+                            kc[ia] = 0
                         # Pass 1: project, test, sample; count positives.
                         for v in range(n):
                             vis[v] = False
@@ -496,47 +496,47 @@ def _fuse_slab(
                             t01 = base + (r0 * w_int + c1) * n_prompts
                             t10 = base + (r1 * w_int + c0) * n_prompts
                             t11 = base + (r1 * w_int + c1) * n_prompts
-                            for a in range(n_act):
-                                c = act[a]
+                            for ia in range(n_act):
+                                c = act[ia]
                                 s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
                                     omx * logits[t10 + c] + wx * logits[t11 + c]
                                 )
-                                sv[v, a] = s
-                                kc[a] += s > _ZERO
+                                sv[v, ia] = s
+                                kc[ia] += s > _ZERO
                         if not cand:
                             continue
                         # Pass 2: decide; probabilities only where needed (mean rule, kept voxels).
                         flat = (i * nj + j) * nk + k
-                        for a in range(n_act):
-                            c = act[a]
+                        for ia in range(n_act):
+                            c = act[ia]
                             st = status[sbase + c]
-                            if st == _BOUNDARY and kc[a] < min_views:
+                            if st == _BOUNDARY and kc[ia] < min_views:
                                 continue
                             keep = st == _ACCEPT
                             have_q = False
-                            if not keep and kc[a] >= min_views:
+                            if not keep and kc[ia] >= min_views:
                                 if rule == _PAPER:
                                     keep = True
                                 elif rule == _VOTE:
-                                    keep = kc[a] >= need[seen]
+                                    keep = kc[ia] >= need[seen]
                                 else:
                                     qsum = _ZERO
                                     for v in range(n):
                                         if vis[v]:
-                                            qv[v] = _half_tanh(sv[v, a])
+                                            qv[v] = _half_tanh(sv[v, ia])
                                             qsum += qv[v]
                                     have_q = True
                                     keep = qsum >= _ZERO
                             if keep:
                                 psum = _ZERO
                                 for v in range(n):
-                                    if vis[v] and sv[v, a] > _ZERO:
-                                        q = qv[v] if have_q else _half_tanh(sv[v, a])
+                                    if vis[v] and sv[v, ia] > _ZERO:
+                                        q = qv[v] if have_q else _half_tanh(sv[v, ia])
                                         psum += _HALF + q
                                 slot = ci * n_prompts + c
                                 pos = out_off[slot] + counts[slot]
                                 out_idx[pos] = flat
-                                out_val[pos] = psum / _F(kc[a])
+                                out_val[pos] = psum / _F(kc[ia])
                                 counts[slot] += 1
 
 
