@@ -200,19 +200,31 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
                 f"logits[{i}]: expected (H, W) = {cam.image_size} to match cameras[{i}].image_size, "
                 f"got {size}"
             )
-        # (H * W, C) float32, channels last; it may share memory with the caller's tensor (never written).
-        # On CPU numpy does this: torch's intra-op threads cost more than these small images on 2 cores.
-        if t.device.type == "cpu" and dev.type == "cpu":
-            array = t.detach().numpy()
-            if not np.isfinite(array).all():
-                raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
-            image = torch.from_numpy(np.ascontiguousarray(array.reshape(n_prompts, -1).T, dtype=np.float32))
-        else:
-            if not bool(torch.isfinite(t).all()):
-                raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
-            image = t.detach().to(device=dev, dtype=torch.float32).reshape(n_prompts, -1).T.contiguous()
-        prepared.append(image)
+        # On CPU numpy checks: torch's intra-op threads cost more than these small images on 2 cores.
+        finite = (
+            np.isfinite(t.detach().numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
+        )
+        if not finite:
+            raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
         sizes.append(size)
+    # Kernel layout: (H * W, C) float32 per view, channels last. On CPU all views share one buffer (the
+    # compiled backend reads it whole); elsewhere the tensors may share memory with the caller's (never
+    # written).
+    flat = None
+    if dev.type == "cpu":
+        lengths = [h * w * n_prompts for h, w in sizes]
+        flat = np.empty(sum(lengths), dtype=np.float32)
+        start = 0
+        for t, length in zip(logits, lengths):
+            view = flat[start : start + length].reshape(-1, n_prompts)
+            view[...] = t.detach().cpu().numpy().reshape(n_prompts, -1).T
+            prepared.append(torch.from_numpy(view))
+            start += length
+    else:
+        for t in logits:
+            prepared.append(
+                t.detach().to(device=dev, dtype=torch.float32).reshape(n_prompts, -1).T.contiguous()
+            )
     world_from_index = grid.world_from_index.to(torch.float64)
     m64 = torch.stack(
         [c.projection_matrix.to(device="cpu", dtype=torch.float64) @ world_from_index for c in cameras]
@@ -225,6 +237,7 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         m64=m64,
         m32=m64.to(torch.float32),
         logits=prepared,
+        flat_logits=flat,
         sizes=sizes,
         rule=RULES[rule],
         min_views=int(min_views),

@@ -93,6 +93,33 @@ def test_rect_to_slices_against_pixel_overlap(rect):
     assert torch.equal(covered, expected)
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.sampled_from([-3.0, -0.5, 0.0, 0.25, 1.0, 2.5, 3.0, 5.75, 6.0, 7.0, 9.5]), min_size=4,
+                max_size=4), st.booleans())
+def test_rect_to_slices_and_clip_cover_exactly_the_overlapping_pixels(edges, with_size):
+    # Edges on and between pixel boundaries, inside and outside a 6 x 7 image.
+    u0, u1 = sorted(edges[:2])
+    v0, v1 = sorted(edges[2:])
+    rect, (h, w) = Rect(u0, v0, u1, v1), (6, 7)
+    rows, cols = rect.to_slices((h, w) if with_size else None)
+    covered = torch.zeros(h + 10, w + 10, dtype=torch.bool)  # room for slices past the image
+    covered[rows, cols] = True
+    expected = torch.zeros_like(covered)
+    for r in range(h + 10):
+        for c in range(w + 10):
+            # Pixel (r, c) covers [c, c + 1) x [r, r + 1): it overlaps the rectangle with positive area.
+            inside_image = r < h and c < w
+            if (min(c + 1, u1) - max(c, u0)) > 0 and (min(r + 1, v1) - max(r, v0)) > 0:
+                expected[r, c] = inside_image or not with_size
+    assert torch.equal(covered, expected)
+    clipped = rect.clip((h, w))
+    reference = (max(u0, 0.0), max(v0, 0.0), min(u1, float(w)), min(v1, float(h)))
+    if reference[2] > reference[0] and reference[3] > reference[1]:
+        assert clipped.as_tuple() == reference
+    else:
+        assert clipped == Rect.empty()
+
+
 def test_rect_to_slices_without_image_size_and_empty():
     assert Rect(-1.5, 2.2, 3.0, 4.0).to_slices() == (slice(2, 4), slice(0, 3))
     assert Rect.empty().to_slices() == (slice(0, 0), slice(0, 0))

@@ -194,6 +194,7 @@ def scenes(draw):
         if specs and draw(st.integers(0, 3)) == 0:  # a near-duplicate of an earlier view, 1-4° away
             a, b = specs[draw(st.integers(0, len(specs) - 1))]
             a += draw(st.sampled_from([-4.0, -2.5, -1.0, 1.0, 2.5, 4.0]))
+            a = a - 360.0 if a > 180.0 else a + 360.0 if a < -180.0 else a  # same line, valid DICOM angle
         else:
             a, b = draw(angle), draw(tilt)
         specs.append((a, b))

@@ -640,14 +640,21 @@ def _fuse_voxels_serial(
 
 @nb.njit(cache=True, nogil=True)
 def _summed_area_tables(logits, h, w, n_prompts, safe_positive):  # pragma: no cover - compiled
-    """`problem.summed_area_tables` of one view, channels last: flattened (H + 1, W + 1, C) int32."""
+    """`problem.summed_area_tables` of one view, channels last: flattened (H + 1, W + 1, C) int32.
+
+    Logits in (0, SAFE_POSITIVE) are practically absent; without them the two tables are one.
+    """
+    tiny = False
+    for x in logits:
+        if x > 0 and x < safe_positive:
+            tiny = True
+            break
     stride = w + 1
-    plane = (h + 1) * stride
-    strict = np.zeros(n_prompts * plane, np.int32)
-    safe = np.zeros(n_prompts * plane, np.int32)
+    up = stride * n_prompts
+    strict = np.zeros((h + 1) * up, np.int32)
+    safe = np.zeros((h + 1) * up, np.int32) if tiny else strict
     row_strict = np.zeros(n_prompts, np.int32)
     row_safe = np.zeros(n_prompts, np.int32)
-    up = stride * n_prompts
     for r in range(h):
         row_strict[:] = 0
         row_safe[:] = 0
@@ -657,9 +664,11 @@ def _summed_area_tables(logits, h, w, n_prompts, safe_positive):  # pragma: no c
             for c in range(n_prompts):
                 x = logits[src + c]
                 row_strict[c] += x > 0
-                row_safe[c] += x >= safe_positive
                 strict[at + c] = strict[at + c - up] + row_strict[c]
-                safe[at + c] = safe[at + c - up] + row_safe[c]
+            if tiny:
+                for c in range(n_prompts):
+                    row_safe[c] += logits[src + c] >= safe_positive
+                    safe[at + c] = safe[at + c - up] + row_safe[c]
     return strict, safe
 
 
@@ -726,9 +735,12 @@ def fuse(
         active_ck,
         cap,
     )
-    flat_logits = [t.reshape(-1).numpy() for t in problem.logits]
-    logits = flat_logits[0] if n == 1 else np.concatenate(flat_logits)
-    l_off = np.concatenate([[0], np.cumsum([t.size for t in flat_logits])[:-1]]).astype(np.int64)
+    lengths = [t.numel() for t in problem.logits]
+    if problem.flat_logits is not None:
+        logits = problem.flat_logits
+    else:
+        logits = np.concatenate([t.reshape(-1).numpy() for t in problem.logits])
+    l_off = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
     cap_by_prompt = cap.reshape(nci, c_count).T.reshape(-1)
     out_off = np.zeros(nci * c_count, dtype=np.int64)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 PAPER, MEAN, VOTE = 0, 1, 2
@@ -75,6 +76,7 @@ class FusionProblem:
     m32 : (n, 3, 4) float32, CPU: m64 rounded, the matrices of the kernels.
     logits : list of (H_v * W_v, C) float32, contiguous, on `device` (channels last: the C prompts of one
         pixel are adjacent, so one bilinear tap reads them together).
+    flat_logits : (sum_v H_v W_v C,) float32 numpy array holding `logits` back to back (CPU), or None.
     sizes : list of (H_v, W_v).
     rule : PAPER, MEAN or VOTE.
     min_views : int.
@@ -90,6 +92,7 @@ class FusionProblem:
     m64: torch.Tensor
     m32: torch.Tensor
     logits: list[torch.Tensor]
+    flat_logits: np.ndarray | None
     sizes: list[tuple[int, int]]
     rule: int
     min_views: int
