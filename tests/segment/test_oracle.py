@@ -6,7 +6,7 @@ from scipy import ndimage
 from fluorotwin.segment import OracleSegmenter, calibrate, check_segmenter, neighbour_names, signed_distance
 from fluorotwin.segment.oracle import dice_2d, mean_dice
 
-from .spheres import make_views
+from .spheres import SpherePhantom, make_views
 
 
 def test_signed_distance_sign_is_the_mask_and_matches_edt():
@@ -112,3 +112,23 @@ def test_calibrate_reaches_the_target(phantom):
     assert "liver" in cal.table()
     with pytest.raises(ValueError, match="target_dice"):
         calibrate(phantom, ["liver"], views, 1.5)
+
+
+def test_sampled_ground_truth_agrees_with_the_exact_projection(views):
+    from fluorotwin.phantom import Phantom
+
+    labels = np.zeros((40, 40, 40), dtype=np.int16)
+    labels[10:20, 12:30, 15:25] = 5  # liver
+    labels[24:30, 5:15, 8:36] = 29  # vertebrae_L3
+    affine = np.diag([4.0, 4.0, 4.0, 1.0])
+    affine[:3, 3] = -78.0
+    phantom = Phantom.from_volumes(np.zeros(labels.shape, np.float32), labels, affine,
+                                   {5: "liver", 29: "vertebrae_L3"})
+    exact = OracleSegmenter(phantom, output_size=(48, 48))
+    sampled = OracleSegmenter(phantom, output_size=(48, 48), ground_truth="sampled")
+    for view in views[:3]:
+        for prompt in ("liver", "L3", "liver and L3"):
+            a, b = exact.ground_truth(view, prompt), sampled.ground_truth(view, prompt)
+            assert a.any() and dice_2d(a, b) > 0.95
+    with pytest.raises(TypeError, match="sampled"):
+        OracleSegmenter(SpherePhantom(), ground_truth="sampled")
