@@ -36,17 +36,16 @@ CONFIGS = (
     FusionConfig("vote 1.0", rule="vote", quorum=1.0),
     FusionConfig("largest", component="largest"),
     FusionConfig("consistent", component="consistent"),
-    FusionConfig("trim 0.02", trim=0.02),
     FusionConfig("trim 0.05", trim=0.05),
     FusionConfig("trim 0.10", trim=0.10),
-    FusionConfig("score", weight="score"),
     FusionConfig("consensus 2", weight="consensus", gamma=2.0),
     FusionConfig("consensus 4", weight="consensus", gamma=4.0),
     FusionConfig("triangulate", centroid="triangulate"),
     FusionConfig("consensus 4 + trim 0.10", weight="consensus", gamma=4.0, trim=0.10),
-    FusionConfig("vote 0.67 + consensus 4 + trim 0.10", rule="vote", quorum=0.67, weight="consensus", gamma=4.0,
+    FusionConfig("consistent + consensus 4 + trim 0.10", component="consistent", weight="consensus", gamma=4.0,
                  trim=0.10),
-    BEST,
+    FusionConfig("triangulate + consensus 4 + trim 0.10", centroid="triangulate", weight="consensus", gamma=4.0,
+                 trim=0.10),
 )
 
 
@@ -120,7 +119,7 @@ def _per_phantom(result, index: int, names: list[str]) -> dict:
     sub = type(result)(result.prompts, result.configs, result.metrics[keep], result.empty[keep],
                        result.n_views[keep], result.phantom[keep], result.single)
     return {n: sub.summary(n, common=names) for n in names} | {
-        "by_n_views": {int(k): {n: _by_n(sub, n, k, names) for n in ("paper", BEST.name) if n in names}
+        "by_n_views": {int(k): {n: _by_n(sub, n, k, names) for n in names}
                        for k in np.unique(sub.n_views)}}
 
 

@@ -288,12 +288,27 @@ class _ViewBits:
         self.any = bits | right | down | diag
 
 
+def _project(cam: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels (0 where behind the source) and (N,) seen, of world points (N, 3) mm.
+
+    The same arithmetic as `Camera.project` / `Camera.contains` in float64 numpy (the hot path of the
+    evaluation projects every candidate voxel into every view).
+    """
+    p = cam.projection_matrix.numpy()
+    q = points @ p[:, :3].T + p[:, 3]
+    depth = q[:, 2]
+    front = depth > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.where(front[:, None], q[:, :2] / depth[:, None], 0.0)
+    h, w = cam.image_size
+    seen = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    return uv, seen
+
+
 def _sample_view(scene: Scene, j: int, points: np.ndarray, bits: _ViewBits) -> _Cached:
     cam = scene.cameras[j]
     h, w = cam.image_size
-    uv, _ = cam.project(torch.from_numpy(points))
-    seen = cam.contains(uv).numpy()
-    uv = np.nan_to_num(uv.numpy())
+    uv, seen = _project(cam, points)
     x0 = np.floor(np.clip(uv[:, 0] - 0.5, 0, w - 1)).astype(np.int64)
     y0 = np.floor(np.clip(uv[:, 1] - 0.5, 0, h - 1)).astype(np.int64)
     sure = bits.all[y0, x0]
@@ -376,10 +391,9 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     origin, spacing = _axis_aligned(grid)
     axes = [origin[d] + spacing[d] * np.arange(shape[d]) for d in range(3)]
     # Candidate voxels: those the primary view sees (the paper's FOV condition on view 0).
-    centers = torch.from_numpy(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
-    uv0, _ = scene.cameras[primary].project(centers)
-    candidates = np.flatnonzero(scene.cameras[primary].contains(uv0).numpy())
-    del centers, uv0
+    centers = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    candidates = np.flatnonzero(_project(scene.cameras[primary], centers)[1])
+    del centers
     ijk = np.stack(np.unravel_index(candidates, shape), 1)
     points = origin + spacing * ijk
     n_prompts, n_cfg = len(scene.prompts), len(configs)
@@ -391,8 +405,12 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     gt_hi = np.zeros((n_prompts, 3), dtype=np.int64)
     gt_count = np.zeros(n_prompts, dtype=np.int64)
     tables: list[tuple[np.ndarray, np.ndarray] | None] = []
+    is_candidate = np.zeros(grid.num_voxels, dtype=bool)
+    is_candidate[candidates] = True
     for p in range(n_prompts):
-        inside = scene.gt_mask(p)[candidates]
+        gt_voxels = np.flatnonzero(scene.gt_mask(p))
+        inside = np.zeros(len(candidates), dtype=bool)
+        inside[np.searchsorted(candidates, gt_voxels[is_candidate[gt_voxels]])] = True
         gt_count[p] = int(inside.sum())
         if gt_count[p] == 0:
             tables.append(None)
@@ -440,12 +458,11 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
         k = positive.sum(0)
         m = seen.sum(0)
         # Every positive view has p > 1/2, so the paper's mean over positive views is >= 1/2 (DESIGN.md).
-        mean_positive = mean_all = None
+        mean_positive = mean_all = np.zeros(en.size)
         if needs_prob and en.size:
             prob = np.zeros((len(subset), en.size))
             for n, j in enumerate(subset):
-                uv, _ = scene.cameras[j].project(torch.from_numpy(points[en]))
-                uv = np.nan_to_num(uv.numpy())
+                uv, _ = _project(scene.cameras[j], points[en])
                 value = _bilinear(scene.logits[j], ep, uv[:, 0], uv[:, 1])
                 prob[n] = np.where(seen[n], 1.0 / (1.0 + np.exp(-value.astype(np.float64))), 0.0)
             mean_positive = (prob * positive).sum(0) / np.maximum(k, 1)

@@ -22,9 +22,10 @@ def _check_shape3(shape: object) -> tuple[int, int, int]:
         values = tuple(shape)  # type: ignore[arg-type]
     except TypeError as error:
         raise TypeError(f"shape: expected three positive integers (I, J, K), got {shape!r}") from error
-    if len(values) != 3 or any(
-        isinstance(v, bool) or not float(v).is_integer() or int(v) <= 0 for v in values
-    ):
+    if any(isinstance(v, bool | str | bytes) or not isinstance(v, numbers.Real | torch.Tensor)
+           for v in values):
+        raise TypeError(f"shape: expected three positive integers (I, J, K), got {shape!r}")
+    if len(values) != 3 or any(not float(v).is_integer() or int(v) <= 0 for v in values):
         raise ValueError(f"shape: expected three positive integers (I, J, K), got {shape!r}")
     return int(values[0]), int(values[1]), int(values[2])
 
@@ -53,7 +54,9 @@ class VoxelGrid:
             raise ValueError(f"world_from_index: expected one (4, 4) affine, got shape {tuple(affine.shape)}")
         check_finite(affine, "world_from_index")
         # Grids are small metadata: keep them in float64 on the CPU; kernels move what they need.
-        affine = affine.to(device="cpu", dtype=torch.float64)
+        # Own copy (`.to` returns the caller's tensor when it is already float64 on the CPU): a caller
+        # editing its tensor in place later must not move this frozen grid.
+        affine = affine.to(device="cpu", dtype=torch.float64).clone()
         if not torch.allclose(affine[3], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)):
             raise ValueError(f"world_from_index: expected last row (0, 0, 0, 1), got {affine[3].tolist()}")
         block = affine[:3, :3]

@@ -437,7 +437,8 @@ def to_json(obj: object, *, geometry_only: bool = False, indent: int | None = 2)
 def from_json(text: str | bytes, *, device: torch.device | str | None = None) -> object:
     """Parse a document written by `to_json` back into the object (cameras and views on `device`).
 
-    Localization documents load as a `LocalizationModel` (the result's data, not a live twin object);
+    Every kind loads as its live object (a `Localization` with its `Reconstruction`, a `Camera`, ...)
+    except sessions, which load as their `SessionModel` (`load_session` gives the live `DigitalTwin`);
     views whose images live in an archive need `load_json(path)`.
     """
     return _from_model(_parse(text, "text").data, None, device)
@@ -671,8 +672,10 @@ def view_from_dicom(
     if missing:
         hint = ""
         if any(int(element.tag.group) == 0x30BB for element in dataset):
-            hint = ("; this looks like a Brainlab Loop-X file, whose geometry is a private projection matrix "
-                    "(30BB,2073): build the Camera from it with Camera.from_projection_matrix")
+            hint = ("; this looks like a Brainlab Loop-X file, whose geometry is a private 4x4 projection "
+                    "matrix (30BB,2073) in detector mm: build the Camera with fluorotwin.geometry.interop."
+                    "from_projection(P, image_size, units=\"mm\", pixel_spacing=(dv, du)) and the View "
+                    "from it")
         raise ValueError(f"{where}: cannot build the X-ray geometry, missing {', '.join(missing)}{hint}")
     frames = int(getattr(dataset, "NumberOfFrames", 1) or 1)
     if not (isinstance(frame, int) and 0 <= frame < frames):

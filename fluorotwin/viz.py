@@ -42,6 +42,7 @@ def _mpl() -> Any:
         import matplotlib.figure
         import matplotlib.lines
         import matplotlib.patches
+        import matplotlib.ticker
     except ImportError as error:
         raise ImportError("fluorotwin.viz needs matplotlib: pip install fluorotwin[viz]") from error
     return matplotlib
@@ -345,6 +346,9 @@ def plot_scene(
     ax.set_xlabel(_WORLD_LABELS[0])
     ax.set_ylabel(_WORLD_LABELS[1])
     ax.set_zlabel(_WORLD_LABELS[2])
+    # matplotlib's default 3D ticks overlap in a figure panel (e.g. "150 50 0 -50 -150-200"); five suffice.
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(mpl.ticker.MaxNLocator(5))
     if title is None:
         title = ("cameras (thick edge = image top) and anatomy, world LPS" if cams else
                  "reconstruction vs ground truth, world LPS")

@@ -472,3 +472,17 @@ def test_cuda_matches_cpu_bitwise():
             for a, b in zip(cpu, gpu):
                 assert b.voxels.is_cuda
                 assert torch.equal(a.voxels, b.voxels.cpu()) and torch.equal(a.values, b.values.cpu())
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_parallel_voxel_stage_equals_serial(monkeypatch):
+    """Large grids run the compiled voxel stage on a thread pool, slab by slab: same output as one thread."""
+    from fluorotwin._kernels import fusion_numba
+
+    cases = [scene(61 + s, n_views=3 + s, n_prompts=1 + s) for s in range(3)]
+    serial = [as_list(_backproject(lg, cams, g, rule="mean", backend="numba")) for lg, cams, g in cases]
+    monkeypatch.setattr(fusion_numba, "PARALLEL_MIN_VOXELS", 0)
+    for (lg, cams, g), expected in zip(cases, serial):
+        for a, b in zip(expected, as_list(_backproject(lg, cams, g, rule="mean", backend="numba"))):
+            assert torch.equal(a.voxels, b.voxels) and torch.equal(a.values, b.values)
+            assert a.count > 0

@@ -176,3 +176,13 @@ def test_protocol_errors(setup):
         paper_protocol([phantom], PROMPTS, views=[views], configs=(PAPER, PAPER))
     with pytest.raises(ValueError, match="one sequence of views per phantom"):
         paper_protocol([phantom], PROMPTS, views=[views, views])
+
+
+def test_no_positive_voxel_gives_empty_results_for_every_config(setup):
+    from dataclasses import replace
+
+    _, _, _, scene = setup
+    negative = replace(scene, logits=np.full_like(scene.logits, -5.0))
+    out = evaluate_primary(negative, 1, [(1, 3), (1, 2, 4)], CONFIGS, min_gt_voxels=1)
+    assert out["empty"][:, out["evaluated"]].all()
+    assert np.isnan(out["metrics"]).all()

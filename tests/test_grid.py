@@ -102,6 +102,17 @@ def test_inputs_are_never_mutated_and_numpy_is_accepted() -> None:
     torch.testing.assert_close(center, t(1.0, 2.0, 3.0))
 
 
+def test_grid_does_not_alias_the_callers_affine() -> None:
+    # A float64 CPU tensor passes through `.to` unchanged: without a copy the frozen grid would move
+    # when the caller edits its own tensor afterwards.
+    affine = torch.eye(4, dtype=F64)
+    grid = VoxelGrid((2, 3, 4), affine)
+    affine[0, 0] = 5.0
+    affine[:3, 3] = 100.0
+    torch.testing.assert_close(grid.spacing, t(1.0, 1.0, 1.0))
+    torch.testing.assert_close(grid.index_to_world(t(1.0, 1.0, 1.0)), t(1.0, 1.0, 1.0))
+
+
 def test_to_dict_and_repr() -> None:
     grid = VoxelGrid.around((0.0, 0.0, 0.0), 6.0, 3.0)
     d = grid.to_dict()
@@ -117,6 +128,8 @@ def test_to_dict_and_repr() -> None:
         ((1, 2), torch.eye(4), ValueError, "shape"),
         ((1.5, 2, 2), torch.eye(4), ValueError, "shape"),
         (3, torch.eye(4), TypeError, "shape"),
+        (("a", 2, 2), torch.eye(4), TypeError, "shape: expected three positive integers"),
+        ((True, 2, 2), torch.eye(4), TypeError, "shape"),
         ((2, 2, 2), torch.eye(3), ValueError, "world_from_index"),
         ((2, 2, 2), torch.eye(4).expand(2, 4, 4), ValueError, "world_from_index"),
         ((2, 2, 2), torch.diag(t(1.0, 0.0, 1.0, 1.0)), ValueError, "expected an invertible 3x3"),

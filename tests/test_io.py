@@ -203,6 +203,31 @@ def test_dicom_without_geometry_is_refused(tmp_path):
         io.view_from_dicom(path)
 
 
+def test_loop_x_file_hint_is_a_working_recipe(tmp_path):
+    from fluorotwin.geometry import interop
+
+    pose = LOOP_X.binned(16).replace(alpha=20.0, beta=-5.0)
+    camera = pose.camera()
+    spacing = (pose.detector_size[0] / pose.pixels[0], pose.detector_size[1] / pose.pixels[1])
+    p3 = interop.to_projection(camera, units="mm", pixel_spacing=spacing)
+    # Loop-X's 4x4 layout: the 3x4 rows in rows 0, 1 and 3, a depth row in row 2.
+    p4 = np.stack([p3[0], p3[1], [0.0, 0.0, 1.0, 0.0], p3[2]])
+    path, _ = _dicom(tmp_path, "loopx.dcm", drop=("PositionerPrimaryAngle", "PositionerSecondaryAngle"))
+    pydicom = pytest.importorskip("pydicom")
+    ds = pydicom.dcmread(path)
+    ds.add_new((0x30BB, 0x0020), "LO", "BrainLAB")
+    ds.add_new((0x30BB, 0x2073), "FD", p4.reshape(-1).tolist())
+    ds.save_as(path)
+    hint = r'interop\.from_projection\(P, image_size, units="mm", pixel_spacing='
+    with pytest.raises(ValueError, match=r"PositionerPrimaryAngle.*Loop-X.*\(30BB,2073\).*" + hint):
+        io.view_from_dicom(path, sid=600.0)
+    # Following the hint gives back the camera that made the matrix.
+    stored = np.asarray(pydicom.dcmread(path)[0x30BB, 0x2073].value, dtype=np.float64).reshape(4, 4)
+    rebuilt = interop.from_projection(stored, camera.image_size, units="mm", pixel_spacing=spacing)
+    point = torch.tensor([12.0, -30.0, 45.0], dtype=torch.float64)
+    assert torch.allclose(rebuilt.project(point)[0], camera.project(point)[0], atol=1e-6)
+
+
 def test_dicom_field_of_view_flip_and_rotation_change_the_camera(tmp_path):
     plain = io.view_from_dicom(_dicom(tmp_path)[0], sid=600.0).camera
     point = torch.tensor([30.0, -15.0, 8.0], dtype=torch.float64)

@@ -45,8 +45,19 @@ def arrow(ax, start, vector, color, label, offset=1.12, shift=(0.0, 0.0, 0.0)) -
     ax.text(*tip, label, color=color, fontsize=9, ha="center", va="center", weight="bold")
 
 
+def anatomical(direction) -> str:
+    """The patient direction (LPS words) closest to a world unit vector."""
+    names = (("the patient's left", "the patient's right"), ("posterior", "anterior"),
+             ("the head", "the feet"))
+    axis = int(np.argmax(np.abs(direction)))
+    return names[axis][0 if direction[axis] > 0 else 1]
+
+
 def draw_view(ax, pose: CArmPose, title: str) -> None:
     cam = pose.camera()
+    # Read the u and v directions off the camera itself, so the caption cannot drift from the code.
+    rotation = cam.rotation.numpy()
+    title = f"{title}\n+u toward {anatomical(rotation[0])}, +v toward {anatomical(rotation[1])}"
     h, w = cam.image_size
     source = cam.center.numpy()
     corner = lambda u, v: cam.unproject(torch.tensor([u, v], dtype=torch.float64), pose.sdd).numpy()  # noqa: E731
@@ -79,16 +90,16 @@ def draw_view(ax, pose: CArmPose, title: str) -> None:
     plot(ax, c00, c10, c11, c01, c00, color="0.2", linewidth=1.5)
     poly = np.array([to_plot(c) for c in (c00, c10, c11, c01)])
     ax.add_collection3d(Poly3DCollection([poly], facecolor="0.85", alpha=0.5, edgecolor="none"))
-    label = to_plot(center)
-    label[2] = poly[:, 2].max() + 60  # above the panel, in either orientation
-    ax.text(*label, "detector", fontsize=9, ha="center")
-    arrow(ax, c00, 0.85 * (c10 - c00), COLORS["u"], "u (columns)", offset=1.3)
-    arrow(ax, c00, 0.85 * (c01 - c00), COLORS["v"], "v (rows)", offset=1.3)
+    # Label the panel by its corner opposite pixel (0, 0), away from the u and v arrows drawn from there.
+    label = to_plot(c11) + 0.25 * (to_plot(c11) - to_plot(center))
+    ax.text(*label, "detector", fontsize=9, ha="center", color="0.3")
+    arrow(ax, c00, 0.85 * (c10 - c00), COLORS["u"], "+u (column c)", offset=1.3)
+    arrow(ax, c00, 0.85 * (c01 - c00), COLORS["v"], "+v (row r)", offset=1.3)
     ax.scatter(*to_plot(c00), color="black", s=14, depthshade=False)
-    ax.text(*(to_plot(c00) + 0.3 * (to_plot(c00) - to_plot(center))), "pixel (0, 0)", fontsize=7,
+    ax.text(*(to_plot(c00) + 0.6 * (to_plot(c00) - to_plot(center))), "pixel (0, 0)", fontsize=7,
             ha="center")
 
-    ax.set_title(title, fontsize=11)
+    ax.set_title(title, fontsize=10)
     ax.set_xlabel("x (mm): right → left", fontsize=8)
     ax.set_ylabel("z (mm): feet → head", fontsize=8)
     ax.set_zlabel("−y (mm): posterior → anterior", fontsize=8)
@@ -113,10 +124,10 @@ def draw_pixels(ax) -> None:
                 color="tab:red", arrowprops={"arrowstyle": "->", "color": "tab:red"}, ha="center")
     ax.annotate("", xy=(1.3, -0.25), xytext=(0, -0.25),
                 arrowprops={"arrowstyle": "->", "color": COLORS["u"], "lw": 2})
-    ax.text(1.45, -0.25, "u (column)", color=COLORS["u"], va="center", fontsize=9, weight="bold")
+    ax.text(1.45, -0.25, "+u (column c)", color=COLORS["u"], va="center", fontsize=9, weight="bold")
     ax.annotate("", xy=(-0.25, 1.3), xytext=(-0.25, 0),
                 arrowprops={"arrowstyle": "->", "color": COLORS["v"], "lw": 2})
-    ax.text(-0.25, 1.45, "v (row)", color=COLORS["v"], ha="center", va="top", rotation=90, fontsize=9,
+    ax.text(-0.25, 1.45, "+v (row r)", color=COLORS["v"], ha="center", va="top", rotation=90, fontsize=9,
             weight="bold")
     ax.text(0, -0.6, "(0, 0): corner of pixel (0, 0)", fontsize=7, ha="left", va="center")
     ax.text(w + 0.05, h + 0.05, "(W, H)", fontsize=7, ha="left", va="top")

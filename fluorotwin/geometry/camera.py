@@ -180,9 +180,16 @@ class Camera:
             World (mm) homogeneous -> pixel homogeneous. P is defined up to a *positive* scale: its sign
             tells which side is in front (P @ x has w > 0 for points in front of the source).
         image_size : (H, W) int
-
         dtype : torch.dtype, optional
             Default float64.
+
+        Notes
+        -----
+        A negated P (-P, e.g. from a DLT/SVD solve, whose sign is arbitrary) cannot be told apart from
+        a mirrored camera looking the other way, and is read as that: every pixel stays where it was,
+        but every point in front of the real source gets a negative depth, so `project` returns NaN for
+        all of them. Fix the sign before calling: multiply P by the sign of its w for one point known
+        to be in front of the source (the isocentre, say).
 
         Returns
         -------
@@ -214,7 +221,14 @@ class Camera:
         e[..., :3, :3] = rotation
         e[..., :3, 3] = translation
         e[..., 3, 3] = 1.0
-        return cls(k, e, check_image_size(image_size))
+        try:
+            return cls(k, e, check_image_size(image_size))
+        except ValueError as error:
+            if "image_size" in str(error):
+                raise
+            # A nearly rank-deficient left block passes the determinant test yet decomposes into a K or
+            # rotation that fails validation: report it against the argument the caller gave.
+            raise ValueError(f"projection: does not decompose into a valid camera ({error})") from error
 
     @classmethod
     def look_at(
@@ -328,7 +342,11 @@ class Camera:
         return f"Camera(image_size={self.image_size}{batch}, dtype={self.dtype}, device={self.device})"
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Camera:
-        """The same camera on another device and/or dtype."""
+        """The same camera on another device and/or floating dtype (float64 by default for geometry)."""
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point
+                                      and not dtype.is_complex):
+            # An integer dtype would round K and R, and Camera would silently promote them back to float64.
+            raise TypeError(f"dtype: expected a real floating torch dtype, got {dtype!r}")
         return Camera(
             self.intrinsic.to(device=device, dtype=dtype),
             self.camera_from_world.to(device=device, dtype=dtype),
@@ -546,8 +564,11 @@ class Camera:
         ----------
         new_from_world : (4, 4) rigid transform, world -> new frame (mm).
 
-        Returns a camera with camera_from_new = camera_from_world @ inverse(new_from_world), so that
-        `cam.in_frame(T).project(T·x) == cam.project(x)`.
+        Returns
+        -------
+        Camera
+            With camera_from_new = camera_from_world @ inverse(new_from_world), so that for every world
+            point x, `cam.in_frame(T).project(T·x) == cam.project(x)`.
         """
         t = as_tensor(new_from_world, "new_from_world").to(device=self.device, dtype=self.dtype)
         check_shape(t, "new_from_world", (4, 4), "(a 4x4 rigid transform)")

@@ -155,6 +155,10 @@ class CArmPose(BaseModel):
     ) -> CArmPose:
         """The C-arm pose of an unbatched camera, up to the in-plane rotation of the detector.
 
+        The pose keeps the source, the principal axis, the focal lengths and the principal point; a
+        camera rolled about its principal axis (or with skew) has no exact pose: when that matters,
+        compare the projection matrix of `pose.camera()` with the camera's.
+
         Parameters
         ----------
         camera : Camera, unbatched, with a non-mirrored K.
@@ -165,10 +169,6 @@ class CArmPose(BaseModel):
         sdd : float, mm, optional
             Source-detector distance, instead of `detector_size`; the spacing is then SDD / focal length.
             K alone fixes only their ratio, so exactly one of the two must be given.
-
-        The pose keeps the source, the principal axis, the focal lengths and the principal point; a
-        camera rolled about its principal axis (or with skew) has no exact pose: compare
-        `pose.camera().projection_matrix` with the camera's when that matters.
         """
         if not isinstance(camera, Camera) or camera.batch_shape:
             raise TypeError("camera: expected one unbatched Camera")

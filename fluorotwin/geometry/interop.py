@@ -140,6 +140,7 @@ def from_opencv(
     r = as_tensor(R, "R", dtype=dtype)
     tt = as_tensor(t, "t", dtype=dtype)
     check_shape(k, "K", (3, 3), "(OpenCV's camera matrix)")
+    check_finite(k, "K")
     check_shape(r, "R", (3, 3), "(a rotation matrix; convert an rvec with cv2.Rodrigues)")
     if tt.ndim >= 2 and tt.shape[-1] == 1 and tt.shape[-2] == 3:
         tt = tt[..., 0]
@@ -150,6 +151,8 @@ def from_opencv(
     e[..., :3, :3] = r
     e[..., :3, 3] = tt
     e[..., 3, 3] = 1.0
+    check_finite(e, "R, t")
+    check_rigid(e, "R")  # named after the caller's argument, not Camera's camera_from_world
     return Camera(shift @ k, e, check_image_size(image_size))
 
 
@@ -265,7 +268,11 @@ def from_deepdrr(intrinsic: object, extrinsic: object, sensor_size: Sequence[int
     sensor_size : (width, height) int -- note the order, the reverse of our `image_size`.
     """
     width, height = check_image_size(sensor_size, "sensor_size")
-    return Camera(as_tensor(intrinsic, "intrinsic"), as_tensor(extrinsic, "extrinsic"), (height, width))
+    e = as_tensor(extrinsic, "extrinsic")
+    check_shape(e, "extrinsic", (4, 4), "(camera3d_from_world, a 4x4 rigid transform)")
+    check_finite(e, "extrinsic")
+    check_rigid(e, "extrinsic")  # named after the caller's argument, not Camera's camera_from_world
+    return Camera(as_tensor(intrinsic, "intrinsic"), e, (height, width))
 
 
 #: Rotation (4x4) from DeepDRR's `MobileCArm` device frame to patient LPS implied by its documented

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -222,11 +223,11 @@ def test_to_changes_dtype_and_keeps_geometry() -> None:
     assert low.dtype == torch.float32 and low.device == cam.device
     torch.testing.assert_close(low.projection_matrix.to(F64), cam.projection_matrix, rtol=1e-6, atol=1e-3)
     assert POSE.camera(dtype=torch.float32).dtype == torch.float32
+    with pytest.raises(TypeError, match="dtype"):
+        cam.to(dtype=torch.int64)  # would round K and R, then come back as float64
 
 
 def test_integer_and_numpy_inputs_become_float64() -> None:
-    import numpy as np
-
     cam = Camera(np.array([[100, 0, 4], [0, 100, 4], [0, 0, 1]]), torch.eye(4, dtype=torch.int64), [8, 8])
     assert cam.dtype == F64 and cam.image_size == (8, 8)
 
@@ -397,3 +398,102 @@ def test_cuda_matches_cpu() -> None:
     assert back.device.type == "cuda" and back.to("cpu").allclose(cam, rtol=1e-9, atol=1e-7)
     for other in (gpu.flip_u(), gpu.rot90(), gpu.scaled(0.5), gpu.in_frame(torch.eye(4, device="cuda"))):
         assert other.device.type == "cuda"
+
+
+# ------------------------------------------------------------------------- review additions (R2)
+def _assert_batch_matches_elements(batched: Camera, singles: list[Camera]) -> None:
+    flat_k = batched.intrinsic.reshape(-1, 3, 3)
+    flat_e = batched.camera_from_world.reshape(-1, 4, 4)
+    assert len(singles) == flat_k.shape[0]
+    for i, single in enumerate(singles):
+        assert single.image_size == batched.image_size
+        torch.testing.assert_close(flat_k[i], single.intrinsic, rtol=1e-12, atol=1e-9)
+        torch.testing.assert_close(flat_e[i], single.camera_from_world, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("batch", [(), (4,), (2, 3)])
+@settings(max_examples=10, deadline=None)
+@given(data=st.data())
+def test_batched_camera_equals_its_elements(batch: tuple[int, ...], data: st.DataObject) -> None:
+    # Every batched operation must give, element by element, what the unbatched camera gives.
+    cam = data.draw(cameras(batch_shape=batch, mirrored=True, skew=True))
+    x = data.draw(points((5,)))
+    elements = [cam] if not batch else [cam[idx] for idx in np.ndindex(*batch)]
+    uv_b, depth_b = cam.project(x.reshape(5, *[1] * len(batch), 3))
+    h, w = cam.image_size
+    q = torch.tensor([[0.25 * w, 0.75 * h]], dtype=F64)
+    origins_b, directions_b = cam.rays(q.reshape(1, *[1] * len(batch), 2))
+    for i, idx in enumerate(np.ndindex(*batch)):
+        single = elements[i]
+        uv, depth = single.project(x)
+        torch.testing.assert_close(uv_b[(slice(None), *idx)], uv, rtol=0, atol=1e-9, equal_nan=True)
+        torch.testing.assert_close(depth_b[(slice(None), *idx)], depth, rtol=0, atol=1e-9)
+        o, d = single.rays(q)
+        torch.testing.assert_close(origins_b[(0, *idx)], o[0], rtol=0, atol=1e-9)
+        torch.testing.assert_close(directions_b[(0, *idx)], d[0], rtol=0, atol=1e-12)
+        torch.testing.assert_close(angle_between(cam, elements[0])[idx], angle_between(single, elements[0]))
+    back = Camera.from_projection_matrix(cam.projection_matrix, cam.image_size)
+    _assert_batch_matches_elements(back, [Camera.from_projection_matrix(c.projection_matrix, c.image_size)
+                                          for c in elements])
+    for op in (lambda c: c.flip_u(), lambda c: c.flip_v(), lambda c: c.rot90(1), lambda c: c.rot90(3),
+               lambda c: c.resized((h + 3, w - 2)), lambda c: c.cropped(1, 2, h - 2, w - 3)):
+        _assert_batch_matches_elements(op(cam), [op(c) for c in elements])
+
+
+@FAST
+@given(cameras(mirrored=True, skew=True), points((6,)))
+def test_float32_camera_is_float32_and_accurate(cam: Camera, x: torch.Tensor) -> None:
+    low = cam.to(dtype=torch.float32)
+    assert low.dtype == torch.float32 and low.projection_matrix.dtype == torch.float32
+    uv32, depth32 = low.project(x.float())
+    assert uv32.dtype == depth32.dtype == torch.float32
+    uv, depth = cam.project(x)
+    # float32 carries ~7 digits: pixels of a ~1000 mm camera to ~1e-3 px, depths to ~1e-4 mm.
+    torch.testing.assert_close(uv32.double(), uv, rtol=0, atol=5e-3)
+    torch.testing.assert_close(depth32.double(), depth, rtol=1e-5, atol=1e-3)
+    _, directions = low.rays(uv32)
+    assert directions.dtype == torch.float32
+    back = Camera.from_projection_matrix(low.projection_matrix, cam.image_size, dtype=torch.float32)
+    assert back.dtype == torch.float32
+    torch.testing.assert_close(back.center.double(), cam.center, rtol=0, atol=0.05)
+    # Round trip through float32 and back keeps the geometry to float32 precision.
+    assert low.to(dtype=F64).allclose(cam, rtol=1e-5, atol=1e-3)
+
+
+def test_positive_scale_of_p_is_the_same_camera_and_negation_is_documented() -> None:
+    cam = POSE.camera()
+    p = cam.projection_matrix
+    assert Camera.from_projection_matrix(1e-6 * p, cam.image_size).allclose(cam, rtol=1e-9, atol=1e-7)
+    iso = torch.zeros(3, dtype=F64)
+    assert float(cam.project(iso)[1]) == pytest.approx(600.0)
+    # -P is read as a mirrored camera facing away: same matrix up to a positive scale, the mirror in
+    # K[0, 0], and the isocentre (in front of the real source) now behind it, so it projects to NaN.
+    negated = Camera.from_projection_matrix(-p, cam.image_size)
+    torch.testing.assert_close(normalized(negated.projection_matrix), -normalized(p), rtol=0, atol=1e-12)
+    assert float(negated.intrinsic[0, 0]) < 0
+    uv, depth = negated.project(iso)
+    assert float(depth) == pytest.approx(-600.0) and bool(torch.isnan(uv).all())
+    # The documented fix: the sign of w at a point known to be in front.
+    w = (-p)[:, :3] @ iso + (-p)[:, 3]
+    fixed = Camera.from_projection_matrix(torch.sign(w[2]) * -p, cam.image_size)
+    assert fixed.allclose(cam, rtol=1e-9, atol=1e-7)
+
+
+def test_nearly_degenerate_projection_error_names_projection() -> None:
+    p = POSE.camera().projection_matrix.clone()
+    # Row 0 of the left block almost parallel to row 2: full rank by the determinant test's standard,
+    # but a focal length ~1e-9 of the other one.
+    p[0, :3] = p[2, :3] * 20.0 + 1e-9 * p[0, :3]
+    with pytest.raises(ValueError, match="projection: does not decompose"):
+        Camera.from_projection_matrix(p, (30, 40))
+
+
+@pytest.mark.parametrize("degrees", [1e-7, 1e-3, 45.0, 90.0 - 1e-3, 90.0 - 1e-7, 90.0])
+def test_angle_between_is_accurate_near_0_and_90_degrees(degrees: float) -> None:
+    # acos of a dot product loses about half the digits near 0° (1e-7° would read as 0) and is
+    # first-order accurate near 90°; the angle between views at alpha and alpha + d is d exactly.
+    a = POSE.replace(alpha=0.0, beta=0.0).camera()
+    b = POSE.replace(alpha=degrees, beta=0.0).camera()
+    for direction in ("principal", "center"):
+        angle = float(angle_between(a, b, direction))
+        assert angle == pytest.approx(degrees, rel=1e-9, abs=1e-13)

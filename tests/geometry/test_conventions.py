@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -174,3 +176,16 @@ def test_convention_voxel_index_is_voxel_center() -> None:
     lo, hi = grid.bounds()
     torch.testing.assert_close(lo, t(-15.0, -15.0, -15.0))  # voxels span index +- 1/2
     torch.testing.assert_close(hi, t(15.0, 15.0, 15.0))
+
+
+def test_convention_docs_name_only_existing_tests() -> None:
+    # docs/conventions.md links each rule to the test that pins it: a renamed or deleted test must not
+    # leave the page pointing at nothing.
+    root = Path(__file__).parents[2]
+    text = (root / "docs" / "conventions.md").read_text()
+    named = set(re.findall(r"\b(test_[a-z0-9_]+)\b", text)) - {"test_interop", "test_camera", "test_carm",
+                                                               "test_conventions", "test_grid"}
+    sources = "".join(p.read_text() for p in [*(root / "tests").rglob("test_*.py")])
+    defined = set(re.findall(r"^def (test_[a-z0-9_]+)", sources, flags=re.M))
+    assert named, "docs/conventions.md names no tests"
+    assert named <= defined, f"docs/conventions.md names missing tests: {sorted(named - defined)}"

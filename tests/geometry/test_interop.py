@@ -350,8 +350,19 @@ def test_converters_reject_bad_input() -> None:
         interop.to_opencv("camera")
     with pytest.raises(ValueError, match="R: expected shape"):
         interop.from_opencv(np.eye(3), np.eye(2), np.zeros(3), (30, 40))
-    with pytest.raises(ValueError, match="camera_from_world: expected a rotation"):
+    # Errors name the caller's argument (R, extrinsic), not Camera's internal camera_from_world.
+    with pytest.raises(ValueError, match="R: expected a rotation"):
         interop.from_opencv(np.eye(3), 2 * np.eye(3), np.zeros(3), (30, 40))
+    with pytest.raises(ValueError, match="R: expected a proper rotation"):
+        interop.from_opencv(np.eye(3), -np.eye(3), np.zeros(3), (30, 40))
+    with pytest.raises(ValueError, match="R, t: expected finite"):
+        interop.from_opencv(np.eye(3), np.eye(3), [0.0, float("nan"), 0.0], (30, 40))
+    with pytest.raises(ValueError, match="K: expected finite"):
+        interop.from_opencv(np.full((3, 3), np.inf), np.eye(3), np.zeros(3), (30, 40))
+    with pytest.raises(ValueError, match="extrinsic: expected a rotation"):
+        interop.from_deepdrr(np.eye(3), 2 * np.eye(4), (10, 10))
+    with pytest.raises(ValueError, match="extrinsic: expected shape"):
+        interop.from_deepdrr(np.eye(3), np.eye(3), (10, 10))
     with pytest.raises(ValueError, match="pixel_spacing"):
         interop.to_projection(cam, units="mm")
     with pytest.raises(ValueError, match="units"):
