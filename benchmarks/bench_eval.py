@@ -31,33 +31,30 @@ from fluorotwin.twin import BEST, PAPER, FusionConfig
 CONFIGS = (
     PAPER,
     FusionConfig("mean", rule="mean"),
-    FusionConfig("vote 0.5", rule="vote", quorum=0.5),
     FusionConfig("vote 0.67", rule="vote", quorum=0.67),
     FusionConfig("vote 1.0", rule="vote", quorum=1.0),
     FusionConfig("largest", component="largest"),
     FusionConfig("consistent", component="consistent"),
+    FusionConfig("trim 0.02", trim=0.02),
     FusionConfig("trim 0.05", trim=0.05),
-    FusionConfig("trim 0.10", trim=0.10),
-    FusionConfig("consensus 2", weight="consensus", gamma=2.0),
     FusionConfig("consensus 4", weight="consensus", gamma=4.0),
     FusionConfig("triangulate", centroid="triangulate"),
-    FusionConfig("consensus 4 + trim 0.10", weight="consensus", gamma=4.0, trim=0.10),
-    FusionConfig("consistent + consensus 4 + trim 0.10", component="consistent", weight="consensus", gamma=4.0,
-                 trim=0.10),
-    FusionConfig("triangulate + consensus 4 + trim 0.10", centroid="triangulate", weight="consensus", gamma=4.0,
-                 trim=0.10),
+    FusionConfig("mean + trim 0.02", rule="mean", trim=0.02),
+    FusionConfig("mean + consensus 4 + trim 0.02", rule="mean", weight="consensus", gamma=4.0, trim=0.02),
 )
 
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+        return out.stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="torso phantom seeds")
     parser.add_argument("--subsets", type=int, default=2000, help="subsets per phantom")
     parser.add_argument("--views", type=int, default=46, help="unique views per phantom")
@@ -80,14 +77,16 @@ def main() -> None:
     print(f"\n{len(phantoms)} phantom(s), {result.n_subsets} subsets, {len(result.prompts)} prompts, "
           f"{len(configs)} configs, {args.workers} workers: protocol {result.wall_time_s:.1f} s "
           f"(+ {t_phantoms:.1f} s building phantoms), load average {os.getloadavg()[0]:.1f}")
-    header = f"{'config':40s} {'centroid mm':>12s} {'P box':>6s} {'R box':>6s} {'P vox':>6s} {'R vox':>6s} {'empty':>6s}"
+    columns = ("P box", "R box", "P vox", "R vox", "empty")
+    header = f"{'config':40s} {'centroid mm':>12s} " + " ".join(f"{c:>6s}" for c in columns)
     print(header)
     print(f"{'paper (published, real cadaver)':40s} {PAPER_AVERAGE['centroid_error'][0]:12.1f} "
           f"{PAPER_AVERAGE['precision_box'][0]:6.2f} {PAPER_AVERAGE['recall_box'][0]:6.2f}")
     for name in names:
         s = result.summary(name, common=names)
-        print(f"{name:40s} {s['centroid_error'][0]:12.1f} {s['precision_box'][0]:6.3f} {s['recall_box'][0]:6.3f} "
-              f"{s['precision_voxel'][0]:6.3f} {s['recall_voxel'][0]:6.3f} {s['empty']:6.3f}")
+        print(f"{name:40s} {s['centroid_error'][0]:12.1f} {s['precision_box'][0]:6.3f} "
+              f"{s['recall_box'][0]:6.3f} {s['precision_voxel'][0]:6.3f} {s['recall_voxel'][0]:6.3f} "
+              f"{s['empty']:6.3f}")
     report = {
         "benchmark": "bench_eval",
         "commit": _commit(),

@@ -43,7 +43,8 @@ def main() -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 0.32 * len(prompts) + 1.8), sharey=True)
     y = np.arange(len(prompts))
-    series = [("published (cadaver, FluoroSAM)", None, "#777777"), ("ours, paper rule", paper_rows, "#d62728"),
+    series = [("published (cadaver, FluoroSAM)", None, "#777777"),
+              ("ours, paper rule", paper_rows, "#d62728"),
               (f"ours, {args.best}", best_rows, "#1f77b4")]
     metrics = [("centroid_error", 0, "3D centroid error (mm)"), ("precision_box", 2, "box precision"),
                ("recall_box", 4, "box recall")]
@@ -68,8 +69,9 @@ def main() -> None:
     axes[0].invert_yaxis()
     axes[0].legend(loc="lower right", fontsize=8)
     n = data.get("subsets", "?")
-    fig.suptitle(f"Digital-twin localization per prompt (mean ± std); simulated: {n} subsets of 2-5 views on torso "
-                 f"phantoms with a calibrated oracle segmenter", fontsize=10)
+    title = (f"Digital-twin localization per prompt (mean ± std). Ours: simulated, {n} subsets of 2-5 views "
+             "on a torso phantom, oracle calibrated to FluoroSAM's DICE")
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path = os.path.join(args.outdir, "evaluation_per_prompt.png")
     fig.savefig(path, dpi=110)

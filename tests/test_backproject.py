@@ -47,7 +47,14 @@ def _one_thread():
     torch.set_num_threads(threads)
 
 
-def scene(seed: int, n_views: int = 4, n_prompts: int = 1, kind: str = "smooth", oblique: bool = True):
+def scene(
+    seed: int,
+    n_views: int = 4,
+    n_prompts: int = 1,
+    kind: str = "smooth",
+    oblique: bool = True,
+    radii: tuple[float, float] = (6, 25),
+):
     """Random cameras around a random (possibly oblique, anisotropic) grid, logits of ellipsoid unions.
 
     kind: "smooth" (closed-form ellipsoid logits), "quantized" (rounded to multiples of 1/2: many exact
@@ -63,7 +70,7 @@ def scene(seed: int, n_views: int = 4, n_prompts: int = 1, kind: str = "smooth",
         for _ in range(n_views)
     ]
     structures = [
-        random_ellipsoids(rng, centre, 20, (6, 25), int(rng.integers(1, 4))) for _ in range(n_prompts)
+        random_ellipsoids(rng, centre, 20, radii, int(rng.integers(1, 4))) for _ in range(n_prompts)
     ]
     logits = []
     for cam in cams:
@@ -171,6 +178,34 @@ def test_hierarchical_equals_dense_and_backends_agree_bitwise(
         for a, b in zip(first, recs):
             assert torch.equal(a.voxels, b.voxels), f"{key}: kept voxels differ"
             assert torch.equal(a.values, b.values), f"{key}: values differ"
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_hierarchical_equals_dense_where_cells_settle(rule):
+    """Large objects and small cells: many cells are accepted or rejected, with views of every state
+    (seen or not, positive, negative, mixed), so a bound that is not conservative changes the result."""
+    for seed in range(4):
+        logits, cams, grid = scene(300 + seed, n_views=4 + seed % 2, radii=(25, 45), oblique=seed % 2 == 1)
+        for quorum, min_views in ((1.0, 2), (0.75, 2), (0.5, 1)):
+            for cell in (2, 4):
+                results = [
+                    _backproject(
+                        logits,
+                        cams,
+                        grid,
+                        rule=rule,
+                        quorum=quorum,
+                        min_views=min_views,
+                        method=method,
+                        backend=backend,
+                        cell=cell,
+                    )
+                    for backend in BACKENDS
+                    for method in ("dense", "hierarchical")
+                ]
+                for other in results[1:]:
+                    assert torch.equal(results[0].voxels, other.voxels), (seed, quorum, min_views, cell)
+                    assert torch.equal(results[0].values, other.values)
 
 
 def test_hierarchical_settles_cells_in_a_typical_scene():

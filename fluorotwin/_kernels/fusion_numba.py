@@ -86,7 +86,7 @@ def _taps(lo_h, hi_h, d1, d2, size, e_r, e2):  # pragma: no cover - compiled
     """First and last pixel index any seen voxel of the cell can read along one image axis."""
     p_lo = min(lo_h / d1, lo_h / d2)
     p_hi = max(hi_h / d1, hi_h / d2)
-    slack = -0.3
+    slack = (e_r + (size + 1) * e2) / (d1 - e2) + 2.0**-20 * (size + 1) + 1e-6
     x_lo = min(max(min(max(p_lo - slack, 0.0), size) - 0.5, 0.0), size - 1.0)
     x_hi = min(max(min(max(p_hi + slack, 0.0), size) - 0.5, 0.0), size - 1.0)
     return math.floor(x_lo), min(math.floor(x_hi) + 1, size - 1)
