@@ -98,22 +98,21 @@ def child_ratio(args) -> dict:
     """Hierarchical (auto backend) times for the three ratio targets, in this one process."""
     scale = args.scale
     out = {}
-    for name, spacing, n, prompts in (
-        ("3mm_n5", 3.0, 5, 1),
-        ("1mm_n5", 1.0, 5, 1),
-        ("3mm_n3_1p", 3.0, 3, 1),
-        ("3mm_n3_35p", 3.0, 3, 35),
-    ):
-        lg, cams, g = workload(spacing, n, prompts, seed=args.seed, scale=scale)
-        if name == "3mm_n3_1p":  # the single-prompt baseline is the first prompt of the 35-prompt scene
-            lg35, cams, g = workload(spacing, n, 35, seed=args.seed, scale=scale)
-            lg = [t[0] for t in lg35]
+    lg35, cams3, g3 = workload(3.0, 3, 35, seed=args.seed, scale=scale)
+    cases = {
+        "3mm_n5": workload(3.0, 5, 1, seed=args.seed, scale=scale),
+        "1mm_n5": workload(1.0, 5, 1, seed=args.seed, scale=scale),
+        # the single-prompt baseline is the first prompt of the 35-prompt scene
+        "3mm_n3_1p": ([t[0] for t in lg35], cams3, g3),
+        "3mm_n3_35p": (lg35, cams3, g3),
+    }
+    for name, (lg, cams, g) in cases.items():
         out[name] = time_ms(
             lambda lg=lg, cams=cams, g=g: _backproject(lg, cams, g, method="hierarchical"),
             min_run_time=args.min_run_time,
         )["median_ms"]
     if args.with_reference:
-        lg, cams, g = workload(3.0, 5, 1, seed=args.seed, scale=scale)
+        lg, cams, g = cases["3mm_n5"]
         out["reference_3mm_n5"] = time_ms(lambda: reference_call(lg, cams, g), min_run_time=0.1)["median_ms"]
     return out
 
@@ -170,8 +169,8 @@ def main() -> None:
             lg, cams, g = workload(spacing, n, 1, scale=scale)
             ref_ms = None
             for name, fn in variants(include_reference=spacing == 3.0).items():
-                if spacing == 1.0 and name == "dense (torch)" and not args.smoke:
-                    continue  # ~seconds per call; the numba dense row gives the dense baseline at 1 mm
+                if name == "dense (torch)" and (spacing == 1.0 or args.smoke):
+                    continue  # ~seconds per call at 1 mm; the numba dense row gives the dense baseline
                 t = time_ms(
                     lambda fn=fn, lg=lg, cams=cams, g=g: fn(lg, cams, g),
                     min_run_time=0.05 if name == "numpy reference" else min_run,
@@ -202,7 +201,7 @@ def main() -> None:
                 )
     lg, cams, g = workload(3.0, 3, 35, scale=scale)
     for name, fn in variants(include_reference=False).items():
-        if name.startswith("dense (torch)") and not args.smoke:
+        if name == "dense (torch)" or (args.smoke and name != "hierarchical (numba)"):
             continue
         t = time_ms(lambda fn=fn: fn(lg, cams, g), min_run_time=min_run)
         rate = g.num_voxels * 3 * 35 / (t["median_ms"] * 1e-3)

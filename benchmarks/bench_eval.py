@@ -34,13 +34,11 @@ CONFIGS = (
     FusionConfig("vote 0.67", rule="vote", quorum=0.67),
     FusionConfig("vote 1.0", rule="vote", quorum=1.0),
     FusionConfig("largest", component="largest"),
-    FusionConfig("consistent", component="consistent"),
     FusionConfig("trim 0.02", trim=0.02),
     FusionConfig("trim 0.05", trim=0.05),
     FusionConfig("consensus 4", weight="consensus", gamma=4.0),
     FusionConfig("triangulate", centroid="triangulate"),
     FusionConfig("mean + trim 0.02", rule="mean", trim=0.02),
-    FusionConfig("mean + consensus 4 + trim 0.02", rule="mean", weight="consensus", gamma=4.0, trim=0.02),
 )
 
 

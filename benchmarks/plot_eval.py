@@ -25,6 +25,7 @@ def main() -> None:
     parser.add_argument("json")
     parser.add_argument("--best", required=True, help="name of the best configuration")
     parser.add_argument("--outdir", default="docs/figures")
+    parser.add_argument("--markdown", action="store_true", help="print the tables of docs/evaluation.md")
     args = parser.parse_args()
     try:
         import matplotlib
@@ -35,10 +36,13 @@ def main() -> None:
         raise ImportError("plot_eval needs matplotlib: pip install fluorotwin[viz]") from error
     with open(args.json) as f:
         data = json.load(f)
+    if args.markdown:
+        print(markdown(data, args.best))
     os.makedirs(args.outdir, exist_ok=True)
     paper_rows = data["tables"]["paper"]
     best_rows = data["tables"][args.best]
-    prompts = [p for p in PAPER_TABLE2 if p in paper_rows]
+    prompts = [p for p in PAPER_TABLE2
+               if p in paper_rows and paper_rows[p]["n"] > 0 and best_rows[p]["n"] > 0]
     prompts.sort(key=lambda p: PAPER_TABLE2[p][0])
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 0.32 * len(prompts) + 1.8), sharey=True)
@@ -67,12 +71,13 @@ def main() -> None:
             ax.set_xlim(left=0)
     axes[0].set_yticks(y, prompts)
     axes[0].invert_yaxis()
-    axes[0].legend(loc="lower right", fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=3, fontsize=9, bbox_to_anchor=(0.5, 0.975))
     n = data.get("subsets", "?")
     title = (f"Digital-twin localization per prompt (mean ± std). Ours: simulated, {n} subsets of 2-5 views "
              "on a torso phantom, oracle calibrated to FluoroSAM's DICE")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.suptitle(title, fontsize=10, y=0.998)
+    fig.tight_layout(rect=(0, 0, 1, 0.955))
     path = os.path.join(args.outdir, "evaluation_per_prompt.png")
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -88,9 +93,9 @@ def main() -> None:
         values = [summary[n][key][0] for n in names]
         colors = ["#d62728" if n == "paper" else "#1f77b4" if n == args.best else "#aaaaaa" for n in names]
         ax.barh(y, values, color=colors)
-        ax.axvline(PAPER_AVERAGE[key][0], color="#333333", ls="--", lw=1, label="published (paper)")
-        if key == "recall_box":
-            ax.axvline(0.7, color="#2ca02c", ls=":", lw=1.2, label="target recall 0.7")
+        ax.axvline(PAPER_AVERAGE[key][0], color="#333333", ls="--", lw=1,
+                   label="published (paper)" + (" = target floor" if key == "recall_box" else ""))
+        ax.set_xlim(0, 1.18 * max(max(values), PAPER_AVERAGE[key][0]))
         for yy, v in zip(y, values):
             ax.text(v, yy, f" {v:.1f}" if key == "centroid_error" else f" {v:.2f}", va="center", fontsize=7)
         ax.set_title(title)
@@ -105,6 +110,56 @@ def main() -> None:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     print(f"wrote {path}")
+
+
+
+def markdown(data: dict, best: str) -> str:
+    """The tables of docs/evaluation.md, from bench_eval's JSON (so that no number is copied by hand)."""
+    from fluorotwin.evaluate import PAPER_TABLE1
+
+    out = []
+    summary = data["summary_common"]
+    out.append("| configuration | 3D centroid error (mm) | box precision | box recall | voxel precision | "
+               "voxel recall | empty |")
+    out.append("|---|---|---|---|---|---|---|")
+    pa = PAPER_AVERAGE
+    err, prec, rec = pa["centroid_error"], pa["precision_box"], pa["recall_box"]
+    out.append(f"| **published** (paper, cadaver + FluoroSAM) | {err[0]:.2f} ± {err[1]:.2f} | "
+               f"{prec[0]:.2f} ± {prec[1]:.2f} | {rec[0]:.2f} ± {rec[1]:.2f} | – | – | – |")
+    for name, s in summary.items():
+        label = f"**{name}**" if name in ("paper", best) else name
+        out.append(f"| {label} | {s['centroid_error'][0]:.1f} ± {s['centroid_error'][1]:.1f} | "
+                   f"{s['precision_box'][0]:.3f} ± {s['precision_box'][1]:.2f} | "
+                   f"{s['recall_box'][0]:.3f} ± {s['recall_box'][1]:.2f} | {s['precision_voxel'][0]:.3f} | "
+                   f"{s['recall_voxel'][0]:.3f} | {s['empty']:.3f} |")
+    out.append("")
+    out.append("| prompt | err published | err paper rule | err best | P published | P paper | P best | "
+               "R published | R paper | R best | n |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    paper_rows, best_rows = data["tables"]["paper"], data["tables"][best]
+    for prompt, ref in PAPER_TABLE2.items():
+        if prompt not in paper_rows or paper_rows[prompt]["n"] == 0:
+            out.append(f"| {prompt} | {ref[0]:.1f} | – | – | {ref[2]:.2f} | – | – | {ref[4]:.2f} | – | – "
+                       "| 0 |")
+            continue
+        a, b = paper_rows[prompt], best_rows[prompt]
+        ea, eb = a["centroid_error"][0], b["centroid_error"][0]
+        pa_, pb = a["precision_box"][0], b["precision_box"][0]
+        ra, rb = a["recall_box"][0], b["recall_box"][0]
+        out.append(f"| {prompt} | {ref[0]:.1f} | {ea:.1f} | {eb:.1f} | {ref[2]:.2f} | {pa_:.2f} | {pb:.2f} | "
+                   f"{ref[4]:.2f} | {ra:.2f} | {rb:.2f} | {a['n']} |")
+    out.append("")
+    out.append("| prompt | DICE published | DICE oracle (calibrated) | 2D centroid err published (mm) | "
+               "2D centroid err oracle (mm) |")
+    out.append("|---|---|---|---|---|")
+    for prompt, (dice, _, err, _) in PAPER_TABLE1.items():
+        ours = data["single_image"].get(prompt)
+        if ours is None:
+            out.append(f"| {prompt} | {dice:.2f} | (not evaluated: oracle DICE ≤ 0.3) | {err:.1f} | – |")
+        else:
+            d_mean, d_std, e_mean = ours[0], ours[1], ours[2]
+            out.append(f"| {prompt} | {dice:.2f} | {d_mean:.2f} ± {d_std:.2f} | {err:.1f} | {e_mean:.1f} |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

@@ -13,11 +13,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
-
 from fluorotwin import metrics
 from fluorotwin.geometry.carm import LOOP_X
 from fluorotwin.phantom import torso
+from fluorotwin.reconstruction import Reconstruction
 from fluorotwin.segment import OracleSegmenter
 from fluorotwin.twin import DigitalTwin
 from fluorotwin.views import View
@@ -60,10 +59,12 @@ def main(argv: list[str] | None = None) -> float:
             viz.overlay(view, {args.prompt: logits}, rect={args.prompt: rect}, box={args.prompt: found.bbox},
                         ax=fig.add_subplot(1, 3, i + 1),
                         title=f"{view.view_id}, as seen from the source")
-        true_points = phantom.grid.index_to_world(torch.nonzero(truth).to(torch.float64))
-        viz.plot_scene(None, points=found.reconstruction.points, truth=true_points, box=found.bbox,
-                       ax=fig.add_subplot(1, 3, 3, projection="3d"))
-        fig.savefig(args.output / "localize_two_views.png", dpi=100)
+        true_set = Reconstruction.from_mask(phantom.grid, truth)
+        viz.plot_scene(None, points=found.reconstruction.points, truth=true_set.points, box=found.bbox,
+                       truth_box=true_set.bbox, ax=fig.add_subplot(1, 3, 3, projection="3d"),
+                       title="reconstruction vs ground truth\n(whole structure; world LPS, mm)")
+        # "tight" keeps the 3D axis labels, which constrained layout does not measure, inside the picture.
+        fig.savefig(args.output / "localize_two_views.png", dpi=100, bbox_inches="tight")
         print(f"wrote {args.output / 'localize_two_views.png'}")
     return error
 

@@ -41,7 +41,22 @@ def _output(path: str) -> Path:
     except OSError as error:
         raise CliError(f"--output {path}: cannot create the folder ({error.strerror}); choose a writable "
                        "path") from error
+    # Checked now, not after a minute of work when the first file is written.
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise CliError(f"--output {path}: the folder is not writable; choose a writable path")
     return out
+
+
+def _prompts(prompts: Sequence[str] | None) -> None:
+    """Refuse unknown anatomy before any phantom is built (that takes seconds)."""
+    from .anatomy import UnknownPromptError, resolve
+
+    for prompt in prompts or ():
+        try:
+            resolve(prompt)
+        except UnknownPromptError as error:
+            raise CliError(f"--prompts: {str(error).removeprefix('prompt: ')}; all of them: python -c "
+                           "'import fluorotwin as ft; print(ft.anatomy.known_prompts())'") from error
 
 
 def _common(parser: argparse.ArgumentParser, output: str) -> None:
@@ -50,7 +65,7 @@ def _common(parser: argparse.ArgumentParser, output: str) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
     parser.add_argument("--output", default=output, metavar="DIR",
                         help=f"folder for tables, JSON and figures (default: {output})")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or status lines")
     # SUPPRESS keeps `fluorotwin --debug demo` working: the sub-command would otherwise reset it to False.
     parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show the full traceback of an error")
@@ -60,7 +75,9 @@ def _common(parser: argparse.ArgumentParser, output: str) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    result = run_demo(_output(args.output), prompts=args.prompts, seed=args.seed, device=_device(args.device),
+    device = _device(args.device)
+    _prompts(args.prompts)
+    result = run_demo(_output(args.output), prompts=args.prompts, seed=args.seed, device=device,
                       severity=args.severity, image_size=args.image_size, spacing_mm=args.spacing_mm,
                       grid_mm=args.grid_mm,
                       figure=not args.no_figure, show_progress=not args.quiet)
@@ -83,6 +100,39 @@ def _benchmarks_dir(path: str | None) -> Path:
                    "or pass --benchmarks DIR")
 
 
+#: What ``--size smoke`` adds to ``--smoke`` for the suite's own scripts, passed only while the script still
+#: declares every part: bench_eval's ``--smoke`` alone compares every fusion configuration (about 5 minutes
+#: on 2 loaded cores); two of them keep the run short and still exercise the protocol end to end.
+SMOKE_OPTIONS: dict[str, tuple[str, ...]] = {"bench_eval": ("--configs", "paper+best")}
+
+
+def _bench_command(script: Path, json_path: Path, args: argparse.Namespace) -> list[str]:
+    """The command line of one benchmark script, from the options its source declares."""
+    source = script.read_text()
+
+    def declares(option: str) -> bool:
+        return f'"{option}"' in source
+
+    command = [sys.executable, str(script)]
+    # The suite's shared interface: --smoke (CI size) and --json PATH (bench_eval names it --output).
+    if declares("--json"):
+        command += ["--json", str(json_path)]
+    elif declares("--output"):
+        command += ["--output", str(json_path)]
+    # --device only where the script declares it (a kernel benchmark may time every device it finds).
+    if declares("--device"):
+        command += ["--device", args.device]
+    if args.size == "smoke":
+        if not declares("--smoke"):
+            raise CliError(f"{script.name} has no --smoke option, so --size smoke cannot shrink it; use "
+                           f"--only to leave it out")
+        command.append("--smoke")
+        extra = SMOKE_OPTIONS.get(script.stem, ())
+        if all(declares(part) for part in extra):
+            command += extra
+    return command
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     folder = _benchmarks_dir(args.benchmarks)
     scripts = sorted(folder.glob("bench_*.py"))
@@ -90,24 +140,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         scripts = [s for s in scripts if any(name in s.stem for name in args.only)]
         if not scripts:
             raise CliError(f"--only {' '.join(args.only)}: matches none of the benchmarks in {folder}")
-    out = _output(args.output)
     _device(args.device)
+    out = _output(args.output).resolve()
     summary = []
     for script in scripts:
         json_path = out / f"{script.stem}.json"
-        # The benchmark scripts' shared interface: --smoke (CI size) and --json PATH; --device goes to
-        # the scripts that declare it (a kernel benchmark may time every device it finds).
-        command = [sys.executable, str(script), "--json", str(json_path)]
-        if '"--device"' in script.read_text():
-            command += ["--device", args.device]
-        if args.size == "smoke":
-            command.append("--smoke")
+        command = _bench_command(script, json_path, args)
         start = time.perf_counter()
-        print(f"## {script.stem}", flush=True)
+        print(f"## {script.stem}: {' '.join(command[1:])}", flush=True)
         # Stream the benchmark's table as it is printed (a full run takes minutes); keep the tail for errors.
         tail: collections.deque[str] = collections.deque(maxlen=20)
-        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True) as process:
+        # From the checkout's root: scripts start their own fresh processes by relative path.
+        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              cwd=folder.parent) as process:
             for line in process.stdout:
                 print(line.rstrip(), flush=True)
                 if line.strip():
@@ -118,7 +163,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             raise CliError(f"{script.name} failed (exit {process.returncode}): {last}; rerun it alone with "
                            f"`{' '.join(command)}` to see the full output")
         print(f"({script.stem}: {seconds:.1f} s)")
-        summary.append({"benchmark": script.stem, "seconds": seconds, "json": str(json_path)})
+        summary.append({"benchmark": script.stem, "seconds": seconds, "json": str(json_path),
+                        "command": command[1:]})
     (out / "bench_summary.json").write_text(json.dumps({"size": args.size, "runs": summary}, indent=2))
     print(f"wrote {out / 'bench_summary.json'}")
     return 0
@@ -145,9 +191,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from .phantom import torso
     from .twin import config_from
 
-    configs = [config_from(rule) for rule in args.rules]
-    out = _output(args.output)
+    configs = []
+    for rule in args.rules:
+        try:
+            configs.append(config_from(rule))
+        except ValueError as error:
+            raise CliError(f"--rules {rule}: {str(error).removeprefix('rule: ')}") from error
     _device(args.device)
+    _prompts(args.prompts)
+    out = _output(args.output)
     phantoms = [torso(seed=args.seed + i, spacing_mm=args.spacing_mm)
                 for i in progress(range(args.phantoms), desc="phantoms", enabled=not args.quiet)]
     severity: str | float = "paper" if args.severity is None else args.severity
@@ -243,11 +295,13 @@ def build_parser() -> argparse.ArgumentParser:
     _common(demo, "demo_output")
     demo.add_argument("--prompts", nargs="+", default=list(DEFAULT_PROMPTS), metavar="PROMPT",
                       help=f"anatomy to localize (default: {', '.join(DEFAULT_PROMPTS)})")
-    demo.add_argument("--severity", type=float, default=0.0,
+    demo.add_argument("--severity", type=float, default=0.0, metavar="S",
                       help="segmentation error strength of the oracle (0 = exact masks; default: 0)")
-    demo.add_argument("--image-size", type=int, default=256, help="image side in pixels (default: 256)")
-    demo.add_argument("--spacing-mm", type=float, default=3.0, help="phantom voxel size in mm (default: 3)")
-    demo.add_argument("--grid-mm", type=float, default=3.0,
+    demo.add_argument("--image-size", type=int, default=256, metavar="PIXELS",
+                      help="image side in pixels (default: 256)")
+    demo.add_argument("--spacing-mm", type=float, default=3.0, metavar="MM",
+                      help="phantom voxel size in mm (default: 3)")
+    demo.add_argument("--grid-mm", type=float, default=3.0, metavar="MM",
                       help="voxel size of the twin's fusion grid in mm (default: 3, the paper's)")
     demo.add_argument("--no-figure", action="store_true", help="skip the figure (no matplotlib needed)")
     demo.set_defaults(func=_cmd_demo)
@@ -257,8 +311,10 @@ def build_parser() -> argparse.ArgumentParser:
                                        "one JSON per benchmark plus bench_summary.json.")
     _common(bench, "bench_output")
     bench.add_argument("--size", choices=("smoke", "full"), default="full",
-                       help="problem size: smoke takes seconds, for CI, with no speed claim; full is the "
-                            "benchmarks' own sizes (default: full)")
+                       help="problem size: smoke runs each script's --smoke size (CI: it checks that "
+                            "they run and makes no speed claim; a few minutes for the suite on 2 CPU "
+                            "cores, most of it bench_backproject and bench_eval); full is the benchmarks' "
+                            "own sizes, tens of minutes (default: full)")
     bench.add_argument("--only", nargs="+", metavar="NAME",
                        help="run only benchmarks whose name contains NAME")
     bench.add_argument("--benchmarks", metavar="DIR", help="folder of bench_*.py (default: ./benchmarks)")
@@ -267,7 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = sub.add_parser("eval", help="the paper's evaluation protocol on phantoms",
                               description="Post-hoc evaluation over view subsets (the paper's protocol): "
                                           "per-prompt centroid error and bbox precision/recall, as CSV, "
-                                          "JSON and a plot per metric beside the paper's values.")
+                                          "JSON and a plot per metric beside the paper's values. The "
+                                          "defaults are the paper's sizes and take tens of minutes on 2 "
+                                          "CPU cores; --views 8 --subsets 24 takes a few.")
     _common(evaluate, "eval_output")
     evaluate.add_argument("--phantoms", type=int, default=1, help="number of phantoms, seeds seed, seed+1, "
                                                                   "... (default: 1)")
@@ -320,9 +378,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         message = " ".join((str(error) or type(error).__name__).split())
+        # A CliError already says what to do; anything else may be a bug, whose traceback --debug shows.
+        tail = "" if isinstance(error, CliError) else " (rerun with --debug for the traceback)"
         kind = "" if isinstance(error, CliError) else f"{type(error).__name__}: "
-        print(f"fluorotwin {args.command}: error: {kind}{message} (rerun with --debug for the traceback)",
-              file=sys.stderr)
+        print(f"fluorotwin {args.command}: error: {kind}{message}{tail}", file=sys.stderr)
         return 1
 
 

@@ -58,6 +58,12 @@ def progress(items: Iterable[T], *, desc: str, total: int | None = None, enabled
     yield from items
 
 
+def _status(message: str, enabled: bool) -> None:
+    """One line of progress on stderr (stdout keeps only the table)."""
+    if enabled:
+        print(message, file=sys.stderr, flush=True)
+
+
 def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]] = COLUMNS) -> str:
     """A plain-text table of result rows (missing or NaN values print as "-")."""
     header = [title for _, title, _ in columns]
@@ -141,6 +147,7 @@ def run_demo(
     if not (isinstance(image_size, int) and 16 <= image_size <= 2880):
         raise ValueError(f"image_size: expected an integer number of pixels in [16, 2880], "
                          f"got {image_size!r}")
+    _status(f"building the synthetic torso phantom ({spacing_mm:g} mm voxels) ...", show_progress)
     phantom = torso(seed=seed, spacing_mm=spacing_mm)
     centroids = torch.stack([torch.as_tensor(phantom.centroid(p), dtype=torch.float64) for p in prompts])
     isocenter = tuple(centroids.mean(0).tolist())
@@ -148,6 +155,8 @@ def run_demo(
     segmenter = OracleSegmenter(phantom, severity=severity, seed=seed, device=device)
     twin = DigitalTwin(segmenter, spacing_mm=grid_mm, device=device)
     views = []
+    _status(f"acquiring {len(SEQUENCE)} simulated Loop-X views ({image_size} x {image_size} DRRs) ...",
+            show_progress)
     for i, (name, alpha, beta) in enumerate(progress(SEQUENCE, desc="acquire", enabled=show_progress)):
         pose = preset.replace(alpha=alpha, beta=beta)
         camera = pose.camera()
@@ -156,6 +165,11 @@ def run_demo(
         twin.add(view)
         views.append(view)
     current = views[-1].camera
+    from .backproject import numba_available
+
+    compile_note = (" (the first run also compiles the numba fusion kernels, about 30 s, cached after)"
+                    if device == "cpu" and numba_available() else "")
+    _status(f"localizing {len(prompts)} prompts from {len(views)} views{compile_note} ...", show_progress)
     start = time.perf_counter()
     # One fused pass for every prompt: each view is segmented once and the grid is shared.
     localizations = twin.localize_many(list(prompts))
@@ -184,6 +198,7 @@ def run_demo(
         (out / "results.json").write_text(json.dumps(summary, indent=2))
         files += [out / "results.json", io.save_session(twin, out / "session.json"), out / "session.npz"]
         if figure:
+            _status("drawing the figure ...", show_progress)
             fig = demo_figure(phantom, twin, views, localizations, truths, preset,
                               show_progress=show_progress)
             fig.savefig(out / "demo.png", dpi=110)

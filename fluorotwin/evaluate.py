@@ -12,12 +12,14 @@ current image sees; and the single-image DICE and 2D centroid error (Table 1).
 Speed (why the fusion here is not a loop over `backproject`)
 -----------------------------------------------------------
 Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 128² by default). Per
-primary view, the grid voxels it sees are projected into every view once and the logits of every prompt
-are sampled there once (bilinear, `align_corners=False`, edge pixels replicated: the convention of
-`backproject`); a subset is then a sum over its views of cached samples, and every configuration is
-evaluated on the same cached numbers. The voxel masks equal `backproject`'s voxel for voxel (tested). Box
-quantiles use per-axis weighted histograms of voxel indices, and voxel-wise box counts use summed-volume
-tables of the ground truth, so each configuration costs a few vector operations per subset.
+primary view, the grid voxels it sees are projected into every view once, and whether each prompt's
+bilinearly sampled logit is positive there (`align_corners=False`, edge pixels replicated: the convention
+of `backproject`) is packed into one 64-bit word per voxel; a bilinear cell whose four pixels agree
+settles the sign without interpolating. A subset is then a few bitwise operations over its views'
+words ("positive in >= 2 views"), and only the surviving (voxel, prompt) pairs are sampled again when a
+rule needs probabilities. Every configuration is evaluated on the same numbers; the voxel masks equal
+`backproject`'s voxel for voxel (tested). Box quantiles use per-axis weighted histograms of voxel
+indices, and voxel-wise box counts use summed-volume tables of the ground truth.
 
 Parallelism and determinism
 ---------------------------

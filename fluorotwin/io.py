@@ -366,8 +366,12 @@ def _load_image(ref: ImageRef, base: Path | None, cache: dict[Path, Any]) -> tor
             raise FileNotFoundError(f"{file}: the image archive named by the JSON file is missing; keep the "
                                     ".npz beside its .json")
         cache[file] = np.load(file)
-    array = torch.from_numpy(np.array(cache[file][ref.key]))
-    return array.to(getattr(torch, ref.dtype.removeprefix("torch.")))
+    dtype = getattr(torch, ref.dtype.removeprefix("torch."), None)
+    # The name comes from the file: only a torch dtype may be looked up, never another torch attribute.
+    if not isinstance(dtype, torch.dtype):
+        raise ValueError(f"image {ref.key}: expected a torch dtype name such as 'torch.float32', got "
+                         f"{ref.dtype!r}")
+    return torch.from_numpy(np.array(cache[file][ref.key])).to(dtype)
 
 
 def _view_from_model(m: ViewModel, base: Path | None, cache: dict, device: torch.device | str | None) -> View:

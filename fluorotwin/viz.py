@@ -293,7 +293,7 @@ def plot_scene(
             if len(xyz) > max_points:
                 xyz = xyz[rng.choice(len(xyz), max_points, replace=False)]
             if which == "truth":
-                ax.scatter(*xyz.T, color=truth_color, s=1.5, alpha=0.1, depthshade=False)
+                ax.scatter(*xyz.T, color=truth_color, s=2.0, alpha=0.2, depthshade=False)
             else:
                 ax.scatter(*xyz.T, color=palette[label], s=3, alpha=0.3, depthshade=False)
     nonempty = [c for c in clouds if len(c)]

@@ -187,10 +187,12 @@ def ellipsoid_logits(camera: Camera, ellipsoids: list[Ellipsoid], *, gain: float
     """
     h, w = camera.image_size
     rows, cols = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
-    uv = torch.from_numpy(np.stack([cols, rows], axis=-1))
-    origin, direction = camera.rays(uv)
-    o = origin.numpy().reshape(-1, 3)
-    d = direction.numpy().reshape(-1, 3)
+    pixels = np.stack([cols.ravel(), rows.ravel(), np.ones(h * w)], axis=-1)
+    k = camera.intrinsic.detach().cpu().numpy().astype(np.float64)
+    rotation = camera.rotation.detach().cpu().numpy().astype(np.float64)
+    d = np.linalg.solve(k, pixels.T).T @ rotation  # world directions R^T K^-1 (u, v, 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(camera.center.detach().cpu().numpy().astype(np.float64), d.shape)
     best = np.full(o.shape[0], -np.inf)
     for e in ellipsoids:
         wv = o - e.centre

@@ -78,6 +78,45 @@ def test_bench_runs_scripts_with_the_shared_options(tmp_path, capsys):
     assert "size  ms" in capsys.readouterr().out
 
 
+FAKE_EVAL = """
+    import argparse, json, os
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--configs", choices=["all", "paper+best"], default="all")
+    parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--output", default="benchmarks/bench_eval.json")
+    args = parser.parse_args()
+    json.dump({"configs": args.configs, "smoke": args.smoke, "cwd": os.getcwd()}, open(args.output, "w"))
+"""
+
+
+def test_bench_passes_each_script_the_options_it_declares(tmp_path):
+    folder = tmp_path / "benchmarks"
+    folder.mkdir()
+    (folder / "bench_eval.py").write_text(textwrap.dedent(FAKE_EVAL))
+    out = tmp_path / "out"
+    assert cli.main(["bench", "--benchmarks", str(folder), "--size", "smoke", "--output", str(out)]) == 0
+    # bench_eval names its JSON option --output, and its smoke run compares two configurations, not all;
+    # scripts run from the checkout's root, where they find each other by relative path.
+    written = json.loads((out / "bench_eval.json").read_text())
+    assert written == {"configs": "paper+best", "smoke": True, "cwd": str(tmp_path)}
+    summary = json.loads((out / "bench_summary.json").read_text())
+    assert summary["runs"][0]["command"][-3:] == ["--smoke", "--configs", "paper+best"]
+
+
+def test_bench_smoke_refuses_a_script_without_a_smoke_size(tmp_path, capsys):
+    folder = _bench_folder(tmp_path, "print('full size only')\n")
+    assert cli.main(["bench", "--benchmarks", str(folder), "--size", "smoke", "--output", str(tmp_path)]) == 1
+    assert "bench_fake.py has no --smoke option" in capsys.readouterr().err
+
+
+def test_unknown_prompt_is_refused_before_any_work(tmp_path, capsys):
+    assert cli.main(["demo", "--prompts", "left big toe", "--output", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "unknown anatomy 'left big toe'" in err
+    assert "ft.anatomy.known_prompts()" in err and "--debug" not in err
+    assert not (tmp_path / "o").exists()  # refused before the output folder was made
+
+
 def test_bench_failure_is_reported_on_one_line(tmp_path, capsys):
     folder = _bench_folder(tmp_path, "import sys\nsys.exit('broken kernel')\n")
     assert cli.main(["bench", "--benchmarks", str(folder), "--output", str(tmp_path / "o"), "--quiet"]) == 1

@@ -97,6 +97,16 @@ def test_view_history_with_images_reloads_identically(tmp_path):
             assert b.image.dtype == a.image.dtype and torch.equal(b.image, a.image)
 
 
+def test_image_dtype_from_the_file_must_be_a_torch_dtype(tmp_path):
+    view = View(torch.zeros(4, 6), MOBILE_CARM.replace(pixels=(4, 6)).camera(), view_id="a")
+    path = io.save_json(view, tmp_path / "v.json")
+    document = json.loads(path.read_text())
+    document["data"]["image"]["dtype"] = "torch.load"
+    path.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match="expected a torch dtype name"):
+        io.load_json(path)
+
+
 def test_view_images_need_a_file_or_geometry_only(tmp_path):
     views = _history()
     with pytest.raises(ValueError, match="save_json"):

@@ -478,7 +478,7 @@ class Calibration:
     achieved : dict str -> float
         Mean 2D DICE over the calibration views (those where the ground truth is not empty).
     views : int
-        Number of views used.
+        Number of views used (per prompt, when `calibrate` was given `max_views`).
     """
 
     severity: dict[str, float]
