@@ -97,8 +97,10 @@ def test_presets_and_modules():
 
 
 def test_wire_format_examples_of_the_design_parse_and_round_trip():
-    lines = ["action;move;primary;20", "action;acquire", "action;highlight;liver",
-             "action;collimate;lower lumbar vertebrae", "action;view;lateral;sacrum", "action;view;ap;current"]
+    lines = [
+        "action;move;primary;20", "action;acquire", "action;highlight;liver",
+        "action;collimate;lower lumbar vertebrae", "action;view;lateral;sacrum", "action;view;ap;current",
+    ]
     actions = ft.command.parse_actions("\n".join(lines))
     assert [a.kind for a in actions] == ["move", "acquire", "highlight", "collimate", "view", "view"]
     assert ft.command.parse_actions(ft.command.format_actions(actions)) == actions
