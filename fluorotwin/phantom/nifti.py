@@ -35,36 +35,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..anatomy import TOTALSEGMENTATOR_V2_LABELS
+
 #: diag(-1, -1, 1, 1): LPS <-> RAS (its own inverse).
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
-#: TotalSegmentator v2, task ``total``: label ids 1..117 in order (totalsegmentator/map_to_binary.py,
-#: ``class_map["total"]``, github.com/wasserth/TotalSegmentator, Apache-2.0).
-TOTALSEGMENTATOR_TOTAL: dict[int, str] = dict(enumerate(
-    [
-        "spleen", "kidney_right", "kidney_left", "gallbladder", "liver", "stomach", "pancreas",
-        "adrenal_gland_right", "adrenal_gland_left", "lung_upper_lobe_left", "lung_lower_lobe_left",
-        "lung_upper_lobe_right", "lung_middle_lobe_right", "lung_lower_lobe_right", "esophagus", "trachea",
-        "thyroid_gland", "small_bowel", "duodenum", "colon", "urinary_bladder", "prostate",
-        "kidney_cyst_left", "kidney_cyst_right", "sacrum", "vertebrae_S1",
-        *(f"vertebrae_L{n}" for n in range(5, 0, -1)),
-        *(f"vertebrae_T{n}" for n in range(12, 0, -1)),
-        *(f"vertebrae_C{n}" for n in range(7, 0, -1)),
-        "heart", "aorta", "pulmonary_vein", "brachiocephalic_trunk", "subclavian_artery_right",
-        "subclavian_artery_left", "common_carotid_artery_right", "common_carotid_artery_left",
-        "brachiocephalic_vein_left", "brachiocephalic_vein_right", "atrial_appendage_left",
-        "superior_vena_cava", "inferior_vena_cava", "portal_vein_and_splenic_vein", "iliac_artery_left",
-        "iliac_artery_right", "iliac_vena_left", "iliac_vena_right", "humerus_left", "humerus_right",
-        "scapula_left", "scapula_right", "clavicula_left", "clavicula_right", "femur_left", "femur_right",
-        "hip_left", "hip_right", "spinal_cord", "gluteus_maximus_left", "gluteus_maximus_right",
-        "gluteus_medius_left", "gluteus_medius_right", "gluteus_minimus_left", "gluteus_minimus_right",
-        "autochthon_left", "autochthon_right", "iliopsoas_left", "iliopsoas_right", "brain", "skull",
-        *(f"rib_left_{n}" for n in range(1, 13)),
-        *(f"rib_right_{n}" for n in range(1, 13)),
-        "sternum", "costal_cartilages",
-    ],
-    start=1,
-))
+#: TotalSegmentator v2, task ``total``: label id -> structure name, ids 1..117 (the same table as
+#: `fluorotwin.anatomy.TOTALSEGMENTATOR_V2_LABELS`; totalsegmentator/map_to_binary.py, ``class_map["total"]``,
+#: github.com/wasserth/TotalSegmentator, Apache-2.0).
+TOTALSEGMENTATOR_TOTAL: dict[int, str] = dict(TOTALSEGMENTATOR_V2_LABELS)
 
 _GRID_TOL_MM = 1e-3
 
