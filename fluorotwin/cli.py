@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from .demo import DEFAULT_PROMPTS, format_table, progress
@@ -57,6 +57,21 @@ def _prompts(prompts: Sequence[str] | None) -> None:
         except UnknownPromptError as error:
             raise CliError(f"--prompts: {str(error).removeprefix('prompt: ')}; all of them: python -c "
                            "'import fluorotwin as ft; print(ft.anatomy.known_prompts())'") from error
+
+
+def _int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= `minimum` (checked at parsing, before any work starts)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    return parse
 
 
 def _common(parser: argparse.ArgumentParser, output: str) -> None:
@@ -268,9 +283,9 @@ def _cmd_command(args: argparse.Namespace) -> int:
     assistant = simulated_assistant(interpreter, seed=args.seed, severity=args.severity,
                                     image_size=(args.image_size, args.image_size))
     if lines is None:
-        print(f"fluorotwin command ({assistant.interpreter!r}, simulated Loop-X over the torso phantom): one "
-              f"command a line, e.g. 'acquire', 'rotate 30 degrees LAO', 'collimate on the liver'; 'quit' "
-              f"ends. Images go to {out}/", file=sys.stderr)
+        print(f"fluorotwin command ({type(assistant.interpreter).__name__}, simulated Loop-X over the torso "
+              "phantom): one command a line, e.g. 'acquire', 'rotate 30 degrees LAO', 'collimate on the "
+              f"liver'; 'quit' ends. Images go to {out}/", file=sys.stderr)
     results = run_session(assistant, lines if lines is not None else sys.stdin, out)
     failed = sum(not r.ok for r in results)
     print(f"{len(results)} commands, {failed} not done; images in {out}/")
@@ -297,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help=f"anatomy to localize (default: {', '.join(DEFAULT_PROMPTS)})")
     demo.add_argument("--severity", type=float, default=0.0, metavar="S",
                       help="segmentation error strength of the oracle (0 = exact masks; default: 0)")
-    demo.add_argument("--image-size", type=int, default=256, metavar="PIXELS",
+    demo.add_argument("--image-size", type=_int_at_least(16), default=256, metavar="PIXELS",
                       help="image side in pixels (default: 256)")
     demo.add_argument("--spacing-mm", type=float, default=3.0, metavar="MM",
                       help="phantom voxel size in mm (default: 3)")
@@ -327,20 +342,21 @@ def build_parser() -> argparse.ArgumentParser:
                                           "defaults are the paper's sizes and take tens of minutes on 2 "
                                           "CPU cores; --views 8 --subsets 24 takes a few.")
     _common(evaluate, "eval_output")
-    evaluate.add_argument("--phantoms", type=int, default=1, help="number of phantoms, seeds seed, seed+1, "
-                                                                  "... (default: 1)")
+    evaluate.add_argument("--phantoms", type=_int_at_least(1), default=1,
+                          help="number of phantoms, with seeds seed, seed+1, ... (default: 1)")
     evaluate.add_argument("--spacing-mm", type=float, default=3.0, help="phantom voxel size (default: 3)")
     evaluate.add_argument("--prompts", nargs="+", metavar="PROMPT",
                           help="prompts (default: those of the paper's tables the phantom has)")
     evaluate.add_argument("--rules", nargs="+", default=["paper"], metavar="RULE",
                           help="fusion configurations to compare on the same subsets: paper, "
                                "consensus+trim (the twin's default), mean, vote (default: paper)")
-    evaluate.add_argument("--views", type=int, default=46, help="views per phantom (the paper's 46)")
-    evaluate.add_argument("--subsets", type=int, default=2000,
+    evaluate.add_argument("--views", type=_int_at_least(2), default=46,
+                          help="views per phantom, at least 2 (default: the paper's 46)")
+    evaluate.add_argument("--subsets", type=_int_at_least(1), default=2000,
                           help="view subsets per phantom (about the paper's 1990; default: 2000)")
     evaluate.add_argument("--severity", type=float, default=None,
                           help="oracle error strength (default: calibrated to the paper's per-prompt DICE)")
-    evaluate.add_argument("--workers", type=int, default=None,
+    evaluate.add_argument("--workers", type=_int_at_least(1), default=None,
                           help="local worker processes (default: one per CPU core)")
     evaluate.add_argument("--scheduler", metavar="ADDRESS",
                           help="Dask scheduler address (tcp://host:8786) to run on; needs fluorotwin[dask]")
@@ -358,8 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--api-key-env", metavar="VAR", default="OPENAI_API_KEY",
                          help="environment variable holding the API key (default: OPENAI_API_KEY)")
     command.add_argument("--script", metavar="FILE", help="read commands from FILE instead of the terminal")
-    command.add_argument("--severity", type=float, default=0.0, help="oracle segmentation error (default: 0)")
-    command.add_argument("--image-size", type=int, default=128,
+    command.add_argument("--severity", type=float, default=0.0, metavar="S",
+                         help="oracle segmentation error (default: 0)")
+    command.add_argument("--image-size", type=_int_at_least(16), default=128, metavar="PIXELS",
                          help="acquired image side, pixels (default: 128)")
     command.set_defaults(func=_cmd_command)
     return parser

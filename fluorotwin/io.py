@@ -585,13 +585,22 @@ _REQUIRED_DICOM = {
 }
 
 
-def _find_attribute(dataset: Any, keyword: str) -> Any:
-    """The first value of `keyword` at the top level or inside any sequence (Enhanced XA groups)."""
+def _find_attribute(dataset: Any, keyword: str, frame: int = 0) -> Any:
+    """The value of `keyword` for `frame`: top level, else the frame's own item of the Per-frame
+    Functional Groups (Enhanced XA, where each frame has its own angles), else the Shared Functional
+    Groups or any other sequence; never another frame's item."""
     if keyword in dataset:
         return dataset.data_element(keyword).value
-    for element in dataset.iterall():
-        if element.keyword == keyword:
-            return element.value
+    per_frame = dataset.get("PerFrameFunctionalGroupsSequence") or []
+    scopes = [per_frame[frame]] if frame < len(per_frame) else []
+    scopes += [element for element in dataset if element.keyword != "PerFrameFunctionalGroupsSequence"
+               and element.VR == "SQ"]
+    for scope in scopes:
+        items = scope.value if hasattr(scope, "VR") else [scope]
+        for item in items:
+            for element in item.iterall():
+                if element.keyword == keyword:
+                    return element.value
     return None
 
 
@@ -644,7 +653,8 @@ def view_from_dicom(
         angles are relative to a supine, head-first patient).
     frame : int
         Frame of a multi-frame (cine) file; Positioner Primary/Secondary Angle Increments (0018,1520/1521)
-        are added when present.
+        are added when present, and an Enhanced XA file's Per-frame Functional Groups give each frame
+        its own attributes.
     view_id : str or int, optional
         Default: the SOP Instance UID (with ``#frame`` for multi-frame files).
     dtype : torch.dtype
@@ -667,9 +677,12 @@ def view_from_dicom(
         dataset, where = source, "dataset"
     else:
         raise TypeError(f"source: expected a path or a pydicom Dataset, got {type(source).__name__}")
-    values = {keyword: _find_attribute(dataset, keyword) for keyword in _REQUIRED_DICOM}
+    frames = int(getattr(dataset, "NumberOfFrames", 1) or 1)
+    if not (isinstance(frame, int) and 0 <= frame < frames):
+        raise ValueError(f"frame: expected an index in [0, {frames}), got {frame!r}")
+    values = {keyword: _find_attribute(dataset, keyword, frame) for keyword in _REQUIRED_DICOM}
     missing = [f"{key} {tag}" for key, tag in _REQUIRED_DICOM.items() if values[key] in (None, "")]
-    file_sid = _find_attribute(dataset, "DistanceSourceToIsocenter")
+    file_sid = _find_attribute(dataset, "DistanceSourceToIsocenter", frame)
     if sid is None and file_sid in (None, ""):
         missing.append("DistanceSourceToIsocenter (0018,9402) or the sid= argument (Distance Source to "
                        "Patient (0018,1111) is to the table, not the isocentre)")
@@ -681,9 +694,6 @@ def view_from_dicom(
                     "from_projection(P, image_size, units=\"mm\", pixel_spacing=(dv, du)) and the View "
                     "from it")
         raise ValueError(f"{where}: cannot build the X-ray geometry, missing {', '.join(missing)}{hint}")
-    frames = int(getattr(dataset, "NumberOfFrames", 1) or 1)
-    if not (isinstance(frame, int) and 0 <= frame < frames):
-        raise ValueError(f"frame: expected an index in [0, {frames}), got {frame!r}")
     alpha = float(values["PositionerPrimaryAngle"]) + _increment(
         dataset, "PositionerPrimaryAngleIncrement", frame)
     beta = float(values["PositionerSecondaryAngle"]) + _increment(

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import pytest
 
+import fluorotwin
 from fluorotwin import anatomy
 from fluorotwin.anatomy import STRUCTURES, TOTALSEGMENTATOR_V2_LABELS, UnknownPromptError, Vocabulary
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
+REFERENCE = Path(fluorotwin.__file__).parent / "data"  # the paper's two tables, shipped as package data
 
 
 def _lumbar(*levels: int) -> set[str]:
@@ -79,7 +80,6 @@ def _table_prompts() -> list[str]:
     return prompts
 
 
-@pytest.mark.skipif(not REFERENCE.is_dir(), reason="paper tables not available")
 def test_every_table_prompt_is_listed_here():
     # Guards the hand-written table above against drifting from the paper's CSVs.
     assert set(_table_prompts()) <= set(PAPER_PROMPTS)

@@ -183,3 +183,15 @@ def test_command_runs_a_script_and_saves_images(tmp_path, capsys):
     assert (out / "001_image.png").exists() and (out / "002_overlay.png").exists()
     assert cli.main(["command", "--model", "m", "--output", str(out)]) == 1
     assert "--model needs --llm-url" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["eval", "--views", "1"], "argument --views: expected an integer >= 2, got 1"),
+    (["eval", "--workers", "x"], "argument --workers: expected an integer, got 'x'"),
+    (["demo", "--image-size", "5"], "argument --image-size: expected an integer >= 16, got 5"),
+])
+def test_bad_numbers_are_refused_while_parsing(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(message)

@@ -213,6 +213,30 @@ def test_dicom_without_geometry_is_refused(tmp_path):
         io.view_from_dicom(path)
 
 
+def test_enhanced_multi_frame_reads_each_frames_own_angle(tmp_path):
+    pydicom = pytest.importorskip("pydicom")
+    from pydicom.sequence import Sequence as DicomSequence
+
+    path, pixels = _dicom(tmp_path, "enhanced.dcm", drop=("PositionerPrimaryAngle",))
+    ds = pydicom.dcmread(path)
+    ds.NumberOfFrames = 2
+    ds.PixelData = np.stack([pixels, pixels + 1]).tobytes()
+    frames = []
+    for angle in (10.0, 40.0):
+        positioner = pydicom.Dataset()
+        positioner.PositionerPrimaryAngle = angle
+        item = pydicom.Dataset()
+        item.FrameContentSequence = DicomSequence([positioner])
+        frames.append(item)
+    ds.PerFrameFunctionalGroupsSequence = DicomSequence(frames)
+    ds.save_as(path)
+    first, second = (io.view_from_dicom(path, sid=600.0, frame=k) for k in (0, 1))
+    assert (first.pose.alpha, second.pose.alpha) == (10.0, 40.0)
+    assert torch.equal(second.image, torch.from_numpy((pixels + 1).astype(np.float32)))
+    with pytest.raises(ValueError, match=r"frame: expected an index in \[0, 2\)"):
+        io.view_from_dicom(path, sid=600.0, frame=2)
+
+
 def test_loop_x_file_hint_is_a_working_recipe(tmp_path):
     from fluorotwin.geometry import interop
 
@@ -402,3 +426,20 @@ def test_nifti_of_a_reconstruction_overlays_in_ras(tmp_path):
     assert np.allclose(np.asarray(scores.dataobj), np.where(inside.numpy(), 0.75, 0.0))
     with pytest.raises(ValueError, match=r"grid\.shape"):
         io.save_nifti(inside[1:], tmp_path / "bad.nii", grid)
+
+
+def test_a_2d_fallback_result_round_trips_bit_for_bit():
+    from fluorotwin.twin import DigitalTwin
+
+    twin = DigitalTwin(_sphere_segmenter, spacing_mm=4.0, depth_mm=80.0)
+    pose = MOBILE_CARM.binned(24).replace(alpha=20.0)
+    twin.add(View(torch.zeros(pose.image_size), pose.camera(), view_id="only", pose=pose))
+    before = twin.localize("liver")
+    assert before.mode == "2d" and before.fallback is not None and before.fallback.count > 0
+    after = io.from_json(io.to_json(before))
+    assert after.mode == "2d" and after.views == before.views and after.rect == before.rect
+    assert after.reconstruction is None and after.fallback.count == before.fallback.count
+    for name in ("centroid_uv", "point", "isocenter"):
+        assert torch.equal(getattr(after.fallback, name), getattr(before.fallback, name).to(torch.float64))
+    assert torch.equal(after.fallback.camera.projection_matrix, before.fallback.camera.projection_matrix)
+    assert torch.equal(after.centroid, before.centroid.to(torch.float64))

@@ -75,13 +75,30 @@ def _half_tanh_array(s):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _rect(sat, base, stride, n_prompts, r0, r1, c0, c1):  # pragma: no cover - compiled
+def _rect(sat, base, stride, r0, r1, c0, c1):  # pragma: no cover - compiled
     return (
-        np.int64(sat[base + ((r1 + 1) * stride + c1 + 1) * n_prompts])
-        - sat[base + (r0 * stride + c1 + 1) * n_prompts]
-        - sat[base + ((r1 + 1) * stride + c0) * n_prompts]
-        + sat[base + (r0 * stride + c0) * n_prompts]
+        np.int64(sat[base + (r1 + 1) * stride + c1 + 1])
+        - sat[base + r0 * stride + c1 + 1]
+        - sat[base + (r1 + 1) * stride + c0]
+        + sat[base + r0 * stride + c0]
     )
+
+
+@nb.njit(cache=True, nogil=True)
+def _signs(sat_strict, sat_safe, box, off, r0, r1, c0, c1):  # pragma: no cover - compiled
+    """(every pixel of rows r0..r1 x columns c0..c1 is >= SAFE_POSITIVE, none is > 0) for one view and
+    prompt, from its tables cropped to the bounding box `box` = (row lo, row hi, col lo, col hi) of its
+    positive pixels (pixels outside the box are <= 0); `off` = (strict, safe) table offsets."""
+    br0, br1, bc0, bc1 = box[0], box[1], box[2], box[3]
+    stride = bc1 - bc0 + 2
+    rr0, rr1, cc0, cc1 = max(r0, br0), min(r1, br1), max(c0, bc0), min(c1, bc1)
+    if rr0 > rr1 or cc0 > cc1:
+        return False, True
+    none = _rect(sat_strict, off[0], stride, rr0 - br0, rr1 - br0, cc0 - bc0, cc1 - bc0) == 0
+    if r0 < br0 or r1 > br1 or c0 < bc0 or c1 > bc1:
+        return False, none
+    area = (r1 - r0 + 1) * (c1 - c0 + 1)
+    return _rect(sat_safe, off[1], stride, r0 - br0, r1 - br0, c0 - bc0, c1 - bc0) == area, none
 
 
 @nb.njit(cache=True, nogil=True)
@@ -110,6 +127,7 @@ def _box(
     sat_strict,
     sat_safe,
     sat_off,
+    pbox,
     n_prompts,
     rule,
     min_views,
@@ -190,8 +208,6 @@ def _box(
         if front:
             c0, c1 = _taps(hc0 - r0_, hc0 + r0_, d_lo, d_hi, w, e0, e2)
             r0, r1 = _taps(hc1 - r1_, hc1 + r1_, d_lo, d_hi, h, e1, e2)
-        area = (r1 - r0 + 1) * (c1 - c0 + 1)
-        stride = w + 1
         for c in range(n_prompts):
             if prior[c] != _BOUNDARY:
                 irrelevant[v, c] = prior_irrelevant[v, c]
@@ -199,9 +215,7 @@ def _box(
             pos_all = False
             pos_none = False
             if front:
-                base = sat_off[v] + c
-                pos_all = _rect(sat_safe, base, stride, n_prompts, r0, r1, c0, c1) == area
-                pos_none = _rect(sat_strict, base, stride, n_prompts, r0, r1, c0, c1) == 0
+                pos_all, pos_none = _signs(sat_strict, sat_safe, pbox[v, c], sat_off[v, c], r0, r1, c0, c1)
             if all_seen and pos_all:
                 kmin[c] += 1
             if not pos_none:
@@ -252,6 +266,7 @@ def _classify(
     sat_strict,
     sat_safe,
     sat_off,
+    pbox,
     n_prompts,
     rule,
     min_views,
@@ -302,6 +317,7 @@ def _classify(
                     sat_strict,
                     sat_safe,
                     sat_off,
+                    pbox,
                     n_prompts,
                     rule,
                     min_views,
@@ -357,6 +373,7 @@ def _classify(
                                     sat_strict,
                                     sat_safe,
                                     sat_off,
+                                    pbox,
                                     n_prompts,
                                     rule,
                                     min_views,
@@ -400,6 +417,7 @@ def _fuse_slab(
     l_off,
     hs,
     ws,
+    pbox,
     n_prompts,
     rule,
     min_views,
@@ -501,6 +519,13 @@ def _fuse_slab(
                             t11 = base + (r1 * w_int + c1) * n_prompts
                             for ia in range(n_act):
                                 c = act[ia]
+                                # Taps outside the prompt's box of positive pixels are all <= 0, so s <= 0:
+                                # only the mean rule needs such a sample's value.
+                                outside = r1 < pbox[v, c, 0] or r0 > pbox[v, c, 1]
+                                outside = outside or c1 < pbox[v, c, 2] or c0 > pbox[v, c, 3]
+                                if outside and rule != _MEAN:
+                                    sv[v, ia] = _ZERO
+                                    continue
                                 s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
                                     omx * logits[t10 + c] + wx * logits[t11 + c]
                                 )
@@ -552,6 +577,7 @@ def _fuse_voxels(
     l_off,
     hs,
     ws,
+    pbox,
     n_prompts,
     rule,
     min_views,
@@ -577,6 +603,7 @@ def _fuse_voxels(
             l_off,
             hs,
             ws,
+            pbox,
             n_prompts,
             rule,
             min_views,
@@ -601,6 +628,7 @@ def _fuse_voxels_serial(
     l_off,
     hs,
     ws,
+    pbox,
     n_prompts,
     rule,
     min_views,
@@ -626,6 +654,7 @@ def _fuse_voxels_serial(
             l_off,
             hs,
             ws,
+            pbox,
             n_prompts,
             rule,
             min_views,
@@ -642,36 +671,70 @@ def _fuse_voxels_serial(
 
 
 @nb.njit(cache=True, nogil=True)
-def _summed_area_tables(logits, h, w, n_prompts, safe_positive):  # pragma: no cover - compiled
-    """`problem.summed_area_tables` of one view, channels last: flattened (H + 1, W + 1, C) int32.
-
-    Logits in (0, SAFE_POSITIVE) are practically absent; without them the two tables are one.
-    """
+def _positive_boxes(logits, h, w, n_prompts, safe_positive, box):  # pragma: no cover - compiled
+    """Per prompt, the bounding box (row lo, row hi, col lo, col hi) of the pixels with logit > 0 of one
+    view (channels last), written to `box` (C, 4); (h, -1, w, -1) when there is none. Returns whether a
+    logit lies in (0, SAFE_POSITIVE) (then the strict and the safe tables differ)."""
     tiny = False
-    for x in logits:
-        if x > 0 and x < safe_positive:
-            tiny = True
-            break
-    stride = w + 1
-    up = stride * n_prompts
-    strict = np.zeros((h + 1) * up, np.int32)
-    safe = np.zeros((h + 1) * up, np.int32) if tiny else strict
-    row_strict = np.zeros(n_prompts, np.int32)
-    row_safe = np.zeros(n_prompts, np.int32)
+    rows = np.zeros((h, n_prompts), np.bool_)
+    cols = np.zeros((w, n_prompts), np.bool_)
     for r in range(h):
-        row_strict[:] = 0
-        row_safe[:] = 0
         for col in range(w):
-            at = ((r + 1) * stride + col + 1) * n_prompts
             src = (r * w + col) * n_prompts
             for c in range(n_prompts):
                 x = logits[src + c]
-                row_strict[c] += x > 0
-                strict[at + c] = strict[at + c - up] + row_strict[c]
-            if tiny:
-                for c in range(n_prompts):
-                    row_safe[c] += logits[src + c] >= safe_positive
-                    safe[at + c] = safe[at + c - up] + row_safe[c]
+                pos = x > 0
+                rows[r, c] |= pos
+                cols[col, c] |= pos
+                tiny |= pos and x < safe_positive
+    for c in range(n_prompts):
+        box[c, 0], box[c, 1], box[c, 2], box[c, 3] = h, -1, w, -1
+        for r in range(h):
+            if rows[r, c]:
+                box[c, 0] = min(box[c, 0], r)
+                box[c, 1] = r
+        for col in range(w):
+            if cols[col, c]:
+                box[c, 2] = min(box[c, 2], col)
+                box[c, 3] = col
+    return tiny
+
+
+@nb.njit(cache=True, nogil=True)
+def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # pragma: no cover - compiled
+    """`problem.summed_area_tables` of one view, each prompt's cropped to its box of positive pixels.
+
+    Prompt c's tables are (rows + 1, cols + 1) int32 over its box, C order, at offsets `off[c]` = (strict,
+    safe) of the returned flat arrays; without logits in (0, SAFE_POSITIVE) the two tables are one.
+    Cropping makes the tables of C prompts cost the area of their boxes, not C images: a pixel outside
+    the box is <= 0, which `_signs` uses directly.
+    """
+    total = 0
+    for c in range(n_prompts):
+        off[c, 0] = total
+        if box[c, 1] >= box[c, 0]:
+            total += (box[c, 1] - box[c, 0] + 2) * (box[c, 3] - box[c, 2] + 2)
+    strict = np.zeros(max(total, 1), np.int32)
+    safe = np.zeros(max(total, 1), np.int32) if tiny else strict
+    for c in range(n_prompts):
+        off[c, 1] = off[c, 0]
+    for r in range(h):
+        for c in range(n_prompts):
+            br0, br1, bc0, bc1 = box[c, 0], box[c, 1], box[c, 2], box[c, 3]
+            if r < br0 or r > br1:
+                continue
+            stride = bc1 - bc0 + 2
+            at = off[c, 0] + (r - br0 + 1) * stride + 1
+            run_strict = 0
+            run_safe = 0
+            for col in range(bc0, bc1 + 1):
+                x = logits[(r * w + col) * n_prompts + c]
+                run_strict += x > 0
+                strict[at] = strict[at - stride] + run_strict
+                if tiny:
+                    run_safe += x >= safe_positive
+                    safe[at] = safe[at - stride] + run_safe
+                at += 1
     return strict, safe
 
 
@@ -697,20 +760,29 @@ def fuse(
     ws = np.array([s[1] for s in problem.sizes], dtype=np.int64)
     need = np.array(problem.need, dtype=np.int64)
     m64 = problem.m64.numpy()
-    if hierarchical:
-        tables = [
-            _summed_area_tables(
-                problem.logits[v].numpy().reshape(-1), *problem.sizes[v], c_count, SAFE_POSITIVE
+    # Per view and prompt: the box of positive pixels (pbox) and, for the hierarchical bounds, the
+    # summed-area tables cropped to it (offsets sat_off into the flat strict / safe arrays).
+    pbox = np.empty((n, c_count, 4), dtype=np.int64)
+    sat_off = np.zeros((n, c_count, 2), dtype=np.int64)
+    strict_parts, safe_parts = [], []
+    base = 0
+    for v in range(n):
+        h, w = problem.sizes[v]
+        flat_v = problem.logits[v].numpy().reshape(-1)
+        tiny = _positive_boxes(flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v])
+        if hierarchical:
+            strict_v, safe_v = _cropped_tables(
+                flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v], tiny, sat_off[v]
             )
-            for v in range(n)
-        ]
-        sat_strict = np.concatenate([t[0] for t in tables])
-        sat_safe = np.concatenate([t[1] for t in tables])
-        sizes = [t[0].size for t in tables]
+            sat_off[v] += base
+            base += strict_v.size
+            strict_parts.append(strict_v)
+            safe_parts.append(safe_v)
+    if hierarchical:
+        sat_strict = np.concatenate(strict_parts)
+        sat_safe = np.concatenate(safe_parts)
     else:
         sat_strict = sat_safe = np.zeros(1, dtype=np.int32)
-        sizes = [0] * n
-    sat_off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     status = np.zeros(ncells * c_count, dtype=np.int8)  # REJECT where no block reaches
     skip = np.zeros(ncells * n, dtype=np.bool_)
     col_ptr = np.zeros(nci * ncj + 1, dtype=np.int64)
@@ -727,6 +799,7 @@ def fuse(
         sat_strict,
         sat_safe,
         sat_off,
+        pbox,
         c_count,
         problem.rule,
         problem.min_views,
@@ -764,6 +837,7 @@ def fuse(
             l_off,
             hs,
             ws,
+            pbox,
             c_count,
             problem.rule,
             problem.min_views,

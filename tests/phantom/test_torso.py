@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+import fluorotwin
 from fluorotwin import anatomy
 from fluorotwin.phantom import LABEL_IDS, Phantom, torso
 
-REFERENCE = Path(__file__).resolve().parents[3] / "shared" / "reference"
+REFERENCE = Path(fluorotwin.__file__).parent / "data"  # the paper's two tables, shipped as package data
 SPACING = 4.0  # coarse enough for fast tests, fine enough to resolve vertebral bodies and discs
 
 
@@ -75,7 +76,6 @@ def _table_prompts() -> list[str]:
     return sorted(set(prompts))
 
 
-@pytest.mark.skipif(not REFERENCE.is_dir(), reason="paper tables not available")
 def test_every_paper_prompt_is_fully_present(body):
     for prompt in _table_prompts():
         wanted = anatomy.resolve(prompt)
