@@ -419,12 +419,14 @@ class Reconstruction:
     view_ids : tuple, optional (keyword)
         The `View.view_id` of the fused views, current view first.
 
+    Notes
+    -----
     Dense volumes (`mask`, `score`) are built on access; a 1 mm torso grid holds 85 M voxels, so only
     the N kept voxels are stored. The object is immutable, so `mask`, `indices`, `centroid` and `bbox`
     are cached on first access (`score` and `points` are not: 4 and 24 bytes per voxel).
 
-    `voxels` and `values` are held as given, not copied (a 1 mm result may hold millions of voxels):
-    do not modify them in place afterwards. Nothing here modifies them.
+    The `voxels` and `values` tensors are held as given, not copied (a 1 mm result may hold millions of
+    voxels): do not modify them in place afterwards. Nothing here modifies them.
 
     Empty results (N = 0) are valid: `count` is 0, and `centroid`, `weighted_centroid` and `bbox` raise
     `EmptyReconstructionError` (a ValueError) rather than return NaN.
