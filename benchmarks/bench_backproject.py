@@ -111,10 +111,19 @@ def child_ratio(args) -> dict:
             lambda lg=lg, cams=cams, g=g: _backproject(lg, cams, g, method="hierarchical"),
             min_run_time=args.min_run_time,
         )["median_ms"]
+        # The compiled backend computes values on first use: the same call with every value materialized.
+        out[f"{name}_values"] = time_ms(
+            lambda lg=lg, cams=cams, g=g: [r.values for r in _as_list(_backproject(lg, cams, g))],
+            min_run_time=args.min_run_time,
+        )["median_ms"]
     if args.with_reference:
         lg, cams, g = cases["3mm_n5"]
         out["reference_3mm_n5"] = time_ms(lambda: reference_call(lg, cams, g), min_run_time=0.1)["median_ms"]
     return out
+
+
+def _as_list(result) -> list:
+    return result if isinstance(result, list) else [result]
 
 
 def child_memory(args) -> dict:
@@ -282,6 +291,16 @@ def main() -> None:
         + ", ".join(f"{p['3mm_n3_35p'] / p['3mm_n3_1p']:.2f}" for p in per_process)
         + ")"
     )
+    for case in ("3mm_n5", "1mm_n5", "3mm_n3_1p", "3mm_n3_35p"):
+        calls = [p[case] for p in per_process]
+        with_values = [p[f"{case}_values"] for p in per_process]
+        print(
+            f"{case}: call {statistics.median(calls):.2f} ms, with values materialized "
+            f"{statistics.median(with_values):.2f} ms (medians over processes)"
+        )
+    ratio_1mm_values = statistics.median(p["1mm_n5_values"] / p["3mm_n5_values"] for p in per_process)
+    ratio_35_values = statistics.median(p["3mm_n3_35p_values"] / p["3mm_n3_1p_values"] for p in per_process)
+    print(f"with values: 1 mm / 3 mm {ratio_1mm_values:.2f}x, 35 prompts / 1 prompt {ratio_35_values:.2f}x")
     for variant, mem in memory.items():
         extra = mem["extra_bytes"]
         text = "n/a" if extra is None else f"{extra / 2**20:.1f} MiB"
@@ -305,6 +324,8 @@ def main() -> None:
             ratio_processes=per_process,
             ratio_1mm_over_3mm=ratio_1mm,
             ratio_35_over_1_prompt=ratio_35,
+            ratio_1mm_over_3mm_with_values=ratio_1mm_values,
+            ratio_35_over_1_prompt_with_values=ratio_35_values,
             speedup_reference_3mm_n5=speedup_ref,
             memory=memory,
             voxels=math.prod(workload(3.0, 2, 1, scale=scale)[2].shape),

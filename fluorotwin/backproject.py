@@ -30,7 +30,7 @@ from ._kernels import fusion_torch
 from ._kernels.problem import RULES, FusionProblem, error_bounds, need_table
 from .geometry.camera import Camera
 from .grid import VoxelGrid
-from .reconstruction import Reconstruction
+from .reconstruction import Reconstruction, _LazyValuesReconstruction
 
 Rule = Literal["paper", "mean", "vote"]
 Method = Literal["dense", "hierarchical", "auto"]
@@ -137,7 +137,12 @@ def _backproject(
         results = fusion_torch.fuse(problem, hierarchical, cell or fusion_torch.CELL)
     else:
         raise ValueError(f"backend: expected 'numba', 'torch' or None, got {backend!r}")
-    recs = [Reconstruction(grid, idx, val) for idx, val in results]
+    # The compiled backend defers the values to first use (`_LazyValuesReconstruction`): most callers
+    # need only the voxels (centroid, box), and listing accepted cells costs far less than evaluating them.
+    recs = [
+        _LazyValuesReconstruction(grid, idx, val) if callable(val) else Reconstruction(grid, idx, val)
+        for idx, val in results
+    ]
     return recs if batched else recs[0]
 
 
@@ -207,18 +212,19 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         if not finite:
             raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
         sizes.append(size)
-    # Kernel layout: (H * W, C) float32 per view, channels last. On CPU all views share one buffer (the
-    # compiled backend reads it whole); elsewhere the tensors may share memory with the caller's (never
-    # written).
+    # Kernel layout: (H * W, C) float32 per view. On CPU all views share one buffer, planar (C, H, W) per
+    # view (a plain copy, no transposition): the compiled backend reads it whole, and a prompt's image
+    # stays compact there; the (H * W, C) tensors are transposed views of it. Elsewhere the tensors are
+    # channels last and contiguous, and may share memory with the caller's (never written).
     flat = None
     if dev.type == "cpu":
         lengths = [h * w * n_prompts for h, w in sizes]
         flat = np.empty(sum(lengths), dtype=np.float32)
         start = 0
         for t, length in zip(logits, lengths):
-            view = flat[start : start + length].reshape(-1, n_prompts)
-            view[...] = t.detach().cpu().numpy().reshape(n_prompts, -1).T
-            prepared.append(torch.from_numpy(view))
+            view = flat[start : start + length].reshape(n_prompts, -1)
+            view[...] = t.detach().cpu().numpy().reshape(n_prompts, -1)
+            prepared.append(torch.from_numpy(view).T)
             start += length
     else:
         for t in logits:

@@ -10,7 +10,7 @@ Semantics of boxes, centroids and empty results: docs/method_selection.md, "Resu
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import KW_ONLY, dataclass
 from functools import cached_property
 
@@ -698,6 +698,52 @@ class Reconstruction:
     def __repr__(self) -> str:
         prompt = f", prompt={self.prompt!r}" if self.prompt is not None else ""
         return f"Reconstruction(count={self.count}, grid={self.grid!r}{prompt}, device={self.device})"
+
+
+class _LazyValuesReconstruction(Reconstruction):
+    """A `Reconstruction` whose `values` are computed on first access (then cached), for fusion.
+
+    `backproject`'s compiled backend finds the kept voxels without evaluating their values (whole
+    accepted cells are listed without touching a voxel); `values_fn()` computes them, with the
+    arithmetic of the per-voxel test, only when `values` (or `score`, `weighted_centroid`, `filter`,
+    `components`, `to`, ...) is first used. The numbers are the ones an eager computation gives, bit for
+    bit. The function and what it holds (the logits) are released once the values exist.
+
+    Parameters
+    ----------
+    grid, voxels, prompt, view_ids : as for `Reconstruction`.
+    values_fn : callable () -> (N,) torch.float32 on the device of `voxels`
+        Must give the values of `voxels`, in (0, 1]. Fusion output satisfies the class invariants by
+        construction (sorted unique indices in the grid), so the O(N) checks of `Reconstruction` are
+        not repeated here.
+    """
+
+    def __init__(
+        self,
+        grid: VoxelGrid,
+        voxels: torch.Tensor,
+        values_fn: Callable[[], torch.Tensor],
+        *,
+        prompt: str | None = None,
+        view_ids: tuple = (),
+    ) -> None:
+        if not isinstance(grid, VoxelGrid):
+            raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
+        if not isinstance(voxels, torch.Tensor) or voxels.dtype != torch.int64 or voxels.ndim != 1:
+            raise ValueError(
+                f"voxels: expected a (N,) torch.int64 tensor of flat indices, got {_describe(voxels)}"
+            )
+        fields = {"grid": grid, "voxels": voxels, "prompt": prompt, "view_ids": tuple(view_ids),
+                  "_values_fn": values_fn}
+        for name, value in fields.items():
+            object.__setattr__(self, name, value)
+
+    @cached_property
+    def values(self) -> torch.Tensor:  # type: ignore[override]
+        """(N,) torch.float32: the mean sigmoid probability over the views where each voxel is positive."""
+        values = self._values_fn()
+        object.__setattr__(self, "_values_fn", None)
+        return values
 
 
 # ============================================================================================ 2D fallback

@@ -521,3 +521,61 @@ def test_parallel_voxel_stage_equals_serial(monkeypatch):
         for a, b in zip(expected, as_list(_backproject(lg, cams, g, rule="mean", backend="numba"))):
             assert torch.equal(a.voxels, b.voxels) and torch.equal(a.values, b.values)
             assert a.count > 0
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_cropped_tables_count_like_full_tables():
+    """The compiled backend's per-prompt tables, cropped to each prompt's box of positive pixels, decide
+    "all >= SAFE_POSITIVE" and "none > 0" over any pixel rectangle as a direct count does."""
+    from fluorotwin._kernels import fusion_numba
+    from fluorotwin._kernels.problem import SAFE_POSITIVE
+
+    rng = np.random.default_rng(5)
+    h, w = 23, 31
+    planes = rng.normal(size=(5, h, w)).astype(np.float32)
+    planes[0] = -np.abs(planes[0])  # no positive pixel: empty box
+    planes[1] = np.abs(planes[1])  # positive everywhere: the box is the image
+    planes[2] = np.where(planes[2] > 1.5, planes[2], -1.0)  # a few positive pixels
+    planes[3, 4:9, 6:20] = 1e-30  # positive but below SAFE_POSITIVE: separate safe tables
+    planes[4] = np.where(planes[4] > 0, np.float32(2.0**-60), 0.0)  # exactly SAFE_POSITIVE or zero
+    flat = planes.reshape(-1)
+    box = np.empty((5, 4), np.int64)
+    off = np.zeros((5, 2), np.int64)
+    tiny = fusion_numba._positive_boxes(flat, h, w, 5, SAFE_POSITIVE, box)
+    assert tiny
+    assert tuple(box[0]) == (h, -1, w, -1) and tuple(box[1]) == (0, h - 1, 0, w - 1)
+    strict, safe = fusion_numba._cropped_tables(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off)
+    assert strict.size < 5 * (h + 1) * (w + 1)
+    for _ in range(400):
+        r0, r1 = sorted(rng.integers(0, h, 2))
+        c0, c1 = sorted(rng.integers(0, w, 2))
+        for c in range(5):
+            patch = planes[c, r0 : r1 + 1, c0 : c1 + 1]
+            got = fusion_numba._signs(strict, safe, box[c], off[c], r0, r1, c0, c1)
+            expected = (bool((patch >= SAFE_POSITIVE).all()), bool((patch <= 0).all()))
+            assert got == expected, (c, r0, r1, c0, c1)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_lazy_values_equal_eager_values():
+    """The compiled backend leaves values to first use: they, and everything built from them, equal the
+    torch backend's eager ones bit for bit; the deferred computation is released once done."""
+    from fluorotwin.reconstruction import _LazyValuesReconstruction
+
+    logits, cams, grid = scene(71, n_views=4, n_prompts=3)
+    for rule in RULES:
+        lazy = _backproject(logits, cams, grid, rule=rule, backend="numba")
+        eager = _backproject(logits, cams, grid, rule=rule, backend="torch")
+        for a, b in zip(lazy, eager):
+            assert isinstance(a, _LazyValuesReconstruction) and isinstance(a, Reconstruction)
+            assert a.count == b.count and a.count > 0
+            assert torch.equal(a.voxels, b.voxels)
+            assert torch.equal(a.centroid, b.centroid) and torch.equal(a.bbox.lo, b.bbox.lo)
+            assert a._values_fn is not None  # nothing evaluated yet
+            assert torch.equal(a.score, b.score)
+            assert a._values_fn is None and a.values is a.values
+            assert torch.equal(a.values, b.values)
+            assert torch.equal(a.weighted_centroid, b.weighted_centroid)
+            half = torch.arange(a.count) % 2 == 0
+            assert torch.equal(a.filter(half).values, b.filter(half).values)
+            assert type(a.to("cpu")) is Reconstruction

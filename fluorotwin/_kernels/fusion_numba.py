@@ -13,6 +13,7 @@ reorders nor fuses them).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numba as nb
 import numpy as np
@@ -299,6 +300,9 @@ def _classify(
     active = np.zeros(nci * ncj * nck, np.bool_)
     unsettled = np.full(n_prompts, _BOUNDARY, np.int8)
     irr_block = np.zeros((n, n_prompts), np.bool_)
+    st_sub = np.zeros(n_prompts, np.int8)
+    skip_sub = np.zeros(n, np.bool_)
+    irr_sub = np.zeros((n, n_prompts), np.bool_)
     big = cell * factor
     for bi in range(0, ni, big):
         for bj in range(0, nj, big):
@@ -343,29 +347,23 @@ def _classify(
                         alive = True
                 if not alive:
                     continue
-                for ci in range(
-                    bi // cell, min(bi + big, ni) // cell + (1 if min(bi + big, ni) % cell else 0)
-                ):
-                    i0 = ci * cell
-                    i1 = min(i0 + cell, ni) - 1
-                    for cj in range(bj // cell, (min(bj + big, nj) + cell - 1) // cell):
-                        j0 = cj * cell
-                        j1 = min(j0 + cell, nj) - 1
-                        for ck in range(bk // cell, (min(bk + big, nk) + cell - 1) // cell):
-                            k0 = ck * cell
-                            k1 = min(k0 + cell, nk) - 1
-                            c_id = (ci * ncj + cj) * nck + ck
-                            if settled or factor == 1:
-                                st_cell[:] = st_block
-                                skip_cell[:] = skip_block
+                # Sub-blocks of 2^3 cells settle the cells of a boundary region in fewer tests.
+                mid = 2 * cell if factor > 2 else big
+                for si in range(bi, min(bi + big, ni), mid):
+                    for sj in range(bj, min(bj + big, nj), mid):
+                        for sk in range(bk, min(bk + big, nk), mid):
+                            sub_settled = settled or factor == 1
+                            if sub_settled:
+                                st_sub[:] = st_block
+                                skip_sub[:] = skip_block
                             else:
                                 _box(
-                                    i0,
-                                    i1,
-                                    j0,
-                                    j1,
-                                    k0,
-                                    k1,
+                                    si,
+                                    min(si + mid, ni) - 1,
+                                    sj,
+                                    min(sj + mid, nj) - 1,
+                                    sk,
+                                    min(sk + mid, nk) - 1,
                                     m,
                                     err,
                                     hs,
@@ -379,8 +377,8 @@ def _classify(
                                     min_views,
                                     need,
                                     bounds,
-                                    st_cell,
-                                    skip_cell,
+                                    st_sub,
+                                    skip_sub,
                                     kmin,
                                     kmax,
                                     negpossible,
@@ -389,14 +387,68 @@ def _classify(
                                     st_block,
                                     irr_block,
                                 )
-                            nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
-                            for c in range(n_prompts):
-                                status[c_id * n_prompts + c] = st_cell[c]
-                                if st_cell[c] != _REJECT:
-                                    active[c_id] = True
-                                    cap[ci * n_prompts + c] += nvox
-                            for v in range(n):
-                                skip[c_id * n + v] = skip_cell[v]
+                                irr_sub[:, :] = irrelevant
+                                sub_settled = True
+                                alive = False
+                                for c in range(n_prompts):
+                                    if st_sub[c] == _BOUNDARY:
+                                        sub_settled = False
+                                    if st_sub[c] != _REJECT:
+                                        alive = True
+                                if not alive:
+                                    continue
+                            for ci in range(si // cell, (min(si + mid, ni) + cell - 1) // cell):
+                                i0 = ci * cell
+                                i1 = min(i0 + cell, ni) - 1
+                                for cj in range(sj // cell, (min(sj + mid, nj) + cell - 1) // cell):
+                                    j0 = cj * cell
+                                    j1 = min(j0 + cell, nj) - 1
+                                    for ck in range(sk // cell, (min(sk + mid, nk) + cell - 1) // cell):
+                                        k0 = ck * cell
+                                        k1 = min(k0 + cell, nk) - 1
+                                        c_id = (ci * ncj + cj) * nck + ck
+                                        if sub_settled:
+                                            st_cell[:] = st_sub
+                                            skip_cell[:] = skip_sub
+                                        else:
+                                            _box(
+                                                i0,
+                                                i1,
+                                                j0,
+                                                j1,
+                                                k0,
+                                                k1,
+                                                m,
+                                                err,
+                                                hs,
+                                                ws,
+                                                sat_strict,
+                                                sat_safe,
+                                                sat_off,
+                                                pbox,
+                                                n_prompts,
+                                                rule,
+                                                min_views,
+                                                need,
+                                                bounds,
+                                                st_cell,
+                                                skip_cell,
+                                                kmin,
+                                                kmax,
+                                                negpossible,
+                                                irrelevant,
+                                                none_v,
+                                                st_sub,
+                                                irr_sub,
+                                            )
+                                        nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
+                                        for c in range(n_prompts):
+                                            status[c_id * n_prompts + c] = st_cell[c]
+                                            if st_cell[c] != _REJECT:
+                                                active[c_id] = True
+                                                cap[ci * n_prompts + c] += nvox
+                                        for v in range(n):
+                                            skip[c_id * n + v] = skip_cell[v]
     p = 0
     for col in range(nci * ncj):
         col_ptr[col] = p
@@ -427,7 +479,6 @@ def _fuse_slab(
     col_ptr,
     active_ck,
     out_idx,
-    out_val,
     out_off,
     counts,
 ):  # pragma: no cover - compiled
@@ -439,7 +490,7 @@ def _fuse_slab(
     kc = np.zeros(n_prompts, np.int64)
     sv = np.zeros((n, n_prompts), np.float32)  # this voxel's samples, per view and active prompt
     act = np.zeros(n_prompts, np.int64)
-    qv = np.zeros(n, np.float32)
+    acc = np.zeros(n_prompts, np.int64)
     vis = np.zeros(n, np.bool_)
     hf = np.empty(n, np.float32)
     wf = np.empty(n, np.float32)
@@ -466,19 +517,34 @@ def _fuse_slab(
                     c_id = col * nck + ck
                     sbase = c_id * n_prompts
                     vbase = c_id * n
-                    # The cell's non-rejected prompts: with many prompts, most are rejected in most cells.
+                    # The cell's unsettled prompts are tested voxel by voxel, its accepted ones kept whole:
+                    # with many prompts, most are rejected in most cells.
                     n_act = 0
+                    n_acc = 0
                     for c in range(n_prompts):
-                        if status[sbase + c] != _REJECT:
+                        st = status[sbase + c]
+                        if st == _BOUNDARY:
                             act[n_act] = c
                             n_act += 1
+                        elif st == _ACCEPT:
+                            acc[n_acc] = c
+                            n_acc += 1
                     for k in range(ck * cell, min(ck * cell + cell, nk)):
+                        flat = (i * nj + j) * nk + k
+                        # An accepted prompt implies that view 0 sees the whole cell (the accept tests
+                        # require it), so every voxel is a candidate and is kept for it.
+                        for ia in range(n_acc):
+                            slot = ci * n_prompts + acc[ia]
+                            out_idx[out_off[slot] + counts[slot]] = flat
+                            counts[slot] += 1
+                        if n_act == 0:
+                            continue
                         fk = _F(k)
                         seen = 0
                         cand = True
                         for ia in range(n_act):
                             kc[ia] = 0
-                        # Pass 1: project, test, sample; count positives.
+                        # Pass 1: project, test, sample the unsettled prompts; count positives.
                         for v in range(n):
                             vis[v] = False
                             if skip[vbase + v]:
@@ -513,10 +579,11 @@ def _fuse_slab(
                             c1 = min(c0 + 1, w_int - 1)
                             r1 = min(r0 + 1, hs[v] - 1)
                             base = l_off[v]
-                            t00 = base + (r0 * w_int + c0) * n_prompts
-                            t01 = base + (r0 * w_int + c1) * n_prompts
-                            t10 = base + (r1 * w_int + c0) * n_prompts
-                            t11 = base + (r1 * w_int + c1) * n_prompts
+                            plane = hs[v] * w_int
+                            t00 = base + r0 * w_int + c0
+                            t01 = base + r0 * w_int + c1
+                            t10 = base + r1 * w_int + c0
+                            t11 = base + r1 * w_int + c1
                             for ia in range(n_act):
                                 c = act[ia]
                                 # Taps outside the prompt's box of positive pixels are all <= 0, so s <= 0:
@@ -526,45 +593,31 @@ def _fuse_slab(
                                 if outside and rule != _MEAN:
                                     sv[v, ia] = _ZERO
                                     continue
-                                s = omy * (omx * logits[t00 + c] + wx * logits[t01 + c]) + wy * (
-                                    omx * logits[t10 + c] + wx * logits[t11 + c]
+                                at = c * plane
+                                s = omy * (omx * logits[t00 + at] + wx * logits[t01 + at]) + wy * (
+                                    omx * logits[t10 + at] + wx * logits[t11 + at]
                                 )
                                 sv[v, ia] = s
                                 kc[ia] += s > _ZERO
                         if not cand:
                             continue
-                        # Pass 2: decide; probabilities only where needed (mean rule, kept voxels).
-                        flat = (i * nj + j) * nk + k
+                        # Pass 2: decide (the values are computed later, by `_values`, for kept voxels only).
                         for ia in range(n_act):
-                            c = act[ia]
-                            st = status[sbase + c]
-                            if st == _BOUNDARY and kc[ia] < min_views:
+                            if kc[ia] < min_views:
                                 continue
-                            keep = st == _ACCEPT
-                            have_q = False
-                            if not keep and kc[ia] >= min_views:
-                                if rule == _PAPER:
-                                    keep = True
-                                elif rule == _VOTE:
-                                    keep = kc[ia] >= need[seen]
-                                else:
-                                    qsum = _ZERO
-                                    for v in range(n):
-                                        if vis[v]:
-                                            qv[v] = _half_tanh(sv[v, ia])
-                                            qsum += qv[v]
-                                    have_q = True
-                                    keep = qsum >= _ZERO
-                            if keep:
-                                psum = _ZERO
+                            if rule == _PAPER:
+                                keep = True
+                            elif rule == _VOTE:
+                                keep = kc[ia] >= need[seen]
+                            else:
+                                qsum = _ZERO
                                 for v in range(n):
-                                    if vis[v] and sv[v, ia] > _ZERO:
-                                        q = qv[v] if have_q else _half_tanh(sv[v, ia])
-                                        psum += _HALF + q
-                                slot = ci * n_prompts + c
-                                pos = out_off[slot] + counts[slot]
-                                out_idx[pos] = flat
-                                out_val[pos] = psum / _F(kc[ia])
+                                    if vis[v]:
+                                        qsum += _half_tanh(sv[v, ia])
+                                keep = qsum >= _ZERO
+                            if keep:
+                                slot = ci * n_prompts + act[ia]
+                                out_idx[out_off[slot] + counts[slot]] = flat
                                 counts[slot] += 1
 
 
@@ -587,7 +640,6 @@ def _fuse_voxels(
     col_ptr,
     active_ck,
     out_idx,
-    out_val,
     out_off,
     counts,
 ):  # pragma: no cover - compiled
@@ -613,7 +665,6 @@ def _fuse_voxels(
             col_ptr,
             active_ck,
             out_idx,
-            out_val,
             out_off,
             counts,
         )
@@ -638,7 +689,6 @@ def _fuse_voxels_serial(
     col_ptr,
     active_ck,
     out_idx,
-    out_val,
     out_off,
     counts,
 ):  # pragma: no cover - compiled
@@ -664,7 +714,6 @@ def _fuse_voxels_serial(
             col_ptr,
             active_ck,
             out_idx,
-            out_val,
             out_off,
             counts,
         )
@@ -673,30 +722,31 @@ def _fuse_voxels_serial(
 @nb.njit(cache=True, nogil=True)
 def _positive_boxes(logits, h, w, n_prompts, safe_positive, box):  # pragma: no cover - compiled
     """Per prompt, the bounding box (row lo, row hi, col lo, col hi) of the pixels with logit > 0 of one
-    view (channels last), written to `box` (C, 4); (h, -1, w, -1) when there is none. Returns whether a
-    logit lies in (0, SAFE_POSITIVE) (then the strict and the safe tables differ)."""
+    view (planar (C, H, W), flattened), written to `box` (C, 4); (h, -1, w, -1) when there is none.
+    Returns whether a logit lies in (0, SAFE_POSITIVE) (then the strict and the safe tables differ)."""
     tiny = False
-    rows = np.zeros((h, n_prompts), np.bool_)
-    cols = np.zeros((w, n_prompts), np.bool_)
-    for r in range(h):
-        for col in range(w):
-            src = (r * w + col) * n_prompts
-            for c in range(n_prompts):
-                x = logits[src + c]
-                pos = x > 0
-                rows[r, c] |= pos
-                cols[col, c] |= pos
-                tiny |= pos and x < safe_positive
+    cols = np.zeros(w, np.bool_)
     for c in range(n_prompts):
-        box[c, 0], box[c, 1], box[c, 2], box[c, 3] = h, -1, w, -1
+        r_lo, r_hi = h, -1
+        cols[:] = False
         for r in range(h):
-            if rows[r, c]:
-                box[c, 0] = min(box[c, 0], r)
-                box[c, 1] = r
+            src = (c * h + r) * w
+            row = False
+            for col in range(w):
+                x = logits[src + col]
+                pos = x > 0
+                row |= pos
+                cols[col] |= pos
+                tiny |= pos and x < safe_positive
+            if row:
+                r_lo = min(r_lo, r)
+                r_hi = r
+        c_lo, c_hi = w, -1
         for col in range(w):
-            if cols[col, c]:
-                box[c, 2] = min(box[c, 2], col)
-                box[c, 3] = col
+            if cols[col]:
+                c_lo = min(c_lo, col)
+                c_hi = col
+        box[c, 0], box[c, 1], box[c, 2], box[c, 3] = r_lo, r_hi, c_lo, c_hi
     return tiny
 
 
@@ -718,17 +768,16 @@ def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # 
     safe = np.zeros(max(total, 1), np.int32) if tiny else strict
     for c in range(n_prompts):
         off[c, 1] = off[c, 0]
-    for r in range(h):
-        for c in range(n_prompts):
-            br0, br1, bc0, bc1 = box[c, 0], box[c, 1], box[c, 2], box[c, 3]
-            if r < br0 or r > br1:
-                continue
-            stride = bc1 - bc0 + 2
+    for c in range(n_prompts):
+        br0, br1, bc0, bc1 = box[c, 0], box[c, 1], box[c, 2], box[c, 3]
+        stride = bc1 - bc0 + 2
+        for r in range(br0, br1 + 1):
             at = off[c, 0] + (r - br0 + 1) * stride + 1
+            src = (c * h + r) * w
             run_strict = 0
             run_safe = 0
             for col in range(bc0, bc1 + 1):
-                x = logits[(r * w + col) * n_prompts + c]
+                x = logits[src + col]
                 run_strict += x > 0
                 strict[at] = strict[at - stride] + run_strict
                 if tiny:
@@ -738,6 +787,60 @@ def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # 
     return strict, safe
 
 
+@nb.njit(cache=True, nogil=True)
+def _values(voxels, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: no cover - compiled
+    """Values of kept voxels (flat indices) for prompt c: the mean over the views where the voxel is
+    positive of 1/2 + q, with exactly the float32 operations of `_fuse_slab` (h as ((M3 + M0 i) + M1 j)
+    + M2 k, the same test, sample and q), so the value is the one the per-voxel stage would give.
+
+    Every view is evaluated: the ones `_classify` lets the voxel stage skip see nothing of the cell or
+    are non-positive over it, so they add neither a count nor a term.
+    """
+    nj, nk = shape[1], shape[2]
+    n = m.shape[0]
+    out = np.empty(voxels.shape[0], np.float32)
+    for t in range(voxels.shape[0]):
+        flat = voxels[t]
+        fi = _F(flat // (nj * nk))
+        fj = _F((flat // nk) % nj)
+        fk = _F(flat % nk)
+        psum = _ZERO
+        kc = 0
+        for v in range(n):
+            h2 = ((fi * m[v, 2, 0] + m[v, 2, 3]) + fj * m[v, 2, 1]) + fk * m[v, 2, 2]
+            if not h2 > _ZERO:
+                continue
+            u = (((fi * m[v, 0, 0] + m[v, 0, 3]) + fj * m[v, 0, 1]) + fk * m[v, 0, 2]) / h2
+            y_ = (((fi * m[v, 1, 0] + m[v, 1, 3]) + fj * m[v, 1, 1]) + fk * m[v, 1, 2]) / h2
+            hh, ww = _F(hs[v]), _F(ws[v])
+            if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
+                continue
+            x = min(max(u - _HALF, _ZERO), ww - _ONE)
+            y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
+            x0 = np.floor(x)
+            y0 = np.floor(y)
+            wx = x - x0
+            wy = y - y0
+            omx = _ONE - wx
+            omy = _ONE - wy
+            w_int = ws[v]
+            c0 = int(x0)
+            r0 = int(y0)
+            c1 = min(c0 + 1, w_int - 1)
+            r1 = min(r0 + 1, hs[v] - 1)
+            base = l_off[v] + c * hs[v] * w_int
+            l00 = logits[base + r0 * w_int + c0]
+            l01 = logits[base + r0 * w_int + c1]
+            l10 = logits[base + r1 * w_int + c0]
+            l11 = logits[base + r1 * w_int + c1]
+            s = omy * (omx * l00 + wx * l01) + wy * (omx * l10 + wx * l11)
+            if s > _ZERO:
+                psum += _HALF + _half_tanh(s)
+                kc += 1
+        out[t] = psum / _F(kc)
+    return out
+
+
 def half_tanh(s: torch.Tensor) -> torch.Tensor:
     """The compiled q(s) of a 1-D float32 CPU tensor (bit-parity tests against `problem.half_tanh`)."""
     return torch.from_numpy(_half_tanh_array(s.contiguous().numpy()))
@@ -745,8 +848,10 @@ def half_tanh(s: torch.Tensor) -> torch.Tensor:
 
 def fuse(
     problem: FusionProblem, hierarchical: bool, cell: int = CELL
-) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Per prompt: (voxels (N,) int64 sorted flat indices, values (N,) float32), CPU tensors.
+) -> list[tuple[torch.Tensor, Callable[[], torch.Tensor]]]:
+    """Per prompt: (voxels (N,) int64 sorted flat indices, a function computing their values (N,)
+    float32), CPU tensors. The values are left to the caller to compute when needed (`_values`): the
+    voxel stage then only tests the unsettled cells' voxels and lists the accepted cells' voxels.
 
     `cell` is the side of the cells of the per-voxel stage; the dense method culls cells of 2 * `cell`.
     """
@@ -760,6 +865,10 @@ def fuse(
     ws = np.array([s[1] for s in problem.sizes], dtype=np.int64)
     need = np.array(problem.need, dtype=np.int64)
     m64 = problem.m64.numpy()
+    # The logits of every view, planar (C, H, W), back to back (`_prepare` builds them so on CPU).
+    logits = problem.flat_logits
+    lengths = [c_count * h * w for h, w in problem.sizes]
+    l_off = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     # Per view and prompt: the box of positive pixels (pbox) and, for the hierarchical bounds, the
     # summed-area tables cropped to it (offsets sat_off into the flat strict / safe arrays).
     pbox = np.empty((n, c_count, 4), dtype=np.int64)
@@ -768,7 +877,7 @@ def fuse(
     base = 0
     for v in range(n):
         h, w = problem.sizes[v]
-        flat_v = problem.logits[v].numpy().reshape(-1)
+        flat_v = logits[l_off[v] : l_off[v] + lengths[v]]
         tiny = _positive_boxes(flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v])
         if hierarchical:
             strict_v, safe_v = _cropped_tables(
@@ -811,12 +920,6 @@ def fuse(
         active_ck,
         cap,
     )
-    lengths = [t.numel() for t in problem.logits]
-    if problem.flat_logits is not None:
-        logits = problem.flat_logits
-    else:
-        logits = np.concatenate([t.reshape(-1).numpy() for t in problem.logits])
-    l_off = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
     cap_by_prompt = cap.reshape(nci, c_count).T.reshape(-1)
     out_off = np.zeros(nci * c_count, dtype=np.int64)
@@ -824,15 +927,15 @@ def fuse(
     out_off[:] = starts.reshape(c_count, nci).T.reshape(-1)
     total = int(cap.sum())
     out_idx = np.empty(total, dtype=np.int64)
-    out_val = np.empty(total, dtype=np.float32)
     counts = np.zeros(nci * c_count, dtype=np.int64)
+    m32 = problem.m32.numpy()
     # Slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
     kernel = _fuse_voxels if total >= PARALLEL_MIN_VOXELS else _fuse_voxels_serial
     with nb.parallel_chunksize(1):
         kernel(
             shape,
             cell,
-            problem.m32.numpy(),
+            m32,
             logits,
             l_off,
             hs,
@@ -847,7 +950,6 @@ def fuse(
             col_ptr,
             active_ck,
             out_idx,
-            out_val,
             out_off,
             counts,
         )
@@ -855,11 +957,10 @@ def fuse(
     for c in range(c_count):
         slots = [ci * c_count + c for ci in range(nci) if counts[ci * c_count + c]]
         idx = [out_idx[out_off[q] : out_off[q] + counts[q]] for q in slots]
-        val = [out_val[out_off[q] : out_off[q] + counts[q]] for q in slots]
-        out.append(
-            (
-                torch.from_numpy(np.concatenate(idx) if idx else np.zeros(0, np.int64)),
-                torch.from_numpy(np.concatenate(val) if val else np.zeros(0, np.float32)),
-            )
-        )
+        voxels = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+
+        def values(voxels=voxels, c=c) -> torch.Tensor:
+            return torch.from_numpy(_values(voxels, shape, m32, logits, l_off, hs, ws, c_count, c))
+
+        out.append((torch.from_numpy(voxels), values))
     return out

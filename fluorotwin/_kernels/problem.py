@@ -74,9 +74,11 @@ class FusionProblem:
     device : torch.device of the logits and of the results.
     m64 : (n, 3, 4) float64, CPU: P_v @ world_from_index (voxel index -> pixel homogeneous).
     m32 : (n, 3, 4) float32, CPU: m64 rounded, the matrices of the kernels.
-    logits : list of (H_v * W_v, C) float32, contiguous, on `device` (channels last: the C prompts of one
-        pixel are adjacent, so one bilinear tap reads them together).
-    flat_logits : (sum_v H_v W_v C,) float32 numpy array holding `logits` back to back (CPU), or None.
+    logits : list of (H_v * W_v, C) float32 on `device` (one row per pixel, so one bilinear tap reads
+        the C prompts together); contiguous (channels last) except on CPU, where they are transposed
+        views of `flat_logits`.
+    flat_logits : (sum_v C H_v W_v,) float32 numpy array holding the views back to back, each planar
+        (C, H_v, W_v) (CPU), or None.
     sizes : list of (H_v, W_v).
     rule : PAPER, MEAN or VOTE.
     min_views : int.
