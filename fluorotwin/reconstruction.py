@@ -745,6 +745,17 @@ class _LazyValuesReconstruction(Reconstruction):
         object.__setattr__(self, "_values_fn", None)
         return values
 
+    def __reduce__(self) -> tuple:
+        # Pickled and copied as a plain Reconstruction with its values computed: the deferred computation
+        # is a closure over one fusion call.
+        return (_eager_reconstruction, (self.grid, self.voxels, self.values, self.prompt, self.view_ids))
+
+
+def _eager_reconstruction(
+    grid: VoxelGrid, voxels: torch.Tensor, values: torch.Tensor, prompt: str | None, view_ids: tuple
+) -> Reconstruction:
+    return Reconstruction(grid, voxels, values, prompt=prompt, view_ids=view_ids)
+
 
 # ============================================================================================ 2D fallback
 class Fallback2D:

@@ -10,7 +10,9 @@ probability within rounding of 1/2. Those ambiguous voxels are computed in float
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -579,3 +581,9 @@ def test_lazy_values_equal_eager_values():
             half = torch.arange(a.count) % 2 == 0
             assert torch.equal(a.filter(half).values, b.filter(half).values)
             assert type(a.to("cpu")) is Reconstruction
+    # Pickling or copying a result whose values are still deferred gives a plain, equal Reconstruction.
+    fresh = _backproject(logits, cams, grid, rule="vote", backend="numba")
+    assert fresh[0]._values_fn is not None
+    copied = pickle.loads(pickle.dumps(fresh[0]))
+    assert type(copied) is Reconstruction and torch.equal(copied.values, eager[0].values)
+    assert torch.equal(copy.deepcopy(fresh[1]).values, eager[1].values)

@@ -1,13 +1,15 @@
 """Fused CPU fusion backend compiled with numba (optional extra `fluorotwin[fast]`).
 
 The same two stages as `fusion_torch`, as scalar loops. `_classify` bounds blocks of BLOCK^3 cells
-first (view 0 first, so a block outside its frustum costs one test), then only the cells of blocks
-that are not settled for every prompt, re-bounding only their unsettled prompts. `_fuse_voxels` walks
-the grid in C order, one slab (cell layer along i) per task, row by row, visiting only the active cells
-of each row and only their non-rejected prompts, so the kept voxels come out sorted, straight into the
-slab's region of the output buffers: nothing of grid size is ever allocated. Every float32 operation of
-the per-voxel test is the one `problem.py` specifies (numba, like LLVM without fast-math, neither
-reorders nor fuses them).
+first (view 0 first, so a block outside its frustum costs one test), then sub-blocks of 2^3 cells of
+the blocks that are not settled for every prompt, then only the cells of unsettled sub-blocks,
+re-bounding only their unsettled prompts, with summed-area tables cropped to each prompt's box of
+positive pixels. `_fuse_voxels` walks the grid in C order, one slab (cell layer along i) per task, row
+by row, visiting only the active cells of each row: accepted prompts' voxels are listed, unsettled
+prompts' voxels tested, so the kept voxels come out sorted, straight into the slab's region of the
+output buffers: nothing of grid size is ever allocated. Their values are left to `_values`, called on
+first use (docs/method_fusion.md, "Deferred values"). Every float32 operation of the per-voxel test is
+the one `problem.py` specifies (numba, like LLVM without fast-math, neither reorders nor fuses them).
 """
 
 from __future__ import annotations
