@@ -36,12 +36,8 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Conventions: conventions.md
-  - Method:
-      - Fusion rules and evidence: method.md
-      - View selection and metrics: method_selection.md
-  - Benchmarks:
-      - Fusion: benchmarks.md
-      - DRR rendering: benchmarks_drr.md
+  - Method: method.md
+  - Benchmarks: benchmarks.md
   - Evaluation: evaluation.md
   - API reference:
       - Geometry: api/geometry.md

@@ -1,6 +1,6 @@
 """Evaluation metrics: DICE, 2D/3D centroid error, and 3D bounding-box precision and recall.
 
-Definitions (docs/method_selection.md, "Metrics"):
+Definitions (docs/method.md, "Metrics"):
 
 * ``dice(pred, target) = 2 |P ∩ T| / (|P| + |T|)``, 1 when both masks are empty.
 * ``centroid_error``: Euclidean distance between two centroids (mm in 3D world, pixels in 2D).

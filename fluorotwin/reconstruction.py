@@ -4,7 +4,7 @@
 Conventions (docs/conventions.md): world = LPS mm; pixels (u, v) = (column, row), continuous, pixel
 (r, c) covers [c, c+1) x [r, r+1); the image area is [0, W) x [0, H). A `VoxelGrid` maps voxel-centre
 indices (i, j, k) to world mm; voxel (i, j, k) covers the index cell [i ± 1/2] x [j ± 1/2] x [k ± 1/2].
-Semantics of boxes, centroids and empty results: docs/method_selection.md, "Results".
+Semantics of boxes, centroids and empty results: docs/method.md, "Results".
 """
 
 from __future__ import annotations

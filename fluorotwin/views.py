@@ -93,7 +93,7 @@ def select_views(
 ) -> list[View]:
     """Choose the views to fuse with the current one: greedy, newest first.
 
-    Algorithm (docs/method_selection.md, "View selection"):
+    Algorithm (docs/method.md, "View selection"):
 
     1. `current` is selected first, always.
     2. The other views of `history` are considered from the most recent to the oldest. A view of

@@ -8,7 +8,7 @@ positive pixels. `_fuse_voxels` walks the grid in C order, one slab (cell layer 
 by row, visiting only the active cells of each row: accepted prompts' voxels are listed, unsettled
 prompts' voxels tested, so the kept voxels come out sorted, straight into the slab's region of the
 output buffers: nothing of grid size is ever allocated. Their values are left to `_values`, called on
-first use (docs/method_fusion.md, "Deferred values"). Every float32 operation of the per-voxel test is
+first use (docs/method.md, "Deferred values"). Every float32 operation of the per-voxel test is
 the one `problem.py` specifies (numba, like LLVM without fast-math, neither reorders nor fuses them).
 """
 

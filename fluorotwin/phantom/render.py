@@ -16,7 +16,7 @@ mu in 1/mm, so the result is a dimensionless optical depth. Two samplers of that
   1 / |(M d)_dominant| mm (for a 0.7 x 0.7 x 2.5 mm CT seen AP: 0.7 mm). The slices are sampled by
   2D ``grid_sample`` with the slice index as the batch dimension, which on CPU runs 12-30x more
   samples per second than 3D ``grid_sample`` (whole DRRs: about 10x faster than "march" at half a
-  voxel; docs/benchmarks_drr.md).
+  voxel; docs/benchmarks.md).
 * ``method="march"``: midpoint-rule samples every ``step_mm`` (default half the smallest voxel size) by
   3D ``grid_sample``; slower, but the step is free. Used when ``step_mm`` is given.
 
