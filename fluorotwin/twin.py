@@ -112,8 +112,9 @@ class FusionConfig:
 
 #: The paper's reconstruction (Killeen et al., eq. 1): >= 2 positive views, all voxels, plain centroid.
 PAPER = FusionConfig("paper")
-#: The best configuration of docs/evaluation.md (the twin's default).
-BEST = FusionConfig("consensus+trim", rule="paper", component="all", weight="consensus", gamma=2.0, trim=0.05)
+#: The best configuration of docs/evaluation.md (the twin's default): the "mean" rule had the lowest mean
+#: centroid error at a box recall within 0.05 of the paper rule's (simulated segmentations, 300 subsets).
+BEST = FusionConfig("mean", rule="mean")
 #: Named configurations accepted by `DigitalTwin(rule=...)` and `fluorotwin.evaluate`.
 CONFIGS: dict[str, FusionConfig] = {c.name: c for c in (PAPER, BEST)}
 

@@ -84,7 +84,8 @@ def test_best_is_tighter_than_paper_on_exact_masks(phantom, views):
         for v in views:
             twin.add(v)
         boxes[rule] = twin.localize("liver").bbox.volume
-    assert boxes["best"] < boxes["paper"]
+    # The mean rule keeps a subset of the paper rule's voxels.
+    assert boxes["best"] <= boxes["paper"]
 
 
 def test_localize_many_equals_localize(phantom, views):
@@ -196,7 +197,7 @@ def test_postprocess_components():
 
 def test_config_validation():
     assert config_from("paper") is PAPER and config_from(BEST) is BEST
-    assert config_from("vote").rule == "vote"
+    assert config_from("mean") is BEST and config_from("vote").rule == "vote"
     with pytest.raises(ValueError, match="rule"):
         config_from("median")
     with pytest.raises(ValueError, match="quorum"):
