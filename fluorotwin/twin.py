@@ -124,11 +124,13 @@ def config_from(rule: str | FusionConfig) -> FusionConfig:
     if isinstance(rule, FusionConfig):
         return rule
     if isinstance(rule, str):
+        if rule == "best":
+            return BEST
         if rule in CONFIGS:
             return CONFIGS[rule]
-        if rule in ("mean", "vote"):
+        if rule == "vote":
             return FusionConfig(rule, rule=rule)
-    names = [*sorted(CONFIGS), "best", "mean", "vote"]
+    names = ["best", *sorted(CONFIGS), "vote"]
     raise ValueError(f"rule: expected a FusionConfig or one of {names}, got {rule!r}")
 
 
@@ -434,7 +436,7 @@ class DigitalTwin:
                 raise ValueError(f"{name}: expected a positive length in mm, got {value!r}")
         self.segmenter = segmenter
         self.grid = grid
-        self.config = BEST if rule == "best" else config_from(rule)
+        self.config = config_from(rule)
         self.min_separation, self.dedupe, self.max_views = min_separation, dedupe, max_views
         self.cache_size = cache_size
         self.spacing_mm, self.depth_mm, self.sid = float(spacing_mm), float(depth_mm), float(sid)

@@ -198,6 +198,7 @@ def test_postprocess_components():
 def test_config_validation():
     assert config_from("paper") is PAPER and config_from(BEST) is BEST
     assert config_from("mean") is BEST and config_from("vote").rule == "vote"
+    assert config_from("best") is BEST
     with pytest.raises(ValueError, match="rule"):
         config_from("median")
     with pytest.raises(ValueError, match="quorum"):
