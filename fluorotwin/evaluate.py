@@ -626,7 +626,11 @@ class ProtocolResult:
         return out
 
     def summary(self, config: str | FusionConfig = "paper", *, common: Sequence[str] | None = None) -> dict:
-        """Average over prompts of the per-prompt means (as the paper's "Avg." row), and their std."""
+        """Average over prompts of the per-prompt means (as the paper's "Avg." row), and their std.
+
+        "empty" is likewise the mean over prompts of each prompt's empty fraction, not the fraction pooled
+        over evaluations: a prompt evaluated a dozen times weighs as much as one evaluated hundreds of times.
+        """
         rows = self.table(config, common=common)
         out = {}
         for name in _METRICS:

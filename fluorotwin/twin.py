@@ -442,7 +442,7 @@ class DigitalTwin:
         self.spacing_mm, self.depth_mm, self.sid = float(spacing_mm), float(depth_mm), float(sid)
         self.device = device
         self.history: list[View] = []
-        self._cache: OrderedDict[tuple, torch.Tensor] = OrderedDict()
+        self._cache: OrderedDict[tuple, tuple[View | None, torch.Tensor]] = OrderedDict()
 
     def __repr__(self) -> str:
         return f"DigitalTwin({len(self.history)} views, config={self.config.name!r})"
@@ -472,13 +472,16 @@ class DigitalTwin:
         if missing:
             out = validate_logits(self.segmenter(view, missing), view, missing,
                                   name=f"{self.segmenter!r} output")
+            # A view without a view_id is keyed by id(view); the entry keeps the view alive so that its id
+            # cannot be reused by another view (which would otherwise be served this view's logits).
+            owner = view if view.view_id is None else None
             for p, lg in zip(missing, out):
-                self._cache[(key, p)] = lg
+                self._cache[(key, p)] = (owner, lg)
                 self._cache.move_to_end((key, p))
         maps = []
         for p in prompts:
             self._cache.move_to_end((key, p))
-            maps.append(self._cache[(key, p)])
+            maps.append(self._cache[(key, p)][1])
         result = torch.stack(maps)
         while len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
@@ -648,7 +651,9 @@ class DigitalTwin:
 
         Returns
         -------
-        CArmPose with its isocentre at the structure's centroid. In 2D mode the depth is unknown: the
+        CArmPose whose image centre (W/2, H/2) shows the structure's centroid: its isocentre is the
+        centroid, or, with a slid detector (`detector_offset`), the centroid translated so that the ray
+        through the image centre meets it at the same depth. In 2D mode the depth is unknown: the
         isocentre moves only parallel to the current detector (the paper's translation of the imaging
         centre), to where the 2D centroid's ray meets the plane of the current isocentre.
 
@@ -681,7 +686,21 @@ class DigitalTwin:
                 alpha, beta = angles_from_direction(current.camera.principal_axis)
         else:
             alpha, beta = _PRESET_ANGLES[orientation]
-        return base.replace(alpha=alpha, beta=beta, isocenter=tuple(float(x) for x in target))
+        target = torch.as_tensor(target, dtype=torch.float64).cpu()
+        pose = base.replace(alpha=alpha, beta=beta, isocenter=tuple(float(x) for x in target))
+        keep_isocenter = prompt.strip().lower() == "current"
+        if not keep_isocenter and any(float(x) != 0.0 for x in base.detector_offset):
+            # A slid detector puts the isocentre at the principal point, not the image centre: translate
+            # the whole C-arm (source and detector move rigidly with the isocentre) by the offset, at the
+            # target's depth, between the target and the image centre's ray.
+            cam = pose.camera(dtype=torch.float64)
+            h, w = cam.image_size
+            origin, direction = cam.rays(torch.tensor([[w / 2.0, h / 2.0]], dtype=torch.float64))
+            axis = cam.principal_axis
+            t = float(axis @ (target - cam.center)) / float(direction[0] @ axis)
+            centre_point = origin[0] + t * direction[0]
+            pose = pose.replace(isocenter=tuple(float(x) for x in 2 * target - centre_point))
+        return pose
 
 
 def _rescale(rect: Rect, src: Camera, dst: Camera) -> Rect:

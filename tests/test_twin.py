@@ -17,6 +17,7 @@ from fluorotwin.twin import (
     triangulate,
     weighted_box,
 )
+from fluorotwin.views import View
 from tests.segment.spheres import SPHERES, GridSpheres, make_views
 
 L4 = np.array(SPHERES["vertebrae_L4"][0])
@@ -116,6 +117,21 @@ def test_segmentation_cache_one_call_per_view_and_bounded(phantom, views):
     assert len(twin._cache) == 10 and ("v4", "lower lumbar vertebrae") in twin._cache
 
 
+def test_cache_of_views_without_id_is_not_served_to_a_later_view(phantom, views):
+    # Unnamed views are keyed by object identity: a freed view's id can be reused by the next one, which
+    # must still get its own segmentation (the exact oracle's, from its own camera).
+    oracle = OracleSegmenter(phantom)
+    twin = DigitalTwin(oracle)
+
+    def unnamed(i):
+        return View(None, views[i].camera, pose=views[i].pose)
+
+    twin.segment(unnamed(0), ["L4"])
+    got = twin.segment(unnamed(3), ["L4"])
+    assert torch.equal(got, oracle(views[3], ["L4"]))
+    assert not torch.equal(got, oracle(views[0], ["L4"]))
+
+
 def test_collimation_and_viewfinder_in_3d(phantom, views):
     twin = DigitalTwin(OracleSegmenter(phantom), grid=phantom.grid)
     for v in views:
@@ -135,6 +151,25 @@ def test_collimation_and_viewfinder_in_3d(phantom, views):
     assert torch.allclose(uv, lateral.camera().image_center.to(uv), atol=1e-6)
     with pytest.raises(ValueError, match="orientation"):
         twin.viewfinder("L4", "oblique")
+
+
+def test_viewfinder_centres_the_anatomy_with_a_slid_detector(phantom, views):
+    # A detector slid by (40, -25) mm moves the principal point off the image centre: a pose whose
+    # isocentre is the centroid would show it 40 / 25 mm-worth of pixels off-centre.
+    slid = [View(None, v.pose.replace(detector_offset=(40.0, -25.0)).camera(), view_id=v.view_id,
+                 pose=v.pose.replace(detector_offset=(40.0, -25.0))) for v in views]
+    twin = DigitalTwin(OracleSegmenter(phantom), grid=phantom.grid)
+    for v in slid:
+        twin.add(v)
+    centroid = twin.localize("L4").centroid
+    h, w = slid[0].camera.image_size
+    for orientation in ("ap", "lateral", "current"):
+        pose = twin.viewfinder("L4", orientation)
+        assert pose.detector_offset == (40.0, -25.0)
+        uv, _ = pose.camera().project(centroid[None])
+        assert torch.allclose(uv[0], torch.tensor([w / 2, h / 2], dtype=uv.dtype), atol=1e-6), orientation
+    # "current" keeps the current isocentre as it is.
+    assert twin.viewfinder("current", "ap").isocenter == slid[-1].pose.isocenter
 
 
 def test_default_grid_is_isocentric_3mm_and_within_the_common_fov(phantom, views):
