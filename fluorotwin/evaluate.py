@@ -9,17 +9,20 @@ fusion configuration it reports the 3D centroid error and the 3D box precision a
 box-to-box and voxel-wise (`fluorotwin.metrics`), with the ground truth restricted to the voxels the
 current image sees; and the single-image DICE and 2D centroid error (Table 1).
 
-Speed (why the fusion here is not a loop over `backproject`)
------------------------------------------------------------
-Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 128² by default). Per
-primary view, the grid voxels it sees are projected into every view once, and whether each prompt's
-bilinearly sampled logit is positive there (`align_corners=False`, edge pixels replicated: the convention
-of `backproject`) is packed into one 64-bit word per voxel; a bilinear cell whose four pixels agree
-settles the sign without interpolating. A subset is then a few bitwise operations over its views'
-words ("positive in >= 2 views"), and only the surviving (voxel, prompt) pairs are sampled again when a
-rule needs probabilities. Every configuration is evaluated on the same numbers; the voxel masks equal
-`backproject`'s voxel for voxel (tested). Box quantiles use per-axis weighted histograms of voxel
-indices, and voxel-wise box counts use summed-volume tables of the ground truth.
+Speed
+-----
+Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 128² by default), and the
+evaluation measures the twin itself: per subset, one `backproject` call per distinct voxel rule (rule,
+quorum, min_views) among the configs fuses all the prompts evaluated on that primary view (the compiled
+numba backend when installed settles whole cells of the grid at once and defers the voxel values until a
+config reads them), and `twin.postprocess`, the code `DigitalTwin` runs, makes each config's centroid and
+box. Per primary view, the ground truth is restricted to the primary view once per prompt (only its voxels
+are projected), voxel-wise box counts read a summed-volume table of those voxels (8 look-ups per box), and
+each view's float16 logits become float32 tensors once. Workers run torch and numba single-threaded, one
+process per core. On the 2-core development machine one primary view of a 3 mm torso phantom (43
+subsets, 20 prompts evaluated, `PAPER` and `BEST`) takes about 12-14 s on one core, and the full
+protocol for that phantom (46 views, 2000 subsets, 31 prompts, both configs, 2 workers) took 8.5 min
+under a load average of about 3 (`benchmarks/bench_eval.py --configs paper+best`).
 
 Parallelism and determinism
 ---------------------------
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -43,13 +47,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy import ndimage
 
+from .backproject import backproject, numba_available
 from .geometry.camera import Camera
 from .grid import VoxelGrid
 from .segment.oracle import Calibration, OracleSegmenter, calibrate, dice_2d
 from .segment.protocol import check_prompts
-from .twin import PAPER, FusionConfig, triangulate
+from .twin import PAPER, Estimate, FusionConfig, postprocess
 from .views import View
 
 _REFERENCE = os.path.join(os.path.dirname(__file__), "data")
@@ -197,9 +201,6 @@ def build_scene(
     `phantom.mask(prompt)` must be a bool volume on `phantom.grid` (the evaluation grid).
     """
     prompts = check_prompts(prompts)
-    if len(prompts) > 64:
-        raise ValueError(f"prompts: a scene packs positives of up to 64 prompts in one word, "
-                         f"got {len(prompts)}")
     grid = phantom.grid
     _axis_aligned(grid)
     maps, cameras = [], []
@@ -254,81 +255,40 @@ def draw_subsets(
 
 
 # ============================================================================================ per primary
-@dataclass
-class _Cached:
-    positive: np.ndarray  # (N,) uint64: bit p set where prompt p's bilinear logit > 0 (and the view sees it)
-    seen: np.ndarray  # (N,) bool
+@dataclass(frozen=True)
+class _Truth:
+    """One prompt's ground truth restricted to the voxels the primary view sees."""
+
+    centroid: np.ndarray  # (3,) mm, world: the mean of its voxel centres (`metrics.mask_centroid`)
+    lo: np.ndarray  # (3,) mm, world: its bounding box over voxel faces (`Reconstruction.bbox`)
+    hi: np.ndarray
+    count: int  # voxels
+    table_origin: np.ndarray  # (3,) int: voxel index of the summed-volume table's first cell
+    table: np.ndarray  # zero-padded 3D cumulative counts of its voxels (`_summed_volume`)
 
 
-def _bilinear(maps: np.ndarray, channel: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear samples of maps[channel] (C, h, w) at pixels (u, v), align_corners=False, edges replicated."""
-    _, h, w = maps.shape
-    x = np.clip(u - 0.5, 0, w - 1)
-    y = np.clip(v - 0.5, 0, h - 1)
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
-    x1 = np.minimum(x0 + 1, w - 1)
-    y1 = np.minimum(y0 + 1, h - 1)
-    fx, fy = x - x0, y - y0
-    m = maps.astype(np.float32, copy=False)
-    return ((1 - fy) * ((1 - fx) * m[channel, y0, x0] + fx * m[channel, y0, x1])
-            + fy * ((1 - fx) * m[channel, y1, x0] + fx * m[channel, y1, x1]))
-
-
-class _ViewBits:
-    """Per view: positive-pixel bits of all prompts, and their AND / OR over each bilinear 2x2 cell."""
-
-    def __init__(self, logits: np.ndarray) -> None:
-        n, h, w = logits.shape
-        bits = np.zeros((h, w), dtype=np.uint64)
-        for p in range(n):
-            bits |= (logits[p] > 0).astype(np.uint64) << np.uint64(p)
-        right = np.concatenate([bits[:, 1:], bits[:, -1:]], 1)
-        down = np.concatenate([bits[1:], bits[-1:]], 0)
-        diag = np.concatenate([right[1:], right[-1:]], 0)
-        self.all = bits & right & down & diag
-        self.any = bits | right | down | diag
-
-
-def _project(cam: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2) pixels (0 where behind the source) and (N,) seen, of world points (N, 3) mm.
-
-    The same arithmetic as `Camera.project` / `Camera.contains` in float64 numpy (the hot path of the
-    evaluation projects every candidate voxel into every view).
-    """
-    p = cam.projection_matrix.numpy()
-    q = points @ p[:, :3].T + p[:, 3]
-    depth = q[:, 2]
-    front = depth > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.where(front[:, None], q[:, :2] / depth[:, None], 0.0)
-    h, w = cam.image_size
-    seen = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    return uv, seen
-
-
-def _sample_view(scene: Scene, j: int, points: np.ndarray, bits: _ViewBits) -> _Cached:
-    cam = scene.cameras[j]
-    h, w = cam.image_size
-    uv, seen = _project(cam, points)
-    x0 = np.floor(np.clip(uv[:, 0] - 0.5, 0, w - 1)).astype(np.int64)
-    y0 = np.floor(np.clip(uv[:, 1] - 0.5, 0, h - 1)).astype(np.int64)
-    sure = bits.all[y0, x0]
-    unsure = bits.any[y0, x0] & ~sure
-    # Where the four pixels of a bilinear cell agree the sample's sign is theirs (a convex combination);
-    # only cells that straddle a boundary are interpolated.
-    rows = np.flatnonzero(unsure & np.where(seen, np.uint64(0xFFFFFFFFFFFFFFFF), np.uint64(0)))
-    positive = sure.copy()
-    if rows.size:
-        n_prompts = scene.logits.shape[1]
-        for p in range(n_prompts):
-            bit = np.uint64(1) << np.uint64(p)
-            r = rows[(unsure[rows] & bit) != 0]
-            if r.size:
-                value = _bilinear(scene.logits[j], np.full(r.size, p), uv[r, 0], uv[r, 1])
-                positive[r] = np.where(value > 0, positive[r] | bit, positive[r] & ~bit)
-    positive[~seen] = 0
-    return _Cached(positive, seen)
+def _truths(scene: Scene, primary: int, spacing: np.ndarray, min_voxels: int) -> list[_Truth | None]:
+    """Per prompt, its ground truth seen by the primary view (`metrics.restrict_to_view`); None when that
+    has fewer than `min_voxels` (and at least 1) voxels: the prompt is not evaluated there."""
+    grid = scene.grid
+    camera = scene.cameras[primary]
+    half = spacing / 2
+    out: list[_Truth | None] = []
+    for p in range(len(scene.prompts)):
+        ijk = np.stack(np.unravel_index(np.flatnonzero(scene.gt_mask(p)), grid.shape), 1)
+        if ijk.shape[0]:
+            # Only the ground-truth voxels are projected, with Camera.project / contains as the metrics do.
+            uv, _ = camera.project(grid.index_to_world(torch.from_numpy(ijk).to(torch.float64)))
+            ijk = ijk[camera.contains(uv).numpy()]
+        if ijk.shape[0] < max(1, min_voxels):
+            out.append(None)
+            continue
+        centroid = grid.index_to_world(torch.from_numpy(ijk.mean(0))).numpy()
+        lo = grid.index_to_world(torch.from_numpy(ijk.min(0)).to(torch.float64)).numpy() - half
+        hi = grid.index_to_world(torch.from_numpy(ijk.max(0)).to(torch.float64)).numpy() + half
+        origin, table = _summed_volume(ijk)
+        out.append(_Truth(centroid, lo, hi, int(ijk.shape[0]), origin, table))
+    return out
 
 
 def _summed_volume(ijk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -354,210 +314,101 @@ def _count_in(lo_origin: np.ndarray, table: np.ndarray, a: np.ndarray, b: np.nda
                + t[a[0], a[1], b[2]] + t[a[0], b[1], a[2]] + t[b[0], a[1], a[2]] - t[a[0], a[1], a[2]])
 
 
-def _box_quantile_bins(hist: np.ndarray, trim: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Per row of weighted histograms (P, S): first and last bin of the (trim, 1 - trim) range."""
-    total = hist.sum(1, keepdims=True)
-    cum = np.cumsum(hist, 1) / np.where(total > 0, total, 1.0)
-    if trim is None or trim == 0:
-        nz = hist > 0
-        return nz.argmax(1), hist.shape[1] - 1 - nz[:, ::-1].argmax(1)
-    lo = (cum >= trim).argmax(1)
-    hi = (cum >= 1 - trim).argmax(1)
-    return lo, hi
-
-
-def _labels_of(ijk: np.ndarray) -> np.ndarray:
-    """26-connected component label (1..n) of each voxel index (M, 3)."""
-    lo = ijk.min(0)
-    vol = np.zeros(ijk.max(0) - lo + 1, dtype=bool)
-    rel = tuple((ijk - lo).T)
-    vol[rel] = True
-    labels, _ = ndimage.label(vol, structure=np.ones((3, 3, 3), dtype=bool))
-    return labels[rel]
+def _scores(estimate: Estimate, truth: _Truth, origin: np.ndarray, spacing: np.ndarray,
+            shape: tuple[int, int, int]) -> np.ndarray:
+    """(5,) the metrics of one non-empty estimate (`_METRICS`), as `fluorotwin.metrics` defines them."""
+    lo = estimate.bbox.lo.numpy()
+    hi = estimate.bbox.hi.numpy()
+    error = float(np.linalg.norm(estimate.centroid.numpy() - truth.centroid))
+    # Box-to-box, in mm^3 (metrics "box"): the box against the ground truth's face box.
+    overlap = float(np.prod(np.clip(np.minimum(hi, truth.hi) - np.maximum(lo, truth.lo), 0.0, None)))
+    box_volume = float(np.prod(hi - lo))
+    truth_volume = float(np.prod(truth.hi - truth.lo))
+    # Voxel-wise (metrics "voxel"): the voxels whose centres lie in the closed box. The twin's boxes span
+    # whole voxels (centres +- half a voxel), so the faces sit half a voxel outside the first and last
+    # centres; rounding finds those indices whatever the float noise of the faces.
+    first = np.clip(np.rint((lo - origin) / spacing + 0.5).astype(np.int64), 0, np.array(shape) - 1)
+    last = np.clip(np.rint((hi - origin) / spacing - 0.5).astype(np.int64), 0, np.array(shape) - 1)
+    in_box = int(np.prod(np.clip(last - first + 1, 0, None)))
+    hits = _count_in(truth.table_origin, truth.table, first, last)
+    return np.array([error, overlap / box_volume, overlap / truth_volume, hits / in_box, hits / truth.count])
 
 
 def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ...]],
                      configs: Sequence[FusionConfig], *, min_gt_voxels: int = 10) -> dict[str, np.ndarray]:
-    """Evaluate every configuration on the subsets of one primary view.
+    """Evaluate every configuration on the subsets of one primary view, with the twin's own fusion.
+
+    Per subset, one `backproject` call per distinct voxel rule (rule, quorum, min_views) among `configs`
+    fuses every evaluated prompt; `twin.postprocess` (the code `DigitalTwin` runs) turns each prompt's
+    reconstruction into a centroid and a box per config; these are scored as `fluorotwin.metrics` does,
+    against the ground truth restricted to the voxels the primary view sees.
+
+    Parameters
+    ----------
+    scene : Scene
+    primary : int
+        Index of the primary (current) view in the scene.
+    subsets : sequence of tuples of view indices
+        Each starts with `primary` (`draw_subsets`).
+    configs : sequence of FusionConfig
+    min_gt_voxels : int
+        A prompt is evaluated when its ground truth has at least this many voxels in the primary view.
 
     Returns
     -------
     dict with
         "metrics": (S, P, C, 5) float64 — centroid error (mm), box-to-box precision, recall, voxel-wise
         precision, recall; NaN where the reconstruction is empty or the prompt is not evaluated;
-        "evaluated": (P,) bool — the ground truth has >= `min_gt_voxels` voxels in the primary view;
-        "empty": (S, P, C) bool; "n_views": (S,) int.
+        "evaluated": (P,) bool — the ground truth has >= `min_gt_voxels` (and >= 1) voxels in the
+        primary view;
+        "empty": (S, P, C) bool — evaluated, but nothing was reconstructed (fewer views than the
+        config's `min_views` included); "n_views": (S,) int.
     """
+    for subset in subsets:
+        if not subset or subset[0] != primary:
+            raise ValueError(f"subsets: expected tuples of view indices starting with primary = {primary}, "
+                             f"got {subset!r}")
     grid = scene.grid
     shape = grid.shape
     origin, spacing = _axis_aligned(grid)
-    axes = [origin[d] + spacing[d] * np.arange(shape[d]) for d in range(3)]
-    # Candidate voxels: those the primary view sees (the paper's FOV condition on view 0).
-    centers = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    candidates = np.flatnonzero(_project(scene.cameras[primary], centers)[1])
-    del centers
-    ijk = np.stack(np.unravel_index(candidates, shape), 1)
-    points = origin + spacing * ijk
+    truths = _truths(scene, primary, spacing, min_gt_voxels)
+    evaluated = np.array([t is not None for t in truths], dtype=bool)
+    rows = np.flatnonzero(evaluated)
     n_prompts, n_cfg = len(scene.prompts), len(configs)
-    half = spacing / 2
-
-    # Ground truth restricted to the primary view.
-    gt_centroid = np.full((n_prompts, 3), np.nan)
-    gt_lo = np.zeros((n_prompts, 3), dtype=np.int64)
-    gt_hi = np.zeros((n_prompts, 3), dtype=np.int64)
-    gt_count = np.zeros(n_prompts, dtype=np.int64)
-    tables: list[tuple[np.ndarray, np.ndarray] | None] = []
-    is_candidate = np.zeros(grid.num_voxels, dtype=bool)
-    is_candidate[candidates] = True
-    for p in range(n_prompts):
-        gt_voxels = np.flatnonzero(scene.gt_mask(p))
-        inside = np.zeros(len(candidates), dtype=bool)
-        inside[np.searchsorted(candidates, gt_voxels[is_candidate[gt_voxels]])] = True
-        gt_count[p] = int(inside.sum())
-        if gt_count[p] == 0:
-            tables.append(None)
-            continue
-        sel = ijk[inside]
-        gt_centroid[p] = points[inside].mean(0)
-        gt_lo[p], gt_hi[p] = sel.min(0), sel.max(0)
-        tables.append(_summed_volume(sel))
-    evaluated = gt_count >= min_gt_voxels
-    gt_volume = np.prod((gt_hi - gt_lo + 1) * spacing, axis=1)
-
-    cache: dict[int, _Cached] = {}
-    view_bits: dict[int, _ViewBits] = {}
     metrics = np.full((len(subsets), n_prompts, n_cfg, len(_METRICS)), np.nan)
     empty = np.zeros((len(subsets), n_prompts, n_cfg), dtype=bool)
-    n_views = np.zeros(len(subsets), dtype=np.int64)
-    if any(c.min_views < 2 for c in configs):
-        raise ValueError("configs: the evaluation's fused pass needs min_views >= 2 for every config")
-    wanted = np.uint64(0)
-    for p in np.flatnonzero(evaluated):
-        wanted |= np.uint64(1) << np.uint64(p)
-    bit_index = np.arange(64, dtype=np.uint64)
-    needs_prob = any(c.rule == "mean" or c.weight == "score" for c in configs)
+    n_views = np.array([len(s) for s in subsets], dtype=np.int64)
+    # Configs that differ only in their post-processing share one fused pass. The quorum matters to "vote"
+    # alone.
+    passes: dict[tuple[str, float, int], list[int]] = {}
+    for c, cfg in enumerate(configs):
+        passes.setdefault((cfg.rule, cfg.quorum if cfg.rule == "vote" else 0.5, cfg.min_views), []).append(c)
+    # Each view's logits of the evaluated prompts, as float32 tensors, converted once per primary.
+    logits_of: dict[int, torch.Tensor] = {}
     for s, subset in enumerate(subsets):
-        n_views[s] = len(subset)
+        if not rows.size:
+            break
         for j in subset:
-            if j not in cache:
-                if j not in view_bits:
-                    view_bits[j] = _ViewBits(scene.logits[j])
-                cache[j] = _sample_view(scene, j, points, view_bits[j])
-        views = [cache[j] for j in subset]
-        once = np.zeros(len(candidates), dtype=np.uint64)
-        twice = np.zeros(len(candidates), dtype=np.uint64)
-        for v in views:
-            twice |= once & v.positive
-            once |= v.positive
-        twice &= wanted
-        voxels = np.flatnonzero(twice)
-        flags = ((twice[voxels, None] >> bit_index[None, :]) & np.uint64(1)).astype(bool)
-        row, ep = np.nonzero(flags[:, :n_prompts])
-        en = voxels[row]
-        positive = np.stack([((v.positive[en] >> ep.astype(np.uint64)) & np.uint64(1)).astype(bool)
-                             for v in views])
-        seen = np.stack([v.seen[en] for v in views])
-        k = positive.sum(0)
-        m = seen.sum(0)
-        # Every positive view has p > 1/2, so the paper's mean over positive views is >= 1/2 (DESIGN.md).
-        mean_positive = mean_all = np.zeros(en.size)
-        if needs_prob and en.size:
-            prob = np.zeros((len(subset), en.size))
-            for n, j in enumerate(subset):
-                uv, _ = _project(scene.cameras[j], points[en])
-                value = _bilinear(scene.logits[j], ep, uv[:, 0], uv[:, 1])
-                prob[n] = np.where(seen[n], 1.0 / (1.0 + np.exp(-value.astype(np.float64))), 0.0)
-            mean_positive = (prob * positive).sum(0) / np.maximum(k, 1)
-            mean_all = prob.sum(0) / np.maximum(m, 1)
-        labels_cache: dict[tuple, np.ndarray] = {}
-        for c, cfg in enumerate(configs):
-            keep = k >= cfg.min_views
-            if cfg.rule == "mean":
-                keep &= mean_all >= 0.5
-            elif cfg.rule == "vote":
-                keep &= k >= cfg.quorum * m - 1e-9
-            if cfg.weight == "consensus":
-                weight = (k / np.maximum(m, 1)) ** cfg.gamma
-            elif cfg.weight == "score":
-                weight = mean_positive
-            else:
-                weight = np.ones(k.shape)
-            weight = np.where(keep, weight, 0.0)
-            if cfg.component != "all":
-                weight = _select_component(cfg, ep, en, ijk, weight, positive, labels_cache)
-            total = np.bincount(ep, weight, minlength=n_prompts)
-            has = total > 0
-            centroid = np.stack([np.bincount(ep, weight * points[en, d], minlength=n_prompts)
-                                 for d in range(3)], 1) / np.where(has, total, 1.0)[:, None]
-            if cfg.centroid == "triangulate":
-                centroid = _triangulated(scene, subset, centroid, has, cfg.reject_mm)
-            lo = np.zeros((n_prompts, 3), dtype=np.int64)
-            hi = np.zeros((n_prompts, 3), dtype=np.int64)
-            for d in range(3):
-                hist = np.bincount(ep * shape[d] + ijk[en, d], weight,
-                                   minlength=n_prompts * shape[d]).reshape(n_prompts, shape[d])
-                lo[:, d], hi[:, d] = _box_quantile_bins(hist, cfg.trim)
-            for p in np.flatnonzero(evaluated):
-                if not has[p]:
-                    empty[s, p, c] = True
-                    continue
-                metrics[s, p, c] = _box_metrics(centroid[p], lo[p], hi[p], gt_centroid[p], gt_lo[p], gt_hi[p],
-                                                gt_volume[p], gt_count[p], tables[p], spacing, half, origin)
+            if j not in logits_of:
+                logits_of[j] = torch.from_numpy(scene.logits[j, rows].astype(np.float32))
+        logits = [logits_of[j] for j in subset]
+        cameras = [scene.cameras[j] for j in subset]
+        for (rule, quorum, min_views), members in passes.items():
+            if len(subset) < min_views:
+                empty[s, rows[:, None], members] = True
+                continue
+            recs = backproject(logits, cameras, grid, min_views=min_views, rule=rule, quorum=quorum)
+            for e, (p, rec) in enumerate(zip(rows, recs)):
+                for c in members:
+                    cfg = configs[c]
+                    # The views' logits are sampled again only by the configs that need it.
+                    views = [lg[e] for lg in logits] if cfg.needs_view_statistics else []
+                    estimate = postprocess(rec, cfg, views, cameras if views else [])
+                    if estimate.centroid is None:
+                        empty[s, p, c] = True
+                    else:
+                        metrics[s, p, c] = _scores(estimate, truths[p], origin, spacing, shape)
     return {"metrics": metrics, "evaluated": evaluated, "empty": empty, "n_views": n_views}
-
-
-def _select_component(cfg: FusionConfig, ep: np.ndarray, en: np.ndarray, ijk: np.ndarray, weight: np.ndarray,
-                      positive: np.ndarray, labels_cache: dict) -> np.ndarray:
-    out = weight.copy()
-    for p in np.unique(ep[weight > 0]):
-        rows = np.flatnonzero((ep == p) & (weight > 0))
-        key = (cfg.rule, cfg.quorum, cfg.min_views, int(p))
-        if key not in labels_cache:
-            labels_cache[key] = _labels_of(ijk[en[rows]])
-        labels = labels_cache[key]
-        n = int(labels.max())
-        if n <= 1:
-            continue
-        sizes = np.bincount(labels, minlength=n + 1)
-        if cfg.component == "largest":
-            best = int(np.argmax(sizes[1:])) + 1
-        else:
-            support = np.stack([np.bincount(labels, positive[v, rows], minlength=n + 1)
-                                for v in range(positive.shape[0])]) / np.maximum(sizes, 1)
-            score = support.mean(0) * np.log1p(sizes)
-            score[0] = -1
-            best = int(np.argmax(score))
-        out[rows[labels != best]] = 0.0
-    return out
-
-
-def _triangulated(scene: Scene, subset: tuple[int, ...], fallback: np.ndarray, has: np.ndarray,
-                  reject_mm: float) -> np.ndarray:
-    out = fallback.copy()
-    for p in np.flatnonzero(has):
-        origins, dirs = [], []
-        for j in subset:
-            uv = scene.centroids_2d[j, p]
-            if np.isfinite(uv).all():
-                o, d = scene.cameras[j].rays(torch.from_numpy(uv))
-                origins.append(o.numpy())
-                dirs.append(d.numpy())
-        if len(origins) >= 2:
-            point = triangulate(np.stack(origins), np.stack(dirs), reject_mm=reject_mm)
-            if point is not None:
-                out[p] = point
-    return out
-
-
-def _box_metrics(centroid, lo, hi, g, glo, ghi, gvol, gcount, table, spacing, half, origin) -> np.ndarray:
-    err = float(np.linalg.norm(centroid - g))
-    inter = np.clip(np.minimum(hi, ghi) - np.maximum(lo, glo) + 1, 0, None)
-    # Box-to-box: world boxes of voxel faces; the two grids coincide so face boxes intersect in whole voxels.
-    box_volume = float(np.prod((hi - lo + 1) * spacing))
-    inter_volume = float(np.prod(inter * spacing))
-    voxels_in_box = int(np.prod(hi - lo + 1))
-    hit = _count_in(table[0], table[1], lo, hi)
-    return np.array([err, inter_volume / box_volume, inter_volume / gvol, hit / voxels_in_box, hit / gcount])
 
 
 # ============================================================================================ results
@@ -678,8 +529,38 @@ def _task(scene: Scene, primary: int, subsets: list[tuple[int, ...]], configs: t
 
 
 def _single_threaded_worker() -> None:
-    # Two processes on two cores: torch's own thread pool would oversubscribe them.
+    # One process per core: torch's and numba's thread pools would oversubscribe the cores (with numba's
+    # two threads in each of two workers on two cores, a primary view took 5x longer). numba's default
+    # OpenMP layer is avoided: starting it resets OpenMP's thread count behind torch's back (torch would run
+    # two threads), and OpenMP teams deadlock in a worker forked from a process whose OpenMP threads ran
+    # (torch's, e.g. during calibration). numba's own thread pool ("workqueue") touches no OpenMP state.
+    if numba_available():
+        import numba
+
+        numba.config.THREADING_LAYER = "workqueue"  # read when numba starts its threads
+        numba.set_num_threads(1)
     torch.set_num_threads(1)
+
+
+def _numba_threads_started() -> bool:
+    """True when this process has started numba's thread pool (run a parallel numba kernel)."""
+    numba = sys.modules.get("numba")
+    if numba is None:
+        return False
+    try:
+        numba.threading_layer()
+    except ValueError:  # no parallel numba code has run in this process yet
+        return False
+    return True
+
+
+def _process_pool(workers: int) -> ProcessPoolExecutor:
+    # numba's thread pools are not fork-safe: with its GNU OpenMP layer a worker forked from a process that
+    # has run numba's parallel kernels (e.g. a `backproject` before the protocol) aborts at once. Such a
+    # caller gets workers from a fork server, started clean (it imports the caller's main module, so
+    # scripts need the __main__ guard).
+    context = multiprocessing.get_context("forkserver") if _numba_threads_started() else None
+    return ProcessPoolExecutor(max_workers=workers, initializer=_single_threaded_worker, mp_context=context)
 
 
 def _progress(progress: bool | Callable[[int, int], None], total: int):
@@ -831,7 +712,7 @@ def paper_protocol(
 
     own = executor is None
     workers = max_workers or os.cpu_count() or 1
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_single_threaded_worker) if own else executor
+    pool = _process_pool(workers) if own else executor
     report = _progress(progress, len(jobs))
     results: list[dict | None] = [None] * len(jobs)
     try:

@@ -1,4 +1,4 @@
-"""The evaluation's fast fusion against a plain reference, and the protocol's determinism and executors."""
+"""The evaluation's scores against plain references and `fluorotwin.metrics`; determinism and executors."""
 
 from concurrent.futures import ThreadPoolExecutor
 
@@ -17,6 +17,9 @@ from tests.segment.spheres import GridSpheres, make_views
 PROMPTS = ["liver", "lower lumbar vertebrae", "L4"]
 CONFIGS = (PAPER, FusionConfig("mean", rule="mean"), FusionConfig("vote1", rule="vote", quorum=1.0),
            FusionConfig("cons", weight="consensus", gamma=2.0, trim=0.1))
+ALL_CONFIGS = (*CONFIGS, FusionConfig("largest", component="largest", weight="score"),
+               FusionConfig("consistent", rule="vote", quorum=0.6, component="consistent", trim=0.05),
+               FusionConfig("tri", rule="mean", centroid="triangulate", reject_mm=10.0))
 
 
 @pytest.fixture(scope="module")
@@ -89,12 +92,22 @@ def test_draw_subsets_counts_uniqueness_and_determinism():
         draw_subsets(3, n_range=(2, 5))
 
 
+REFERENCE_SUBSETS = [(1, 4, 6), (1, 0, 2, 5, 7)]
+
+
+@pytest.fixture(scope="module")
+def primary1(setup):
+    return evaluate_primary(setup[3], 1, REFERENCE_SUBSETS, CONFIGS, min_gt_voxels=1)
+
+
 @pytest.mark.parametrize(("c", "rule", "quorum"), [(0, "paper", 0.5), (1, "mean", 0.5), (2, "vote", 1.0)])
-def test_fast_fusion_matches_a_plain_reference(setup, truths, c, rule, quorum):
+def test_metrics_equal_those_of_a_plain_reference_fusion(setup, truths, primary1, c, rule, quorum):
+    # The plain rules' reconstructions, written out voxel by voxel, scored by `fluorotwin.metrics`.
     _, _, _, scene = setup
-    subsets = [(1, 4, 6), (1, 0, 2, 5, 7)]
-    out = evaluate_primary(scene, 1, subsets, CONFIGS, min_gt_voxels=1)
+    subsets = REFERENCE_SUBSETS
+    out = primary1
     cam0 = scene.cameras[1]
+    checked = 0
     for s, subset in enumerate(subsets):
         for p, gt in enumerate(truths):
             mask = reference_mask(scene, subset, p, rule, quorum)
@@ -107,34 +120,79 @@ def test_fast_fusion_matches_a_plain_reference(setup, truths, c, rule, quorum):
             box = metrics.bbox_precision_recall(rec.bbox, gt, scene.grid, definition="box", camera=cam0)
             vox = metrics.bbox_precision_recall(rec.bbox, gt, scene.grid, definition="voxel", camera=cam0)
             np.testing.assert_allclose(got, [error, *box, *vox], rtol=1e-9, atol=1e-9)
+            checked += 1
+    assert checked >= 4
 
 
-def test_fast_fusion_matches_backproject_and_twin_postprocess(setup, truths):
+def test_metrics_equal_fluorotwin_metrics_of_the_twins_estimates(setup, truths):
+    # Every config, including component selection, consensus weights with a trimmed box and triangulation,
+    # through `backproject` + `postprocess`, scored by the independent implementations of `metrics`.
     _, _, _, scene = setup
-    subset = (2, 0, 5, 7)
-    out = evaluate_primary(scene, 2, [subset], CONFIGS, min_gt_voxels=1)
-    logits = [torch.from_numpy(scene.logits[j].astype(np.float32)) for j in subset]
-    cameras = [scene.cameras[j] for j in subset]
-    for c in (0, 3):
-        cfg = CONFIGS[c]
-        recs = backproject(logits, cameras, scene.grid, rule=cfg.rule, quorum=cfg.quorum)
-        for p, rec in enumerate(recs):
-            est = postprocess(rec, cfg, [lg[p] for lg in logits], cameras)
-            gt_mask = truths[p]
-            restricted = metrics.restrict_to_view(gt_mask, scene.grid, cameras[0])
-            truth = metrics.mask_centroid(restricted, scene.grid)
-            error = float(torch.linalg.norm(est.centroid - truth))
-            box = metrics.bbox_precision_recall(est.bbox, gt_mask, scene.grid, definition="box",
-                                                camera=cameras[0])
-            np.testing.assert_allclose(out["metrics"][0, p, c, :3], [error, *box], rtol=1e-6, atol=1e-6)
+    primary = 2
+    subsets = [(2, 0, 5, 7), (2, 6)]
+    out = evaluate_primary(scene, primary, subsets, ALL_CONFIGS, min_gt_voxels=1)
+    assert out["evaluated"].all()
+    np.testing.assert_array_equal(out["n_views"], [4, 2])
+    cam0 = scene.cameras[primary]
+    checked = 0
+    for s, subset in enumerate(subsets):
+        logits = [torch.from_numpy(scene.logits[j].astype(np.float32)) for j in subset]
+        cameras = [scene.cameras[j] for j in subset]
+        for c, cfg in enumerate(ALL_CONFIGS):
+            recs = backproject(logits, cameras, scene.grid, rule=cfg.rule, quorum=cfg.quorum,
+                               min_views=cfg.min_views)
+            for p, rec in enumerate(recs):
+                est = postprocess(rec, cfg, [lg[p] for lg in logits], cameras)
+                if est.centroid is None:
+                    assert out["empty"][s, p, c] and np.isnan(out["metrics"][s, p, c]).all()
+                    continue
+                seen = metrics.restrict_to_view(truths[p], scene.grid, cam0)
+                truth = metrics.mask_centroid(seen, scene.grid)
+                error = metrics.centroid_error(est.centroid, truth)
+                box = metrics.bbox_precision_recall(est.bbox, truths[p], scene.grid, definition="box",
+                                                    camera=cam0)
+                vox = metrics.bbox_precision_recall(est.bbox, truths[p], scene.grid, definition="voxel",
+                                                    camera=cam0)
+                assert not out["empty"][s, p, c]
+                np.testing.assert_allclose(out["metrics"][s, p, c], [error, *box, *vox], rtol=1e-9, atol=1e-9)
+                checked += 1
+    assert checked >= 20
+    # The configs must differ somewhere, or the comparison above could not tell them apart.
+    finite = np.isfinite(out["metrics"][..., 0])
+    assert len({out["metrics"][..., c, :][finite[..., c]].tobytes() for c in range(len(ALL_CONFIGS))}) > 3
+
+
+def test_fewer_views_than_min_views_is_empty_and_subsets_start_with_the_primary(setup):
+    _, _, _, scene = setup
+    three = FusionConfig("three", min_views=3)
+    out = evaluate_primary(scene, 1, [(1, 3), (1, 0, 2, 5, 7)], (PAPER, three), min_gt_voxels=1)
+    assert out["empty"][0, :, 1].all() and np.isnan(out["metrics"][0, :, 1]).all()
+    assert np.isfinite(out["metrics"][0, :, 0, 0]).any()
+    assert np.isfinite(out["metrics"][1, :, 1, 0]).any()
+    with pytest.raises(ValueError, match="starting with primary = 1"):
+        evaluate_primary(scene, 1, [(2, 1)], (PAPER,))
+
+
+def test_evaluated_prompts_are_those_with_enough_truth_in_the_primary_view(setup, truths):
+    _, _, _, scene = setup
+    cam = scene.cameras[1]
+    counts = np.array([int(metrics.restrict_to_view(t, scene.grid, cam).sum()) for t in truths])
+    threshold = int(np.sort(counts)[1])
+    out = evaluate_primary(scene, 1, [(1, 4)], CONFIGS, min_gt_voxels=threshold)
+    np.testing.assert_array_equal(out["evaluated"], counts >= threshold)
+    assert not out["evaluated"].all()
+    skipped = ~out["evaluated"]
+    assert np.isnan(out["metrics"][:, skipped]).all() and not out["empty"][:, skipped].any()
 
 
 def test_protocol_deterministic_whatever_the_executor(setup):
     phantom, views, _, _ = setup
     kwargs = dict(views=[views], total_subsets=40, configs=CONFIGS, severity=0.8, logits_size=32, seed=5,
                   progress=False, min_dice=0.0)
+    progress = []
     with ThreadPoolExecutor(1) as pool:
-        one = paper_protocol([phantom], PROMPTS, executor=pool, **kwargs)
+        one = paper_protocol([phantom], PROMPTS, executor=pool,
+                             **{**kwargs, "progress": lambda d, t: progress.append((d, t))})
     two = paper_protocol([phantom], PROMPTS, max_workers=2, **kwargs)
     assert one.n_subsets == two.n_subsets == 40
     np.testing.assert_array_equal(one.metrics, two.metrics)
@@ -149,10 +207,8 @@ def test_protocol_deterministic_whatever_the_executor(setup):
     assert summary["prompts"] == len(table)
     single = two.single_image()
     assert 0 < single["liver"][0] < 1
-    progress = []
-    paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(2), **{**kwargs, "progress": None} |
-                   {"progress": lambda d, t: progress.append((d, t))})
-    assert progress[-1][0] == progress[-1][1]
+    tasks = progress[-1][1]
+    assert progress == [(d, tasks) for d in range(1, tasks + 1)] and tasks == len(views)
 
 
 def test_protocol_on_a_local_dask_cluster(setup):
@@ -186,3 +242,23 @@ def test_no_positive_voxel_gives_empty_results_for_every_config(setup):
     out = evaluate_primary(negative, 1, [(1, 3), (1, 2, 4)], CONFIGS, min_gt_voxels=1)
     assert out["empty"][:, out["evaluated"]].all()
     assert np.isnan(out["metrics"]).all()
+
+
+def test_own_process_pool_after_numba_ran_its_openmp_threads_here(setup):
+    # GNU OpenMP aborts a worker forked from a process that has used it; the protocol's own pool must then
+    # start its workers clean. Last in the file: from here on this process has OpenMP threads.
+    numba = pytest.importorskip("numba")
+    from fluorotwin import evaluate
+    from fluorotwin.grid import VoxelGrid
+
+    phantom, views, _, _ = setup
+    grid = VoxelGrid.covering([-120.0] * 3, [120.0] * 3, 3.0)  # enough voxels for the parallel kernel
+    backproject([torch.full((2, 48, 48), 5.0)] * 2, [v.camera for v in views[:2]], grid)
+    assert evaluate._numba_threads_started()
+    if numba.threading_layer() != "omp":
+        pytest.skip(f"numba's threading layer here is {numba.threading_layer()!r}, not GNU OpenMP")
+    kwargs = dict(views=[views], total_subsets=8, configs=CONFIGS[:2], severity=0.8, logits_size=32, seed=4,
+                  progress=False, min_dice=0.0)
+    reference = paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(1), **kwargs)
+    result = paper_protocol([phantom], PROMPTS, max_workers=2, **kwargs)
+    np.testing.assert_array_equal(reference.metrics, result.metrics)
