@@ -32,13 +32,11 @@ CONFIGS = (
     PAPER,
     FusionConfig("mean", rule="mean"),
     FusionConfig("vote 0.67", rule="vote", quorum=0.67),
-    FusionConfig("vote 1.0", rule="vote", quorum=1.0),
     FusionConfig("largest", component="largest"),
     FusionConfig("trim 0.02", trim=0.02),
-    FusionConfig("trim 0.05", trim=0.05),
-    FusionConfig("consensus 4", weight="consensus", gamma=4.0),
-    FusionConfig("triangulate", centroid="triangulate"),
-    FusionConfig("mean + trim 0.02", rule="mean", trim=0.02),
+    FusionConfig("pairwise centroid", centroid="pairwise"),
+    FusionConfig("paper + pairwise + window", centroid="pairwise", box="window"),
+    BEST,
 )
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 import numpy as np
 
@@ -81,7 +82,7 @@ def main() -> None:
     path = os.path.join(args.outdir, "evaluation_per_prompt.png")
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    print(f"wrote {path}")
+    print(f"wrote {path}", file=sys.stderr)
 
     summary = data["summary_common"]
     names = list(summary)
@@ -109,7 +110,7 @@ def main() -> None:
     path = os.path.join(args.outdir, "evaluation_configs.png")
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    print(f"wrote {path}")
+    print(f"wrote {path}", file=sys.stderr)
 
 
 
@@ -119,20 +120,37 @@ def markdown(data: dict, best: str) -> str:
 
     out = []
     summary = data["summary_common"]
-    out.append("| configuration | 3D centroid error (mm) | box precision | box recall | voxel precision | "
-               "voxel recall | empty |")
-    out.append("|---|---|---|---|---|---|---|")
+    out.append("| configuration | 3D centroid error (mm) | vs paper rule | depth error (mm) | "
+               "box precision | vs paper rule | box recall | voxel precision | voxel recall | empty |")
+    out.append("|---|---|---|---|---|---|---|---|---|---|")
     pa = PAPER_AVERAGE
     err, prec, rec = pa["centroid_error"], pa["precision_box"], pa["recall_box"]
-    out.append(f"| **published** (paper, cadaver + FluoroSAM) | {err[0]:.2f} ± {err[1]:.2f} | "
-               f"{prec[0]:.2f} ± {prec[1]:.2f} | {rec[0]:.2f} ± {rec[1]:.2f} | – | – | – |")
+    out.append(f"| **published** (paper, cadaver + FluoroSAM) | {err[0]:.2f} ± {err[1]:.2f} | – | – | "
+               f"{prec[0]:.2f} ± {prec[1]:.2f} | – | {rec[0]:.2f} ± {rec[1]:.2f} | – | – | – |")
+    base = summary["paper"]
     for name, s in summary.items():
         label = f"**{name}**" if name in ("paper", best) else name
+        depth = s.get("depth_error", (float("nan"),))[0]
+        d_err = 100 * (s["centroid_error"][0] / base["centroid_error"][0] - 1)
+        d_prec = 100 * (s["precision_box"][0] / base["precision_box"][0] - 1)
         out.append(f"| {label} | {s['centroid_error'][0]:.1f} ± {s['centroid_error'][1]:.1f} | "
-                   f"{s['precision_box'][0]:.3f} ± {s['precision_box'][1]:.2f} | "
+                   f"{d_err:+.1f}% | {depth:.1f} | "
+                   f"{s['precision_box'][0]:.3f} ± {s['precision_box'][1]:.2f} | {d_prec:+.1f}% | "
                    f"{s['recall_box'][0]:.3f} ± {s['recall_box'][1]:.2f} | {s['precision_voxel'][0]:.3f} | "
                    f"{s['recall_voxel'][0]:.3f} | {s['empty']:.3f} |")
     out.append("")
+    if len(data.get("per_phantom", {})) > 1:
+        out.append("| phantom seed | centroid paper (mm) | centroid best (mm) | change | precision paper | "
+                   "precision best | change | recall paper | recall best |")
+        out.append("|---|---|---|---|---|---|---|---|---|")
+        for seed, rows in data["per_phantom"].items():
+            a, b = rows["paper"], rows[best]
+            out.append(f"| {seed} | {a['centroid_error'][0]:.1f} | {b['centroid_error'][0]:.1f} | "
+                       f"{100 * (b['centroid_error'][0] / a['centroid_error'][0] - 1):+.1f}% | "
+                       f"{a['precision_box'][0]:.3f} | {b['precision_box'][0]:.3f} | "
+                       f"{100 * (b['precision_box'][0] / a['precision_box'][0] - 1):+.1f}% | "
+                       f"{a['recall_box'][0]:.3f} | {b['recall_box'][0]:.3f} |")
+        out.append("")
     out.append("| prompt | err published | err paper rule | err best | P published | P paper | P best | "
                "R published | R paper | R best | n |")
     out.append("|---|---|---|---|---|---|---|---|---|---|---|")

@@ -348,8 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--prompts", nargs="+", metavar="PROMPT",
                           help="prompts (default: those of the paper's tables the phantom has)")
     evaluate.add_argument("--rules", nargs="+", default=["paper"], metavar="RULE",
-                          help="fusion configurations to compare on the same subsets: paper, "
-                               "consensus+trim (the twin's default), mean, vote (default: paper)")
+                          help="fusion configurations to compare on the same subsets: paper, best "
+                               "(the twin's default, = pairwise), mean, vote (default: paper)")
     evaluate.add_argument("--views", type=_int_at_least(2), default=46,
                           help="views per phantom, at least 2 (default: the paper's 46)")
     evaluate.add_argument("--subsets", type=_int_at_least(1), default=2000,

@@ -57,7 +57,7 @@ from .twin import PAPER, Estimate, FusionConfig, postprocess
 from .views import View
 
 _REFERENCE = os.path.join(os.path.dirname(__file__), "data")
-_METRICS = ("centroid_error", "precision_box", "recall_box", "precision_voxel", "recall_voxel")
+_METRICS = ("centroid_error", "precision_box", "recall_box", "precision_voxel", "recall_voxel", "depth_error")
 
 #: The paper's Table 1 (FluoroSAM, single image): prompt -> (DICE mean, DICE std, 2D centroid error mean,
 #: std in mm). Killeen et al., supplement.
@@ -149,6 +149,9 @@ class Scene:
         Ground-truth masks on `grid`, bit-packed (C order).
     centroids_2d : (V, P, 2) float64
         Probability-weighted centroid (u, v) of each view's positive pixels (NaN when none).
+    isocenters : (V, 3) float64, mm, world
+        Each view's `pose.isocenter` (NaN for a view without a pose): the depth prior of
+        `FusionConfig(centroid="pairwise")`.
     """
 
     name: str
@@ -159,6 +162,12 @@ class Scene:
     logits: np.ndarray
     gt: np.ndarray
     centroids_2d: np.ndarray
+    isocenters: np.ndarray
+
+    def isocenter(self, view: int) -> torch.Tensor | None:
+        """(3,) float64 mm of view `view`'s isocentre, or None when it has no pose."""
+        point = self.isocenters[view]
+        return torch.from_numpy(point.copy()) if np.isfinite(point).all() else None
 
     def gt_mask(self, p: int) -> np.ndarray:
         """(I J K,) bool: the ground truth of prompt p, flat."""
@@ -219,8 +228,10 @@ def build_scene(
             raise ValueError(f"phantom.mask({prompt!r}): expected the grid's shape {grid.shape}, "
                              f"got {mask.shape}")
         gt.append(np.packbits(mask.astype(bool).reshape(-1)))
+    isocenters = np.array([v.pose.isocenter if v.pose is not None else (np.nan,) * 3 for v in views],
+                          dtype=np.float64)
     return Scene(name, grid, cameras, [v.view_id for v in views], prompts, logits, np.stack(gt),
-                 positive_centroid(logits.astype(np.float32)))
+                 positive_centroid(logits.astype(np.float32)), isocenters)
 
 
 # ============================================================================================ subsets
@@ -315,11 +326,16 @@ def _count_in(lo_origin: np.ndarray, table: np.ndarray, a: np.ndarray, b: np.nda
 
 
 def _scores(estimate: Estimate, truth: _Truth, origin: np.ndarray, spacing: np.ndarray,
-            shape: tuple[int, int, int]) -> np.ndarray:
-    """(5,) the metrics of one non-empty estimate (`_METRICS`), as `fluorotwin.metrics` defines them."""
+            shape: tuple[int, int, int], axis: np.ndarray) -> np.ndarray:
+    """(6,) the metrics of one non-empty estimate (`_METRICS`), as `fluorotwin.metrics` defines them.
+
+    The last, the centroid error's component along the primary view's principal axis `axis` (unit, (3,)),
+    separates depth from the error across the primary's rays.
+    """
     lo = estimate.bbox.lo.numpy()
     hi = estimate.bbox.hi.numpy()
-    error = float(np.linalg.norm(estimate.centroid.numpy() - truth.centroid))
+    offset = estimate.centroid.numpy() - truth.centroid
+    error = float(np.linalg.norm(offset))
     # Box-to-box, in mm^3 (metrics "box"): the box against the ground truth's face box.
     overlap = float(np.prod(np.clip(np.minimum(hi, truth.hi) - np.maximum(lo, truth.lo), 0.0, None)))
     box_volume = float(np.prod(hi - lo))
@@ -331,7 +347,8 @@ def _scores(estimate: Estimate, truth: _Truth, origin: np.ndarray, spacing: np.n
     last = np.clip(np.rint((hi - origin) / spacing - 0.5).astype(np.int64), 0, np.array(shape) - 1)
     in_box = int(np.prod(np.clip(last - first + 1, 0, None)))
     hits = _count_in(truth.table_origin, truth.table, first, last)
-    return np.array([error, overlap / box_volume, overlap / truth_volume, hits / in_box, hits / truth.count])
+    return np.array([error, overlap / box_volume, overlap / truth_volume, hits / in_box, hits / truth.count,
+                     abs(float(offset @ axis))])
 
 
 def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ...]],
@@ -357,8 +374,9 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     Returns
     -------
     dict with
-        "metrics": (S, P, C, 5) float64 — centroid error (mm), box-to-box precision, recall, voxel-wise
-        precision, recall; NaN where the reconstruction is empty or the prompt is not evaluated;
+        "metrics": (S, P, C, 6) float64 — centroid error (mm), box-to-box precision, recall, voxel-wise
+        precision, recall, and the centroid error's component along the primary's principal axis (depth,
+        mm); NaN where the reconstruction is empty or the prompt is not evaluated;
         "evaluated": (P,) bool — the ground truth has >= `min_gt_voxels` (and >= 1) voxels in the
         primary view;
         "empty": (S, P, C) bool — evaluated, but nothing was reconstructed (fewer views than the
@@ -374,6 +392,7 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     truths = _truths(scene, primary, spacing, min_gt_voxels)
     evaluated = np.array([t is not None for t in truths], dtype=bool)
     rows = np.flatnonzero(evaluated)
+    axis = scene.cameras[primary].principal_axis.numpy()
     n_prompts, n_cfg = len(scene.prompts), len(configs)
     metrics = np.full((len(subsets), n_prompts, n_cfg, len(_METRICS)), np.nan)
     empty = np.zeros((len(subsets), n_prompts, n_cfg), dtype=bool)
@@ -393,6 +412,7 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
                 logits_of[j] = torch.from_numpy(scene.logits[j, rows].astype(np.float32))
         logits = [logits_of[j] for j in subset]
         cameras = [scene.cameras[j] for j in subset]
+        isocenter = scene.isocenter(primary)
         for (rule, quorum, min_views), members in passes.items():
             if len(subset) < min_views:
                 empty[s, rows[:, None], members] = True
@@ -403,11 +423,11 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
                     cfg = configs[c]
                     # The views' logits are sampled again only by the configs that need it.
                     views = [lg[e] for lg in logits] if cfg.needs_view_statistics else []
-                    estimate = postprocess(rec, cfg, views, cameras if views else [])
+                    estimate = postprocess(rec, cfg, views, cameras if views else [], isocenter)
                     if estimate.centroid is None:
                         empty[s, p, c] = True
                     else:
-                        metrics[s, p, c] = _scores(estimate, truths[p], origin, spacing, shape)
+                        metrics[s, p, c] = _scores(estimate, truths[p], origin, spacing, shape, axis)
     return {"metrics": metrics, "evaluated": evaluated, "empty": empty, "n_views": n_views}
 
 
@@ -420,7 +440,7 @@ class ProtocolResult:
     ----------
     prompts : tuple of str
     configs : tuple of FusionConfig
-    metrics : (S, P, C, 5) float64 — see `evaluate_primary`; S = all subsets of all phantoms.
+    metrics : (S, P, C, 6) float64 — see `evaluate_primary`; S = all subsets of all phantoms.
     empty : (S, P, C) bool
     n_views : (S,) int
     phantom : (S,) int — index of the phantom of each subset.

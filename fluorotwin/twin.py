@@ -18,6 +18,20 @@ How a `FusionConfig` turns the fused voxels into a centroid and a box
   that see it, so voxels every view agrees on dominate (ghosting in n >= 3 views is positive in 2 of n).
 * `trim`: the box spans the (trim, 1 - trim) weighted quantiles of the voxels per world axis instead of
   their full extent (a few stray voxels make a box huge); None keeps the full extent.
+* `centroid`: the (weighted) mean of the kept voxels, or "pairwise": the weighted least-squares point of
+  the current view's ray through its 2D centroid (weight `current_weight`) and, for every other view j,
+  the ray from view j's source through the centroid of the voxels positive in both the current view and
+  view j, with a prior pulling the depth along the current principal axis toward the isocentre
+  (`prior_weight`). Why: the current image fixes the structure's position across its rays well, and
+  only its depth needs other views; a voxel centroid lets a view 20° from the current one (depth error =
+  2D error / sin 20°) weigh as much as a lateral one, while least squares on rays weighs each by the
+  depth it really constrains, and the prior keeps the estimate where the C-arm is pointed when no view
+  constrains depth (the paper's 2D mode puts it at the isocentre).
+* `box`: the kept voxels' box, or "window": the current view's positive pixels back-projected between
+  two depths along its principal axis: the intersection of the 10-90% depth ranges of the pairwise
+  voxel sets of the views at least `wide_deg` from the current one (their depth ranges measure the
+  structure's thickness), else the centroid's depth +- `window_mm`. Ghost voxels stretch a box along the
+  current view's depth; the current image alone bounds it across.
 The evidence for the default (`BEST`) is in docs/evaluation.md.
 """
 
@@ -34,7 +48,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .geometry.camera import Camera
+from .geometry.camera import Camera, angle_between
 from .geometry.carm import LOOP_X, CArmPose
 from .grid import VoxelGrid
 from .reconstruction import Box3D, EmptyReconstructionError, Fallback2D, Reconstruction, Rect, localize_2d
@@ -66,11 +80,22 @@ class FusionConfig:
         Exponent of the "consensus" weight.
     trim : float in [0, 0.5), optional
         Quantile trimmed from each end of each axis for the box.
-    centroid : "voxels" | "triangulate"
-        The centroid of the (weighted) voxels, or the least-squares meeting point of the rays through
-        each view's 2D centroid of positive pixels (`triangulate`; voxels when fewer than 2 rays).
-    reject_mm : float
-        Rays farther than this from the triangulated point are dropped, worst first, while >= 3 remain.
+    centroid : "voxels" | "pairwise"
+        The centroid of the (weighted) voxels, or the least-squares point of the current view's 2D
+        centroid ray and the pairwise rays (module docstring; the voxels' centroid when the current view
+        has no positive pixel).
+    current_weight : float > 0
+        Weight of the current view's ray in "pairwise" (the other rays weigh 1).
+    prior_weight : float >= 0
+        Weight of the isocentre depth prior in "pairwise" (a ray's residual and the prior's are both mm;
+        0.2 = a prior sqrt(5) times as uncertain as one ray). Needs `postprocess(isocenter=...)`.
+    box : "voxels" | "window"
+        The box of the kept voxels, or the current view's positive pixels within a depth window (module
+        docstring).
+    wide_deg : float in (0, 90]
+        Views at least this far from the current one set the depth window of `box="window"`.
+    window_mm : float > 0
+        Half-depth of the window around the centroid when no such view has pairwise voxels.
     """
 
     name: str
@@ -81,8 +106,12 @@ class FusionConfig:
     weight: Weight = "uniform"
     gamma: float = 2.0
     trim: float | None = None
-    centroid: Literal["voxels", "triangulate"] = "voxels"
-    reject_mm: float = 20.0
+    centroid: Literal["voxels", "pairwise"] = "voxels"
+    current_weight: float = 2.0
+    prior_weight: float = 0.2
+    box: Literal["voxels", "window"] = "voxels"
+    wide_deg: float = 45.0
+    window_mm: float = 80.0
 
     def __post_init__(self) -> None:
         if self.rule not in ("paper", "mean", "vote"):
@@ -99,22 +128,31 @@ class FusionConfig:
             raise ValueError(f"gamma: expected a finite exponent >= 0, got {self.gamma!r}")
         if self.trim is not None and not (isinstance(self.trim, int | float) and 0 <= self.trim < 0.5):
             raise ValueError(f"trim: expected a quantile in [0, 0.5) or None, got {self.trim!r}")
-        if self.centroid not in ("voxels", "triangulate"):
-            raise ValueError(f"centroid: expected 'voxels' or 'triangulate', got {self.centroid!r}")
-        if not (isinstance(self.reject_mm, int | float) and self.reject_mm > 0):
-            raise ValueError(f"reject_mm: expected a positive distance in mm, got {self.reject_mm!r}")
+        if self.centroid not in ("voxels", "pairwise"):
+            raise ValueError(f"centroid: expected 'voxels' or 'pairwise', got {self.centroid!r}")
+        if self.box not in ("voxels", "window"):
+            raise ValueError(f"box: expected 'voxels' or 'window', got {self.box!r}")
+        for name, low, high in (("current_weight", 0.0, math.inf), ("window_mm", 0.0, math.inf),
+                                ("wide_deg", 0.0, 90.0)):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and low < value <= high):
+                raise ValueError(f"{name}: expected a number in ({low:g}, {high:g}], got {value!r}")
+        if not (isinstance(self.prior_weight, int | float) and math.isfinite(self.prior_weight)
+                and self.prior_weight >= 0):
+            raise ValueError(f"prior_weight: expected a finite weight >= 0, got {self.prior_weight!r}")
 
     @property
     def needs_view_statistics(self) -> bool:
         """True when the post-processing samples the views again at the kept voxels."""
-        return self.component == "consistent" or self.weight == "consensus" or self.centroid == "triangulate"
+        return (self.component == "consistent" or self.weight == "consensus" or self.centroid == "pairwise"
+                or self.box == "window")
 
 
 #: The paper's reconstruction (Killeen et al., eq. 1): >= 2 positive views, all voxels, plain centroid.
 PAPER = FusionConfig("paper")
-#: The best configuration of docs/evaluation.md (the twin's default): the "mean" rule had the lowest mean
-#: centroid error at a box recall within 0.05 of the paper rule's (simulated segmentations, 300 subsets).
-BEST = FusionConfig("mean", rule="mean")
+#: The best configuration of docs/evaluation.md (the twin's default): the "mean" voxel rule, the pairwise
+#: least-squares centroid and the depth-window box (simulated segmentations; see that page for the numbers).
+BEST = FusionConfig("pairwise", rule="mean", centroid="pairwise", box="window")
 #: Named configurations accepted by `DigitalTwin(rule=...)` and `fluorotwin.evaluate`.
 CONFIGS: dict[str, FusionConfig] = {c.name: c for c in (PAPER, BEST)}
 
@@ -128,9 +166,9 @@ def config_from(rule: str | FusionConfig) -> FusionConfig:
             return BEST
         if rule in CONFIGS:
             return CONFIGS[rule]
-        if rule == "vote":
+        if rule in ("mean", "vote"):
             return FusionConfig(rule, rule=rule)
-    names = ["best", *sorted(CONFIGS), "vote"]
+    names = ["best", *sorted(CONFIGS), "mean", "vote"]
     raise ValueError(f"rule: expected a FusionConfig or one of {names}, got {rule!r}")
 
 
@@ -212,37 +250,45 @@ def _component_support(rec: Reconstruction, components: list[Reconstruction],
     return best
 
 
-def triangulate(origins: np.ndarray, directions: np.ndarray, *, reject_mm: float = 20.0) -> np.ndarray | None:
-    """Least-squares meeting point of rays, dropping the farthest ray while it is > `reject_mm` away.
+def triangulate(
+    origins: np.ndarray,
+    directions: np.ndarray,
+    weights: np.ndarray | None = None,
+    *,
+    prior: tuple[np.ndarray, np.ndarray, float] | None = None,
+) -> np.ndarray | None:
+    """Weighted least-squares point nearest to rays, optionally with a prior on one coordinate.
+
+    Minimizes sum_r w_r |(I - d_r d_r^T)(x - o_r)|^2 + w_p (a . (x - c))^2.
 
     Parameters
     ----------
     origins, directions : (R, 3) float, mm, world; directions need not be unit.
-    reject_mm : float
-        With >= 3 rays, the ray farthest from the point is dropped while its distance exceeds this.
+    weights : (R,) float >= 0, optional
+        Per-ray weights (default 1).
+    prior : (point c (3,), axis a (3,), weight w_p), optional
+        Pulls the coordinate of x along the unit `axis` toward that of `point` (a depth prior).
 
     Returns
     -------
-    (3,) float64 mm, or None when the kept rays are (nearly) parallel.
+    (3,) float64 mm, or None when the rays (and prior) do not fix a point (parallel rays, no prior).
     """
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(directions, dtype=np.float64)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    keep = np.ones(len(o), dtype=bool)
-    while True:
-        # Sum over rays of (I - d d^T) (x - o) = 0.
-        proj = np.eye(3)[None] - d[keep, :, None] * d[keep, None, :]
-        a = proj.sum(0)
-        if np.linalg.cond(a) > 1e8:
-            return None
-        x = np.linalg.solve(a, np.einsum("rij,rj->i", proj, o[keep]))
-        offsets = x - o
-        dist = np.linalg.norm(offsets - (offsets * d).sum(1, keepdims=True) * d, axis=1)
-        dist[~keep] = -1.0
-        worst = int(np.argmax(dist))
-        if keep.sum() < 3 or dist[worst] <= reject_mm:
-            return x
-        keep[worst] = False
+    w = np.ones(len(o)) if weights is None else np.asarray(weights, dtype=np.float64)
+    proj = (np.eye(3)[None] - d[:, :, None] * d[:, None, :]) * w[:, None, None]
+    a = proj.sum(0)
+    b = np.einsum("rij,rj->i", proj, o)
+    if prior is not None:
+        point, axis, weight = prior
+        axis = np.asarray(axis, dtype=np.float64)
+        outer = weight * np.outer(axis, axis)
+        a = a + outer
+        b = b + outer @ np.asarray(point, dtype=np.float64)
+    if np.linalg.cond(a) > 1e8:
+        return None
+    return np.linalg.solve(a, b)
 
 
 def positive_centroid_uv(logits: torch.Tensor) -> torch.Tensor | None:
@@ -268,20 +314,22 @@ class Estimate:
 
 
 def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torch.Tensor] = (),
-                cameras: Sequence[Camera] = ()) -> Estimate:
-    """Apply a config's component choice, weights and box trimming to a reconstruction.
+                cameras: Sequence[Camera] = (), isocenter: torch.Tensor | None = None) -> Estimate:
+    """Apply a config's component choice, weights, centroid and box to a reconstruction.
 
     Parameters
     ----------
     rec : Reconstruction
     config : FusionConfig
-    logits, cameras : per-view (h, w) logits and their cameras
+    logits, cameras : per-view (h, w) logits and their cameras, current view first
         Needed when `config.needs_view_statistics` (the views are sampled again at the kept voxels).
+    isocenter : (3,) float, mm, world, optional
+        The current view's isocentre: the depth prior of `centroid="pairwise"` (no prior when None).
 
     Returns
     -------
-    Estimate: the selected voxels, their weighted centroid (3,) mm and their box; None for both when
-    nothing is left.
+    Estimate: the selected voxels, their centroid (3,) mm and their box; None for both when nothing is
+    left.
     """
     if rec.is_empty:
         return Estimate(rec, None, None)
@@ -304,27 +352,99 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     if stats is not None and keep.count != rec.count:
         rows = torch.searchsorted(rec.voxels.cpu(), keep.voxels.cpu())
         stats = (stats[0][:, rows], stats[1][:, rows])
-    points = keep.points
-    if config.weight == "score":
-        weights = keep.values.to(torch.float64).cpu()
-    elif config.weight == "consensus":
-        weights = consensus_weights(stats[0], stats[1], config.gamma)
-    else:
-        weights = torch.ones(keep.count, dtype=torch.float64)
-    if float(weights.sum()) <= 0:
-        weights = torch.ones(keep.count, dtype=torch.float64)
-    points = points.cpu()
-    centroid = (points * weights[:, None]).sum(0) / weights.sum()
-    if config.centroid == "triangulate":
-        rays = [(cam, positive_centroid_uv(lg)) for lg, cam in zip(logits, cameras)]
-        rays = [cam.to(dtype=torch.float64, device="cpu").rays(uv) for cam, uv in rays if uv is not None]
-        if len(rays) >= 2:
-            origins = np.stack([o.numpy() for o, _ in rays])
-            point = triangulate(origins, np.stack([d.numpy() for _, d in rays]), reject_mm=config.reject_mm)
-            if point is not None:
-                centroid = torch.from_numpy(point)
+    points = keep.points.cpu().to(torch.float64)
     half = 0.5 * keep.grid.world_from_index[:3, :3].abs().sum(1)
-    return Estimate(keep, centroid, weighted_box(points, weights, config.trim, half))
+    if config.weight == "uniform" and config.trim is None:
+        # The common case, without a weighted copy of every voxel.
+        weights = None
+        centroid = points.mean(0)
+        box = Box3D(points.min(0).values - half, points.max(0).values + half)
+    else:
+        if config.weight == "score":
+            weights = keep.values.to(torch.float64).cpu()
+        elif config.weight == "consensus":
+            weights = consensus_weights(stats[0], stats[1], config.gamma)
+        else:
+            weights = torch.ones(keep.count, dtype=torch.float64)
+        if float(weights.sum()) <= 0:
+            weights = torch.ones(keep.count, dtype=torch.float64)
+        centroid = (points * weights[:, None]).sum(0) / weights.sum()
+        box = weighted_box(points, weights, config.trim, half)
+    if config.centroid == "pairwise" or config.box == "window":
+        pairs = _pairwise_sets(stats)
+        current = cameras[0].to(dtype=torch.float64, device="cpu")
+        if config.centroid == "pairwise":
+            centroid = _pairwise_centroid(config, points, pairs, logits[0], current, cameras, isocenter,
+                                          centroid)
+        if config.box == "window":
+            box = _window_box(config, points, pairs, logits[0], current, cameras, centroid, keep.grid,
+                              half, box)
+    return Estimate(keep, centroid, box)
+
+
+def _pairwise_sets(stats: tuple[torch.Tensor, torch.Tensor]) -> list[torch.Tensor]:
+    """Per other view j: (N,) bool, the kept voxels positive in both the current view and view j."""
+    positive = (stats[0] > 0.5) & stats[1]
+    return [positive[0] & positive[j] for j in range(1, positive.shape[0])]
+
+
+# A pairwise set of fewer voxels than this says nothing reliable about depth.
+_MIN_PAIRWISE_VOXELS = 3
+
+
+def _pairwise_centroid(config: FusionConfig, points: torch.Tensor, pairs: list[torch.Tensor],
+                       current_logits: torch.Tensor, current: Camera, cameras: Sequence[Camera],
+                       isocenter: torch.Tensor | None, fallback: torch.Tensor) -> torch.Tensor:
+    uv = positive_centroid_uv(current_logits)
+    if uv is None:
+        return fallback
+    origin, direction = current.rays(uv)
+    origins, directions, weights = [origin.numpy()], [direction.numpy()], [config.current_weight]
+    for j, pair in enumerate(pairs, start=1):
+        if int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
+            source = cameras[j].center.to(dtype=torch.float64, device="cpu").numpy()
+            origins.append(source)
+            directions.append(points[pair].mean(0).numpy() - source)
+            weights.append(1.0)
+    prior = None
+    if isocenter is not None and config.prior_weight > 0:
+        iso = torch.as_tensor(isocenter, dtype=torch.float64).cpu().numpy()
+        prior = (iso, current.principal_axis.numpy(), config.prior_weight)
+    point = triangulate(np.stack(origins), np.stack(directions), np.array(weights), prior=prior)
+    return fallback if point is None else torch.from_numpy(point)
+
+
+def _window_box(config: FusionConfig, points: torch.Tensor, pairs: list[torch.Tensor],
+                current_logits: torch.Tensor, current: Camera, cameras: Sequence[Camera],
+                centroid: torch.Tensor, grid: VoxelGrid, half: torch.Tensor, fallback: Box3D) -> Box3D:
+    axis = current.principal_axis
+    source = current.center
+    depth = (points - source) @ axis
+    lows, highs = [], []
+    for j, pair in enumerate(pairs, start=1):
+        other = cameras[j].to(dtype=torch.float64, device="cpu")
+        wide = float(angle_between(current, other)) >= config.wide_deg
+        if wide and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
+            q = torch.quantile(depth[pair], torch.tensor([0.1, 0.9], dtype=torch.float64))
+            lows.append(float(q[0]))
+            highs.append(float(q[1]))
+    lo, hi = (max(lows), min(highs)) if lows else (-math.inf, math.inf)
+    if lo > hi or not lows:
+        middle = float((centroid.to(torch.float64) - source) @ axis)
+        lo, hi = middle - config.window_mm, middle + config.window_mm
+    rows, cols = torch.nonzero(current_logits.detach().cpu() > 0, as_tuple=True)
+    if rows.numel() == 0:
+        return fallback
+    uv = torch.stack([cols, rows], -1).to(torch.float64) + 0.5
+    origins, directions = current.rays(uv)
+    # Points at camera depth z on the rays: o + d z / (d . axis); the box of segments is that of their ends.
+    scale = 1.0 / (directions @ axis)
+    ends = torch.cat([origins + directions * (lo * scale)[:, None],
+                      origins + directions * (hi * scale)[:, None]])
+    bounds_lo, bounds_hi = grid.bounds()
+    box = Box3D(ends.min(0).values - half, ends.max(0).values + half).intersection(
+        Box3D(bounds_lo.to(torch.float64), bounds_hi.to(torch.float64)))
+    return fallback if box.is_empty else box
 
 
 # ============================================================================================ results
@@ -559,10 +679,11 @@ class DigitalTwin:
                            quorum=cfg.quorum, device=self.device)
         t2 = time.perf_counter()
         ids = tuple(v.view_id for v in views)
+        iso = self.isocenter(views[0])
         out = []
         for i, (prompt, rec) in enumerate(zip(prompts, recs)):
             t3 = time.perf_counter()
-            est = postprocess(rec, cfg, [lg[i] for lg in logits], cameras)
+            est = postprocess(rec, cfg, [lg[i] for lg in logits], cameras, iso)
             if est.centroid is None:
                 out.append(self._fallback(prompt, views[0], logits[0][i], t0, t1,
                                           "the 3D reconstruction is empty"))

@@ -19,7 +19,7 @@ CONFIGS = (PAPER, FusionConfig("mean", rule="mean"), FusionConfig("vote1", rule=
            FusionConfig("cons", weight="consensus", gamma=2.0, trim=0.1))
 ALL_CONFIGS = (*CONFIGS, FusionConfig("largest", component="largest", weight="score"),
                FusionConfig("consistent", rule="vote", quorum=0.6, component="consistent", trim=0.05),
-               FusionConfig("tri", rule="mean", centroid="triangulate", reject_mm=10.0))
+               FusionConfig("pairwise", rule="mean", centroid="pairwise", box="window"))
 
 
 @pytest.fixture(scope="module")
@@ -119,14 +119,18 @@ def test_metrics_equal_those_of_a_plain_reference_fusion(setup, truths, primary1
             error = metrics.mask_centroid_error(mask, gt, scene.grid, camera=cam0)
             box = metrics.bbox_precision_recall(rec.bbox, gt, scene.grid, definition="box", camera=cam0)
             vox = metrics.bbox_precision_recall(rec.bbox, gt, scene.grid, definition="voxel", camera=cam0)
-            np.testing.assert_allclose(got, [error, *box, *vox], rtol=1e-9, atol=1e-9)
+            seen = metrics.restrict_to_view(gt, scene.grid, cam0)
+            offset = metrics.mask_centroid(mask, scene.grid) - metrics.mask_centroid(seen, scene.grid)
+            depth = abs(float(offset @ cam0.principal_axis))
+            np.testing.assert_allclose(got, [error, *box, *vox, depth], rtol=1e-9, atol=1e-9)
             checked += 1
     assert checked >= 4
 
 
 def test_metrics_equal_fluorotwin_metrics_of_the_twins_estimates(setup, truths):
-    # Every config, including component selection, consensus weights with a trimmed box and triangulation,
-    # through `backproject` + `postprocess`, scored by the independent implementations of `metrics`.
+    # Every config, including component selection, consensus weights with a trimmed box and the pairwise
+    # centroid with its window box, through `backproject` + `postprocess`, scored by the independent
+    # implementations of `metrics`.
     _, _, _, scene = setup
     primary = 2
     subsets = [(2, 0, 5, 7), (2, 6)]
@@ -142,7 +146,7 @@ def test_metrics_equal_fluorotwin_metrics_of_the_twins_estimates(setup, truths):
             recs = backproject(logits, cameras, scene.grid, rule=cfg.rule, quorum=cfg.quorum,
                                min_views=cfg.min_views)
             for p, rec in enumerate(recs):
-                est = postprocess(rec, cfg, [lg[p] for lg in logits], cameras)
+                est = postprocess(rec, cfg, [lg[p] for lg in logits], cameras, scene.isocenter(primary))
                 if est.centroid is None:
                     assert out["empty"][s, p, c] and np.isnan(out["metrics"][s, p, c]).all()
                     continue
@@ -154,7 +158,9 @@ def test_metrics_equal_fluorotwin_metrics_of_the_twins_estimates(setup, truths):
                 vox = metrics.bbox_precision_recall(est.bbox, truths[p], scene.grid, definition="voxel",
                                                     camera=cam0)
                 assert not out["empty"][s, p, c]
-                np.testing.assert_allclose(out["metrics"][s, p, c], [error, *box, *vox], rtol=1e-9, atol=1e-9)
+                depth = abs(float((est.centroid - truth) @ cam0.principal_axis))
+                np.testing.assert_allclose(out["metrics"][s, p, c], [error, *box, *vox, depth], rtol=1e-9,
+                                           atol=1e-9)
                 checked += 1
     assert checked >= 20
     # The configs must differ somewhere, or the comparison above could not tell them apart.

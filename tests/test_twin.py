@@ -185,16 +185,130 @@ def test_default_grid_is_isocentric_3mm_and_within_the_common_fov(phantom, views
     assert float(torch.prod(hi - lo)) < float(torch.prod(hi0 - lo0))
 
 
-def test_triangulate_exact_and_with_an_outlier():
+def test_triangulate_exact_weighted_and_with_a_depth_prior():
     x = np.array([10.0, -20.0, 30.0])
     origins = np.array([[0.0, -500.0, 0.0], [500.0, 0.0, 0.0], [0.0, 0.0, 600.0], [-400.0, -300.0, 0.0]])
     dirs = x - origins
     assert np.allclose(triangulate(origins, dirs), x)
-    bad = dirs.copy()
-    bad[3] = (x + np.array([0.0, 0.0, 80.0])) - origins[3]
-    assert np.allclose(triangulate(origins, bad, reject_mm=5.0), x, atol=1e-6)
-    assert not np.allclose(triangulate(origins, bad, reject_mm=1e6), x, atol=1.0)
-    assert triangulate(origins[:2], np.stack([dirs[0], dirs[0]])) is None
+    # Two perpendicular rays that miss each other by 10 mm along z: the weighted point divides the gap
+    # in the inverse ratio of the weights (minimize w1 (z - 0)^2 + w2 (z - 10)^2).
+    o = np.array([[0.0, -500.0, 0.0], [500.0, 0.0, 10.0]])
+    d = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    assert np.allclose(triangulate(o, d), [0.0, 0.0, 5.0])
+    assert np.allclose(triangulate(o, d, np.array([3.0, 1.0])), [0.0, 0.0, 2.5])
+    # One ray alone fixes no point; a depth prior along the ray picks the point at the prior's depth.
+    assert triangulate(o[:1], d[:1]) is None
+    prior = (np.array([40.0, 25.0, 70.0]), np.array([0.0, 1.0, 0.0]), 0.5)
+    assert np.allclose(triangulate(o[:1], d[:1], prior=prior), [0.0, 25.0, 0.0])
+    # With a crossing second ray, the prior pulls the depth by w_p / (w_p + w_ray) of the offset.
+    o2 = np.array([[0.0, -500.0, 0.0], [500.0, 0.0, 0.0]])
+    got = triangulate(o2, d, prior=(np.array([0.0, 30.0, 0.0]), np.array([0.0, 1.0, 0.0]), 1.0))
+    assert np.allclose(got, [0.0, 15.0, 0.0])
+
+
+def _ap_and_lateral(size: int = 96):
+    """An AP and a lateral camera looking at the world origin along world axes (depth = y and x)."""
+    from fluorotwin.geometry.carm import MOBILE_CARM
+
+    pose = MOBILE_CARM.replace(pixels=(size, size))
+    return [View(None, pose.replace(alpha=a, beta=0.0).camera(), view_id=f"a{a:g}",
+                 pose=pose.replace(alpha=a, beta=0.0)) for a in (0.0, 90.0)]
+
+
+def test_pairwise_centroid_and_window_box_on_a_sphere(phantom):
+    """Exact masks of one sphere: the pairwise centroid lands on its centre; the window box's depth range is
+    the 10-90% depth quantiles of the voxels both views see positive, and its cross-section covers the
+    current view's positive pixels."""
+    views = _ap_and_lateral()
+    oracle = OracleSegmenter(phantom)
+    logits = [oracle(v, ["L4"])[0] for v in views]
+    cameras = [v.camera for v in views]
+    grid = VoxelGrid.around(L4, 90.0, 2.0)
+    from fluorotwin.backproject import backproject
+
+    rec = backproject(logits, cameras, grid)
+    iso = torch.tensor(views[0].pose.isocenter, dtype=torch.float64)
+    exact = postprocess(rec, FusionConfig("pw", centroid="pairwise", prior_weight=0.0), logits, cameras, iso)
+    assert float(torch.linalg.norm(exact.centroid - torch.from_numpy(L4))) < 1.5
+    # The isocentre prior (the origin; weight 0.2 against the lateral ray's 1, which alone fixes the AP
+    # depth) moves the depth by 0.2 / 1.2 of the offset, and nothing across the current rays.
+    est = postprocess(rec, FusionConfig("pw", centroid="pairwise", box="window"), logits, cameras, iso)
+    assert abs(float(est.centroid[1]) - L4[1] / 1.2) < 1.0
+    assert abs(float(est.centroid[0]) - L4[0]) < 1.5 and abs(float(est.centroid[2]) - L4[2]) < 1.5
+    # Independent depth range: voxel centres projected with the 3x4 matrices, positive in both masks.
+    x = rec.points.numpy()
+    positive = np.ones(len(x), dtype=bool)
+    for lg, cam in zip(logits, cameras):
+        q = np.c_[x, np.ones(len(x))] @ cam.projection_matrix.numpy().T
+        u, v = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        h, w = cam.image_size
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        col = np.clip(np.floor(u - 0.5), 0, w - 2).astype(int)
+        row = np.clip(np.floor(v - 0.5), 0, h - 2).astype(int)
+        fu, fv = np.clip(u - 0.5 - col, 0, 1), np.clip(v - 0.5 - row, 0, 1)
+        img = lg.numpy().astype(np.float64)
+        val = ((1 - fv) * ((1 - fu) * img[row, col] + fu * img[row, col + 1])
+               + fv * ((1 - fu) * img[row + 1, col] + fu * img[row + 1, col + 1]))
+        positive &= inside & (val > 0)
+    axis = cameras[0].principal_axis.numpy()
+    depth = (x[positive] - cameras[0].center.numpy()) @ axis
+    lo, hi = np.quantile(depth, [0.1, 0.9])
+    along = int(np.argmax(np.abs(axis)))
+    source = float(cameras[0].center[along])
+    extent = sorted([source + np.sign(axis[along]) * lo, source + np.sign(axis[along]) * hi])
+    assert np.allclose([float(est.bbox.lo[along]) + 1.0, float(est.bbox.hi[along]) - 1.0], extent, atol=0.05)
+    # The box covers the current view's positive pixels (its projection contains their rectangle).
+    from fluorotwin.reconstruction import Rect
+
+    pixels = Rect.from_mask(logits[0] > 0)
+    shown = est.bbox.project(cameras[0])
+    assert shown.u0 <= pixels.u0 + 1e-6 and shown.v0 <= pixels.v0 + 1e-6
+    assert shown.u1 >= pixels.u1 - 1e-6 and shown.v1 >= pixels.v1 - 1e-6
+    # Without a view >= wide_deg away, the window is the centroid's depth +- window_mm (clipped to the grid).
+    oblique = views[1].pose.replace(alpha=40.0)
+    cams2 = [cameras[0], oblique.camera()]
+    logits2 = [logits[0], oracle(View(None, cams2[1], view_id="o", pose=oblique), ["L4"])[0]]
+    rec2 = backproject(logits2, cams2, grid)
+    narrow = postprocess(rec2, FusionConfig("n", centroid="pairwise", box="window", window_mm=10.0),
+                         logits2, cams2, iso)
+    middle = float((narrow.centroid - cameras[0].center) @ cameras[0].principal_axis)
+    got = sorted([float(narrow.bbox.lo[along]) + 1.0, float(narrow.bbox.hi[along]) - 1.0])
+    sign = np.sign(axis[along])
+    want = sorted([source + sign * (middle - 10.0), source + sign * (middle + 10.0)])
+    assert np.allclose(got, want, atol=1e-6)
+
+
+def test_pairwise_centroid_prior_and_fallback(phantom):
+    views = _ap_and_lateral()
+    oracle = OracleSegmenter(phantom)
+    logits = [oracle(v, ["L4"])[0] for v in views]
+    cameras = [v.camera for v in views]
+    from fluorotwin.backproject import backproject
+
+    rec = backproject(logits, cameras, VoxelGrid.around(L4, 90.0, 3.0))
+    # An overwhelming prior and current ray put the point on the current 2D centroid's ray at the isocentre's
+    # depth (the lateral view's ray, tilted 3 degrees from the x axis, would otherwise trade some x for y).
+    iso = torch.tensor([5.0, 7.0, -3.0], dtype=torch.float64)
+    config = FusionConfig("p", centroid="pairwise", prior_weight=1e5, current_weight=1e5)
+    est = postprocess(rec, config, logits, cameras, iso)
+    axis, source = cameras[0].principal_axis, cameras[0].center
+    assert abs(float((est.centroid - source) @ axis) - float((iso - source) @ axis)) < 1e-3
+    uv, _ = cameras[0].project(est.centroid)
+    from fluorotwin.twin import positive_centroid_uv
+
+    assert torch.allclose(uv, positive_centroid_uv(logits[0]), atol=1e-4)
+    # A current view with no positive pixel: the voxel centroid.
+    blank = [torch.full_like(logits[0], -5.0), logits[1]]
+    plain = postprocess(rec, PAPER, logits, cameras)
+    got = postprocess(rec, FusionConfig("p", centroid="pairwise"), blank, cameras, iso)
+    assert torch.allclose(got.centroid, plain.centroid)
+    with pytest.raises(ValueError, match="logits"):
+        postprocess(rec, FusionConfig("p", centroid="pairwise"))
+    for bad in (dict(box="hull"), dict(centroid="triangulate"), dict(current_weight=0.0),
+                dict(prior_weight=-1.0), dict(wide_deg=95.0), dict(window_mm=0.0)):
+        name = next(iter(bad))
+        with pytest.raises(ValueError, match=name):
+            FusionConfig("x", **bad)
 
 
 def test_weighted_box_trims_quantiles():
@@ -232,7 +346,8 @@ def test_postprocess_components():
 
 def test_config_validation():
     assert config_from("paper") is PAPER and config_from(BEST) is BEST
-    assert config_from("mean") is BEST and config_from("vote").rule == "vote"
+    assert config_from("mean").rule == "mean" and config_from("vote").rule == "vote"
+    assert config_from("pairwise") is BEST and BEST.centroid == "pairwise" and BEST.box == "window"
     assert config_from("best") is BEST
     with pytest.raises(ValueError, match="rule"):
         config_from("median")
