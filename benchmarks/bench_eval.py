@@ -2,8 +2,11 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/bench_eval.py                      # 1 phantom, ~2000 subsets (timing run)
-    .venv/bin/python benchmarks/bench_eval.py --seeds 0 1 2 --subsets 600 --output docs/data/eval.json
+    # the full protocol for 1 phantom, ~2000 subsets, paper + best (the timing run)
+    .venv/bin/python benchmarks/bench_eval.py --configs paper+best
+    # every configuration over three phantoms
+    .venv/bin/python benchmarks/bench_eval.py --seeds 0 1 2 --subsets 300 \
+        --output benchmarks/bench_eval_population.json
     .venv/bin/python benchmarks/bench_eval.py --smoke              # CI: tiny, no assertions on speed
 
 Prints the per-configuration average rows (the paper's "Avg.") on the subsets where every configuration

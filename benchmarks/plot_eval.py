@@ -120,21 +120,25 @@ def markdown(data: dict, best: str) -> str:
 
     out = []
     summary = data["summary_common"]
-    out.append("| configuration | 3D centroid error (mm) | vs paper rule | depth error (mm) | "
-               "box precision | vs paper rule | box recall | voxel precision | voxel recall | empty |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|")
+    base = summary["paper"]
+    # Runs before the depth error was recorded have no such column.
+    has_depth = "depth_error" in base
+    depth_head = " depth error (mm) |" if has_depth else ""
+    out.append(f"| configuration | 3D centroid error (mm) | vs paper rule |{depth_head} box precision | "
+               "vs paper rule | box recall | voxel precision | voxel recall | empty |")
+    out.append("|---" * (10 if has_depth else 9) + "|")
     pa = PAPER_AVERAGE
     err, prec, rec = pa["centroid_error"], pa["precision_box"], pa["recall_box"]
-    out.append(f"| **published** (paper, cadaver + FluoroSAM) | {err[0]:.2f} ± {err[1]:.2f} | – | – | "
+    dash = " – |" if has_depth else ""
+    out.append(f"| **published** (paper, cadaver + FluoroSAM) | {err[0]:.2f} ± {err[1]:.2f} | – |{dash} "
                f"{prec[0]:.2f} ± {prec[1]:.2f} | – | {rec[0]:.2f} ± {rec[1]:.2f} | – | – | – |")
-    base = summary["paper"]
     for name, s in summary.items():
         label = f"**{name}**" if name in ("paper", best) else name
-        depth = s.get("depth_error", (float("nan"),))[0]
+        depth = f" {s['depth_error'][0]:.1f} |" if has_depth else ""
         d_err = 100 * (s["centroid_error"][0] / base["centroid_error"][0] - 1)
         d_prec = 100 * (s["precision_box"][0] / base["precision_box"][0] - 1)
         out.append(f"| {label} | {s['centroid_error'][0]:.1f} ± {s['centroid_error'][1]:.1f} | "
-                   f"{d_err:+.1f}% | {depth:.1f} | "
+                   f"{d_err:+.1f}% |{depth} "
                    f"{s['precision_box'][0]:.3f} ± {s['precision_box'][1]:.2f} | {d_prec:+.1f}% | "
                    f"{s['recall_box'][0]:.3f} ± {s['recall_box'][1]:.2f} | {s['precision_voxel'][0]:.3f} | "
                    f"{s['recall_voxel'][0]:.3f} | {s['empty']:.3f} |")

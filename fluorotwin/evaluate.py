@@ -19,10 +19,9 @@ config reads them), and `twin.postprocess`, the code `DigitalTwin` runs, makes e
 box. Per primary view, the ground truth is restricted to the primary view once per prompt (only its voxels
 are projected), voxel-wise box counts read a summed-volume table of those voxels (8 look-ups per box), and
 each view's float16 logits become float32 tensors once. Workers run torch and numba single-threaded, one
-process per core. On the 2-core development machine one primary view of a 3 mm torso phantom (43
-subsets, 20 prompts evaluated, `PAPER` and `BEST`) takes about 12-14 s on one core, and the full
-protocol for that phantom (46 views, 2000 subsets, 31 prompts, both configs, 2 workers) took 8.5 min
-under a load average of about 3 (`benchmarks/bench_eval.py --configs paper+best`).
+process per core. On the 2-core development machine the full protocol for a 3 mm torso phantom (46
+views, 2000 subsets, 31 prompts, `PAPER` and `BEST`, 2 workers) takes 7.9 min, calibration included
+(`benchmarks/bench_eval.py --configs paper+best`; docs/evaluation.md).
 
 Parallelism and determinism
 ---------------------------
@@ -347,7 +346,10 @@ def _scores(estimate: Estimate, truth: _Truth, origin: np.ndarray, spacing: np.n
     last = np.clip(np.rint((hi - origin) / spacing - 0.5).astype(np.int64), 0, np.array(shape) - 1)
     in_box = int(np.prod(np.clip(last - first + 1, 0, None)))
     hits = _count_in(truth.table_origin, truth.table, first, last)
-    return np.array([error, overlap / box_volume, overlap / truth_volume, hits / in_box, hits / truth.count,
+    # A box thinner than a voxel can hold no voxel centre: its voxel-wise precision is undefined (NaN, the
+    # `zero_division` default of `metrics.bbox_precision_recall`).
+    voxel_precision = hits / in_box if in_box else np.nan
+    return np.array([error, overlap / box_volume, overlap / truth_volume, voxel_precision, hits / truth.count,
                      abs(float(offset @ axis))])
 
 
@@ -489,8 +491,7 @@ class ProtocolResult:
             tried = np.isfinite(m[:, 0]) | self.empty[:, p, c]
             if not tried.any():
                 continue
-            row = {name: (float(np.mean(m[ok, i])), float(np.std(m[ok, i]))) if ok.any() else (np.nan, np.nan)
-                   for i, name in enumerate(_METRICS)}
+            row = {name: _finite_stats(m[ok, i]) for i, name in enumerate(_METRICS)}
             row["n"] = int(ok.sum())
             row["empty"] = float(self.empty[tried, p, c].mean())
             out[prompt] = row
@@ -764,6 +765,12 @@ def paper_protocol(
     return ProtocolResult(all_prompts, configs, np.concatenate(blocks_m), np.concatenate(blocks_e),
                           np.concatenate(blocks_n), np.concatenate(blocks_ph), single, calibrations,
                           time.perf_counter() - t_start, workers if own else -1)
+
+
+def _finite_stats(x: np.ndarray) -> tuple[float, float]:
+    """(mean, std) of the finite values (a box without voxel centres has no voxel-wise precision)."""
+    x = x[np.isfinite(x)]
+    return (float(x.mean()), float(x.std())) if x.size else (np.nan, np.nan)
 
 
 def _mean(x: np.ndarray) -> float:

@@ -31,7 +31,8 @@ How a `FusionConfig` turns the fused voxels into a centroid and a box
   two depths along its principal axis: the intersection of the 10-90% depth ranges of the pairwise
   voxel sets of the views at least `wide_deg` from the current one (their depth ranges measure the
   structure's thickness), else the centroid's depth +- `window_mm`. Ghost voxels stretch a box along the
-  current view's depth; the current image alone bounds it across.
+  current view's depth; the current image alone bounds it across. "intersection": the window box cut to
+  the kept voxels' box.
 The evidence for the default (`BEST`) is in docs/evaluation.md.
 """
 
@@ -89,9 +90,9 @@ class FusionConfig:
     prior_weight : float >= 0
         Weight of the isocentre depth prior in "pairwise" (a ray's residual and the prior's are both mm;
         0.2 = a prior sqrt(5) times as uncertain as one ray). Needs `postprocess(isocenter=...)`.
-    box : "voxels" | "window"
-        The box of the kept voxels, or the current view's positive pixels within a depth window (module
-        docstring).
+    box : "voxels" | "window" | "intersection"
+        The box of the kept voxels, the current view's positive pixels within a depth window, or the
+        common part of the two (module docstring).
     wide_deg : float in (0, 90]
         Views at least this far from the current one set the depth window of `box="window"`.
     window_mm : float > 0
@@ -109,7 +110,7 @@ class FusionConfig:
     centroid: Literal["voxels", "pairwise"] = "voxels"
     current_weight: float = 2.0
     prior_weight: float = 0.2
-    box: Literal["voxels", "window"] = "voxels"
+    box: Literal["voxels", "window", "intersection"] = "voxels"
     wide_deg: float = 45.0
     window_mm: float = 80.0
 
@@ -130,8 +131,8 @@ class FusionConfig:
             raise ValueError(f"trim: expected a quantile in [0, 0.5) or None, got {self.trim!r}")
         if self.centroid not in ("voxels", "pairwise"):
             raise ValueError(f"centroid: expected 'voxels' or 'pairwise', got {self.centroid!r}")
-        if self.box not in ("voxels", "window"):
-            raise ValueError(f"box: expected 'voxels' or 'window', got {self.box!r}")
+        if self.box not in ("voxels", "window", "intersection"):
+            raise ValueError(f"box: expected 'voxels', 'window' or 'intersection', got {self.box!r}")
         for name, low, high in (("current_weight", 0.0, math.inf), ("window_mm", 0.0, math.inf),
                                 ("wide_deg", 0.0, 90.0)):
             value = getattr(self, name)
@@ -145,7 +146,7 @@ class FusionConfig:
     def needs_view_statistics(self) -> bool:
         """True when the post-processing samples the views again at the kept voxels."""
         return (self.component == "consistent" or self.weight == "consensus" or self.centroid == "pairwise"
-                or self.box == "window")
+                or self.box != "voxels")
 
 
 #: The paper's reconstruction (Killeen et al., eq. 1): >= 2 positive views, all voxels, plain centroid.
@@ -370,15 +371,17 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
             weights = torch.ones(keep.count, dtype=torch.float64)
         centroid = (points * weights[:, None]).sum(0) / weights.sum()
         box = weighted_box(points, weights, config.trim, half)
-    if config.centroid == "pairwise" or config.box == "window":
+    if config.centroid == "pairwise" or config.box != "voxels":
         pairs = _pairwise_sets(stats)
         current = cameras[0].to(dtype=torch.float64, device="cpu")
         if config.centroid == "pairwise":
             centroid = _pairwise_centroid(config, points, pairs, logits[0], current, cameras, isocenter,
                                           centroid)
-        if config.box == "window":
-            box = _window_box(config, points, pairs, logits[0], current, cameras, centroid, keep.grid,
-                              half, box)
+        if config.box != "voxels":
+            window = _window_box(config, points, pairs, logits[0], current, cameras, centroid, keep.grid,
+                                 half, box)
+            both = window.intersection(box)
+            box = window if config.box == "window" or both.is_empty else both
     return Estimate(keep, centroid, box)
 
 

@@ -268,3 +268,22 @@ def test_own_process_pool_after_numba_ran_its_openmp_threads_here(setup):
     reference = paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(1), **kwargs)
     result = paper_protocol([phantom], PROMPTS, max_workers=2, **kwargs)
     np.testing.assert_array_equal(reference.metrics, result.metrics)
+
+
+def test_a_box_without_voxel_centres_has_no_voxel_precision():
+    # A 1 mm-thick box lying between voxel centres (3 mm grid, centres at 0, 3, 6, ...): the box-to-box
+    # numbers are defined, the voxel-wise precision 0/0 is NaN (as metrics.bbox_precision_recall says).
+    from fluorotwin.evaluate import _scores, _summed_volume, _Truth
+    from fluorotwin.reconstruction import Box3D
+    from fluorotwin.twin import Estimate
+
+    ijk = np.array([[1, 1, 1], [2, 1, 1]])
+    origin, spacing, shape = np.zeros(3), np.full(3, 3.0), (4, 4, 4)
+    truth = _Truth(np.array([4.5, 3.0, 3.0]), np.array([1.5, 1.5, 1.5]), np.array([7.5, 4.5, 4.5]), 2,
+                   *_summed_volume(ijk))
+    thin = Box3D(torch.tensor([4.0, 1.5, 1.5], dtype=torch.float64),
+                 torch.tensor([5.0, 4.5, 4.5], dtype=torch.float64))
+    est = Estimate(None, torch.tensor([4.5, 3.0, 3.0], dtype=torch.float64), thin)
+    got = _scores(est, truth, origin, spacing, shape, np.array([0.0, 1.0, 0.0]))
+    np.testing.assert_allclose(got[[0, 1, 2, 4, 5]], [0.0, 1.0, 1.0 / 6.0, 0.0, 0.0])
+    assert np.isnan(got[3])

@@ -264,6 +264,13 @@ def test_pairwise_centroid_and_window_box_on_a_sphere(phantom):
     shown = est.bbox.project(cameras[0])
     assert shown.u0 <= pixels.u0 + 1e-6 and shown.v0 <= pixels.v0 + 1e-6
     assert shown.u1 >= pixels.u1 - 1e-6 and shown.v1 >= pixels.v1 - 1e-6
+    # "intersection": inside both the window box and the kept voxels' box, and equal to their overlap.
+    both = postprocess(rec, FusionConfig("i", centroid="pairwise", box="intersection"), logits, cameras, iso)
+    voxels = postprocess(rec, PAPER).bbox
+    assert bool((both.bbox.lo >= est.bbox.lo - 1e-9).all() and (both.bbox.hi <= est.bbox.hi + 1e-9).all())
+    assert bool((both.bbox.lo >= voxels.lo - 1e-9).all() and (both.bbox.hi <= voxels.hi + 1e-9).all())
+    assert np.isclose(both.bbox.volume, est.bbox.intersection(voxels).volume)
+    assert both.bbox.volume < min(est.bbox.volume, voxels.volume)
     # Without a view >= wide_deg away, the window is the centroid's depth +- window_mm (clipped to the grid).
     oblique = views[1].pose.replace(alpha=40.0)
     cams2 = [cameras[0], oblique.camera()]
