@@ -339,11 +339,10 @@ def _scores(estimate: Estimate, truth: _Truth, origin: np.ndarray, spacing: np.n
     overlap = float(np.prod(np.clip(np.minimum(hi, truth.hi) - np.maximum(lo, truth.lo), 0.0, None)))
     box_volume = float(np.prod(hi - lo))
     truth_volume = float(np.prod(truth.hi - truth.lo))
-    # Voxel-wise (metrics "voxel"): the voxels whose centres lie in the closed box. The twin's boxes span
-    # whole voxels (centres +- half a voxel), so the faces sit half a voxel outside the first and last
-    # centres; rounding finds those indices whatever the float noise of the faces.
-    first = np.clip(np.rint((lo - origin) / spacing + 0.5).astype(np.int64), 0, np.array(shape) - 1)
-    last = np.clip(np.rint((hi - origin) / spacing - 0.5).astype(np.int64), 0, np.array(shape) - 1)
+    # Voxel-wise (metrics "voxel"): the voxels whose centres lie in the closed box; the tolerance keeps a
+    # centre that float noise puts a hair outside a face (boxes of whole voxels have faces at half-voxels).
+    first = np.clip(np.ceil((lo - origin) / spacing - 1e-9).astype(np.int64), 0, np.array(shape) - 1)
+    last = np.clip(np.floor((hi - origin) / spacing + 1e-9).astype(np.int64), 0, np.array(shape) - 1)
     in_box = int(np.prod(np.clip(last - first + 1, 0, None)))
     hits = _count_in(truth.table_origin, truth.table, first, last)
     # A box thinner than a voxel can hold no voxel centre: its voxel-wise precision is undefined (NaN, the

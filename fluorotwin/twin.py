@@ -357,7 +357,6 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     half = 0.5 * keep.grid.world_from_index[:3, :3].abs().sum(1)
     if config.weight == "uniform" and config.trim is None:
         # The common case, without a weighted copy of every voxel.
-        weights = None
         centroid = points.mean(0)
         box = Box3D(points.min(0).values - half, points.max(0).values + half)
     else:
@@ -431,8 +430,9 @@ def _window_box(config: FusionConfig, points: torch.Tensor, pairs: list[torch.Te
             q = torch.quantile(depth[pair], torch.tensor([0.1, 0.9], dtype=torch.float64))
             lows.append(float(q[0]))
             highs.append(float(q[1]))
-    lo, hi = (max(lows), min(highs)) if lows else (-math.inf, math.inf)
-    if lo > hi or not lows:
+    if lows and max(lows) <= min(highs):
+        lo, hi = max(lows), min(highs)
+    else:  # no wide view, or wide views that disagree on the depth
         middle = float((centroid.to(torch.float64) - source) @ axis)
         lo, hi = middle - config.window_mm, middle + config.window_mm
     rows, cols = torch.nonzero(current_logits.detach().cpu() > 0, as_tuple=True)
@@ -467,8 +467,8 @@ class Localization:
     reconstruction : Reconstruction or None
         The kept voxels after post-processing ("3d" mode).
     centroid : (3,) float64 tensor, mm, world, or None
-        3D: the (weighted) centroid; 2D: the 2D centroid's ray met with the plane through the
-        isocentre parallel to the detector. None when nothing was found.
+        3D: the config's centroid (`FusionConfig.centroid`); 2D: the 2D centroid's ray met with the
+        plane through the isocentre parallel to the detector. None when nothing was found.
     bbox : Box3D or None
         3D mode only.
     rect : Rect
