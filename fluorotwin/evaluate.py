@@ -515,9 +515,7 @@ class ProtocolResult:
         """Per prompt: (DICE mean, std, 2D centroid error mean, std in detector mm), like Table 1."""
         out = {}
         for prompt, d in self.single.items():
-            dice = d["dice"][np.isfinite(d["dice"])]
-            err = d["centroid_error_2d"][np.isfinite(d["centroid_error_2d"])]
-            out[prompt] = (_mean(dice), _std(dice), _mean(err), _std(err))
+            out[prompt] = (*_finite_stats(d["dice"]), *_finite_stats(d["centroid_error_2d"]))
         return out
 
     def to_dict(self) -> dict:
@@ -767,17 +765,10 @@ def paper_protocol(
 
 
 def _finite_stats(x: np.ndarray) -> tuple[float, float]:
-    """(mean, std) of the finite values (a box without voxel centres has no voxel-wise precision)."""
+    """(mean, std) of the finite values of x (NaN, NaN when none): a box without voxel centres has no
+    voxel-wise precision, a mask without a positive pixel no 2D centroid error."""
     x = x[np.isfinite(x)]
     return (float(x.mean()), float(x.std())) if x.size else (np.nan, np.nan)
-
-
-def _mean(x: np.ndarray) -> float:
-    return float(x.mean()) if x.size else np.nan
-
-
-def _std(x: np.ndarray) -> float:
-    return float(x.std()) if x.size else np.nan
 
 
 def _knows(phantom: Any, prompt: str) -> bool:

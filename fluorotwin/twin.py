@@ -332,6 +332,11 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     Estimate: the selected voxels, their centroid (3,) mm and their box; None for both when nothing is
     left.
     """
+    if isocenter is not None:
+        isocenter = torch.as_tensor(isocenter, dtype=torch.float64).cpu()
+        if isocenter.shape != (3,) or not bool(torch.isfinite(isocenter).all()):
+            raise ValueError(f"isocenter: expected a finite (3,) world point in mm, got shape "
+                             f"{tuple(isocenter.shape)}")
     if rec.is_empty:
         return Estimate(rec, None, None)
     stats = None
@@ -410,8 +415,7 @@ def _pairwise_centroid(config: FusionConfig, points: torch.Tensor, pairs: list[t
             weights.append(1.0)
     prior = None
     if isocenter is not None and config.prior_weight > 0:
-        iso = torch.as_tensor(isocenter, dtype=torch.float64).cpu().numpy()
-        prior = (iso, current.principal_axis.numpy(), config.prior_weight)
+        prior = (isocenter.numpy(), current.principal_axis.numpy(), config.prior_weight)
     point = triangulate(np.stack(origins), np.stack(directions), np.array(weights), prior=prior)
     return fallback if point is None else torch.from_numpy(point)
 

@@ -311,6 +311,8 @@ def test_pairwise_centroid_prior_and_fallback(phantom):
     assert torch.allclose(got.centroid, plain.centroid)
     with pytest.raises(ValueError, match="logits"):
         postprocess(rec, FusionConfig("p", centroid="pairwise"))
+    with pytest.raises(ValueError, match="isocenter"):
+        postprocess(rec, FusionConfig("p", centroid="pairwise"), logits, cameras, torch.zeros(2))
     for bad in (dict(box="hull"), dict(centroid="triangulate"), dict(current_weight=0.0),
                 dict(prior_weight=-1.0), dict(wide_deg=95.0), dict(window_mm=0.0)):
         name = next(iter(bad))
