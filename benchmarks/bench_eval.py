@@ -28,7 +28,7 @@ import torch
 
 from fluorotwin.evaluate import PAPER_AVERAGE, paper_protocol
 from fluorotwin.phantom import torso
-from fluorotwin.twin import BEST, PAPER, FusionConfig
+from fluorotwin.estimators import BEST, PAPER, FusionConfig
 
 #: The configurations compared in docs/evaluation.md.
 CONFIGS = (

@@ -24,7 +24,7 @@ from pathlib import Path
 from fluorotwin.evaluate import paper_protocol
 from fluorotwin.phantom import Phantom, torso
 from fluorotwin.phantom.nifti import save_nifti
-from fluorotwin.twin import BEST, PAPER
+from fluorotwin.estimators import BEST, PAPER
 from fluorotwin.viz import paper_table
 
 

@@ -202,9 +202,9 @@ def _executor(args: argparse.Namespace) -> object | None:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from .estimators import config_from
     from .evaluate import paper_protocol
     from .phantom import torso
-    from .twin import config_from
 
     configs = []
     for rule in args.rules:

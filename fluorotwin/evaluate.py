@@ -15,7 +15,7 @@ Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 1
 evaluation measures the twin itself: per subset, one `backproject` call per distinct voxel rule (rule,
 quorum, min_views) among the configs fuses all the prompts evaluated on that primary view (the compiled
 numba backend when installed settles whole cells of the grid at once and defers the voxel values until a
-config reads them), and `twin.postprocess`, the code `DigitalTwin` runs, makes each config's centroid and
+config reads them), and `estimators.postprocess` (run by `DigitalTwin` too) makes each config's centroid and
 box. Per primary view, the ground truth is restricted to the primary view once per prompt (only its voxels
 are projected), voxel-wise box counts read a summed-volume table of those voxels (8 look-ups per box), and
 each view's float16 logits become float32 tensors once. Workers run torch and numba single-threaded, one
@@ -48,11 +48,11 @@ import numpy as np
 import torch
 
 from .backproject import backproject, numba_available
+from .estimators import PAPER, Estimate, FusionConfig, postprocess
 from .geometry.camera import Camera
 from .grid import VoxelGrid
 from .segment.oracle import Calibration, OracleSegmenter, calibrate, dice_2d
 from .segment.protocol import check_prompts
-from .twin import PAPER, Estimate, FusionConfig, postprocess
 from .views import View
 
 _REFERENCE = os.path.join(os.path.dirname(__file__), "data")
@@ -357,7 +357,7 @@ def evaluate_primary(scene: Scene, primary: int, subsets: Sequence[tuple[int, ..
     """Evaluate every configuration on the subsets of one primary view, with the twin's own fusion.
 
     Per subset, one `backproject` call per distinct voxel rule (rule, quorum, min_views) among `configs`
-    fuses every evaluated prompt; `twin.postprocess` (the code `DigitalTwin` runs) turns each prompt's
+    fuses every evaluated prompt; `estimators.postprocess` (the code `DigitalTwin` runs) turns each prompt's
     reconstruction into a centroid and a box per config; these are scored as `fluorotwin.metrics` does,
     against the ground truth restricted to the voxels the primary view sees.
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .geometry._checks import as_tensor, check_finite, check_shape
+from ._checks import as_tensor, check_finite, check_shape
 
 
 def _check_shape3(shape: object) -> tuple[int, int, int]:

@@ -20,7 +20,7 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from .geometry._checks import as_tensor, check_finite
+from ._checks import as_tensor, check_finite
 from .geometry.camera import Camera
 from .grid import VoxelGrid
 from .reconstruction import Box3D, EmptyReconstructionError, Reconstruction

@@ -17,7 +17,7 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from .geometry._checks import as_tensor, check_finite, check_image_size, check_shape
+from ._checks import as_tensor, check_finite, check_image_size, check_shape
 from .geometry.camera import Camera
 from .grid import VoxelGrid
 

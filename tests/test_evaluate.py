@@ -8,10 +8,10 @@ import torch
 
 from fluorotwin import metrics
 from fluorotwin.backproject import backproject
+from fluorotwin.estimators import PAPER, FusionConfig, postprocess
 from fluorotwin.evaluate import build_scene, draw_subsets, evaluate_primary, paper_protocol
 from fluorotwin.reconstruction import Reconstruction
 from fluorotwin.segment import OracleSegmenter
-from fluorotwin.twin import PAPER, FusionConfig, postprocess
 from tests.segment.spheres import GridSpheres, make_views
 
 PROMPTS = ["liver", "lower lumbar vertebrae", "L4"]
@@ -273,9 +273,9 @@ def test_own_process_pool_after_numba_ran_its_openmp_threads_here(setup):
 def test_a_box_without_voxel_centres_has_no_voxel_precision():
     # A 1 mm-thick box lying between voxel centres (3 mm grid, centres at 0, 3, 6, ...): the box-to-box
     # numbers are defined, the voxel-wise precision 0/0 is NaN (as metrics.bbox_precision_recall says).
+    from fluorotwin.estimators import Estimate
     from fluorotwin.evaluate import _scores, _summed_volume, _Truth
     from fluorotwin.reconstruction import Box3D
-    from fluorotwin.twin import Estimate
 
     ijk = np.array([[1, 1, 1], [2, 1, 1]])
     origin, spacing, shape = np.zeros(3), np.full(3, 3.0), (4, 4, 4)

@@ -4,19 +4,19 @@ import numpy as np
 import pytest
 import torch
 
-from fluorotwin.grid import VoxelGrid
-from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction, localize_2d
-from fluorotwin.segment import CallableSegmenter, OracleSegmenter
-from fluorotwin.twin import (
+from fluorotwin.estimators import (
     BEST,
     PAPER,
-    DigitalTwin,
     FusionConfig,
     config_from,
     postprocess,
     triangulate,
     weighted_box,
 )
+from fluorotwin.grid import VoxelGrid
+from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction, localize_2d
+from fluorotwin.segment import CallableSegmenter, OracleSegmenter
+from fluorotwin.twin import DigitalTwin
 from fluorotwin.views import View
 from tests.segment.spheres import SPHERES, GridSpheres, make_views
 
@@ -301,7 +301,7 @@ def test_pairwise_centroid_prior_and_fallback(phantom):
     axis, source = cameras[0].principal_axis, cameras[0].center
     assert abs(float((est.centroid - source) @ axis) - float((iso - source) @ axis)) < 1e-3
     uv, _ = cameras[0].project(est.centroid)
-    from fluorotwin.twin import positive_centroid_uv
+    from fluorotwin.estimators import positive_centroid_uv
 
     assert torch.allclose(uv, positive_centroid_uv(logits[0]), atol=1e-4)
     # A current view with no positive pixel: the voxel centroid.

@@ -23,7 +23,7 @@ from typing import Literal
 
 import torch
 
-from ._checks import (
+from .._checks import (
     as_tensor,
     check_finite,
     check_image_size,
@@ -32,6 +32,7 @@ from ._checks import (
     det3,
     orthonormality_tol,
 )
+from .transforms import invert_rigid
 
 Direction = Literal["center", "principal"]
 
@@ -366,12 +367,7 @@ class Camera:
     @property
     def world_from_camera(self) -> torch.Tensor:
         """(..., 4, 4) inverse rigid transform, camera -> world (LPS, mm)."""
-        rt = self.rotation.transpose(-1, -2)
-        out = torch.zeros_like(self.camera_from_world)
-        out[..., :3, :3] = rt
-        out[..., :3, 3] = -(rt @ self.translation.unsqueeze(-1)).squeeze(-1)
-        out[..., 3, 3] = 1.0
-        return out
+        return invert_rigid(self.camera_from_world)
 
     @property
     def projection_matrix(self) -> torch.Tensor:
@@ -574,12 +570,7 @@ class Camera:
         check_shape(t, "new_from_world", (4, 4), "(a 4x4 rigid transform)")
         check_finite(t, "new_from_world")
         check_rigid(t, "new_from_world")
-        rt = t[..., :3, :3].transpose(-1, -2)
-        world_from_new = torch.zeros_like(t)
-        world_from_new[..., :3, :3] = rt
-        world_from_new[..., :3, 3] = -(rt @ t[..., :3, 3:]).squeeze(-1)
-        world_from_new[..., 3, 3] = 1.0
-        return Camera(self.intrinsic, self.camera_from_world @ world_from_new, self.image_size)
+        return Camera(self.intrinsic, self.camera_from_world @ invert_rigid(t), self.image_size)
 
     def allclose(self, other: Camera, *, rtol: float = 1e-7, atol: float = 1e-9) -> bool:
         """True when both cameras have the same image size and numerically equal K and camera_from_world."""

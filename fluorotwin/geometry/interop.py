@@ -30,8 +30,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from ._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape, det3
+from .._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape, det3
 from .camera import Camera
+from .transforms import invert_rigid
 
 PixelCenters = Literal["half", "integer"]
 Units = Literal["pixels", "mm"]
@@ -77,15 +78,6 @@ def _check_centers(pixel_centers: object) -> None:
 def _canonical(camera: Camera) -> Camera:
     """The same projection with K[1, 1] > 0 (a v-mirror becomes a u-mirror and a half turn about z)."""
     return Camera.from_projection_matrix(camera.projection_matrix.to(torch.float64), camera.image_size)
-
-
-def _rigid_inverse(transform: torch.Tensor) -> torch.Tensor:
-    rt = transform[..., :3, :3].transpose(-1, -2)
-    out = torch.zeros_like(transform)
-    out[..., :3, :3] = rt
-    out[..., :3, 3] = -(rt @ transform[..., :3, 3:]).squeeze(-1)
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def _frame(transform: object | None, name: str, *, rigid: bool) -> torch.Tensor:
@@ -417,7 +409,7 @@ def from_diffdrr(
     k = torch.tensor([[-sigma * sdd / dely, 0.0, w / 2.0 + sigma * y0 / dely],
                       [0.0, sdd / delx, h / 2.0 + x0 / delx],
                       [0.0, 0.0, 1.0]], dtype=torch.float64)
-    camera_from_world = _OURS_FROM_DIFFDRR.to(pose.device) @ _rigid_inverse(pose)
+    camera_from_world = _OURS_FROM_DIFFDRR.to(pose.device) @ invert_rigid(pose)
     return Camera(k.to(pose.device), camera_from_world, (h, w))
 
 
@@ -661,4 +653,4 @@ def from_tigre(geometry: object, *, tigre_from_world: object | None = None) -> C
     k[:, 0, 2] = w / 2.0 - off_detector[:, 1] / du
     k[:, 1, 2] = h / 2.0 + off_detector[:, 0] / dv
     k[:, 2, 2] = 1.0
-    return Camera(k, _rigid_inverse(tigre_from_camera) @ t, (h, w))
+    return Camera(k, invert_rigid(tigre_from_camera) @ t, (h, w))

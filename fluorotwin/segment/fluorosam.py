@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..geometry._checks import check_image_size
+from .._checks import check_image_size
 from ..views import View
 from .protocol import check_prompts, is_finite_number, validate_logits
 

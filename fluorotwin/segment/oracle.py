@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from ..geometry._checks import check_image_size
+from .._checks import check_image_size
 from ..geometry.camera import Camera
 from ..views import View
 from .protocol import check_prompts, is_finite_number
