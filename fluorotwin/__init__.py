@@ -18,11 +18,13 @@ from typing import Any
 
 from . import anatomy, evaluate, io, metrics, phantom, segment
 from .backproject import backproject
+from .boxes import Box3D, Rect
+from .fallback import Fallback2D, localize_2d
 from .geometry import carm, interop
 from .geometry.camera import Camera, angle_between
 from .geometry.carm import CArmPose
 from .grid import VoxelGrid
-from .reconstruction import Box3D, EmptyReconstructionError, Fallback2D, Reconstruction, Rect, localize_2d
+from .reconstruction import EmptyReconstructionError, Reconstruction
 from .twin import DigitalTwin, FusionConfig, Localization
 from .views import View, select_views
 

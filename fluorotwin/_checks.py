@@ -1,4 +1,4 @@
-"""Input validation shared by the geometry constructors.
+"""Input validation shared by every public entry point of the package (private to fluorotwin).
 
 Public entry points call these so that a bad argument fails at the boundary with a message that names
 it, the expectation and what came, instead of deep inside a torch kernel.
@@ -6,6 +6,7 @@ it, the expectation and what came, instead of deep inside a torch kernel.
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Sequence
 
@@ -111,3 +112,31 @@ def check_rigid(transform: torch.Tensor, name: str) -> None:
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=transform.dtype, device=transform.device)
     if not bool(((transform[..., 3, :] - bottom).abs() < tol).all()):
         raise ValueError(f"{name}: expected last row (0, 0, 0, 1), got {transform[..., 3, :].tolist()}")
+
+
+def finite_float(value: object, name: str) -> float:
+    """`value` as a float; TypeError unless a real number (bool excluded), ValueError unless finite."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    return out
+
+
+def describe(value: object) -> str:
+    """A short description of a value for error messages: dtype and shape of a tensor, else its type."""
+    if isinstance(value, torch.Tensor):
+        return f"dtype {value.dtype}, shape {tuple(value.shape)}"
+    return type(value).__name__
+
+
+def clip_text(text: str, limit: int = 200) -> str:
+    """`text` cut to about `limit` characters with its full length noted, for echoing input in messages.
+
+    A message must stay readable (and a log line bounded) whatever a caller or a file sends: a 300 KB
+    prompt is shown as its first `limit` characters and "... (300000 characters)".
+    """
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"

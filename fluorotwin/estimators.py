@@ -30,17 +30,18 @@ The evidence for the default (`BEST`) is in docs/evaluation.md.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from .boxes import Box3D
 from .geometry.camera import Camera, angle_between
-from .grid import VoxelGrid
-from .reconstruction import Box3D, Reconstruction
+from .pixels import pixel_centroid, sample_voxels
+from .reconstruction import Reconstruction
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
@@ -160,37 +161,6 @@ def config_from(rule: str | FusionConfig) -> FusionConfig:
 
 
 # ============================================================================================ post-processing
-def sample_logits(
-    logits: torch.Tensor, camera: Camera, points: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Logits of one view at world points, and whether the view sees them.
-
-    Parameters
-    ----------
-    logits : (C, h, w) or (h, w) float
-        Covering `camera`'s image (same size).
-    camera : Camera, unbatched, image_size (h, w)
-    points : (N, 3) float, mm, world
-
-    Returns
-    -------
-    values : (C, N) float32 (or (N,) for 2D logits): bilinear samples (align_corners=False, edge pixels
-        replicated within the border), 0 where unseen.
-    seen : (N,) bool: depth > 0 and 0 <= u < w, 0 <= v < h.
-    """
-    squeeze = logits.ndim == 2
-    maps = logits[None] if squeeze else logits
-    h, w = camera.image_size
-    uv, _ = camera.project(points.to(camera.device))
-    uv = uv.to(torch.float32)
-    seen = camera.contains(uv)
-    grid = torch.stack([2 * uv[:, 0] / w - 1, 2 * uv[:, 1] / h - 1], -1).nan_to_num(0.0)
-    values = F.grid_sample(maps[None].to(torch.float32), grid[None, None].to(maps.device), mode="bilinear",
-                           padding_mode="border", align_corners=False)[0, :, 0]
-    values = torch.where(seen.to(values.device), values, torch.zeros_like(values))
-    return (values[0] if squeeze else values), seen
-
-
 def consensus_weights(probabilities: torch.Tensor, seen: torch.Tensor, gamma: float) -> torch.Tensor:
     """(N,) float64: ((views positive) / (views seeing)) ** gamma from (V, N) probabilities and seen masks."""
     positive = ((probabilities > 0.5) & seen).sum(0).to(torch.float64)
@@ -218,23 +188,6 @@ def weighted_box(
         top = int(torch.searchsorted(cum, torch.tensor(1 - trim, dtype=torch.float64)))
         hi.append(x[order[min(top, x.shape[0] - 1)], d])
     return Box3D(torch.stack(lo) - half, torch.stack(hi) + half)
-
-
-def _component_support(rec: Reconstruction, components: list[Reconstruction],
-                       view_stats: tuple[torch.Tensor, torch.Tensor]) -> int:
-    """Index of the component whose voxels are positive in the most views on average."""
-    probabilities, seen = view_stats
-    index = {int(v): n for n, v in enumerate(rec.voxels.tolist())}
-    best, best_score = 0, -1.0
-    for c, comp in enumerate(components):
-        rows = torch.tensor([index[int(v)] for v in comp.voxels.tolist()], dtype=torch.int64)
-        positive = ((probabilities[:, rows] > 0.5) & seen[:, rows]).to(torch.float64)
-        # Mean over views of the fraction of the component's voxels they support, times log size so that a
-        # single fully-supported voxel does not beat the organ.
-        score = float(positive.mean(1).mean()) * math.log1p(comp.count)
-        if score > best_score:
-            best, best_score = c, score
-    return best
 
 
 def triangulate(
@@ -278,19 +231,6 @@ def triangulate(
     return np.linalg.solve(a, b)
 
 
-def positive_centroid_uv(logits: torch.Tensor) -> torch.Tensor | None:
-    """(2,) float64 (u, v): probability-weighted mean pixel centre of the positive pixels; None if none."""
-    lg = logits.detach().to(device="cpu", dtype=torch.float64)
-    w = torch.where(lg > 0, torch.sigmoid(lg), torch.zeros_like(lg))
-    total = float(w.sum())
-    if total <= 0:
-        return None
-    h, wd = lg.shape
-    u = float((w * (torch.arange(wd, dtype=torch.float64) + 0.5)).sum()) / total
-    v = float((w * (torch.arange(h, dtype=torch.float64) + 0.5)[:, None]).sum()) / total
-    return torch.tensor([u, v], dtype=torch.float64)
-
-
 @dataclass(frozen=True)
 class Estimate:
     """Centroid and box of one fused reconstruction after post-processing (empty: both None)."""
@@ -300,18 +240,196 @@ class Estimate:
     bbox: Box3D | None
 
 
+@dataclass
+class _Evidence:
+    """What the post-processing options read: the kept voxels and, when a config needs them, the views.
+
+    points : (N, 3) float64 mm, world, CPU; half : (3,) half a voxel's extent per world axis (mm).
+    probabilities, seen : (V, N) per-view probability at each voxel (exactly as the kernels read it) and
+        whether the view sees it; None unless `config.needs_view_statistics`.
+    logits, cameras : per view, current first; isocenter : (3,) float64 or None.
+    """
+
+    rec: Reconstruction
+    points: torch.Tensor
+    half: torch.Tensor
+    probabilities: torch.Tensor | None
+    seen: torch.Tensor | None
+    logits: Sequence[torch.Tensor]
+    cameras: Sequence[Camera]
+    isocenter: torch.Tensor | None
+
+    def restricted(self, keep: Reconstruction) -> _Evidence:
+        """The same evidence for a subset `keep` of the reconstruction's voxels."""
+        if keep.count == self.rec.count:
+            return self
+        rows = torch.searchsorted(self.rec.voxels.cpu(), keep.voxels.cpu())
+        probabilities = None if self.probabilities is None else self.probabilities[:, rows]
+        seen = None if self.seen is None else self.seen[:, rows]
+        return _Evidence(keep, keep.points.cpu().to(torch.float64), self.half, probabilities, seen,
+                         self.logits, self.cameras, self.isocenter)
+
+    @cached_property
+    def pairs(self) -> list[torch.Tensor]:
+        """Per other view j: (N,) bool, the kept voxels positive in both the current view and view j."""
+        positive = (self.probabilities > 0.5) & self.seen
+        return [positive[0] & positive[j] for j in range(1, positive.shape[0])]
+
+    @cached_property
+    def current(self) -> Camera:
+        return self.cameras[0].to(dtype=torch.float64, device="cpu")
+
+
+# -- components: which connected part of the voxels to keep
+def _all_voxels(ev: _Evidence) -> Reconstruction:
+    return ev.rec
+
+
+def _largest_component(ev: _Evidence) -> Reconstruction:
+    return ev.rec.largest_component()
+
+
+def _consistent_component(ev: _Evidence) -> Reconstruction:
+    """The component whose voxels are positive in the most views on average."""
+    components = ev.rec.components()
+    if len(components) == 1:
+        return ev.rec
+    index = {int(v): n for n, v in enumerate(ev.rec.voxels.tolist())}
+    best, best_score = 0, -1.0
+    for c, comp in enumerate(components):
+        rows = torch.tensor([index[int(v)] for v in comp.voxels.tolist()], dtype=torch.int64)
+        positive = ((ev.probabilities[:, rows] > 0.5) & ev.seen[:, rows]).to(torch.float64)
+        # Mean over views of the fraction of the component's voxels they support, times log size so that a
+        # single fully-supported voxel does not beat the organ.
+        score = float(positive.mean(1).mean()) * math.log1p(comp.count)
+        if score > best_score:
+            best, best_score = c, score
+    return components[best]
+
+
+_COMPONENTS: dict[str, Callable[[_Evidence], Reconstruction]] = {
+    "all": _all_voxels, "largest": _largest_component, "consistent": _consistent_component}
+
+
+# -- weights: per-voxel weights of the voxel centroid and the box
+_WEIGHTS: dict[str, Callable[[_Evidence, FusionConfig], torch.Tensor]] = {
+    "uniform": lambda ev, config: torch.ones(ev.rec.count, dtype=torch.float64),
+    "score": lambda ev, config: ev.rec.values.to(torch.float64).cpu(),
+    "consensus": lambda ev, config: consensus_weights(ev.probabilities, ev.seen, config.gamma),
+}
+
+
+# -- centroids
+def _voxel_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tensor) -> torch.Tensor:
+    return weighted
+
+
+# A pairwise set of fewer voxels than this says nothing reliable about depth.
+_MIN_PAIRWISE_VOXELS = 3
+
+
+def _pairwise_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tensor) -> torch.Tensor:
+    """Least squares of the current view's 2D-centroid ray, the pairwise rays and the depth prior."""
+    uv = pixel_centroid(ev.logits[0]).cpu()
+    if bool(uv.isnan().any()):
+        return weighted
+    origin, direction = ev.current.rays(uv)
+    origins, directions, weights = [origin.numpy()], [direction.numpy()], [config.current_weight]
+    for j, pair in enumerate(ev.pairs, start=1):
+        if int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
+            source = ev.cameras[j].center.to(dtype=torch.float64, device="cpu").numpy()
+            origins.append(source)
+            directions.append(ev.points[pair].mean(0).numpy() - source)
+            weights.append(1.0)
+    prior = None
+    if ev.isocenter is not None and config.prior_weight > 0:
+        prior = (ev.isocenter.numpy(), ev.current.principal_axis.numpy(), config.prior_weight)
+    point = triangulate(np.stack(origins), np.stack(directions), np.array(weights), prior=prior)
+    return weighted if point is None else torch.from_numpy(point)
+
+
+_CENTROIDS: dict[str, Callable[[_Evidence, FusionConfig, torch.Tensor], torch.Tensor]] = {
+    "voxels": _voxel_centroid, "pairwise": _pairwise_centroid}
+
+
+# -- boxes
+def _voxel_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: torch.Tensor) -> Box3D:
+    return voxels
+
+
+def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: torch.Tensor) -> Box3D:
+    """The current view's positive pixels back-projected between two depths along its principal axis."""
+    axis, source = ev.current.principal_axis, ev.current.center
+    depth = (ev.points - source) @ axis
+    lows, highs = [], []
+    for j, pair in enumerate(ev.pairs, start=1):
+        other = ev.cameras[j].to(dtype=torch.float64, device="cpu")
+        wide = float(angle_between(ev.current, other)) >= config.wide_deg
+        if wide and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
+            q = torch.quantile(depth[pair], torch.tensor([0.1, 0.9], dtype=torch.float64))
+            lows.append(float(q[0]))
+            highs.append(float(q[1]))
+    if lows and max(lows) <= min(highs):
+        lo, hi = max(lows), min(highs)
+    else:  # no wide view, or wide views that disagree on the depth
+        middle = float((centroid.to(torch.float64) - source) @ axis)
+        lo, hi = middle - config.window_mm, middle + config.window_mm
+    rows, cols = torch.nonzero(ev.logits[0].detach().cpu() > 0, as_tuple=True)
+    if rows.numel() == 0:
+        return voxels
+    uv = torch.stack([cols, rows], -1).to(torch.float64) + 0.5
+    # Camera depth is along the principal axis, so the segments' ends are unprojections at lo and hi.
+    depths = torch.full((uv.shape[0],), 1.0, dtype=torch.float64)
+    ends = torch.cat([ev.current.unproject(uv, depths * lo), ev.current.unproject(uv, depths * hi)])
+    bounds_lo, bounds_hi = ev.rec.grid.bounds()
+    box = Box3D(ends.min(0).values - ev.half, ends.max(0).values + ev.half).intersection(
+        Box3D(bounds_lo.to(torch.float64), bounds_hi.to(torch.float64)))
+    return voxels if box.is_empty else box
+
+
+def _intersection_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: torch.Tensor) -> Box3D:
+    both = _window_box(ev, config, voxels, centroid).intersection(voxels)
+    return voxels if both.is_empty else both
+
+
+_BOXES: dict[str, Callable[[_Evidence, FusionConfig, Box3D, torch.Tensor], Box3D]] = {
+    "voxels": _voxel_box, "window": _window_box, "intersection": _intersection_box}
+
+
+def view_statistics(rec: Reconstruction, logits: Sequence[torch.Tensor],
+                    cameras: Sequence[Camera]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every view's probability at the kept voxels, read exactly as the fusion kernels read it.
+
+    Parameters
+    ----------
+    rec : Reconstruction, N voxels.
+    logits : per view (h, w) float logits; cameras : their cameras (same image size), current first.
+
+    Returns
+    -------
+    probabilities : (V, N) float32, sigmoid of the bilinear logit (0.5 where unseen); seen : (V, N) bool.
+    """
+    ijk = rec.indices.cpu()
+    sampled = [sample_voxels(lg, cam, rec.grid, ijk) for lg, cam in zip(logits, cameras)]
+    return torch.stack([torch.sigmoid(v) for v, _ in sampled]), torch.stack([s for _, s in sampled])
+
+
 def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torch.Tensor] = (),
                 cameras: Sequence[Camera] = (), isocenter: torch.Tensor | None = None) -> Estimate:
     """Apply a config's component choice, weights, centroid and box to a reconstruction.
+
+    Each option of `FusionConfig` is one small function, selected from a table by the option's value.
 
     Parameters
     ----------
     rec : Reconstruction
     config : FusionConfig
     logits, cameras : per-view (h, w) logits and their cameras, current view first
-        Needed when `config.needs_view_statistics` (the views are sampled again at the kept voxels).
+        Needed when `config.needs_view_statistics` (the views are sampled again at the kept voxels,
+        with the fusion kernels' own arithmetic: `fluorotwin.pixels.sample_voxels`).
     isocenter : (3,) float, mm, world, optional
-        The current view's isocentre: the depth prior of `centroid="pairwise"` (no prior when None).
+        A depth prior for `centroid="pairwise"`: the current view's isocentre, or any point the
+        structure is expected near along the current principal axis (no prior when None).
 
     Returns
     -------
@@ -325,120 +443,29 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
                              f"{tuple(isocenter.shape)}")
     if rec.is_empty:
         return Estimate(rec, None, None)
-    stats = None
+    probabilities = seen = None
     if config.needs_view_statistics:
         if len(logits) != len(cameras) or not logits:
             raise ValueError(f"logits: config {config.name!r} needs the views' logits and cameras, "
                              f"got {len(logits)} logits and {len(cameras)} cameras")
-        points = rec.points
-        sampled = [sample_logits(lg, cam, points) for lg, cam in zip(logits, cameras)]
-        stats = (torch.stack([torch.sigmoid(v) for v, _ in sampled]).cpu(),
-                 torch.stack([s for _, s in sampled]).cpu())
-    if config.component == "largest":
-        keep = rec.largest_component()
-    elif config.component == "consistent":
-        comps = rec.components()
-        keep = comps[_component_support(rec, comps, stats)] if len(comps) > 1 else rec
-    else:
-        keep = rec
-    if stats is not None and keep.count != rec.count:
-        rows = torch.searchsorted(rec.voxels.cpu(), keep.voxels.cpu())
-        stats = (stats[0][:, rows], stats[1][:, rows])
-    points = keep.points.cpu().to(torch.float64)
-    half = 0.5 * keep.grid.world_from_index[:3, :3].abs().sum(1)
+        probabilities, seen = view_statistics(rec, logits, cameras)
+    half = 0.5 * rec.grid.world_from_index[:3, :3].abs().sum(1).to(torch.float64).cpu()
+    ev = _Evidence(rec, rec.points.cpu().to(torch.float64), half, probabilities, seen, logits, cameras,
+                   isocenter)
+    ev = ev.restricted(_COMPONENTS[config.component](ev))
+    points = ev.points
     if config.weight == "uniform" and config.trim is None:
         # The common case, without a weighted copy of every voxel.
-        centroid = points.mean(0)
-        box = Box3D(points.min(0).values - half, points.max(0).values + half)
+        weighted = points.mean(0)
+        voxels = Box3D(points.min(0).values - half, points.max(0).values + half)
     else:
-        if config.weight == "score":
-            weights = keep.values.to(torch.float64).cpu()
-        elif config.weight == "consensus":
-            weights = consensus_weights(stats[0], stats[1], config.gamma)
-        else:
-            weights = torch.ones(keep.count, dtype=torch.float64)
+        weights = _WEIGHTS[config.weight](ev, config)
         if float(weights.sum()) <= 0:
-            weights = torch.ones(keep.count, dtype=torch.float64)
-        centroid = (points * weights[:, None]).sum(0) / weights.sum()
-        box = weighted_box(points, weights, config.trim, half)
-    if config.centroid == "pairwise" or config.box != "voxels":
-        pairs = _pairwise_sets(stats)
-        current = cameras[0].to(dtype=torch.float64, device="cpu")
-        if config.centroid == "pairwise":
-            centroid = _pairwise_centroid(config, points, pairs, logits[0], current, cameras, isocenter,
-                                          centroid)
-        if config.box != "voxels":
-            window = _window_box(config, points, pairs, logits[0], current, cameras, centroid, keep.grid,
-                                 half, box)
-            both = window.intersection(box)
-            box = window if config.box == "window" or both.is_empty else both
-    return Estimate(keep, centroid, box)
-
-
-def _pairwise_sets(stats: tuple[torch.Tensor, torch.Tensor]) -> list[torch.Tensor]:
-    """Per other view j: (N,) bool, the kept voxels positive in both the current view and view j."""
-    positive = (stats[0] > 0.5) & stats[1]
-    return [positive[0] & positive[j] for j in range(1, positive.shape[0])]
-
-
-# A pairwise set of fewer voxels than this says nothing reliable about depth.
-_MIN_PAIRWISE_VOXELS = 3
-
-
-def _pairwise_centroid(config: FusionConfig, points: torch.Tensor, pairs: list[torch.Tensor],
-                       current_logits: torch.Tensor, current: Camera, cameras: Sequence[Camera],
-                       isocenter: torch.Tensor | None, fallback: torch.Tensor) -> torch.Tensor:
-    uv = positive_centroid_uv(current_logits)
-    if uv is None:
-        return fallback
-    origin, direction = current.rays(uv)
-    origins, directions, weights = [origin.numpy()], [direction.numpy()], [config.current_weight]
-    for j, pair in enumerate(pairs, start=1):
-        if int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
-            source = cameras[j].center.to(dtype=torch.float64, device="cpu").numpy()
-            origins.append(source)
-            directions.append(points[pair].mean(0).numpy() - source)
-            weights.append(1.0)
-    prior = None
-    if isocenter is not None and config.prior_weight > 0:
-        prior = (isocenter.numpy(), current.principal_axis.numpy(), config.prior_weight)
-    point = triangulate(np.stack(origins), np.stack(directions), np.array(weights), prior=prior)
-    return fallback if point is None else torch.from_numpy(point)
-
-
-def _window_box(config: FusionConfig, points: torch.Tensor, pairs: list[torch.Tensor],
-                current_logits: torch.Tensor, current: Camera, cameras: Sequence[Camera],
-                centroid: torch.Tensor, grid: VoxelGrid, half: torch.Tensor, fallback: Box3D) -> Box3D:
-    axis = current.principal_axis
-    source = current.center
-    depth = (points - source) @ axis
-    lows, highs = [], []
-    for j, pair in enumerate(pairs, start=1):
-        other = cameras[j].to(dtype=torch.float64, device="cpu")
-        wide = float(angle_between(current, other)) >= config.wide_deg
-        if wide and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
-            q = torch.quantile(depth[pair], torch.tensor([0.1, 0.9], dtype=torch.float64))
-            lows.append(float(q[0]))
-            highs.append(float(q[1]))
-    if lows and max(lows) <= min(highs):
-        lo, hi = max(lows), min(highs)
-    else:  # no wide view, or wide views that disagree on the depth
-        middle = float((centroid.to(torch.float64) - source) @ axis)
-        lo, hi = middle - config.window_mm, middle + config.window_mm
-    rows, cols = torch.nonzero(current_logits.detach().cpu() > 0, as_tuple=True)
-    if rows.numel() == 0:
-        return fallback
-    uv = torch.stack([cols, rows], -1).to(torch.float64) + 0.5
-    origins, directions = current.rays(uv)
-    # Points at camera depth z on the rays: o + d z / (d . axis); the box of segments is that of their ends.
-    scale = 1.0 / (directions @ axis)
-    ends = torch.cat([origins + directions * (lo * scale)[:, None],
-                      origins + directions * (hi * scale)[:, None]])
-    bounds_lo, bounds_hi = grid.bounds()
-    box = Box3D(ends.min(0).values - half, ends.max(0).values + half).intersection(
-        Box3D(bounds_lo.to(torch.float64), bounds_hi.to(torch.float64)))
-    return fallback if box.is_empty else box
-
+            weights = torch.ones(ev.rec.count, dtype=torch.float64)
+        weighted = (points * weights[:, None]).sum(0) / weights.sum()
+        voxels = weighted_box(points, weights, config.trim, half)
+    centroid = _CENTROIDS[config.centroid](ev, config, weighted)
+    return Estimate(ev.rec, centroid, _BOXES[config.box](ev, config, voxels, centroid))
 
 
 __all__ = [
@@ -449,9 +476,8 @@ __all__ = [
     "FusionConfig",
     "config_from",
     "consensus_weights",
-    "positive_centroid_uv",
     "postprocess",
-    "sample_logits",
     "triangulate",
+    "view_statistics",
     "weighted_box",
 ]

@@ -21,9 +21,10 @@ from typing import Literal, NamedTuple
 import torch
 
 from ._checks import as_tensor, check_finite
+from .boxes import Box3D
 from .geometry.camera import Camera
 from .grid import VoxelGrid
-from .reconstruction import Box3D, EmptyReconstructionError, Reconstruction
+from .reconstruction import EmptyReconstructionError, Reconstruction
 
 BoxDefinition = Literal["box", "voxel"]
 

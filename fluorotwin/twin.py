@@ -13,25 +13,31 @@ The estimators (`FusionConfig`, `postprocess`) live in `fluorotwin.estimators`.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 
+from ._checks import clip_text
+from .boxes import Box3D, Rect
 from .estimators import (
     FusionConfig,
     config_from,
     postprocess,
+    triangulate,
 )
-from .geometry.camera import Camera
+from .fallback import Fallback2D, localize_2d
+from .geometry.camera import Camera, angle_between
 from .geometry.carm import LOOP_X, CArmPose
 from .grid import VoxelGrid
-from .reconstruction import Box3D, EmptyReconstructionError, Fallback2D, Reconstruction, Rect, localize_2d
+from .reconstruction import EmptyReconstructionError, Reconstruction
 from .segment.protocol import check_prompts, logits_camera, validate_logits
-from .views import View, select_views
+from .views import View, check_selection, select_views
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
@@ -113,11 +119,23 @@ class DigitalTwin:
     depth_mm : float
         Half-depth along the current principal ray of the default grid's region (a torso is about
         250 x 350 mm across).
-    sid : float, mm
-        Source-isocentre distance used to place the isocentre on the current principal ray when a
-        view has no `pose` (default the Loop-X's 747.09 mm, the paper's device).
+    sid : float, mm, optional
+        Source-isocentre distance that places the isocentre on a view's principal ray when the view has
+        no `pose`. Default None: the twin assumes no device and takes the point nearest (least squares)
+        to the principal rays of the selected views (of the whole history for a single-view answer);
+        see `isocenter`.
     device : torch device, optional
         Fusion device (`backproject(device=...)`).
+
+    Notes
+    -----
+    Thread safety: one writer and any number of readers may share a twin. Every public method takes the
+    twin's lock (a re-entrant lock), so `add` from one thread and `localize` from others never see a
+    half-updated history or segmentation cache; calls are serialized, not run in parallel.
+
+    Segmentations are cached per (view_id, camera, prompt): a view is identified by its `view_id` *and* its
+    exact camera, so two views that share an id but not a camera can never be served each other's logits;
+    `add` refuses a second view with a known `view_id` whose camera or image differs.
     """
 
     def __init__(
@@ -132,7 +150,7 @@ class DigitalTwin:
         cache_size: int = 512,
         spacing_mm: float = 3.0,
         depth_mm: float = 250.0,
-        sid: float = LOOP_X.sid,
+        sid: float | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         if not callable(segmenter):
@@ -143,40 +161,66 @@ class DigitalTwin:
         if not isinstance(cache_size, int) or isinstance(cache_size, bool) or cache_size < 1:
             raise ValueError(f"cache_size: expected an int >= 1, got {cache_size!r}")
         for name, value in (("spacing_mm", spacing_mm), ("depth_mm", depth_mm), ("sid", sid)):
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if name == "sid" and value is None:
+                continue
+            if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value)
+                                               and value > 0):
                 raise ValueError(f"{name}: expected a positive length in mm, got {value!r}")
+        check_selection(min_separation, dedupe, max_views)
         self.segmenter = segmenter
         self.grid = grid
         self.config = config_from(rule)
         self.min_separation, self.dedupe, self.max_views = min_separation, dedupe, max_views
         self.cache_size = cache_size
-        self.spacing_mm, self.depth_mm, self.sid = float(spacing_mm), float(depth_mm), float(sid)
+        self.spacing_mm, self.depth_mm = float(spacing_mm), float(depth_mm)
+        self.sid = None if sid is None else float(sid)
         self.device = device
         self.history: list[View] = []
         self._cache: OrderedDict[tuple, tuple[View | None, torch.Tensor]] = OrderedDict()
+        self._lock = threading.RLock()
 
     def __repr__(self) -> str:
         return f"DigitalTwin({len(self.history)} views, config={self.config.name!r})"
 
     # ------------------------------------------------------------------ history
     def add(self, view: View) -> None:
-        """Append a view to the history; it becomes the current view."""
+        """Append a view to the history; it becomes the current view.
+
+        Raises ValueError when the history already holds another view with the same `view_id` but a
+        different camera or image (its cached segmentation would otherwise be ambiguous).
+        """
         if not isinstance(view, View):
             raise TypeError(f"view: expected a View, got {type(view).__name__}")
-        self.history.append(view)
+        with self._lock:
+            if view.view_id is not None:
+                for old in self.history:
+                    if old is view or old.view_id != view.view_id:
+                        continue
+                    if not (_camera_key(old.camera) == _camera_key(view.camera)
+                            and old.image.shape == view.image.shape and torch.equal(old.image, view.image)):
+                        raise ValueError(
+                            f"view: view_id {clip_text(repr(view.view_id))} is already in the history with "
+                            "another camera or image; give each distinct image its own view_id")
+            self.history.append(view)
 
     @property
     def current(self) -> View:
         """The most recently added view."""
-        if not self.history:
-            raise ValueError("history: the twin has no view yet (call add(view) first)")
-        return self.history[-1]
+        with self._lock:
+            if not self.history:
+                raise ValueError("history: the twin has no view yet (call add(view) first)")
+            return self.history[-1]
 
     def _key(self, view: View) -> object:
-        return view.view_id if view.view_id is not None else id(view)
+        # The camera is part of the key: a reused view_id with another camera is another image.
+        return (view.view_id if view.view_id is not None else id(view), _camera_key(view.camera))
 
     def segment(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
         """(len(prompts), h, w) logits of `view`: cached, or from one segmenter call for the missing ones."""
+        with self._lock:
+            return self._segment(view, prompts)
+
+    def _segment(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
         prompts = check_prompts(prompts)
         key = self._key(view)
         missing = [p for p in dict.fromkeys(prompts) if (key, p) not in self._cache]
@@ -199,12 +243,29 @@ class DigitalTwin:
         return result
 
     # ------------------------------------------------------------------ geometry helpers
-    def isocenter(self, view: View) -> torch.Tensor:
-        """(3,) float64 mm, world: `view.pose.isocenter`, else the point `sid` along its principal ray."""
+    def isocenter(self, view: View, views: Sequence[View] | None = None) -> torch.Tensor | None:
+        """(3,) float64 mm, world: where the C-arm of `view` points, from the views' own geometry.
+
+        In order: `view.pose.isocenter`; the point `sid` along its principal ray when the twin was given a
+        `sid`; the least-squares point nearest to the principal rays of `views` (default the whole
+        history), when at least two of them are 1° or more apart; else None (one view without a pose:
+        its depth is unknown).
+        """
         if view.pose is not None:
             return torch.tensor(view.pose.isocenter, dtype=torch.float64)
-        cam = view.camera
-        return cam.center.to(torch.float64).cpu() + self.sid * cam.principal_axis.to(torch.float64).cpu()
+        cam = view.camera.to(dtype=torch.float64, device="cpu")
+        if self.sid is not None:
+            return cam.center + self.sid * cam.principal_axis
+        pool = [v for v in (self.history if views is None else views)]
+        if view not in pool:
+            pool = [view, *pool]
+        cams = [v.camera.to(dtype=torch.float64, device="cpu") for v in pool]
+        if max(float(angle_between(cam, other, direction="principal")) for other in cams) < 1.0:
+            return None
+        origins = np.stack([c.center.numpy() for c in cams])
+        directions = np.stack([c.principal_axis.numpy() for c in cams])
+        point = triangulate(origins, directions)
+        return None if point is None else torch.from_numpy(point)
 
     def _frustum_box(self, view: View, iso: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         cam = view.camera.to(dtype=torch.float64, device="cpu")
@@ -222,10 +283,10 @@ class DigitalTwin:
 
     def default_grid(self, views: Sequence[View]) -> VoxelGrid:
         """The default fusion grid for `views` (current first); see the class docstring."""
-        iso = self.isocenter(views[0])
+        iso = self.isocenter(views[0], views)
         lo, hi = self._frustum_box(views[0], iso)
         for view in views[1:]:
-            a, b = self._frustum_box(view, self.isocenter(view))
+            a, b = self._frustum_box(view, self.isocenter(view, views))
             lo2, hi2 = torch.maximum(lo, a), torch.minimum(hi, b)
             if bool((hi2 > lo2 + self.spacing_mm).all()):
                 lo, hi = lo2, hi2
@@ -253,12 +314,16 @@ class DigitalTwin:
         -------
         list of Localization, one per prompt, in order.
         """
+        with self._lock:
+            return self._localize_many(prompts, current)
+
+    def _localize_many(self, prompts: Sequence[str], current: View | None) -> list[Localization]:
         from .backproject import backproject
 
         prompts = check_prompts(prompts)
         t0 = time.perf_counter()
         views = self._selected(current)
-        logits = [self.segment(v, prompts) for v in views]
+        logits = [self._segment(v, prompts) for v in views]
         t1 = time.perf_counter()
         if len(views) < 2:
             reason = f"no second view >= {self.min_separation:g}° from the current one"
@@ -270,7 +335,7 @@ class DigitalTwin:
                            quorum=cfg.quorum, device=self.device)
         t2 = time.perf_counter()
         ids = tuple(v.view_id for v in views)
-        iso = self.isocenter(views[0])
+        iso = self.isocenter(views[0], views)
         out = []
         for i, (prompt, rec) in enumerate(zip(prompts, recs)):
             t3 = time.perf_counter()
@@ -290,10 +355,18 @@ class DigitalTwin:
     def _fallback(self, prompt: str, view: View, logits: torch.Tensor, t0: float, t1: float,
                   reason: str) -> Localization:
         camera = logits_camera(view, logits)
-        fb = localize_2d(logits.to(torch.float32), camera, self.isocenter(view))
+        iso = self.isocenter(view)
+        if iso is None:
+            # One view without a pose: the depth is unknown. The rectangle and the 2D centroid still stand
+            # (any plane in front of the source gives them); the 3D point would be a guess: None.
+            fb = localize_2d(logits.to(torch.float32), camera, camera.center.cpu().to(torch.float64)
+                             + camera.principal_axis.cpu().to(torch.float64))
+            reason = f"{reason}; depth unknown (one view without a pose: pass sid= or a CArmPose)"
+        else:
+            fb = localize_2d(logits.to(torch.float32), camera, iso)
         same = camera.image_size == view.camera.image_size
         rect = fb.rect if same else _rescale(fb.rect, camera, view.camera)
-        centroid = None if fb.is_empty else fb.point
+        centroid = None if fb.is_empty or iso is None else fb.point
         t2 = time.perf_counter()
         return Localization(prompt, "2d", (view.view_id,), self.config, None, centroid, None, rect, fb,
                             timings={"segment": t1 - t0, "fuse": 0.0, "postprocess": t2 - t1,
@@ -324,6 +397,9 @@ class DigitalTwin:
         corners = torch.tensor([[loc.rect.u0, loc.rect.v0], [loc.rect.u1, loc.rect.v0],
                                 [loc.rect.u0, loc.rect.v1], [loc.rect.u1, loc.rect.v1]], dtype=torch.float64)
         iso = self.isocenter(self.current)
+        if iso is None:
+            raise ValueError("camera: the current view has no pose and no other view fixes its depth, so its "
+                             "2D rectangle cannot be moved to another camera; pass sid= to the twin")
         c64 = current.to(dtype=torch.float64, device="cpu")
         origins, dirs = c64.rays(corners)
         axis = c64.principal_axis
@@ -384,6 +460,9 @@ class DigitalTwin:
             raise TypeError(f"preset: expected a CArmPose or None, got {type(preset).__name__}")
         if prompt.strip().lower() == "current":
             target = self.isocenter(current)
+            if target is None:
+                raise ValueError("prompt: 'current' needs the current isocentre, unknown for one view "
+                                 "without a pose; pass sid= to the twin")
         else:
             loc = self.localize(prompt)
             if loc.centroid is None:
@@ -413,6 +492,12 @@ class DigitalTwin:
             centre_point = origin[0] + t * direction[0]
             pose = pose.replace(isocenter=tuple(float(x) for x in 2 * target - centre_point))
         return pose
+
+
+def _camera_key(camera: Camera) -> tuple:
+    """The exact identity of an unbatched camera: its matrices' bytes and image size."""
+    return (camera.image_size, camera.intrinsic.detach().cpu().to(torch.float64).numpy().tobytes(),
+            camera.camera_from_world.detach().cpu().to(torch.float64).numpy().tobytes())
 
 
 def _rescale(rect: Rect, src: Camera, dst: Camera) -> Rect:

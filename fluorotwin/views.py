@@ -150,14 +150,7 @@ def select_views(
     for i, view in enumerate(history):
         if not isinstance(view, View):
             raise TypeError(f"history[{i}]: expected a View, got {type(view).__name__}")
-    for name, value in (("min_separation", min_separation), ("dedupe", dedupe)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 <= value <= 90:
-            raise ValueError(f"{name}: expected an angle in degrees in [0, 90], got {value!r}")
-    if isinstance(max_views, bool) or not isinstance(max_views, numbers.Integral) or max_views < 1:
-        raise ValueError(f"max_views: expected an integer >= 1, got {max_views!r}")
-    if direction not in ("center", "principal"):
-        raise ValueError(f"direction: expected 'center' or 'principal', got {direction!r}")
-
+    check_selection(min_separation, dedupe, max_views, direction)
     candidates = _candidates_newest_first(history, current)
     threshold = max(float(min_separation), float(dedupe)) - _ANGLE_TOL_DEG
     selected = [current]
@@ -170,6 +163,20 @@ def select_views(
             selected.append(view)
             kept_lines.append(line)
     return selected
+
+
+def check_selection(
+    min_separation: object, dedupe: object, max_views: object, direction: object = "center"
+) -> None:
+    """Validate `select_views`' parameters (ValueError naming the first bad one), e.g. when a session
+    stores them, so that a bad setting fails where it is given rather than at the first localization."""
+    for name, value in (("min_separation", min_separation), ("dedupe", dedupe)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 <= value <= 90:
+            raise ValueError(f"{name}: expected an angle in degrees in [0, 90], got {value!r}")
+    if isinstance(max_views, bool) or not isinstance(max_views, numbers.Integral) or max_views < 1:
+        raise ValueError(f"max_views: expected an integer >= 1, got {max_views!r}")
+    if direction not in ("center", "principal"):
+        raise ValueError(f"direction: expected 'center' or 'principal', got {direction!r}")
 
 
 def _candidates_newest_first(history: Sequence[View], current: View) -> list[View]:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from fluorotwin import metrics
+from fluorotwin.boxes import Box3D
 from fluorotwin.geometry.camera import Camera
 from fluorotwin.geometry.carm import CArmPose
 from fluorotwin.grid import VoxelGrid
@@ -21,7 +22,7 @@ from fluorotwin.metrics import (
     mask_centroid_error,
     restrict_to_view,
 )
-from fluorotwin.reconstruction import Box3D, EmptyReconstructionError
+from fluorotwin.reconstruction import EmptyReconstructionError
 
 F64 = torch.float64
 

@@ -13,16 +13,12 @@ from hypothesis import strategies as st
 from scipy import ndimage
 from scipy.optimize import linprog
 
+from fluorotwin.boxes import Box3D, Rect
+from fluorotwin.fallback import localize_2d
 from fluorotwin.geometry.camera import Camera
 from fluorotwin.geometry.carm import CArmPose
 from fluorotwin.grid import VoxelGrid
-from fluorotwin.reconstruction import (
-    Box3D,
-    EmptyReconstructionError,
-    Reconstruction,
-    Rect,
-    localize_2d,
-)
+from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction
 
 _finite = {"allow_nan": False, "allow_infinity": False}
 F64 = torch.float64
@@ -567,8 +563,11 @@ def test_localize_2d_by_hand():
     out = localize_2d(logits, camera, pose.isocenter)
     assert out.count == 9 and not out.is_empty
     assert out.rect == Rect(30, 10, 42, 21)
-    expected_uv = [(8 * 41.0 + 30.5) / 9, (2 * (10.5 + 11.5 + 12.5 + 13.5) + 20.5) / 9]
-    assert out.centroid_uv.tolist() == pytest.approx(expected_uv)
+    # The library's one 2D centroid: positive pixels weighted by their probability (fluorotwin.pixels).
+    a, b = 1 / (1 + math.exp(-2.0)), 1 / (1 + math.exp(-0.5))
+    expected_uv = [(8 * a * 41.0 + b * 30.5) / (8 * a + b),
+                   (2 * a * (10.5 + 11.5 + 12.5 + 13.5) + b * 20.5) / (8 * a + b)]
+    assert out.centroid_uv.tolist() == pytest.approx(expected_uv, abs=1e-12)
     point = out.point
     # On the plane through the isocentre parallel to the detector, and on the centroid's ray.
     assert float((point - torch.tensor(pose.isocenter, dtype=F64)) @ camera.principal_axis) == pytest.approx(
@@ -656,7 +655,8 @@ def test_localize_2d_against_a_linear_solve(scene, seed, distance, spread):
         assert out.rect == Rect.empty()
         return
     assert out.rect == Rect(cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
-    u, v = cols.mean() + 0.5, rows.mean() + 0.5
+    weight = 1 / (1 + np.exp(-logits.numpy()[rows, cols]))  # positive pixels weighted by probability
+    u, v = np.average(cols + 0.5, weights=weight), np.average(rows + 0.5, weights=weight)
     assert out.centroid_uv.tolist() == pytest.approx([u, v], abs=1e-9)
     p = camera.projection_matrix.numpy()
     a = np.stack([u * p[2, :3] - p[0, :3], v * p[2, :3] - p[1, :3], normal])

@@ -13,8 +13,9 @@ from fluorotwin.estimators import (
     triangulate,
     weighted_box,
 )
+from fluorotwin.fallback import localize_2d
 from fluorotwin.grid import VoxelGrid
-from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction, localize_2d
+from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction
 from fluorotwin.segment import CallableSegmenter, OracleSegmenter
 from fluorotwin.twin import DigitalTwin
 from fluorotwin.views import View
@@ -114,7 +115,8 @@ def test_segmentation_cache_one_call_per_view_and_bounded(phantom, views):
     assert len(twin._cache) == 10
     twin.localize("lower lumbar vertebrae")
     assert all(p == ("lower lumbar vertebrae",) for _, p in calls[first:])
-    assert len(twin._cache) == 10 and ("v4", "lower lumbar vertebrae") in twin._cache
+    v4 = next(v for v in views if v.view_id == "v4")
+    assert len(twin._cache) == 10 and (twin._key(v4), "lower lumbar vertebrae") in twin._cache
 
 
 def test_cache_of_views_without_id_is_not_served_to_a_later_view(phantom, views):
@@ -258,7 +260,7 @@ def test_pairwise_centroid_and_window_box_on_a_sphere(phantom):
     extent = sorted([source + np.sign(axis[along]) * lo, source + np.sign(axis[along]) * hi])
     assert np.allclose([float(est.bbox.lo[along]) + 1.0, float(est.bbox.hi[along]) - 1.0], extent, atol=0.05)
     # The box covers the current view's positive pixels (its projection contains their rectangle).
-    from fluorotwin.reconstruction import Rect
+    from fluorotwin.boxes import Rect
 
     pixels = Rect.from_mask(logits[0] > 0)
     shown = est.bbox.project(cameras[0])
@@ -301,9 +303,9 @@ def test_pairwise_centroid_prior_and_fallback(phantom):
     axis, source = cameras[0].principal_axis, cameras[0].center
     assert abs(float((est.centroid - source) @ axis) - float((iso - source) @ axis)) < 1e-3
     uv, _ = cameras[0].project(est.centroid)
-    from fluorotwin.estimators import positive_centroid_uv
+    from fluorotwin.pixels import pixel_centroid
 
-    assert torch.allclose(uv, positive_centroid_uv(logits[0]), atol=1e-4)
+    assert torch.allclose(uv, pixel_centroid(logits[0]), atol=1e-4)
     # A current view with no positive pixel: the voxel centroid.
     blank = [torch.full_like(logits[0], -5.0), logits[1]]
     plain = postprocess(rec, PAPER, logits, cameras)
@@ -368,3 +370,101 @@ def test_config_validation():
         DigitalTwin(CallableSegmenter(lambda v, p: None)).localize("liver")
     with pytest.raises(TypeError, match="segmenter"):
         DigitalTwin(42)
+
+
+# ==================================================================================== safety (issue 13)
+def test_a_reused_view_id_with_another_camera_is_refused_and_never_shares_logits(phantom, views):
+    oracle = OracleSegmenter(phantom)
+    twin = DigitalTwin(oracle)
+    twin.add(views[0])
+    impostor = View(None, views[3].camera, view_id=views[0].view_id, pose=views[3].pose)
+    with pytest.raises(ValueError, match="view_id 'v0' is already in the history with another camera"):
+        twin.add(impostor)
+    twin.add(views[0])  # the same view again is fine
+    # Even outside the history (segment() on any view) the cache cannot serve one camera's logits to another.
+    first = twin.segment(views[0], ["L4"])
+    second = twin.segment(impostor, ["L4"])
+    assert torch.equal(second, oracle(views[3], ["L4"]))
+    assert not torch.equal(first, second)
+
+
+def test_bad_selection_settings_fail_at_construction(phantom):
+    with pytest.raises(ValueError, match="max_views: expected an integer >= 1, got 0"):
+        DigitalTwin(OracleSegmenter(phantom), max_views=0)
+    with pytest.raises(ValueError, match="min_separation"):
+        DigitalTwin(OracleSegmenter(phantom), min_separation=120)
+    with pytest.raises(ValueError, match="sid: expected a positive length"):
+        DigitalTwin(OracleSegmenter(phantom), sid=-5.0)
+
+
+def test_one_writer_and_concurrent_readers(phantom, views):
+    import sys
+    import threading
+
+    twin = DigitalTwin(OracleSegmenter(phantom), cache_size=3)
+    twin.add(views[0])
+    twin.add(views[1])
+    errors = []
+
+    def reader():
+        try:
+            for _ in range(4):
+                loc = twin.localize("L4")
+                assert loc.found
+        except Exception as exc:  # collected and re-raised in the main thread
+            errors.append(exc)
+
+    def writer():
+        try:
+            for v in views[2:]:
+                twin.add(v)
+        except Exception as exc:
+            errors.append(exc)
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=reader) for _ in range(3)] + [threading.Thread(target=writer)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert not errors, errors
+    assert [v.view_id for v in twin.history] == [v.view_id for v in views]
+
+
+# ================================================================================== views without poses
+def test_views_without_poses_localize_like_the_same_views_with_poses(phantom, views):
+    # The poses share the world origin as isocentre, so the principal rays meet there: the least-squares
+    # point the twin derives from the cameras alone is that isocentre, and the answers must agree.
+    bare = [View(None, v.camera, view_id=v.view_id) for v in views]
+    posed, unposed = DigitalTwin(OracleSegmenter(phantom)), DigitalTwin(OracleSegmenter(phantom))
+    for v, b in zip(views, bare):
+        posed.add(v)
+        unposed.add(b)
+    assert torch.allclose(unposed.isocenter(bare[-1]), torch.zeros(3, dtype=torch.float64), atol=1e-6)
+    for prompt in ("L4", "liver"):
+        a, b = posed.localize(prompt), unposed.localize(prompt)
+        assert a.mode == b.mode == "3d"
+        assert torch.allclose(a.centroid, b.centroid, atol=1e-6)
+        assert torch.allclose(a.bbox.lo, b.bbox.lo) and torch.allclose(a.bbox.hi, b.bbox.hi)
+
+
+def test_a_given_sid_wins_over_the_derived_isocentre(views):
+    bare = View(None, views[0].camera, view_id="x")
+    twin = DigitalTwin(lambda view, prompts: torch.zeros(len(prompts), 64, 64), sid=400.0)
+    twin.add(bare)
+    expected = views[0].camera.center + 400.0 * views[0].camera.principal_axis
+    assert torch.allclose(twin.isocenter(bare), expected.to(torch.float64))
+
+
+def test_one_view_without_a_pose_reports_its_depth_as_unknown(phantom, views):
+    oracle = OracleSegmenter(phantom)
+    twin = DigitalTwin(oracle)
+    twin.add(View(None, views[2].camera, view_id="only"))
+    loc = twin.localize("L4")
+    assert loc.mode == "2d" and loc.centroid is None and "depth unknown" in loc.reason
+    expected = localize_2d(oracle(views[2], ["L4"])[0], views[2].camera, views[2].pose.isocenter)
+    assert loc.rect == expected.rect and torch.allclose(loc.fallback.centroid_uv, expected.centroid_uv)

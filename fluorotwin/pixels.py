@@ -1,0 +1,142 @@
+"""Pixel-space operations shared by fusion, post-processing, fallbacks and metrics, written once.
+
+* `pixel_centroid`: the library's one 2D centroid. Positive pixels (logit > 0, or True in a mask) weighted
+  by their probability (sigmoid of the logit; 1 for a mask), averaged at their centres (c + 1/2, r + 1/2).
+  A binary mask is a map of probabilities 0 and 1, so ground truth and predictions use one definition.
+* `pixel_from_index` / `project_index` / `bilinear_sample`: the float32 arithmetic of the fusion kernels
+  (`fluorotwin/_kernels/problem.py`, "Exactness contract"), so that post-processing reads exactly the
+  logit the kernel read for a voxel, and the evaluation measures what the library returns.
+
+Convention (docs/conventions.md): pixel (row r, column c) covers [c, c+1) x [r, r+1); u = column, v = row;
+bilinear taps are pixel centres, edge pixels are replicated within the half-pixel border
+(`grid_sample(align_corners=False, padding_mode="border")`).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .geometry.camera import Camera
+from .grid import VoxelGrid
+
+F32 = torch.float32
+
+
+def pixel_centroid(scores: torch.Tensor) -> torch.Tensor:
+    """Probability-weighted mean pixel centre of the positive pixels.
+
+    Parameters
+    ----------
+    scores : (..., H, W) bool mask or float logits
+        A mask counts its True pixels with weight 1; logits count pixels with logit > 0 with weight
+        sigmoid(logit).
+
+    Returns
+    -------
+    (..., 2) float64 tensor, pixels (u, v) = (column, row), on `scores`' device; NaN where a map has no
+    positive pixel.
+    """
+    if scores.ndim < 2:
+        raise ValueError(f"scores: expected shape (..., H, W), got {tuple(scores.shape)}")
+    if scores.dtype == torch.bool:
+        weight = scores.to(torch.float64)
+    else:
+        lg = scores.detach().to(torch.float64)
+        weight = torch.where(lg > 0, torch.sigmoid(lg), torch.zeros_like(lg))
+    h, w = scores.shape[-2:]
+    cols = torch.arange(w, dtype=torch.float64, device=weight.device) + 0.5
+    rows = torch.arange(h, dtype=torch.float64, device=weight.device) + 0.5
+    total = weight.sum((-2, -1))
+    u = (weight * cols).sum((-2, -1)) / total
+    v = (weight * rows[:, None]).sum((-2, -1)) / total
+    # 0 / 0 is already NaN; written out so that a total of exactly 0 never yields inf.
+    nan = torch.full_like(total, float("nan"))
+    return torch.stack([torch.where(total > 0, u, nan), torch.where(total > 0, v, nan)], -1)
+
+
+def pixel_from_index(camera: Camera, grid: VoxelGrid) -> torch.Tensor:
+    """(3, 4) float64 on CPU: voxel index (i, j, k, 1) -> pixel homogeneous, P @ world_from_index.
+
+    Rounded to float32 it is the matrix M of the kernels' exactness contract.
+    """
+    return camera.projection_matrix.to(device="cpu", dtype=torch.float64) @ grid.world_from_index.to(
+        device="cpu", dtype=torch.float64)
+
+
+def project_index(
+    m32: torch.Tensor, ijk: torch.Tensor, size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Project voxel indices with the kernels' float32 arithmetic.
+
+    Parameters
+    ----------
+    m32 : (3, 4) float32, `pixel_from_index(...)` rounded.
+    ijk : (N, 3) int voxel indices.
+    size : (H, W) of the image.
+
+    Returns
+    -------
+    u, v : (N,) float32 pixels; seen : (N,) bool, depth > 0 and 0 <= u < W, 0 <= v < H.
+    """
+    m = m32.tolist()
+    fi, fj, fk = (ijk[:, d].to(F32) for d in range(3))
+    h0, h1, h2 = (((fi * m[r][0] + m[r][3]) + fj * m[r][1]) + fk * m[r][2] for r in range(3))
+    u, v = h0 / h2, h1 / h2
+    hh, ww = size
+    seen = (h2 > 0) & (u >= 0) & (u < ww) & (v >= 0) & (v < hh)
+    return u, v, seen
+
+
+def bilinear_sample(maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of (C, H, W) float32 maps at pixels (u, v), the kernels' float32 arithmetic.
+
+    Parameters
+    ----------
+    maps : (C, H, W) float32.
+    u, v : (N,) float32 pixels; seen : (N,) bool (unseen samples read pixel (0, 0) and are returned 0).
+
+    Returns
+    -------
+    (C, N) float32: x = min(max(u - 1/2, 0), W - 1), x0 = floor(x), wx = x - x0 (rows alike), then
+    (1 - wy) ((1 - wx) L[r0, c0] + wx L[r0, c1]) + wy ((1 - wx) L[r1, c0] + wx L[r1, c1]).
+    """
+    _, hh, ww = maps.shape
+    x = (torch.where(seen, u, 0.0) - 0.5).clamp(0, ww - 1)
+    y = (torch.where(seen, v, 0.0) - 0.5).clamp(0, hh - 1)
+    x0, y0 = torch.floor(x), torch.floor(y)
+    wx, wy = x - x0, y - y0
+    c0, r0 = x0.long(), y0.long()
+    c1 = torch.clamp(c0 + 1, max=ww - 1)
+    r1 = torch.clamp(r0 + 1, max=hh - 1)
+    flat = maps.reshape(maps.shape[0], -1)
+    t00, t01, t10, t11 = (flat[:, r * ww + c] for r, c in ((r0, c0), (r0, c1), (r1, c0), (r1, c1)))
+    omx, omy = 1.0 - wx, 1.0 - wy
+    s = omy * (omx * t00 + wx * t01) + wy * (omx * t10 + wx * t11)
+    return torch.where(seen, s, torch.zeros_like(s))
+
+
+def sample_voxels(
+    logits: torch.Tensor, camera: Camera, grid: VoxelGrid, ijk: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One view's logits at voxel centres, exactly as the fusion kernels read them.
+
+    Parameters
+    ----------
+    logits : (C, H, W) or (H, W) float, at `camera`'s image size.
+    camera : Camera, unbatched.
+    grid : VoxelGrid of the voxels.
+    ijk : (N, 3) int voxel indices.
+
+    Returns
+    -------
+    values : (C, N) float32 (or (N,) for 2D logits), 0 where unseen; seen : (N,) bool.
+    """
+    squeeze = logits.ndim == 2
+    maps = (logits[None] if squeeze else logits).detach().to(device="cpu", dtype=F32)
+    m32 = pixel_from_index(camera, grid).to(F32)
+    u, v, seen = project_index(m32, ijk.cpu(), tuple(maps.shape[-2:]))
+    values = bilinear_sample(maps, u, v, seen)
+    return (values[0] if squeeze else values), seen
+
+
+__all__ = ["bilinear_sample", "pixel_centroid", "pixel_from_index", "project_index", "sample_voxels"]
