@@ -6,9 +6,9 @@ frames, units and pixel conventions are written once in docs/conventions.md.
 Submodules: ``ft.carm`` (C-arm poses, presets), ``ft.interop`` (OpenCV, projection matrices,
 killeengeo/DeepDRR, DiffDRR, ASTRA, TIGRE), ``ft.anatomy`` (prompt vocabulary), ``ft.phantom``
 (parametric torso, CT import, DRRs), ``ft.segment`` (segmenter plug-ins), ``ft.metrics``,
-``ft.evaluate`` (the paper's protocol), ``ft.io`` (JSON, NIfTI, DICOM, meshes); ``ft.viz`` (matplotlib)
-and ``ft.command`` (language and device layer) load on first use, so that ``import fluorotwin`` stays
-light and the core never imports the command layer.
+``ft.evaluate`` (the paper's protocol), ``ft.io`` (JSON, NIfTI, DICOM, meshes), ``ft.viz`` (matplotlib)
+and ``ft.command`` (language and device layer). ``phantom``, ``metrics``, ``evaluate``, ``io``, ``viz`` and
+``command`` load on first use, so that ``import fluorotwin`` stays light (docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from . import anatomy, evaluate, io, metrics, phantom, segment
+from . import anatomy, segment
 from .backproject import backproject
 from .boxes import Box3D, Rect
 from .fallback import Fallback2D, localize_2d
@@ -30,7 +30,9 @@ from .views import View, select_views
 
 __version__ = "0.1.0"
 
-_LAZY_SUBMODULES = ("viz", "command")
+# Loaded on first attribute access (PEP 562): they pull scipy.ndimage, multiprocessing, matplotlib or the
+# command layer, which a user who only fuses views should not pay for at import.
+_LAZY_SUBMODULES = ("evaluate", "io", "metrics", "phantom", "viz", "command")
 
 __all__ = [
     "Box3D",
@@ -64,7 +66,6 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    # PEP 562: matplotlib (viz) and the command layer are imported only when first used.
     if name in _LAZY_SUBMODULES:
         module = importlib.import_module(f".{name}", __name__)
         globals()[name] = module

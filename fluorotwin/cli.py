@@ -1,4 +1,4 @@
-"""The `fluorotwin` command line: ``demo | bench | eval | command``.
+"""The `fluorotwin` command line: ``demo | localize | bench | eval | command``.
 
 Every sub-command takes ``--device cpu|cuda``, ``--seed`` and ``--output DIR``; ``fluorotwin --debug ...``
 shows the full traceback of an error, which is otherwise printed as one line with the fix. Progress bars
@@ -292,6 +292,31 @@ def _cmd_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_localize(args: argparse.Namespace) -> int:
+    from .demo import format_table
+    from .pipeline import TABLE_COLUMNS, localize_files, segmenter_from_spec
+
+    _prompts(args.prompt)
+    _device(args.device)
+    missing = [f for f in args.files if not Path(f).exists()]
+    if missing:
+        raise CliError(f"FILES: no such file or folder: {', '.join(missing[:3])}")
+    out = _output(args.output)
+    segmenter = segmenter_from_spec(args.segmenter, device=args.device)
+    options = {"rule": args.rule, "device": args.device}
+    if args.sid is not None:
+        options["sid"] = args.sid
+    result = localize_files(args.files, args.prompt, segmenter, current=args.current, output=out,
+                            figures=not args.no_figure, **options)
+    print(f"{len(result.views)} views read; localized in {result.current.view_id}")
+    print(format_table(result.rows(), TABLE_COLUMNS))
+    for loc in result.localizations.values():
+        if loc.reason:
+            print(f"{loc.prompt}: {loc.mode} mode ({loc.reason})")
+    print(f"wrote {len(result.files)} files to {out}/")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the `fluorotwin` command (exposed for documentation and tests)."""
@@ -301,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "evaluation and the command layer.",
         epilog="Run `fluorotwin <command> --help` for each command's options.")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks of errors")
-    sub = parser.add_subparsers(dest="command", metavar="{demo,bench,eval,command}", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="{demo,localize,bench,eval,command}", required=True)
 
     demo = sub.add_parser("demo", help="localize anatomy in 3D on the embedded phantom (< 1 minute)",
                           description="Acquire a short simulated sequence (AP, lateral, oblique) of the "
@@ -320,6 +345,27 @@ def build_parser() -> argparse.ArgumentParser:
                       help="voxel size of the twin's fusion grid in mm (default: 3, the paper's)")
     demo.add_argument("--no-figure", action="store_true", help="skip the figure (no matplotlib needed)")
     demo.set_defaults(func=_cmd_demo)
+
+    localize = sub.add_parser(
+        "localize", help="localize anatomy in 3D from a DICOM series (Loop-X, XA, RF, DX) and a segmenter",
+        description="Read a DICOM series (files or folders; one frame of reference), segment every image "
+                    "with --segmenter, localize each --prompt in the current (newest) image and write "
+                    "results.json, one overlay PNG per view, and each reconstruction as NIfTI and PLY.")
+    _common(localize, "localize_output")
+    localize.add_argument("files", nargs="+", metavar="FILES", help="DICOM files or folders")
+    localize.add_argument("--prompt", action="append", required=True, metavar="PROMPT",
+                          help="anatomy to localize (repeat for several), e.g. --prompt sacrum")
+    localize.add_argument("--segmenter", required=True, metavar="SPEC",
+                          help="fluorosam:CHECKPOINT (the released FluoroSAM) or module:function, a Python "
+                               "callable (view, prompts) -> logits (len(prompts), H, W)")
+    localize.add_argument("--current", metavar="FILE", help="the image to localize in (default: the newest)")
+    localize.add_argument("--rule", default="best", help="fusion configuration: best (default), paper, mean, "
+                                                         "vote")
+    localize.add_argument("--sid", type=float, default=None, metavar="MM",
+                          help="source-isocentre distance for views without a pose (default: derived from "
+                               "the views' geometry)")
+    localize.add_argument("--no-figure", action="store_true", help="skip the overlay PNGs")
+    localize.set_defaults(func=_cmd_localize)
 
     bench = sub.add_parser("bench", help="run the benchmark suite and write JSON",
                            description="Run benchmarks/bench_*.py at a size, print their tables and write "
