@@ -114,7 +114,7 @@ def run_demo(
     ----------
     output : folder, or None to write nothing
         Receives ``demo.png`` (the figure), ``results.json`` (the table) and ``session.json`` +
-        ``session.npz`` (the twin's views and their images, reloadable with
+        ``session.json.npz`` (the twin's views and their images, reloadable with
         `fluorotwin.io.load_session`).
     prompts : sequence of str
         Anatomy to localize (anything `fluorotwin.anatomy.resolve` knows).
@@ -196,7 +196,8 @@ def run_demo(
         out.mkdir(parents=True, exist_ok=True)
         summary = {"seed": seed, "severity": severity, "localize_seconds": seconds, "rows": rows}
         (out / "results.json").write_text(json.dumps(summary, indent=2))
-        files += [out / "results.json", io.save_session(twin, out / "session.json"), out / "session.npz"]
+        files += [out / "results.json", io.save_session(twin, out / "session.json"),
+                  io.archive_path(out / "session.json")]
         if figure:
             _status("drawing the figure ...", show_progress)
             fig = demo_figure(phantom, twin, views, localizations, truths, preset,

@@ -42,6 +42,7 @@ from .boxes import Box3D
 from .geometry.camera import Camera, angle_between
 from .pixels import pixel_centroid, sample_voxels
 from .reconstruction import Reconstruction
+from .uncertainty import Uncertainty, ray_information, ray_sigma
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
@@ -233,11 +234,16 @@ def triangulate(
 
 @dataclass(frozen=True)
 class Estimate:
-    """Centroid and box of one fused reconstruction after post-processing (empty: both None)."""
+    """Centroid and box of one fused reconstruction after post-processing (empty: both None).
+
+    `uncertainty` is the centroid's Gaussian (`fluorotwin.uncertainty`), None when the views were not
+    given to `postprocess` or the current view has no positive pixel.
+    """
 
     reconstruction: Reconstruction
     centroid: torch.Tensor | None
     bbox: Box3D | None
+    uncertainty: Uncertainty | None = None
 
 
 @dataclass
@@ -248,6 +254,7 @@ class _Evidence:
     probabilities, seen : (V, N) per-view probability at each voxel (exactly as the kernels read it) and
         whether the view sees it; None unless `config.needs_view_statistics`.
     logits, cameras : per view, current first; isocenter : (3,) float64 or None.
+    confidences : per view, the segmenter's confidence in [0, 1] for this prompt, or None.
     """
 
     rec: Reconstruction
@@ -258,6 +265,7 @@ class _Evidence:
     logits: Sequence[torch.Tensor]
     cameras: Sequence[Camera]
     isocenter: torch.Tensor | None
+    confidences: Sequence[float | None] = ()
 
     def restricted(self, keep: Reconstruction) -> _Evidence:
         """The same evidence for a subset `keep` of the reconstruction's voxels."""
@@ -267,7 +275,7 @@ class _Evidence:
         probabilities = None if self.probabilities is None else self.probabilities[:, rows]
         seen = None if self.seen is None else self.seen[:, rows]
         return _Evidence(keep, keep.points.cpu().to(torch.float64), self.half, probabilities, seen,
-                         self.logits, self.cameras, self.isocenter)
+                         self.logits, self.cameras, self.isocenter, self.confidences)
 
     @cached_property
     def pairs(self) -> list[torch.Tensor]:
@@ -396,6 +404,51 @@ _BOXES: dict[str, Callable[[_Evidence, FusionConfig, Box3D, torch.Tensor], Box3D
     "voxels": _voxel_box, "window": _window_box, "intersection": _intersection_box}
 
 
+# -- uncertainty (fluorotwin.uncertainty: one ray per view, information added up)
+#: Standard deviation (mm) of the isocentre depth prior: how far anatomy sits from where the C-arm points.
+PRIOR_SIGMA_MM = 60.0
+
+
+def _confidence(ev: _Evidence, view: int) -> float | None:
+    return ev.confidences[view] if view < len(ev.confidences) else None
+
+
+def _uncertainty(ev: _Evidence, config: FusionConfig, centroid: torch.Tensor) -> Uncertainty | None:
+    """The centroid's Gaussian from the rays of the current view and of the views that agree with it."""
+    lg = ev.logits[0].detach().cpu().to(torch.float64)
+    uv = pixel_centroid(lg)
+    if bool(uv.isnan().any()):
+        return None
+    current = ev.current
+    axis, source = current.principal_axis, current.center
+    depth = max(float((centroid - source) @ axis), 1.0)
+    # Pixel -> mm at the structure's depth (the detector's focal length in pixels, mean of both axes).
+    focal = math.sqrt(abs(float(torch.linalg.det(current.intrinsic[:2, :2]))))
+    rows, cols = torch.nonzero(lg > 0, as_tuple=True)
+    weight = torch.sigmoid(lg[rows, cols])
+    offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
+    spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
+    _, direction = current.rays(uv)
+    directions = [direction.numpy()]
+    sigmas = [ray_sigma(spread_px * depth / focal, _confidence(ev, 0))]
+    for j, pair in enumerate(ev.pairs, start=1):
+        if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
+            continue
+        pts = ev.points[pair]
+        src = ev.cameras[j].center.to(dtype=torch.float64, device="cpu")
+        d = pts.mean(0) - src
+        d = d / torch.linalg.norm(d)
+        rel = pts - pts.mean(0)
+        across = rel - (rel @ d)[:, None] * d
+        directions.append(d.numpy())
+        sigmas.append(ray_sigma(float(torch.sqrt((across**2).sum(-1).mean())), _confidence(ev, j)))
+    information = ray_information(np.stack(directions), np.array(sigmas))
+    if config.centroid == "pairwise" and ev.isocenter is not None and config.prior_weight > 0:
+        a = axis.numpy()
+        information = information + np.outer(a, a) / PRIOR_SIGMA_MM**2
+    return Uncertainty.from_information(centroid, information)
+
+
 def view_statistics(rec: Reconstruction, logits: Sequence[torch.Tensor],
                     cameras: Sequence[Camera]) -> tuple[torch.Tensor, torch.Tensor]:
     """Every view's probability at the kept voxels, read exactly as the fusion kernels read it.
@@ -415,7 +468,8 @@ def view_statistics(rec: Reconstruction, logits: Sequence[torch.Tensor],
 
 
 def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torch.Tensor] = (),
-                cameras: Sequence[Camera] = (), isocenter: torch.Tensor | None = None) -> Estimate:
+                cameras: Sequence[Camera] = (), isocenter: torch.Tensor | None = None, *,
+                confidences: Sequence[float | None] = ()) -> Estimate:
     """Apply a config's component choice, weights, centroid and box to a reconstruction.
 
     Each option of `FusionConfig` is one small function, selected from a table by the option's value.
@@ -430,6 +484,8 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     isocenter : (3,) float, mm, world, optional
         A depth prior for `centroid="pairwise"`: the current view's isocentre, or any point the
         structure is expected near along the current principal axis (no prior when None).
+    confidences : per view, the segmenter's confidence for this prompt in [0, 1] (e.g. FluoroSAM's
+        predicted IoU), or None; widens the uncertainty of the views it doubts.
 
     Returns
     -------
@@ -444,14 +500,14 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     if rec.is_empty:
         return Estimate(rec, None, None)
     probabilities = seen = None
-    if config.needs_view_statistics:
-        if len(logits) != len(cameras) or not logits:
-            raise ValueError(f"logits: config {config.name!r} needs the views' logits and cameras, "
-                             f"got {len(logits)} logits and {len(cameras)} cameras")
+    if len(logits) != len(cameras) or (config.needs_view_statistics and not logits):
+        raise ValueError(f"logits: config {config.name!r} needs the views' logits and cameras, "
+                         f"got {len(logits)} logits and {len(cameras)} cameras")
+    if logits:  # also for the uncertainty, whatever the config
         probabilities, seen = view_statistics(rec, logits, cameras)
     half = 0.5 * rec.grid.world_from_index[:3, :3].abs().sum(1).to(torch.float64).cpu()
     ev = _Evidence(rec, rec.points.cpu().to(torch.float64), half, probabilities, seen, logits, cameras,
-                   isocenter)
+                   isocenter, tuple(confidences))
     ev = ev.restricted(_COMPONENTS[config.component](ev))
     points = ev.points
     if config.weight == "uniform" and config.trim is None:
@@ -465,13 +521,16 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
         weighted = (points * weights[:, None]).sum(0) / weights.sum()
         voxels = weighted_box(points, weights, config.trim, half)
     centroid = _CENTROIDS[config.centroid](ev, config, weighted)
-    return Estimate(ev.rec, centroid, _BOXES[config.box](ev, config, voxels, centroid))
+    box = _BOXES[config.box](ev, config, voxels, centroid)
+    uncertainty = _uncertainty(ev, config, centroid) if logits else None
+    return Estimate(ev.rec, centroid, box, uncertainty)
 
 
 __all__ = [
     "BEST",
     "CONFIGS",
     "PAPER",
+    "PRIOR_SIGMA_MM",
     "Estimate",
     "FusionConfig",
     "config_from",

@@ -137,7 +137,7 @@ def localize_files(
     -------
     FilesResult
     """
-    from .io import views_from_dicom
+    from .io import view_from_dicom, views_from_dicom
 
     if isinstance(prompts, str) or not prompts:
         raise ValueError(f"prompts: expected a non-empty list of prompts, got {clip_text(repr(prompts))}")
@@ -147,15 +147,15 @@ def localize_files(
     if not views:
         raise ValueError(f"paths: no image found in {clip_text(repr(paths))}")
     twin = DigitalTwin(segmenter, **twin_options)
-    chosen = None
     for view in views:
         twin.add(view)
-        source = view.metadata.get("path")
-        if current is not None and source is not None and Path(source).resolve() == Path(current).resolve():
-            chosen = view
-    if current is not None and chosen is None:
-        raise ValueError(f"current: {clip_text(str(current))!r} is not one of the series' files")
-    chosen = views[-1] if chosen is None else chosen
+    chosen = views[-1]
+    if current is not None:
+        wanted = view_from_dicom(current).view_id
+        matches = [v for v in views if v.view_id == wanted]
+        if not matches:
+            raise ValueError(f"current: {clip_text(str(current))!r} is not one of the series' images")
+        chosen = matches[0]
     found = twin.localize_many(list(prompts), current=chosen)
     result = FilesResult(views, chosen, {p: loc for p, loc in zip(prompts, found)})
     if output is not None:
@@ -169,8 +169,7 @@ def _write(result: FilesResult, twin: DigitalTwin, out: Path, figures: bool) -> 
     out.mkdir(parents=True, exist_ok=True)
     records = [_localization_record(loc, result.views) for loc in result.localizations.values()]
     document = {"current_view": str(result.current.view_id),
-                "views": [{"view_id": str(v.view_id), "timestamp": v.timestamp,
-                           "file": str(v.metadata.get("path", ""))} for v in result.views],
+                "views": [{"view_id": str(v.view_id), "timestamp": v.timestamp} for v in result.views],
                 "localizations": records}
     path = out / "results.json"
     path.write_text(json.dumps(document, indent=2))
@@ -188,7 +187,8 @@ def _write(result: FilesResult, twin: DigitalTwin, out: Path, figures: bool) -> 
 def _overlays(result: FilesResult, twin: DigitalTwin, out: Path) -> list[Path]:
     from . import viz
 
-    plt = viz._mpl().pyplot
+    viz._mpl()  # the `viz` extra's clear ImportError when matplotlib is missing
+    import matplotlib.pyplot as plt
     written = []
     prompts = list(result.localizations)
     for view in result.views:

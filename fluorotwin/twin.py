@@ -36,7 +36,9 @@ from .geometry.camera import Camera, angle_between
 from .geometry.carm import LOOP_X, CArmPose
 from .grid import VoxelGrid
 from .reconstruction import EmptyReconstructionError, Reconstruction
-from .segment.protocol import check_prompts, logits_camera, validate_logits
+from .segment._cache import camera_key
+from .segment.protocol import check_prompts, logits_camera, segment_with_confidence
+from .uncertainty import Uncertainty, ray_information, ray_sigma
 from .views import View, check_selection, select_views
 
 Component = Literal["all", "largest", "consistent"]
@@ -73,6 +75,12 @@ class Localization:
     timings : dict str -> float, seconds
         "segment", "fuse", "postprocess", "total".
     reason : str
+    uncertainty : Uncertainty or None
+        The centroid's Gaussian (`fluorotwin.uncertainty`): principal axes and sigmas (mm), its 90%
+        region by `uncertainty.radii(0.9)`. In 2D mode the sigma along the current principal axis is
+        infinite (the depth is unknown). None when nothing was found.
+    box_confidence : float
+        Probability, under `uncertainty`, that the centroid lies inside `bbox` (NaN in 2D mode).
     """
 
     prompt: str
@@ -86,6 +94,8 @@ class Localization:
     fallback: Fallback2D | None = None
     timings: dict[str, float] = field(default_factory=dict)
     reason: str = ""
+    uncertainty: Uncertainty | None = None
+    box_confidence: float = math.nan
 
     @property
     def found(self) -> bool:
@@ -196,7 +206,7 @@ class DigitalTwin:
                 for old in self.history:
                     if old is view or old.view_id != view.view_id:
                         continue
-                    if not (_camera_key(old.camera) == _camera_key(view.camera)
+                    if not (camera_key(old.camera) == camera_key(view.camera)
                             and old.image.shape == view.image.shape and torch.equal(old.image, view.image)):
                         raise ValueError(
                             f"view: view_id {clip_text(repr(view.view_id))} is already in the history with "
@@ -213,34 +223,33 @@ class DigitalTwin:
 
     def _key(self, view: View) -> object:
         # The camera is part of the key: a reused view_id with another camera is another image.
-        return (view.view_id if view.view_id is not None else id(view), _camera_key(view.camera))
+        return (view.view_id if view.view_id is not None else id(view), camera_key(view.camera))
 
     def segment(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
         """(len(prompts), h, w) logits of `view`: cached, or from one segmenter call for the missing ones."""
         with self._lock:
-            return self._segment(view, prompts)
+            return self._segment(view, prompts)[0]
 
-    def _segment(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
+    def _segment(self, view: View, prompts: Sequence[str]) -> tuple[torch.Tensor, list[float | None]]:
+        """Logits (len(prompts), h, w) and the segmenter's per-prompt confidences (None: not given)."""
         prompts = check_prompts(prompts)
         key = self._key(view)
         missing = [p for p in dict.fromkeys(prompts) if (key, p) not in self._cache]
         if missing:
-            out = validate_logits(self.segmenter(view, missing), view, missing,
-                                  name=f"{self.segmenter!r} output")
+            out, confidence = segment_with_confidence(self.segmenter, view, missing)
             # A view without a view_id is keyed by id(view); the entry keeps the view alive so that its id
             # cannot be reused by another view (which would otherwise be served this view's logits).
             owner = view if view.view_id is None else None
-            for p, lg in zip(missing, out):
-                self._cache[(key, p)] = (owner, lg)
+            for i, (p, lg) in enumerate(zip(missing, out)):
+                self._cache[(key, p)] = (owner, lg, None if confidence is None else float(confidence[i]))
                 self._cache.move_to_end((key, p))
-        maps = []
+        entries = []
         for p in prompts:
             self._cache.move_to_end((key, p))
-            maps.append(self._cache[(key, p)][1])
-        result = torch.stack(maps)
+            entries.append(self._cache[(key, p)])
         while len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
-        return result
+        return torch.stack([e[1] for e in entries]), [e[2] for e in entries]
 
     # ------------------------------------------------------------------ geometry helpers
     def isocenter(self, view: View, views: Sequence[View] | None = None) -> torch.Tensor | None:
@@ -323,7 +332,8 @@ class DigitalTwin:
         prompts = check_prompts(prompts)
         t0 = time.perf_counter()
         views = self._selected(current)
-        logits = [self._segment(v, prompts) for v in views]
+        segmented = [self._segment(v, prompts) for v in views]
+        logits = [lg for lg, _ in segmented]
         t1 = time.perf_counter()
         if len(views) < 2:
             reason = f"no second view >= {self.min_separation:g}° from the current one"
@@ -339,17 +349,22 @@ class DigitalTwin:
         out = []
         for i, (prompt, rec) in enumerate(zip(prompts, recs)):
             t3 = time.perf_counter()
-            est = postprocess(rec, cfg, [lg[i] for lg in logits], cameras, iso)
+            est = postprocess(rec, cfg, [lg[i] for lg in logits], cameras, iso,
+                              confidences=[conf[i] for _, conf in segmented])
             if est.centroid is None:
                 out.append(self._fallback(prompt, views[0], logits[0][i], t0, t1,
                                           "the 3D reconstruction is empty"))
                 continue
+            confidence = math.nan
+            if est.uncertainty is not None:
+                confidence = est.uncertainty.box_confidence(est.bbox.lo, est.bbox.hi)
             t4 = time.perf_counter()
             # Segmentation and fusion ran once for all prompts: each localization reports the shared time.
             out.append(Localization(prompt, "3d", ids, cfg, est.reconstruction, est.centroid, est.bbox,
                                     est.bbox.project(views[0].camera),
                                     timings={"segment": t1 - t0, "fuse": t2 - t1, "postprocess": t4 - t3,
-                                             "total": (t2 - t0) + (t4 - t3)}))
+                                             "total": (t2 - t0) + (t4 - t3)},
+                                    uncertainty=est.uncertainty, box_confidence=confidence))
         return out
 
     def _fallback(self, prompt: str, view: View, logits: torch.Tensor, t0: float, t1: float,
@@ -371,7 +386,7 @@ class DigitalTwin:
         return Localization(prompt, "2d", (view.view_id,), self.config, None, centroid, None, rect, fb,
                             timings={"segment": t1 - t0, "fuse": 0.0, "postprocess": t2 - t1,
                                      "total": t2 - t0},
-                            reason=reason)
+                            reason=reason, uncertainty=_lateral_uncertainty(fb, centroid))
 
     # ------------------------------------------------------------------ actions
     def collimation(self, prompt: str, camera: Camera | None = None, *, margin_mm: float = 0.0) -> Rect:
@@ -494,10 +509,18 @@ class DigitalTwin:
         return pose
 
 
-def _camera_key(camera: Camera) -> tuple:
-    """The exact identity of an unbatched camera: its matrices' bytes and image size."""
-    return (camera.image_size, camera.intrinsic.detach().cpu().to(torch.float64).numpy().tobytes(),
-            camera.camera_from_world.detach().cpu().to(torch.float64).numpy().tobytes())
+def _lateral_uncertainty(fb: Fallback2D, centroid: torch.Tensor | None) -> Uncertainty | None:
+    """The 2D fallback's Gaussian: the 2D centroid's error across the ray, nothing known along it."""
+    if centroid is None:
+        return None
+    cam = fb.camera.to(dtype=torch.float64, device="cpu")
+    _, direction = cam.rays(fb.centroid_uv)
+    depth = float((centroid - cam.center) @ cam.principal_axis)
+    focal = math.sqrt(abs(float(torch.linalg.det(cam.intrinsic[:2, :2]))))
+    spread_px = 0.5 * math.hypot(fb.rect.u1 - fb.rect.u0, fb.rect.v1 - fb.rect.v0) / 2.0
+    sigma = ray_sigma(spread_px * depth / focal)
+    information = ray_information(direction.numpy()[None], np.array([sigma]))
+    return Uncertainty.from_information(centroid, information)
 
 
 def _rescale(rect: Rect, src: Camera, dst: Camera) -> Rect:

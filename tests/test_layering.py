@@ -20,7 +20,7 @@ LAYERS = {
     "_checks": 0, "anatomy": 0,
     "geometry": 1,
     "grid": 2, "views": 2, "pixels": 2,
-    "boxes": 3, "reconstruction": 3, "fallback": 3,
+    "boxes": 3, "reconstruction": 3, "fallback": 3, "uncertainty": 3,
     "_kernels": 4, "backproject": 4,
     "segment": 5,
     "estimators": 6,

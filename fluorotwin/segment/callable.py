@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ..views import View
-from .protocol import check_prompts, validate_logits
+from .protocol import check_view_and_prompts, validate_logits
 
 
 class CallableSegmenter:
@@ -47,9 +47,7 @@ class CallableSegmenter:
         return f"CallableSegmenter({name}, per_prompt={self.per_prompt})"
 
     def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
-        if not isinstance(view, View):
-            raise TypeError(f"view: expected a View, got {type(view).__name__}")
-        prompts = check_prompts(prompts)
+        prompts = check_view_and_prompts(view, prompts)
         if self.per_prompt:
             maps = []
             for i, prompt in enumerate(prompts):

@@ -1,23 +1,41 @@
-"""Adapter for FluoroSAM-like text-prompted X-ray segmentation models.
+"""Adapter for FluoroSAM, the text-prompted segment-anything model for X-ray (Killeen et al. 2024).
 
-Written against FluoroSAM's published interface (Killeen et al. 2024; code CC BY-NC-SA 4.0, weights about
-2.5 GB; neither is shipped nor downloaded here):
+Written against the released code (github.com/arcadelab/fluorosam, package `fluorosam`; code and weights
+CC BY-NC-SA 4.0, weights about 2.5 GB; neither is shipped nor downloaded here):
 
-* `model.encode_image(image)`: `image` (H, W) float in [0, 1] -> an opaque embedding;
-* `model.predict_mask(embedding, text_prompt, **kwargs)` -> a logits heatmap at the model's input size,
-  returned in one of three shapes depending on the options and the outcome:
-  `(mask, multimask)` normally, `(mask, iou, multimask)` with `return_iou=True`, or a bare array of zeros
-  when the predicted IoU is below the model's threshold (no mask).
+* `model.encode_image(image)`: `image` a numpy (H, W) float32 in [0, 1]; the model remembers (H, W) as
+  the original size, resizes and normalizes to its own input size itself, and returns an embedding.
+* `model.predict_mask(embedding, text_prompt, original_size=None, iou_threshold=0, return_iou=False)`
+  decodes three candidates, keeps the one of highest predicted IoU and returns its logits at the original
+  size, in one of four forms:
 
-The adapter normalizes the image to [0, 1], resizes it to the model's input size, encodes it once per view
-(bounded cache keyed on `view.view_id`), decodes every prompt from that embedding, and returns logits at
-the view's resolution (or `output_size`). A bare zero array means "nothing found" and becomes a uniform
-`no_mask_logit` (default -10, p ≈ 4.5e-5): zero logits would otherwise read as p = 0.5 everywhere.
+  ==========================  ===================  ======================================
+  outcome                     return_iou=False     return_iou=True
+  ==========================  ===================  ======================================
+  a mask                      (mask, multimask)    (mask, iou, multimask)
+  best IoU < iou_threshold    np.zeros((H, W))     (np.zeros((H, W)), iou)
+  ==========================  ===================  ======================================
+
+  mask (H, W), multimask (3, H, W), iou a float.
+
+The adapter brings the image to [0, 1] (`normalize`), encodes it once at its own size (embeddings cached
+under the exact content of the encoded array, so views that share a `view_id` but not their pixels never
+share an embedding), decodes every prompt with `original_size` = the image's (H, W) (the model's
+remembered size belongs to whichever image it encoded last), and returns logits at the view's
+resolution, or `output_size`. Both "nothing found" forms become a uniform `NO_MASK_LOGIT` (zero logits
+would read as p = 0.5 everywhere). It asks for the predicted IoU (`return_iou=True`) unless told
+otherwise and returns it, per prompt, as the confidence of `segment_with_confidence`
+(`fluorotwin.segment.protocol`). Model calls are serialized by a lock (the model keeps per-image state),
+so one adapter may serve several threads.
+
+Note: the released `encode_image` writes a debug picture to `debug/sam/model_input.png` under the
+working directory on every call.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
+import os
+import threading
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
@@ -27,93 +45,147 @@ import torch.nn.functional as F
 
 from .._checks import check_image_size
 from ..views import View
-from .protocol import check_prompts, is_finite_number, validate_logits
+from ._cache import LRUCache, array_key
+from .protocol import check_view_and_prompts, is_finite_number, validate_logits
 
-Normalization = Literal["minmax", "percentile", "none"]
+Normalization = Literal["minmax", "percentile", "uint16", "none"]
+_NORMALIZATIONS = ("minmax", "percentile", "uint16", "none")
+
+#: Logit returned everywhere for "nothing found" (sigmoid(-10) ≈ 4.5e-5): far below any decision
+#: threshold, yet finite, so a probability-averaging fusion rule is not dominated by one view.
+NO_MASK_LOGIT = -10.0
+
+#: The full scale of 16-bit raw detector values: FluoroSAM's own CLI reads DICOM pixels as `pixels / 65535`.
+UINT16_MAX = 65535.0
 
 
 class FluoroSAMSegmenter:
-    """A `Segmenter` around a FluoroSAM-like model.
+    """A `ConfidentSegmenter` around FluoroSAM (or a model with its `encode_image` / `predict_mask`).
 
     Parameters
     ----------
     model : object
         Has `encode_image(image)` and `predict_mask(embedding, text_prompt, **kwargs)` as described in
-        the module docstring. Images are passed as float32 numpy arrays unless `tensor_input=True`.
-    input_size : (H, W) int or int, optional
-        The model's input resolution (e.g. 1024); the image is resized to it (bilinear, antialiased)
-        before encoding. None passes the image at its own size.
+        the module docstring, e.g. `SALitModule` (see `from_checkpoint`).
     output_size : (h, w) int, optional
         Resolution of the returned logits (over the whole detector area); default the view's (H, W).
         A lower one keeps fusion cheap; its camera is `view.camera.resized(output_size)`.
-    normalize : "minmax" | "percentile" | "none"
-        How the image is brought to [0, 1]: min-max over the image, the 0.5th-99.5th percentiles (robust
-        to collimator edges and metal), or none (the image must already lie in [0, 1]).
+    normalize : "minmax" | "percentile" | "uint16" | "none"
+        How the image is brought to [0, 1]: min-max over the image; the 0.5th-99.5th percentiles (robust
+        to collimator edges and metal); "uint16", `pixels / 65535` as FluoroSAM's CLI reads DICOM (raw
+        16-bit values, no windowing; values outside [0, 65535] are refused); or none (the image must
+        already lie in [0, 1]).
     invert : bool
         Map intensity x to 1 - x after normalization (for displays where bone is dark).
     predict_kwargs : mapping, optional
-        Extra keyword arguments for every `predict_mask` call (e.g. `{"return_iou": True}`).
+        Extra keyword arguments for every `predict_mask` call, e.g. `{"iou_threshold": 0.2}` (the value
+        of FluoroSAM's CLI). `return_iou` defaults to True; `original_size` is set by the adapter.
     no_mask_logit : float
-        Logit used everywhere when the model returns a bare array of zeros (no mask above its IoU
-        threshold).
+        Logit used everywhere when the model found nothing (default `NO_MASK_LOGIT`).
     cache_size : int
         How many image embeddings are kept (least recently used first out); 0 disables the cache.
-    tensor_input : bool
-        Pass the image to `encode_image` as a torch tensor on `device` instead of a numpy array.
     device : torch device, optional
-        Where the logits are returned (default CPU).
+        Where the logits and confidences are returned (default CPU).
 
     Notes
     -----
-    The heatmap a model returns may be of any size: it is taken to cover the model's input image, which
-    covers the whole detector, and is resized bilinearly (align_corners=False) to `output_size`.
+    The image goes to `encode_image` at its own size, so the mask comes back at the view's (H, W); it is
+    resized bilinearly (align_corners=False, antialiased when shrinking) to `output_size` when one is set.
+    Only single-channel images, (H, W) or (1, H, W), are accepted.
     """
 
     def __init__(
         self,
         model: Any,
         *,
-        input_size: int | Sequence[int] | None = None,
         output_size: Sequence[int] | None = None,
         normalize: Normalization = "minmax",
         invert: bool = False,
         predict_kwargs: Mapping[str, Any] | None = None,
-        no_mask_logit: float = -10.0,
+        no_mask_logit: float = NO_MASK_LOGIT,
         cache_size: int = 8,
-        tensor_input: bool = False,
         device: torch.device | str | None = None,
     ) -> None:
         for method in ("encode_image", "predict_mask"):
             if not callable(getattr(model, method, None)):
                 raise TypeError(f"model: expected an object with a callable `{method}`, "
                                 f"got {type(model).__name__}")
-        if normalize not in ("minmax", "percentile", "none"):
-            raise ValueError(f"normalize: expected 'minmax', 'percentile' or 'none', got {normalize!r}")
+        if normalize not in _NORMALIZATIONS:
+            raise ValueError(f"normalize: expected one of {_NORMALIZATIONS}, got {normalize!r}")
         if not is_finite_number(no_mask_logit):
             raise ValueError(f"no_mask_logit: expected a finite number, got {no_mask_logit!r}")
         if not isinstance(cache_size, int) or isinstance(cache_size, bool) or cache_size < 0:
             raise ValueError(f"cache_size: expected a non-negative int, got {cache_size!r}")
-        if isinstance(input_size, int) and not isinstance(input_size, bool):
-            input_size = (input_size, input_size)
+        kwargs = {"return_iou": True, **dict(predict_kwargs or {})}
+        if "original_size" in kwargs:
+            raise ValueError("predict_kwargs: expected no 'original_size' (the adapter passes each image's "
+                             f"(H, W)), got {sorted(kwargs)}")
         self.model = model
-        self.input_size = None if input_size is None else check_image_size(input_size, "input_size")
         self.output_size = None if output_size is None else check_image_size(output_size, "output_size")
         self.normalize = normalize
         self.invert = bool(invert)
-        self.predict_kwargs = dict(predict_kwargs or {})
+        self.predict_kwargs = kwargs
         self.no_mask_logit = float(no_mask_logit)
         self.cache_size = cache_size
-        self.tensor_input = bool(tensor_input)
         self.device = torch.device("cpu") if device is None else torch.device(device)
-        self._embeddings: OrderedDict[object, Any] = OrderedDict()
+        self._embeddings: LRUCache[Any] = LRUCache(cache_size)
+        self._model_lock = threading.Lock()
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike[str], device: torch.device | str | None = None, **kwargs: Any
+    ) -> FluoroSAMSegmenter:
+        """Build the released FluoroSAM model from its checkpoint file, as its CLI does, and wrap it.
+
+        Parameters
+        ----------
+        path : path-like
+            The downloaded weights file (about 2.5 GB; nothing is downloaded here).
+        device : torch device, optional
+            Where the model runs and the logits are returned; default CUDA when available, else CPU.
+        **kwargs
+            Passed to the constructor (`output_size`, `normalize`, `predict_kwargs`, ...).
+
+        Raises
+        ------
+        TypeError
+            When `path` is not a str or path-like.
+        FileNotFoundError
+            When `path` is not a file.
+        ImportError
+            When the `fluorosam` package is not installed (it is not a fluorotwin extra).
+        """
+        if not isinstance(path, str | os.PathLike):
+            raise TypeError(f"path: expected a str or path-like checkpoint file, got {type(path).__name__}")
+        path = os.fsdecode(path)
+        if not os.path.isfile(path):
+            shown = path if len(path) <= 200 else f"{path[:200]}... ({len(path)} characters)"
+            raise FileNotFoundError(f"path: expected a FluoroSAM checkpoint file, got {shown!r}: "
+                                    "no such file")
+        try:
+            from fluorosam.build_model import create_sam_model
+            from fluorosam.model_wrapper import SALitModule
+        except ImportError as error:
+            raise ImportError(
+                "FluoroSAMSegmenter.from_checkpoint needs the `fluorosam` package (CC BY-NC-SA 4.0, not a "
+                "fluorotwin extra): pip install git+https://github.com/arcadelab/fluorosam (it brings CLIP, "
+                "mmcv/mmdet, lightning and timm)"
+            ) from error
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = torch.device(device)
+        network = create_sam_model(backbone="swin-l", pretrained=True, weight_path=path)
+        # SALitModule moves the network to `device` and sends its inputs there (its `device` attribute);
+        # a plain `.to(device)` would leave the inputs on the CPU.
+        module = SALitModule(network, device=str(device)).eval()
+        return cls(module, device=device, **kwargs)
 
     def __repr__(self) -> str:
-        return (f"FluoroSAMSegmenter({type(self.model).__name__}, input_size={self.input_size}, "
-                f"normalize={self.normalize!r})")
+        return f"FluoroSAMSegmenter({type(self.model).__name__}, normalize={self.normalize!r})"
 
     # ------------------------------------------------------------------ image side
     def preprocess(self, image: torch.Tensor) -> torch.Tensor:
-        """(H, W) or (1, H, W) image -> (H', W') float32 in [0, 1] at the model's input size."""
+        """(H, W) or (1, H, W) image -> (H, W) float32 CPU tensor in [0, 1], what `encode_image` gets."""
         if not isinstance(image, torch.Tensor):
             raise TypeError(f"image: expected a torch.Tensor, got {type(image).__name__}")
         x = image.detach().to(device="cpu", dtype=torch.float32)
@@ -124,92 +196,132 @@ class FluoroSAMSegmenter:
                              f"got {tuple(image.shape)}")
         if not bool(torch.isfinite(x).all()):
             raise ValueError("image: expected finite intensities, got NaN or inf")
-        if self.normalize == "none":
-            if float(x.min()) < 0 or float(x.max()) > 1:
-                raise ValueError(f"image: normalize='none' expects intensities in [0, 1], got "
-                                 f"[{float(x.min()):.4g}, {float(x.max()):.4g}]")
+        lo, hi = float(x.min()), float(x.max())
+        if self.normalize in ("none", "uint16"):
+            top = 1.0 if self.normalize == "none" else UINT16_MAX
+            if lo < 0 or hi > top:
+                raise ValueError(f"image: normalize={self.normalize!r} expects intensities in [0, {top:g}], "
+                                 f"got [{lo:.6g}, {hi:.6g}]")
+            x = x / top
         else:
-            if self.normalize == "minmax":
-                lo, hi = x.min(), x.max()
-            else:
+            if self.normalize == "percentile":
                 q = torch.quantile(x.reshape(-1)[:: max(1, x.numel() // 1_000_000)],
                                    torch.tensor([0.005, 0.995]))
-                lo, hi = q[0], q[1]
-            span = float(hi - lo)
+                lo, hi = float(q[0]), float(q[1])
             # A constant image carries no contrast: send mid-grey rather than divide by zero.
-            x = torch.full_like(x, 0.5) if span <= 0 else ((x - lo) / span).clamp(0.0, 1.0)
-        if self.invert:
-            x = 1.0 - x
-        if self.input_size is not None and tuple(x.shape) != self.input_size:
-            x = F.interpolate(x[None, None], size=self.input_size, mode="bilinear", align_corners=False,
-                              antialias=True)[0, 0].clamp(0.0, 1.0)
-        return x
+            x = torch.full_like(x, 0.5) if hi <= lo else ((x - lo) / (hi - lo)).clamp(0.0, 1.0)
+        return 1.0 - x if self.invert else x
 
     def embed(self, view: View) -> Any:
-        """The model's embedding of `view.image` (cached per `view.view_id` when it is set)."""
+        """The model's embedding of `view.image` (cached under the content of the encoded array)."""
         if view.image is None:
             raise ValueError("view.image: FluoroSAMSegmenter reads pixels, got a view without an image")
-        key = view.view_id
-        if key is not None and key in self._embeddings:
-            self._embeddings.move_to_end(key)
-            return self._embeddings[key]
-        x = self.preprocess(view.image)
-        embedding = self.model.encode_image(x.to(self.device) if self.tensor_input else x.numpy())
-        if key is not None and self.cache_size > 0:
-            self._embeddings[key] = embedding
-            while len(self._embeddings) > self.cache_size:
-                self._embeddings.popitem(last=False)
-        return embedding
+        x = self.preprocess(view.image).numpy()
+
+        def encode() -> Any:
+            with self._model_lock, torch.no_grad():
+                return self.model.encode_image(x)
+
+        return self._embeddings.get_or_compute(array_key(x), encode)
 
     def clear_cache(self) -> None:
         """Forget every cached embedding."""
         self._embeddings.clear()
 
     # ------------------------------------------------------------------ decoder side
-    def _heatmap(self, returned: object, prompt: str) -> torch.Tensor | None:
-        """The (h, w) logits in whatever `predict_mask` returned; None for the bare zero array."""
-        if isinstance(returned, tuple | list):
-            if len(returned) not in (2, 3):
-                raise ValueError(f"model.predict_mask(..., {prompt!r}): expected (mask, multimask) or "
-                                 f"(mask, iou, multimask), got a {type(returned).__name__} "
-                                 f"of {len(returned)}")
-            mask, bare = returned[0], False
-        else:
-            mask, bare = returned, True
-        if isinstance(mask, np.ndarray):
-            mask = torch.from_numpy(np.ascontiguousarray(mask))
-        if not isinstance(mask, torch.Tensor):
-            raise TypeError(f"model.predict_mask(..., {prompt!r}): expected an array mask, "
-                            f"got {type(mask).__name__}")
-        mask = mask.detach().to(device="cpu", dtype=torch.float32)
-        while mask.ndim > 2 and mask.shape[0] == 1:
-            mask = mask[0]
-        if mask.ndim != 2:
-            raise ValueError(f"model.predict_mask(..., {prompt!r}): expected a mask of shape (h, w), "
-                             f"got {tuple(mask.shape)}")
-        if bare and not bool(mask.any()):
-            return None
-        if not bool(torch.isfinite(mask).all()):
-            raise ValueError(f"model.predict_mask(..., {prompt!r}): returned NaN or inf logits")
-        return mask
+    def segment_with_confidence(
+        self, view: View, prompts: Sequence[str]
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Logits and FluoroSAM's predicted IoU per prompt.
 
-    def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
-        """(len(prompts), h, w) float32 logits on `device`, h, w = `output_size` or the view's size."""
-        if not isinstance(view, View):
-            raise TypeError(f"view: expected a View, got {type(view).__name__}")
-        prompts = check_prompts(prompts)
+        Returns
+        -------
+        logits : (len(prompts), h, w) float32 on `device`; h, w = `output_size` or the view's (H, W)
+        confidence : (len(prompts),) float32 in [0, 1] on `device`, or None
+            The predicted IoU of each prompt's best candidate, clipped to [0, 1] (an IoU head may
+            overshoot slightly); for "nothing found" it is the IoU of the candidate rejected below
+            `iou_threshold`. None when the model gave no IoU (`predict_kwargs={"return_iou": False}`).
+        """
+        prompts = check_view_and_prompts(view, prompts)
         size = self.output_size or view.camera.image_size
+        original = view.camera.image_size
         embedding = self.embed(view) if prompts else None
-        maps = []
+        maps, ious = [], []
         for prompt in prompts:
-            heat = self._heatmap(self.model.predict_mask(embedding, prompt, **self.predict_kwargs), prompt)
-            if heat is None:
+            with self._model_lock, torch.no_grad():
+                returned = self.model.predict_mask(embedding, prompt, original_size=original,
+                                                   **self.predict_kwargs)
+            mask, iou = _read_prediction(returned, prompt, original)
+            ious.append(iou)
+            if mask is None:
                 maps.append(torch.full(size, self.no_mask_logit, dtype=torch.float32))
-            elif tuple(heat.shape) != size:
-                shrink = heat.shape[0] > size[0] or heat.shape[1] > size[1]
-                maps.append(F.interpolate(heat[None, None], size=size, mode="bilinear", align_corners=False,
+            elif tuple(mask.shape) != size:
+                shrink = mask.shape[0] > size[0] or mask.shape[1] > size[1]
+                maps.append(F.interpolate(mask[None, None], size=size, mode="bilinear", align_corners=False,
                                           antialias=shrink)[0, 0])
             else:
-                maps.append(heat)
+                maps.append(mask)
         logits = torch.stack(maps) if maps else torch.zeros((0, *size), dtype=torch.float32)
-        return validate_logits(logits.to(self.device), view, prompts, name=f"{self!r} output")
+        logits = validate_logits(logits.to(self.device), view, prompts, name=f"{self!r} output")
+        if any(iou is None for iou in ious):
+            return logits, None
+        return logits, torch.tensor(ious, dtype=torch.float32, device=self.device)
+
+    def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor:
+        """(len(prompts), h, w) float32 logits on `device`, h, w = `output_size` or the view's (H, W)."""
+        return self.segment_with_confidence(view, prompts)[0]
+
+
+def _is_scalar(value: object) -> bool:
+    """True for a number or a one-element array: the `iou` of FluoroSAM's returns (a multimask is 3-D)."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int | float | np.number):
+        return True
+    if isinstance(value, torch.Tensor):
+        return value.ndim <= 1 and value.numel() == 1
+    return isinstance(value, np.ndarray) and value.ndim <= 1 and value.size == 1
+
+
+def _read_prediction(
+    returned: object, prompt: str, size: tuple[int, int]
+) -> tuple[torch.Tensor | None, float | None]:
+    """(mask or None for "nothing found", predicted IoU or None) from one `predict_mask` return."""
+    call = f"model.predict_mask(..., {prompt!r})"
+    if isinstance(returned, tuple | list):
+        if len(returned) == 3:
+            mask, iou, found = returned[0], returned[1], True
+        elif len(returned) == 2 and _is_scalar(returned[1]):
+            mask, iou, found = returned[0], returned[1], False
+        elif len(returned) == 2:
+            mask, iou, found = returned[0], None, True
+        else:
+            raise ValueError(f"{call}: expected (mask, multimask), (mask, iou, multimask), (zeros, iou) or "
+                             f"bare zeros, got a {type(returned).__name__} of {len(returned)}")
+    else:
+        mask, iou, found = returned, None, False
+    if isinstance(mask, np.ndarray):
+        mask = torch.from_numpy(np.ascontiguousarray(mask))
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"{call}: expected an array mask, got {type(mask).__name__}")
+    mask = mask.detach().to(device="cpu", dtype=torch.float32)
+    while mask.ndim > 2 and mask.shape[0] == 1:
+        mask = mask[0]
+    if tuple(mask.shape) != size:
+        raise ValueError(f"{call}: expected a mask at the original size (H, W) = {size}, "
+                         f"got {tuple(mask.shape)}")
+    if iou is not None:
+        iou = float(iou.reshape(()) if isinstance(iou, np.ndarray | torch.Tensor) else iou)
+        if not np.isfinite(iou):
+            raise ValueError(f"{call}: expected a finite predicted IoU, got {iou}")
+        iou = min(1.0, max(0.0, iou))
+    if not found:
+        # The two below-threshold forms carry zeros by contract; anything else is a misread form.
+        if bool(mask.any()):
+            raise ValueError(f"{call}: a bare array or an (array, iou) pair is FluoroSAM's 'nothing found' "
+                             f"and must be zeros, got values in [{float(mask.min()):.4g}, "
+                             f"{float(mask.max()):.4g}] (wrap other models with CallableSegmenter)")
+        return None, iou
+    if not bool(torch.isfinite(mask).all()):
+        raise ValueError(f"{call}: returned NaN or inf logits")
+    return mask, iou

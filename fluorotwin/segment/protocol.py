@@ -6,8 +6,22 @@ the view: `(h, w)` is the image's `(H, W)` or a lower resolution over the same a
 `view.camera.resized((h, w))` (see `logits_camera`). A model encodes the image once per call, so callers
 pass every prompt they need for a view in one call.
 
-`typing.runtime_checkable` only sees that `__call__` exists; `check_segmenter` runs the plug-in on a tiny
-input and validates what it returns.
+Confidence (optional)
+---------------------
+A segmenter that can tell how much to trust each of its answers (FluoroSAM's predicted IoU, the oracle's
+imitation of it) also satisfies `ConfidentSegmenter`:
+
+    segment_with_confidence(view, prompts) -> (logits, confidence)
+
+with `logits` exactly what `__call__(view, prompts)` returns and `confidence` a `(len(prompts),)` float32
+tensor in [0, 1] (one value per prompt of this view: the predicted IoU of the returned mask with the
+truth), or None when the segmenter cannot tell for this call. Consumers (the twin, the evaluation) call
+the module-level `segment_with_confidence(segmenter, view, prompts)`, which works for *any* segmenter
+(confidence None for those without the method) and validates both outputs. Confidence is returned with
+the logits, never kept on the segmenter, so concurrent calls cannot read each other's values.
+
+`typing.runtime_checkable` only sees that the methods exist; `check_segmenter` runs the plug-in on a tiny
+input and validates what it returns (both methods, for a `ConfidentSegmenter`).
 """
 
 from __future__ import annotations
@@ -40,6 +54,32 @@ class Segmenter(Protocol):
     """
 
     def __call__(self, view: View, prompts: Sequence[str]) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class ConfidentSegmenter(Segmenter, Protocol):
+    """A `Segmenter` that also says how much each answer is to be trusted.
+
+    Methods
+    -------
+    __call__(view, prompts) -> (len(prompts), h, w) float tensor
+        As for `Segmenter`.
+    segment_with_confidence(view, prompts) -> (logits, confidence)
+        `logits` as `__call__` returns them; `confidence` a `(len(prompts),)` float tensor in [0, 1] (the
+        predicted IoU of each prompt's mask with the truth in this view), or None when the segmenter
+        cannot tell for this call.
+    """
+
+    def segment_with_confidence(
+        self, view: View, prompts: Sequence[str]
+    ) -> tuple[torch.Tensor, torch.Tensor | None]: ...
+
+
+def check_view_and_prompts(view: object, prompts: object) -> tuple[str, ...]:
+    """Validate the arguments of a segmenter call; returns the prompts as a tuple."""
+    if not isinstance(view, View):
+        raise TypeError(f"view: expected a View, got {type(view).__name__}")
+    return check_prompts(prompts)
 
 
 def check_prompts(prompts: object) -> tuple[str, ...]:
@@ -105,6 +145,74 @@ def validate_logits(
     return logits
 
 
+def validate_confidence(
+    confidence: object, prompts: Sequence[str], *, name: str = "confidence"
+) -> torch.Tensor | None:
+    """Check a segmenter's confidence for one view; returns it as float32 (None passes through).
+
+    Parameters
+    ----------
+    confidence : object
+        Expected None or a floating tensor `(len(prompts),)`, every value finite and in [0, 1].
+    prompts : sequence of str
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming `name`, the expectation and what came.
+    """
+    if confidence is None:
+        return None
+    if not isinstance(confidence, torch.Tensor) or not confidence.is_floating_point():
+        kind = confidence.dtype if isinstance(confidence, torch.Tensor) else type(confidence).__name__
+        raise TypeError(f"{name}: expected None or a floating torch.Tensor of shape (len(prompts),), "
+                        f"got {kind}")
+    if tuple(confidence.shape) != (len(prompts),):
+        raise ValueError(f"{name}: expected shape (len(prompts),) = ({len(prompts)},), "
+                         f"got {tuple(confidence.shape)}")
+    if not bool(((confidence >= 0) & (confidence <= 1)).all()):
+        raise ValueError(f"{name}: expected values in [0, 1], got {confidence.tolist()[:8]}")
+    return confidence.to(torch.float32)
+
+
+def segment_with_confidence(
+    segmenter: object, view: View, prompts: Sequence[str]
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Logits and per-prompt confidence of one view from any segmenter.
+
+    Parameters
+    ----------
+    segmenter : Segmenter
+        A `ConfidentSegmenter` is asked through `segment_with_confidence`; any other segmenter is called
+        and its confidence is None.
+    view : View
+    prompts : sequence of str
+
+    Returns
+    -------
+    logits : (len(prompts), h, w) float tensor, validated as by `check_segmenter`.
+    confidence : (len(prompts),) float32 tensor in [0, 1] on the logits' device, or None
+        The segmenter's trust in each prompt's answer (e.g. FluoroSAM's predicted IoU); None when the
+        segmenter gives none.
+    """
+    prompts = check_view_and_prompts(view, prompts)
+    label = type(segmenter).__name__
+    if isinstance(segmenter, ConfidentSegmenter):
+        returned = segmenter.segment_with_confidence(view, list(prompts))
+        if not isinstance(returned, tuple) or len(returned) != 2:
+            raise TypeError(f"{label}.segment_with_confidence: expected a pair (logits, confidence), "
+                            f"got {type(returned).__name__}")
+        logits, confidence = returned
+        name = f"{label}.segment_with_confidence"
+    elif callable(segmenter):
+        logits, confidence, name = segmenter(view, list(prompts)), None, label
+    else:
+        raise TypeError(f"segmenter: expected a callable (view, prompts) -> logits, got {label}")
+    logits = validate_logits(logits, view, prompts, name=f"{name} logits")
+    confidence = validate_confidence(confidence, prompts, name=f"{name} confidence")
+    return logits, None if confidence is None else confidence.to(logits.device)
+
+
 def tiny_view(size: int = 32, *, image: bool = True, seed: int = 0) -> View:
     """A small AP mobile-C-arm view of the world origin (for plug-in checks): `size` x `size` pixels.
 
@@ -148,7 +256,9 @@ def check_segmenter(
     TypeError
         If `segmenter` is not callable or returns something other than a floating tensor.
     ValueError
-        If the shape, resolution, device or finiteness is wrong; the message names what came.
+        If the shape, resolution, device or finiteness is wrong; the message names what came. A
+        `ConfidentSegmenter` must also give, through `segment_with_confidence`, logits of the same shape
+        and a valid confidence (see `validate_confidence`).
     """
     if not callable(segmenter):
         raise TypeError(f"segmenter: expected a callable (view, prompts) -> logits, "
@@ -160,7 +270,13 @@ def check_segmenter(
         raise TypeError(f"view: expected a View or None, got {type(view).__name__}")
     out = segmenter(view, list(prompts))
     label = f"{type(segmenter).__name__}(view, {list(prompts)!r})"
-    return validate_logits(out, view, prompts, name=label, device=device)
+    out = validate_logits(out, view, prompts, name=label, device=device)
+    if isinstance(segmenter, ConfidentSegmenter):
+        logits, _ = segment_with_confidence(segmenter, view, prompts)
+        if logits.shape != out.shape:
+            raise ValueError(f"{type(segmenter).__name__}.segment_with_confidence: expected logits of the "
+                             f"shape __call__ returns, {tuple(out.shape)}, got {tuple(logits.shape)}")
+    return out
 
 
 def is_finite_number(value: object) -> bool:

@@ -1,10 +1,19 @@
+import threading
+
 import numpy as np
 import pytest
 import torch
 from scipy import ndimage
 
-from fluorotwin.segment import OracleSegmenter, calibrate, check_segmenter, neighbour_names, signed_distance
-from fluorotwin.segment.oracle import dice_2d, mean_dice
+from fluorotwin.segment import (
+    ConfidentSegmenter,
+    OracleSegmenter,
+    calibrate,
+    check_segmenter,
+    segment_with_confidence,
+)
+from fluorotwin.segment.oracle import dice_2d, mean_dice, neighbour_names, signed_distance
+from fluorotwin.views import View
 
 from .spheres import SpherePhantom, make_views
 
@@ -132,3 +141,100 @@ def test_sampled_ground_truth_agrees_with_the_exact_projection(views):
             assert a.any() and dice_2d(a, b) > 0.95
     with pytest.raises(TypeError, match="sampled"):
         OracleSegmenter(SpherePhantom(), ground_truth="sampled")
+
+
+def test_one_view_id_with_two_cameras_is_two_views(phantom, views):
+    # The same id on another camera (e.g. a re-used counter) must not be served the first camera's masks.
+    oracle = OracleSegmenter(phantom, output_size=(32, 32))
+    first = View(None, views[0].camera, view_id="same")
+    second = View(None, views[3].camera, view_id="same")
+    a, b = oracle(first, ["liver"]), oracle(second, ["liver"])
+    assert not torch.equal(a, b)
+    truth = phantom.project_mask("liver", views[3].camera.resized((32, 32))).numpy()
+    assert np.array_equal(b[0].numpy() > 0, truth)
+    noisy = OracleSegmenter(phantom, severity=1.0, output_size=(32, 32))
+    noisy(first, ["liver"])
+    fresh = OracleSegmenter(phantom, severity=1.0, output_size=(32, 32))
+    assert torch.equal(noisy(second, ["liver"]), fresh(second, ["liver"]))
+
+
+def test_concurrent_calls_agree_with_serial_ones(phantom, views):
+    prompts = ["liver", "vertebrae_L4"]
+    shared = OracleSegmenter(phantom, severity=1.5, seed=2, output_size=(32, 32))
+    results = {}
+
+    def run(i):
+        results[i] = shared.segment_with_confidence(views[i % len(views)], prompts)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2 * len(views))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    serial = OracleSegmenter(phantom, severity=1.5, seed=2, output_size=(32, 32))
+    for i, (logits, confidence) in results.items():
+        expected = serial.segment_with_confidence(views[i % len(views)], prompts)
+        assert torch.equal(logits, expected[0]) and torch.equal(confidence, expected[1])
+
+
+def test_confidence_is_one_for_exact_masks_and_deterministic(phantom, views):
+    exact = OracleSegmenter(phantom)
+    assert isinstance(exact, ConfidentSegmenter)
+    logits, confidence = segment_with_confidence(exact, views[0], ["liver", "vertebrae_L4", "L1"])
+    assert confidence.tolist() == [1.0, 1.0, 1.0]
+    assert torch.equal(logits, exact(views[0], ["liver", "vertebrae_L4", "L1"]))
+    a = OracleSegmenter(phantom, severity=2.0, seed=5, output_size=(32, 32))
+    b = OracleSegmenter(phantom, severity=2.0, seed=5, output_size=(32, 32))
+    c = OracleSegmenter(phantom, severity=2.0, seed=6, output_size=(32, 32))
+    first = a.segment_with_confidence(views[1], ["liver", "vertebrae_L4"])[1]
+    b(views[2], ["liver"])
+    assert torch.equal(first, b.segment_with_confidence(views[1], ["vertebrae_L4", "liver"])[1].flip(0))
+    assert not torch.equal(first, c.segment_with_confidence(views[1], ["liver", "vertebrae_L4"])[1])
+    assert bool(((first >= 0) & (first <= 1)).all())
+
+
+def test_confidence_tracks_the_true_dice(phantom):
+    # Pooled over views and prompts of several severities (DICE std about 0.3 here), the predicted IoU
+    # correlates with the true DICE as a SAM-family IoU head does (Pearson 0.5-0.7); 0.62 for this seed.
+    severity = {"liver": 0.6, "vertebrae_L3": 1.0, "vertebrae_L4": 2.0, "vertebrae_L5": 3.0,
+                "lower lumbar vertebrae": 1.5}
+    oracle = OracleSegmenter(phantom, severity, seed=0, output_size=(32, 32))
+    predicted, true = [], []
+    for view in make_views(10, 32):
+        logits, confidence = oracle.segment_with_confidence(view, list(severity))
+        for i, prompt in enumerate(severity):
+            truth = oracle.ground_truth(view, prompt)
+            if truth.any():
+                true.append(dice_2d(logits[i].numpy() > 0, truth))
+                predicted.append(float(confidence[i]))
+    assert len(true) >= 40
+    assert 0.5 <= np.corrcoef(predicted, true)[0, 1] <= 0.75
+    # Noise, not a copy: the predicted IoU is not the DICE itself.
+    assert np.abs(np.subtract(predicted, true)).mean() > 0.1
+
+
+@pytest.mark.slow
+def test_confidence_correlation_on_the_torso_with_table1_severities():
+    from fluorotwin.evaluate import PAPER_TABLE1
+    from fluorotwin.geometry.carm import LOOP_X
+    from fluorotwin.phantom import torso
+    from fluorotwin.phantom.sessions import random_views
+
+    phantom = torso(seed=0, spacing_mm=8.0)
+    views = list(random_views(phantom, 24, preset=LOOP_X, seed=0, downsample=10, repeat_fraction=0.0))
+    prompts = [p for p in PAPER_TABLE1 if bool(np.asarray(phantom.mask(p)).any())]
+    base = OracleSegmenter(phantom, 0.0, 0, output_size=(64, 64), ground_truth="sampled")
+    cal = calibrate(phantom, prompts, views, {p: PAPER_TABLE1[p][0] for p in prompts}, output_size=(64, 64),
+                    iterations=8, oracle=base, max_views=8)
+    oracle = base.with_severity(cal.severity)
+    predicted, true = [], []
+    for view in views:
+        logits, confidence = oracle.segment_with_confidence(view, prompts)
+        for i, prompt in enumerate(prompts):
+            truth = oracle.ground_truth(view, prompt)
+            if truth.any():
+                true.append(dice_2d(logits[i].numpy() > 0, truth))
+                predicted.append(float(confidence[i]))
+    # 0.63 over 532 (view, prompt) pairs when IOU_NOISE_SD = 0.4 was chosen.
+    assert len(true) > 300
+    assert 0.55 <= np.corrcoef(predicted, true)[0, 1] <= 0.7

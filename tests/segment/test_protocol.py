@@ -2,7 +2,15 @@ import numpy as np
 import pytest
 import torch
 
-from fluorotwin.segment import CallableSegmenter, Segmenter, check_segmenter, logits_camera, tiny_view
+from fluorotwin.segment import (
+    CallableSegmenter,
+    ConfidentSegmenter,
+    Segmenter,
+    check_segmenter,
+    logits_camera,
+    segment_with_confidence,
+    tiny_view,
+)
 
 
 def zeros(view, prompts):
@@ -77,3 +85,58 @@ def test_callable_errors_name_the_call():
         CallableSegmenter("nope")
     with pytest.raises(TypeError, match="real logits"):
         CallableSegmenter(lambda v, p: torch.zeros((1, 32, 32), dtype=torch.bool))(tiny_view(), ["x"])
+
+
+class Rated:
+    """A confident segmenter whose confidence is whatever it is given."""
+
+    def __init__(self, confidence):
+        self.confidence = confidence
+
+    def __call__(self, view, prompts):
+        return zeros(view, prompts)
+
+    def segment_with_confidence(self, view, prompts):
+        return zeros(view, prompts), self.confidence
+
+
+def test_segment_with_confidence_for_any_segmenter():
+    logits, confidence = segment_with_confidence(zeros, tiny_view(), ["liver", "heart"])
+    assert logits.shape == (2, 32, 32) and confidence is None
+    assert not isinstance(CallableSegmenter(zeros), ConfidentSegmenter)
+    rated = Rated(torch.tensor([0.25, 1.0], dtype=torch.float64))
+    assert isinstance(rated, ConfidentSegmenter)
+    logits, confidence = segment_with_confidence(rated, tiny_view(), ["liver", "heart"])
+    assert confidence.dtype == torch.float32 and confidence.tolist() == [0.25, 1.0]
+    assert segment_with_confidence(Rated(None), tiny_view(), ["liver"])[1] is None
+    assert check_segmenter(rated, prompts=["liver", "heart"]).shape == (2, 32, 32)
+
+
+@pytest.mark.parametrize(
+    ("confidence", "error", "match"),
+    [
+        ([0.5, 0.5], TypeError, "floating torch.Tensor"),
+        (torch.tensor([1, 0]), TypeError, "torch.int64"),
+        (torch.tensor([0.5]), ValueError, r"\(len\(prompts\),\) = \(2,\), got \(1,\)"),
+        (torch.tensor([0.5, 1.5]), ValueError, r"in \[0, 1\]"),
+        (torch.tensor([0.5, float("nan")]), ValueError, r"in \[0, 1\]"),
+    ],
+)
+def test_bad_confidence_is_refused_by_the_helper_and_the_checker(confidence, error, match):
+    with pytest.raises(error, match=match):
+        segment_with_confidence(Rated(confidence), tiny_view(), ["liver", "heart"])
+    with pytest.raises(error, match=match):
+        check_segmenter(Rated(confidence), prompts=["liver", "heart"])
+
+
+def test_segment_with_confidence_checks_its_arguments_and_the_pair():
+    class NotAPair(Rated):
+        def segment_with_confidence(self, view, prompts):
+            return zeros(view, prompts)
+
+    with pytest.raises(TypeError, match=r"a pair \(logits, confidence\)"):
+        segment_with_confidence(NotAPair(None), tiny_view(), ["liver"])
+    with pytest.raises(TypeError, match="view: expected a View"):
+        segment_with_confidence(zeros, "view", ["liver"])
+    with pytest.raises(TypeError, match="segmenter: expected a callable"):
+        segment_with_confidence(42, tiny_view(), ["liver"])

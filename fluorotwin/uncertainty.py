@@ -1,0 +1,134 @@
+"""How sure a localization is: a Gaussian on the centroid, from the views' geometry and agreement.
+
+Model
+-----
+Every view that constrains the centroid contributes one ray, and the centroid lies near each ray with an
+isotropic error *across* the ray (nothing along it): the current view's ray through its 2D centroid, and
+for every other view the ray through the centroid of the voxels it agrees on with the current view.
+Ray r has a standard deviation s_r (mm, across the ray); the information of the rays adds up,
+
+    A = sum_r (I - d_r d_r^T) / s_r^2  (+ a a^T / s_p^2 for a depth prior along the axis a),
+
+and the centroid's covariance is A^-1. Two rays 20° apart pin the depth to about s / sin 20°, a lateral
+view to s: the e / sin(theta) growth of the depth error is in the model, not added to it.
+
+s_r is the segmentation's 2D centroid error carried to the structure's depth: `scale_mm` (a floor for a
+point-like structure) plus `extent_fraction` times the structure's spread across the ray (bigger masks
+have bigger centroid errors), divided by the segmenter's confidence for that view when it gives one.
+The two constants are calibrated so that the 90% region holds the true centroid 90% of the time on
+phantoms (docs/evaluation.md, "Uncertainty"); nothing is fitted per image.
+
+The 2D fallback has no depth: its `Uncertainty` has an infinite standard deviation along the current
+view's principal axis, and `covariance` is None.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+#: Calibrated ray error model (docs/evaluation.md, "Uncertainty"): floor (mm) and fraction of the spread.
+SCALE_MM = 2.0
+EXTENT_FRACTION = 0.35
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """A Gaussian on a 3D point, held as its principal axes (infinite sigmas allowed).
+
+    Attributes
+    ----------
+    mean : (3,) float64 tensor, mm, world (LPS)
+    axes : (3, 3) float64 tensor, columns are unit principal directions (world)
+    sigmas : (3,) float64 tensor, mm, standard deviation along each axis; `inf` = unknown (2D depth)
+    """
+
+    mean: torch.Tensor
+    axes: torch.Tensor
+    sigmas: torch.Tensor
+
+    @classmethod
+    def from_information(cls, mean: torch.Tensor, information: np.ndarray) -> Uncertainty:
+        """From an information (inverse covariance) matrix (3, 3) mm^-2; a zero eigenvalue is unknown."""
+        values, vectors = np.linalg.eigh(0.5 * (information + information.T))
+        with np.errstate(divide="ignore"):
+            known = values > 1e-12 * max(values.max(), 1e-300)
+            sigmas = np.where(known, 1.0 / np.sqrt(np.abs(values)), np.inf)
+        order = np.argsort(sigmas)
+        return cls(torch.as_tensor(mean, dtype=torch.float64).cpu(),
+                   torch.from_numpy(vectors[:, order].copy()), torch.from_numpy(sigmas[order].copy()))
+
+    @property
+    def depth_known(self) -> bool:
+        """False when some direction is unconstrained (the 2D fallback)."""
+        return bool(torch.isfinite(self.sigmas).all())
+
+    @property
+    def covariance(self) -> torch.Tensor | None:
+        """(3, 3) float64, mm^2; None when a direction is unknown."""
+        if not self.depth_known:
+            return None
+        return self.axes @ torch.diag(self.sigmas**2) @ self.axes.T
+
+    def radii(self, level: float = 0.9) -> torch.Tensor:
+        """(3,) mm: semi-axes of the region holding the point with probability `level` (chi-square, 3 dof)."""
+        if not 0 < level < 1:
+            raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
+        return self.sigmas * math.sqrt(_chi2_quantile(level, 3))
+
+    def mahalanobis(self, point: object) -> float:
+        """Mahalanobis distance of a world point (3,) mm from the mean (inf-sigma directions ignored)."""
+        p = torch.as_tensor(point, dtype=torch.float64).cpu().reshape(3)
+        z = self.axes.T @ (p - self.mean)
+        finite = torch.isfinite(self.sigmas)
+        return float(torch.sqrt(((z[finite] / self.sigmas[finite]) ** 2).sum()))
+
+    def contains(self, point: object, level: float = 0.9) -> bool:
+        """True when `point` lies in the `level` region (in the known directions for the 2D fallback)."""
+        dof = int(torch.isfinite(self.sigmas).sum())
+        return self.mahalanobis(point) ** 2 <= _chi2_quantile(level, max(dof, 1))
+
+    def box_confidence(self, lo: torch.Tensor, hi: torch.Tensor, samples: int = 4096) -> float:
+        """Probability that the point lies in the box [lo, hi] (mm, world), by seeded sampling; NaN in 2D."""
+        if not self.depth_known:
+            return math.nan
+        rng = np.random.default_rng(0)
+        z = rng.standard_normal((samples, 3)) * self.sigmas.numpy()
+        x = z @ self.axes.numpy().T + self.mean.numpy()
+        inside = np.all((x >= lo.cpu().numpy()) & (x <= hi.cpu().numpy()), axis=1)
+        return float(inside.mean())
+
+    def to_dict(self) -> dict:
+        """JSON-ready: mean, axes (rows = directions), sigmas (null = unknown)."""
+        return {"mean_mm": [float(x) for x in self.mean],
+                "axes": [[float(x) for x in self.axes[:, i]] for i in range(3)],
+                "sigmas_mm": [float(s) if math.isfinite(s) else None for s in self.sigmas.tolist()]}
+
+
+def _chi2_quantile(level: float, dof: int) -> float:
+    # Imported here: scipy.special is not needed by `import fluorotwin` (docs/architecture.md).
+    from scipy.special import gammaincinv
+
+    return 2.0 * float(gammaincinv(dof / 2.0, level))
+
+
+def ray_information(directions: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
+    """(3, 3) information of rays: sum_r (I - d_r d_r^T) / sigma_r^2 (directions need not be unit)."""
+    d = np.asarray(directions, dtype=np.float64)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    w = 1.0 / np.asarray(sigmas, dtype=np.float64) ** 2
+    return ((np.eye(3)[None] - d[:, :, None] * d[:, None, :]) * w[:, None, None]).sum(0)
+
+
+def ray_sigma(spread_mm: float, confidence: float | None = None) -> float:
+    """The across-ray error (mm) of a view's ray for a structure of the given spread (RMS, mm)."""
+    sigma = SCALE_MM + EXTENT_FRACTION * spread_mm
+    if confidence is not None and math.isfinite(confidence):
+        sigma /= max(confidence, 0.05)
+    return sigma
+
+
+__all__ = ["EXTENT_FRACTION", "SCALE_MM", "Uncertainty", "ray_information", "ray_sigma"]
