@@ -278,8 +278,9 @@ def _cmd_command(args: argparse.Namespace) -> int:
         lines = script.read_text().splitlines()
     interpreter = None
     if args.llm_url:
-        api_key = os.environ.get(args.api_key_env) if args.api_key_env else None
-        interpreter = OpenAIInterpreter(args.llm_url, args.model or "gpt-4o", api_key=api_key)
+        # The interpreter reads the variable itself, so that its https-only rule for keys applies.
+        interpreter = OpenAIInterpreter(args.llm_url, args.model or "gpt-4o",
+                                        key_variables=[args.api_key_env] if args.api_key_env else [])
     assistant = simulated_assistant(interpreter, seed=args.seed, severity=args.severity,
                                     image_size=(args.image_size, args.image_size))
     if lines is None:

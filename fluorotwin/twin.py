@@ -103,6 +103,37 @@ class Localization:
         return self.centroid is not None
 
 
+@dataclass(frozen=True)
+class ViewSuggestion:
+    """The next shot `DigitalTwin.suggest_view` advises.
+
+    Attributes
+    ----------
+    pose : CArmPose
+        Reachable (within the limits asked), isocentre at the structure's centroid.
+    current_error_mm : float
+        The centroid's predicted RMS error now, sqrt(trace(covariance)); inf when its depth is unknown.
+    predicted_error_mm : float
+        The same after adding this view (the information of one more ray through the centroid).
+    separation_deg : float
+        Acute angle between the suggested view and the nearest view of the history (>= the twin's
+        `min_separation`, so that view selection will use it).
+    """
+
+    pose: CArmPose
+    current_error_mm: float
+    predicted_error_mm: float
+    separation_deg: float
+
+    @property
+    def improvement(self) -> float:
+        """Predicted fraction of the centroid's RMS error removed: 1 - predicted / current (1 from an
+        unknown depth)."""
+        if not math.isfinite(self.current_error_mm):
+            return 1.0
+        return 1.0 - self.predicted_error_mm / self.current_error_mm
+
+
 # ============================================================================================ the twin
 _PRESET_ANGLES = {"ap": (0.0, 0.0), "lateral": (90.0, 0.0)}
 
@@ -436,6 +467,80 @@ class DigitalTwin:
                                            f"({loc.mode} mode: {loc.reason})")
         return loc.bbox.expand(margin_mm)
 
+    def suggest_view(
+        self,
+        prompt: str,
+        *,
+        limits: object = None,
+        step_deg: float = 5.0,
+        preset: CArmPose | None = None,
+    ) -> ViewSuggestion:
+        """The reachable C-arm pose whose image would make a structure's centroid most certain.
+
+        Every pose of a grid of primary/secondary angles within `limits` (isocentre at the current
+        centroid, device from `preset`, else the current pose, else `LOOP_X` binned 2x) adds one ray
+        through the centroid to the localization's information (`fluorotwin.uncertainty`); the pose
+        with the smallest predicted covariance trace wins. Poses closer than the twin's
+        `min_separation` to a view of the history are skipped: view selection would not fuse them.
+
+        Parameters
+        ----------
+        prompt : str
+        limits : object with `primary` and `secondary` (lo, hi) degree ranges (e.g.
+            `fluorotwin.command.JointLimits`), or a mapping with those keys; default primary
+            (-90, 90), secondary (-30, 30).
+        step_deg : float > 0, the angle grid's step (degrees).
+        preset : CArmPose, optional
+
+        Returns
+        -------
+        ViewSuggestion
+
+        Raises
+        ------
+        EmptyReconstructionError
+            When the structure is not found in the current view.
+        ValueError
+            When no pose within the limits is far enough from every view of the history.
+        """
+        if not (isinstance(step_deg, int | float) and not isinstance(step_deg, bool) and step_deg > 0):
+            raise ValueError(f"step_deg: expected a positive angle in degrees, got {step_deg!r}")
+        primary, secondary = _angle_ranges(limits)
+        with self._lock:
+            loc = self.localize(prompt)
+            if loc.uncertainty is None:
+                raise EmptyReconstructionError(f"suggest_view: {clip_text(prompt)!r} was not found in the "
+                                               "current view")
+            base = preset if preset is not None else (self.current.pose or LOOP_X.binned(2))
+            if not isinstance(base, CArmPose):
+                raise TypeError(f"preset: expected a CArmPose or None, got {type(preset).__name__}")
+            history = [v.camera for v in self.history]
+        unc = loc.uncertainty
+        finite = torch.isfinite(unc.sigmas)
+        inverse = torch.where(finite, 1.0 / unc.sigmas**2, torch.zeros_like(unc.sigmas))
+        information = (unc.axes @ torch.diag(inverse) @ unc.axes.T).numpy()
+        # One more view's ray error: that of the best-constrained direction, one ray's worth.
+        sigma = float(unc.sigmas[finite].min()) if bool(finite.any()) else 10.0
+        current = math.sqrt(float((unc.sigmas**2).sum()))
+        centroid = tuple(float(x) for x in unc.mean)
+        best = None
+        for alpha in np.arange(primary[0], primary[1] + 1e-9, step_deg):
+            for beta in np.arange(secondary[0], secondary[1] + 1e-9, step_deg):
+                pose = base.replace(alpha=float(alpha), beta=float(beta), isocenter=centroid)
+                camera = pose.camera(dtype=torch.float64)
+                separation = min(float(angle_between(camera, h.to(dtype=torch.float64))) for h in history)
+                if separation < self.min_separation - 1e-6:
+                    continue
+                direction = (unc.mean - camera.center).numpy()
+                after = information + ray_information(direction[None], np.array([sigma]))
+                predicted = math.sqrt(float(np.trace(np.linalg.inv(after))))
+                if best is None or predicted < best.predicted_error_mm - 1e-9:
+                    best = ViewSuggestion(pose, current, predicted, separation)
+        if best is None:
+            raise ValueError(f"limits: no pose within primary {primary} and secondary {secondary} is "
+                             f"{self.min_separation:g}° from every view of the history")
+        return best
+
     def viewfinder(
         self, prompt: str, orientation: Orientation = "ap", preset: CArmPose | None = None
     ) -> CArmPose:
@@ -509,6 +614,24 @@ class DigitalTwin:
         return pose
 
 
+def _angle_ranges(limits: object) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(primary, secondary) (lo, hi) degree ranges from JointLimits-like objects, mappings or None."""
+    if limits is None:
+        return (-90.0, 90.0), (-30.0, 30.0)
+    get = limits.get if isinstance(limits, dict) else (lambda name: getattr(limits, name, None))
+    out = []
+    for name, bound in (("primary", 180.0), ("secondary", 90.0)):
+        value = get(name)
+        try:
+            lo, hi = (float(x) for x in value)
+        except (TypeError, ValueError):
+            raise ValueError(f"limits.{name}: expected a (lo, hi) range in degrees, got {value!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and -bound <= lo <= hi <= bound):
+            raise ValueError(f"limits.{name}: expected lo <= hi within ±{bound:g}°, got {(lo, hi)}")
+        out.append((lo, hi))
+    return out[0], out[1]
+
+
 def _lateral_uncertainty(fb: Fallback2D, centroid: torch.Tensor | None) -> Uncertainty | None:
     """The 2D fallback's Gaussian: the 2D centroid's error across the ray, nothing known along it."""
     if centroid is None:
@@ -530,4 +653,4 @@ def _rescale(rect: Rect, src: Camera, dst: Camera) -> Rect:
     return Rect(rect.u0 * sx, rect.v0 * sy, rect.u1 * sx, rect.v1 * sy)
 
 
-__all__ = ["DigitalTwin", "FusionConfig", "Localization"]
+__all__ = ["DigitalTwin", "FusionConfig", "Localization", "ViewSuggestion"]

@@ -1,5 +1,7 @@
 """DigitalTwin on a sphere phantom with an exact oracle: geometry checked against the known spheres."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -468,3 +470,54 @@ def test_one_view_without_a_pose_reports_its_depth_as_unknown(phantom, views):
     assert loc.mode == "2d" and loc.centroid is None and "depth unknown" in loc.reason
     expected = localize_2d(oracle(views[2], ["L4"])[0], views[2].camera, views[2].pose.isocenter)
     assert loc.rect == expected.rect and torch.allclose(loc.fallback.centroid_uv, expected.centroid_uv)
+
+
+# ======================================================================== uncertainty and next-view advice
+def _sphere_views(alphas, size=64):
+    from fluorotwin.geometry.carm import MOBILE_CARM
+
+    pose = MOBILE_CARM.replace(pixels=(size, size))
+    return [View(None, p.camera(), view_id=f"a{a:g}", pose=p)
+            for a, p in ((a, pose.replace(alpha=float(a))) for a in alphas)]
+
+
+def test_uncertainty_grows_along_the_depth_of_narrow_views(phantom):
+    narrow = DigitalTwin(OracleSegmenter(phantom), min_separation=10)
+    wide = DigitalTwin(OracleSegmenter(phantom))
+    for v in _sphere_views([30, 0]):
+        wide.add(v)
+    for v in _sphere_views([15, 0]):
+        narrow.add(v)
+    a, b = wide.localize("L4").uncertainty, narrow.localize("L4").uncertainty
+    # The worst-constrained direction is close to the current view's principal axis (the depth), and a
+    # pair half as wide constrains it about half as well (the 1 / sin(theta) growth).
+    axis = _sphere_views([0])[0].camera.principal_axis.to(torch.float64)
+    assert abs(float(a.axes[:, 2] @ axis)) > 0.95 and abs(float(b.axes[:, 2] @ axis)) > 0.95
+    ratio = float(b.sigmas[2] / a.sigmas[2])
+    assert 1.6 < ratio < 2.4
+    assert a.depth_known and a.covariance is not None and a.radii(0.9)[2] > a.sigmas[2]
+
+
+def test_the_2d_fallback_reports_an_unknown_depth(phantom):
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    twin.add(_sphere_views([0])[0])
+    loc = twin.localize("L4")
+    assert loc.mode == "2d" and not loc.uncertainty.depth_known and loc.uncertainty.covariance is None
+    assert math.isinf(float(loc.uncertainty.sigmas[2])) and math.isnan(loc.box_confidence)
+
+
+def test_suggest_view_picks_the_view_that_pins_the_depth(phantom):
+    twin = DigitalTwin(OracleSegmenter(phantom), min_separation=10)
+    for v in _sphere_views([15, 0]):
+        twin.add(v)
+    suggestion = twin.suggest_view("L4", limits={"primary": (-90, 90), "secondary": (-10, 10)}, step_deg=15)
+    assert abs(suggestion.pose.alpha) >= 60  # across the narrow pair's common depth axis
+    assert suggestion.separation_deg >= 10 and 0 < suggestion.improvement < 1
+    assert -10 <= suggestion.pose.beta <= 10
+    before = twin.localize("L4").uncertainty
+    pose = suggestion.pose
+    twin.add(View(None, pose.camera(), view_id="suggested", pose=pose))
+    after = twin.localize("L4").uncertainty
+    assert float((after.sigmas**2).sum()) < 0.5 * float((before.sigmas**2).sum())
+    with pytest.raises(ValueError, match=r"limits\.primary: expected lo <= hi"):
+        twin.suggest_view("L4", limits={"primary": (50, 10), "secondary": (0, 0)})

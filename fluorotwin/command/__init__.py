@@ -5,8 +5,10 @@ A thin layer on top of the core (the core never imports it):
 * `actions` — pydantic models of every action, one discriminated union `Action` on ``.kind``;
 * `protocol` — the ``action;<kind>;<args>`` wire format (`parse_actions`, `format_actions`) and the
   LLM instruction text generated from the models (`instructions`, `PROTOCOL_VERSION`);
-* `interpreters` — the `Interpreter` protocol, the embedded `RuleInterpreter` (default) and the
-  OpenAI-compatible `OpenAIInterpreter` (extra ``llm``), with the session `Context`;
+* `text` — Unicode folding, number words, fuzzy correction and the one stop vocabulary (`says_stop`);
+* `interpreters` — the `Interpreter` protocol, the session `Context`, `InterpreterError`;
+* `rules` — the embedded `RuleInterpreter` (default); `llm` — the OpenAI-compatible
+  `OpenAIInterpreter` (extra ``llm``);
 * `speech` — the `Transcriber` protocol and `PocketSphinxTranscriber` (extra ``speech``);
 * `device` — the `CArmDevice` protocol and `SimulatedCArm` on a phantom;
 * `assistant` — `Assistant(interpreter, twin, device)`, with the safety rules;
@@ -29,8 +31,10 @@ from .actions import (
 )
 from .assistant import Assistant, Result, Step, auto_confirm
 from .device import LOOP_X_LIMITS, MOBILE_CARM_LIMITS, CArmDevice, JointLimits, MoveResult, SimulatedCArm
-from .interpreters import Context, Interpreter, InterpreterError, OpenAIInterpreter, RuleInterpreter
+from .interpreters import Context, Interpreter, InterpreterError
+from .llm import OpenAIInterpreter
 from .protocol import PROTOCOL_VERSION, ProtocolError, format_actions, instructions, parse_actions
+from .rules import RuleInterpreter
 from .session import run_session, simulated_assistant
 from .speech import PocketSphinxTranscriber, Transcriber
 

@@ -23,6 +23,8 @@ from typing import Annotated, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
 
+from .text import STOP_WORDS, echo
+
 #: Axes measured in degrees; the others are translations in mm.
 ANGULAR_AXES = frozenset({"primary", "secondary"})
 
@@ -38,7 +40,7 @@ def _check_prompt(value: str) -> str:
     if not text:
         raise ValueError("prompt: expected a non-empty anatomy description, got an empty string")
     if ";" in text:
-        raise ValueError(f"prompt: expected no ';' (the field separator), got {value!r}")
+        raise ValueError(f"prompt: expected no ';' (the field separator), got {echo(value)}")
     return text
 
 
@@ -116,8 +118,9 @@ class Stop(_Action):
     kind: Literal["stop"] = "stop"
 
     syntax: ClassVar[str] = "action;stop"
-    description: ClassVar[str] = ("A `stop` action halts all motion and radiation immediately. Use it for "
-                                  "'stop', 'halt', 'abort', 'wait'.")
+    description: ClassVar[str] = ("A `stop` action halts all motion and radiation immediately. Use it "
+                                  "whenever the user says " + ", ".join(f"'{w}'" for w in STOP_WORDS)
+                                  + ", even inside a longer sentence.")
     examples: ClassVar[tuple[tuple[str, str], ...]] = (("Stop!", "action;stop"),)
 
 
@@ -220,15 +223,39 @@ class ViewAction(_Action):
     )
 
 
+def _check_question(value: str | None) -> str | None:
+    if value is None:
+        return None
+    text = " ".join(value.split())
+    if not text or ";" in text:
+        raise ValueError(f"question: expected a non-empty sentence without ';', got {echo(value)}")
+    return text
+
+
 class NoAction(_Action):
-    """The reply to speech that is not a command for the system."""
+    """The reply to speech that is not a command, or to a command too ambiguous to run.
+
+    Parameters
+    ----------
+    question : str, optional
+        What to ask back when a command's sign or axis is ambiguous ("LAO or RAO?"); None for speech
+        that is not a command. Either way nothing runs.
+    """
 
     kind: Literal["none"] = "none"
+    question: Annotated[str | None, AfterValidator(_check_question)] = Field(
+        None, description="optional: a short question back when the command's sign, axis or amount is "
+                          "ambiguous (e.g. `LAO or RAO?`); never guess a direction")
 
-    syntax: ClassVar[str] = "action;none"
-    description: ClassVar[str] = ("A `none` action means the speech was not a command for you (conversation, "
-                                  "questions to colleagues). It must be the only action of its reply.")
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Can you pass me the drill?", "action;none"),)
+    syntax: ClassVar[str] = "action;none   or   action;none;question"
+    description: ClassVar[str] = (
+        "A `none` action means the speech was not a command for you (conversation, questions to "
+        "colleagues), or a command whose direction, axis or amount is ambiguous: then add the question to "
+        "ask back. It must be the only action of its reply.")
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("Can you pass me the drill?", "action;none"),
+        ("Rotate thirty degrees LAO, no, RAO", "action;none;LAO or RAO?"),
+    )
 
 
 #: Every action, discriminated on `.kind`.

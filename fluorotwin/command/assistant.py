@@ -1,13 +1,22 @@
 """The assistant: text command -> actions -> digital-twin queries -> device calls -> a readable result.
 
-Safety rules (the issue's, enforced here for every device):
+Safety rules, enforced here for every device and every interpreter (docs/safety.md):
 
+* `stop` first: a local, interpreter-independent check (`fluorotwin.command.text.says_stop`) runs on
+  every utterance before anything else and stops the device; the interpreter is then not asked. A
+  `stop` from the interpreter wins too: a command containing it only stops the device, whatever else
+  it asks for. An interpreter failure therefore never prevents a stop;
+* an interpreter failure (malformed or unknown LLM reply, timeout) performs no other device action;
+* a question back (``NoAction(question=...)``, "LAO or RAO?") performs nothing and is the result's
+  message;
 * every action that moves the device or emits radiation (`move`, `view`, `reset`, `acquire`) first
-  passes the `confirm` hook; a refusal skips it and the rest of the command;
-* a command asking for more than `max_exposures` acquisitions is refused as a whole, before anything runs;
-* `stop` always wins: a command containing it only stops the device (no confirmation needed), whatever
-  else it asks for;
-* an interpreter failure (malformed or unknown LLM reply, timeout) performs no device action at all;
+  passes the `confirm` hook; a move is described in clinical words with its sign and target ("Rotating
+  30° toward RAO, to RAO 30."), with a warning when the utterance used a number word that speech
+  recognition confuses ("fifteen"/"fifty"); a refusal skips it and the rest of the command;
+* a command asking for more than `max_exposures` acquisitions is refused as a whole, before anything
+  runs; so is one that would pass the optional per-session budgets (`session_exposures`, and
+  `dap_budget_gy_cm2` with the per-shot estimate `dap_per_exposure_gy_cm2`);
+* a move that the joint limits clip fails (unless `allow_clipped`), and so does a refused one;
 * after a failed step the remaining steps of the command are skipped (no exposure after a failed move).
 
 High-level actions (the paper's): `highlight` = the segmentation of the prompt on the current image
@@ -46,8 +55,10 @@ from .actions import (
     ViewAction,
 )
 from .device import CArmDevice, MoveResult
-from .interpreters import Context, Interpreter, InterpreterError, RuleInterpreter
+from .interpreters import Context, Interpreter, InterpreterError
 from .protocol import ProtocolError, format_action
+from .rules import RuleInterpreter
+from .text import confusable_numbers, echo, says_stop
 
 #: A confirmation hook: (action, description) -> True to go ahead.
 Confirm = Callable[[Action, str], bool]
@@ -101,7 +112,7 @@ class Result:
     steps : tuple of Step
         One per executed (or refused) action, in order.
     error : str or None
-        Why nothing ran (interpreter failure, exposure budget), else None.
+        Why nothing ran (interpreter failure, exposure or dose budget), else None.
     """
 
     text: str
@@ -122,12 +133,67 @@ class Result:
         return " ".join(step.message for step in self.steps)
 
     @property
+    def question(self) -> str | None:
+        """The interpreter's question back when the command was ambiguous ("LAO or RAO?"), else None."""
+        return next((a.question for a in self.actions if isinstance(a, NoAction) and a.question), None)
+
+    @property
     def views(self) -> list[View]:
         """Images acquired by this command."""
         return [s.view for s in self.steps if s.view is not None]
 
     def __str__(self) -> str:
         return self.message
+
+
+def _oblique(alpha: float) -> str:
+    return f"{'LAO' if alpha >= 0 else 'RAO'} {abs(alpha):g}"
+
+
+def _tilt(beta: float) -> str:
+    return f"{'cranial' if beta >= 0 else 'caudal'} {abs(beta):g}"
+
+
+_TOWARD = {"lateral": ("toward the patient's left", "toward the patient's right"),
+           "longitudinal": ("toward the head", "toward the feet"), "vertical": ("up", "down")}
+
+
+def restate(action: Move, pose: CArmPose) -> str:
+    """A move in clinical words, with its direction and, for angles, where it ends.
+
+    Parameters
+    ----------
+    action : Move
+    pose : CArmPose
+        The pose the move starts from (its `alpha`, LAO+, and `beta`, cranial+, in degrees).
+
+    Returns
+    -------
+    str
+        E.g. "Rotating 30° toward RAO, to RAO 30." (primary -30 from AP), "Tilting to caudal 10, from
+        cranial 0." (absolute), "Moving 20 mm toward the feet." Limits are not applied: the device
+        reports a clipped move.
+    """
+    if action.axis in ("primary", "secondary"):
+        start = pose.alpha if action.axis == "primary" else pose.beta
+        end = start + action.amount if action.relative else action.amount
+        name = _oblique if action.axis == "primary" else _tilt
+        verb = "Rotating" if action.axis == "primary" else "Tilting"
+        if not action.relative:
+            return f"{verb} to {name(end)}, from {name(start)}."
+        toward = name(action.amount).split()[0]
+        return f"{verb} {abs(action.amount):g}° toward {toward}, to {name(end)}."
+    positive, negative = _TOWARD[action.axis]
+    toward = positive if action.amount >= 0 else negative
+    if not action.relative:
+        return f"Moving to {abs(action.amount):g} mm {toward} of the home position."
+    return f"Moving {abs(action.amount):g} mm {toward}."
+
+
+def _name(prompt: str, capital: bool = False) -> str:
+    """An anatomy prompt as it goes into a message (an overlong one cut, its length noted)."""
+    text = echo(prompt, quote=False)
+    return text[:1].upper() + text[1:] if capital else text
 
 
 def _angles(pose: CArmPose) -> str:
@@ -163,11 +229,25 @@ class Assistant:
         Margin added around a structure's 3D box when collimating.
     context : Context, optional
         Session history (a fresh one by default); `Assistant.context` is updated after each command.
+    allow_clipped : bool
+        False (default): a move that the device's joint limits cut short fails, and the rest of the
+        command (an exposure after it) is skipped. True: it counts as done, with a note.
+    session_exposures : int, optional
+        Most acquisitions of this assistant's whole session; None: no limit.
+    dap_budget_gy_cm2 : float, Gy·cm², optional
+        Dose-area-product budget of the session; None: no budget. A command whose acquisitions would
+        bring the session's DAP past it is refused before anything runs.
+    dap_per_exposure_gy_cm2 : float, Gy·cm², optional
+        The estimate of one acquisition's DAP used for that check (required with a budget). The
+        session's DAP adds the device's measured DAP per image (``view.metadata["dap_mgy_cm2"]``,
+        mGy·cm²) where it reports one, else this estimate.
     """
 
     def __init__(self, interpreter: Interpreter | None, twin: Any, device: CArmDevice, *,
                  confirm: Confirm = auto_confirm, max_exposures: int = 1, margin_mm: float = 5.0,
-                 context: Context | None = None) -> None:
+                 context: Context | None = None, allow_clipped: bool = False,
+                 session_exposures: int | None = None, dap_budget_gy_cm2: float | None = None,
+                 dap_per_exposure_gy_cm2: float | None = None) -> None:
         self.interpreter = interpreter if interpreter is not None else RuleInterpreter()
         if not callable(self.interpreter):
             raise TypeError(f"interpreter: expected an Interpreter, got {type(interpreter).__name__}")
@@ -182,12 +262,31 @@ class Assistant:
             raise ValueError(f"max_exposures: expected an int >= 0, got {max_exposures!r}")
         if not (isinstance(margin_mm, int | float) and math.isfinite(margin_mm) and margin_mm >= 0):
             raise ValueError(f"margin_mm: expected a finite length >= 0 mm, got {margin_mm!r}")
+        count = session_exposures
+        if count is not None and (not isinstance(count, int) or isinstance(count, bool) or count < 0):
+            raise ValueError(f"session_exposures: expected an int >= 0 or None, got {session_exposures!r}")
+        for name, value in (("dap_budget_gy_cm2", dap_budget_gy_cm2),
+                            ("dap_per_exposure_gy_cm2", dap_per_exposure_gy_cm2)):
+            finite = isinstance(value, int | float) and math.isfinite(value)
+            if value is not None and not (finite and value >= 0):
+                raise ValueError(f"{name}: expected a finite DAP >= 0 Gy·cm² or None, got {value!r}")
+        if dap_budget_gy_cm2 is not None and dap_per_exposure_gy_cm2 is None:
+            raise ValueError("dap_per_exposure_gy_cm2: expected the per-exposure DAP estimate (Gy·cm²) that "
+                             "dap_budget_gy_cm2 is checked with, got None")
         self.twin = twin
         self.device = device
         self.confirm = confirm
         self.max_exposures = max_exposures
         self.margin_mm = float(margin_mm)
         self.context = context if context is not None else Context()
+        self.allow_clipped = bool(allow_clipped)
+        self.session_exposures = session_exposures
+        self.dap_budget_gy_cm2 = None if dap_budget_gy_cm2 is None else float(dap_budget_gy_cm2)
+        self.dap_per_exposure_gy_cm2 = (None if dap_per_exposure_gy_cm2 is None
+                                        else float(dap_per_exposure_gy_cm2))
+        #: Acquisitions and dose-area product (Gy·cm²) of this assistant's session so far.
+        self.exposures_taken = 0
+        self.dap_gy_cm2 = 0.0
         self._collimation: _Collimation | None = None
 
     def __repr__(self) -> str:
@@ -198,30 +297,42 @@ class Assistant:
         """Interpret and run one command; never raises for a bad command (see `Result.error`)."""
         if not isinstance(text, str):
             raise TypeError(f"text: expected a str command, got {type(text).__name__}")
+        if says_stop(text):
+            # Before and without the interpreter: a slow, failing or wrong interpreter cannot delay it.
+            self.device.stop()
+            return Result(text, (Stop(),), (Step(Stop(), True, "Stopped."),))
         try:
             actions = list(self.interpreter(text, self.context))
         except (InterpreterError, ProtocolError) as error:
-            return Result(text, error=f"Not understood, nothing done: {error}")
+            return Result(text, error=f"Not understood, nothing done: {echo(str(error), quote=False)}")
         if not actions or not all(isinstance(a, ACTION_MODELS) for a in actions):
             return Result(text, error="Not understood, nothing done: the interpreter returned no valid "
-                                      f"action ({actions!r})")
+                                      f"action ({echo(repr(actions), quote=False)})")
         if any(isinstance(a, Stop) for a in actions):
             self.device.stop()
             return Result(text, tuple(actions), (Step(Stop(), True, "Stopped."),))
+        question = next((a for a in actions if isinstance(a, NoAction) and a.question), None)
+        if question is not None:
+            asked = Step(question, False, f"{question.question} Nothing done.")
+            return Result(text, tuple(actions), (asked,))
         exposures = sum(isinstance(a, Acquire) for a in actions)
-        if exposures > self.max_exposures:
-            return Result(text, tuple(actions), error=(
-                f"Refused, nothing done: the command asks for {exposures} exposures and one command may "
-                f"trigger at most {self.max_exposures}."))
+        refusal = self._over_budget(exposures)
+        if refusal is not None:
+            return Result(text, tuple(actions), error=f"Refused, nothing done: {refusal}")
+        notes = "".join(f' Heard "{word}" ({value}), not {other}: check the number.'
+                        for word, value, other in confusable_numbers(text))
         steps: list[Step] = []
         done: list[Action] = []
         taken = 0
         for i, action in enumerate(actions):
-            if isinstance(action, Acquire) and taken >= self.max_exposures:
-                steps.append(Step(action, False,
-                                  f"Refused: at most {self.max_exposures} exposure(s) per command."))
-                break
-            step = self._run(action)
+            if isinstance(action, Acquire):
+                # Checked again before each shot: the device's measured DAP may exceed the estimate.
+                refusal = (self._over_budget(1) if taken < self.max_exposures
+                           else f"at most {self.max_exposures} exposure(s) per command.")
+                if refusal is not None:
+                    steps.append(Step(action, False, f"Refused: {refusal}"))
+                    break
+            step = self._run(action, notes)
             steps.append(step)
             if step.view is not None:
                 taken += 1
@@ -235,6 +346,23 @@ class Assistant:
         return Result(text, tuple(actions), tuple(steps))
 
     # ------------------------------------------------------------------------------- steps
+    def _over_budget(self, exposures: int) -> str | None:
+        """Why `exposures` more acquisitions are refused (per command, per session, DAP), else None."""
+        if exposures > self.max_exposures:
+            return (f"the command asks for {exposures} exposures and one command may trigger at most "
+                    f"{self.max_exposures}.")
+        if self.session_exposures is not None and self.exposures_taken + exposures > self.session_exposures:
+            return (f"the command asks for {exposures} exposure(s); {self.exposures_taken} of the session's "
+                    f"{self.session_exposures} are used.")
+        if exposures and self.dap_budget_gy_cm2 is not None:
+            estimate = self.dap_gy_cm2 + exposures * self.dap_per_exposure_gy_cm2
+            if estimate > self.dap_budget_gy_cm2:
+                return (f"{exposures} exposure(s) at an estimated {self.dap_per_exposure_gy_cm2:g} Gy·cm² "
+                        f"each would bring the session's dose-area product to {estimate:.3g} Gy·cm², over "
+                        f"its budget of {self.dap_budget_gy_cm2:g} Gy·cm² ({self.dap_gy_cm2:.3g} used in "
+                        f"{self.exposures_taken} exposure(s)).")
+        return None
+
     def _confirmed(self, action: Action, description: str) -> bool:
         return action.kind not in DEVICE_KINDS or bool(self.confirm(action, description))
 
@@ -242,10 +370,12 @@ class Assistant:
         prompt = action.prompt  # type: ignore[union-attr]
         return self.context.current_prompt if prompt == CURRENT else prompt
 
-    def _run(self, action: Action) -> Step:
-        description = format_action(action)
+    def _run(self, action: Action, notes: str = "") -> Step:
+        """One action; `notes` (warnings about the utterance's numbers) go with a move's description."""
+        wire = format_action(action)
+        description = restate(action, self.device.pose) + notes if isinstance(action, Move) else wire
         if not self._confirmed(action, description):
-            return Step(action, False, f"Not confirmed: {description} not done.")
+            return Step(action, False, f"Not confirmed: {wire} not done.")
         try:
             if isinstance(action, Move):
                 return self._move(action)
@@ -271,12 +401,15 @@ class Assistant:
                     return self._collimate(action.model_copy(update={"prompt": prompt}))
                 return self._view(action if prompt is None else action.model_copy(update={"prompt": prompt}))
         except ValueError as error:  # unknown anatomy, nothing found, empty reconstruction, bad pose
-            return Step(action, False, f"Could not {action.kind}: {error}")
+            return Step(action, False, f"Could not {action.kind}: {echo(str(error), quote=False)}")
         raise TypeError(f"action: expected an Action model, got {type(action).__name__}")
 
     def _moved(self, action: Action, result: MoveResult, what: str) -> Step:
         if result.refused:
             return Step(action, False, f"Move {result.reason}.", pose=result.pose)
+        if result.clipped and not self.allow_clipped:
+            return Step(action, False, f"{what} only in part, the joint limits stopped it ({result.reason}): "
+                                       f"now at {_angles(result.pose)}.", pose=result.pose)
         note = f" (limit reached, {result.reason})" if result.clipped else ""
         return Step(action, True, f"{what}: {_angles(result.pose)}{note}.", pose=result.pose)
 
@@ -294,6 +427,9 @@ class Assistant:
         self.twin.add(view)
         pose = view.pose if view.pose is not None else self.device.pose
         dap = view.metadata.get("dap_mgy_cm2")
+        self.exposures_taken += 1
+        estimate = self.dap_per_exposure_gy_cm2 or 0.0
+        self.dap_gy_cm2 += dap / 1000.0 if isinstance(dap, float) else estimate  # device reports mGy·cm²
         dose = f", DAP {dap:.2f} mGy·cm²" if isinstance(dap, float) else ""
         message = f"Acquired image {len(self.twin.history)} at {_angles(pose)}{dose}."
         return Step(action, True, message, view=view, pose=pose)
@@ -315,9 +451,9 @@ class Assistant:
         mask = self.twin.segment(view, [action.prompt])[0] > 0
         share = float(mask.float().mean())
         if share == 0:
-            return Step(action, False, f"{action.prompt.capitalize()} not found on the current image.",
-                        overlay=mask)
-        message = f"Highlighted {action.prompt} on the current image ({100 * share:.1f}% of it)."
+            what = _name(action.prompt, capital=True)
+            return Step(action, False, f"{what} not found on the current image.", overlay=mask)
+        message = f"Highlighted {_name(action.prompt)} on the current image ({100 * share:.1f}% of it)."
         return Step(action, True, message, overlay=mask)
 
     def _collimate(self, action: Collimate) -> Step:
@@ -325,17 +461,18 @@ class Assistant:
             return Step(action, False, "No image yet: take a shot first.")
         loc = self.twin.localize(action.prompt)
         if not loc.found:
-            return Step(action, False, f"{action.prompt.capitalize()} not found: collimation unchanged.")
+            what = _name(action.prompt, capital=True)
+            return Step(action, False, f"{what} not found: collimation unchanged.")
         box = loc.bbox.expand(self.margin_mm) if loc.mode == "3d" and loc.bbox is not None else None
         collimation = _Collimation(action.prompt, box, len(loc.views))
         field = self._field(collimation)
         if isinstance(field, Rect) and field.is_empty:
-            return Step(action, False, f"{action.prompt.capitalize()} is outside the next image: "
+            return Step(action, False, f"{_name(action.prompt, capital=True)} is outside the next image: "
                                        "collimation unchanged.")
         self.device.collimate(field)
         self._collimation = collimation
         if box is not None:
-            message = f"Collimated to {action.prompt} from {len(loc.views)} views."
+            message = f"Collimated to {_name(action.prompt)} from {len(loc.views)} views."
             return Step(action, True, message, field=field)
         separation = getattr(self.twin, "min_separation", 30.0)
         advice = f"collimating in 2D; take a view at least {separation:g}° away for 3D."
@@ -345,7 +482,7 @@ class Assistant:
             why = f"No earlier view at least {separation:g}° from the current one: {advice}"
         else:
             why = f"Collimating in 2D ({loc.reason})."
-        return Step(action, True, f"{why} Collimated to {action.prompt}.", field=field)
+        return Step(action, True, f"{why} Collimated to {_name(action.prompt)}.", field=field)
 
     def _view(self, action: ViewAction) -> Step:
         pose = self.device.pose
@@ -361,7 +498,7 @@ class Assistant:
             return Step(action, False, "No image yet: take a shot first.")
         loc = self.twin.localize(action.prompt)
         if not loc.found:
-            return Step(action, False, f"{action.prompt.capitalize()} not found: not moved.")
+            return Step(action, False, f"{_name(action.prompt, capital=True)} not found: not moved.")
         target = self.twin.viewfinder(action.prompt, "ap" if orientation == "current" else orientation,
                                       preset=pose)
         if orientation == "current":
@@ -371,7 +508,8 @@ class Assistant:
             self.device.collimate(None)  # the old field would cut off the new target
         name = {"ap": "AP view", "lateral": "Lateral view", "current": "View"}[orientation]
         how = f"3D, {len(loc.views)} views" if loc.mode == "3d" else "2D: depth kept"
-        return self._moved(action, self.device.move_to(target), f"{name} centred on {action.prompt} ({how})")
+        what = f"{name} centred on {_name(action.prompt)} ({how})"
+        return self._moved(action, self.device.move_to(target), what)
 
 
-__all__ = ["Assistant", "Confirm", "Result", "Step", "auto_confirm"]
+__all__ = ["Assistant", "Confirm", "Result", "Step", "auto_confirm", "restate"]

@@ -13,6 +13,7 @@ One action per line, fields separated by ``;`` (the format of Killeen et al.)::
     action;view;lateral;sacrum
     action;view;ap;current          `current` = the anatomy the session is about
     action;none                     not a command; must be alone in its reply
+    action;none;LAO or RAO?         an ambiguous command: nothing runs, the question is asked back
 
 Parsing is strict about `action;` lines — a malformed one raises `ProtocolError` naming the line and the
 field — and tolerant of everything else: LLM replies often wrap the actions in prose or code fences, so
@@ -34,28 +35,17 @@ from typing import get_args
 
 from pydantic import ValidationError
 
-from .actions import (
-    ACTION_MODELS,
-    Acquire,
-    Action,
-    Collimate,
-    Highlight,
-    Move,
-    NoAction,
-    OpenCollimation,
-    Reset,
-    Stop,
-    ViewAction,
-    _Action,
-)
+from .actions import ACTION_MODELS, Action, Move, NoAction, ViewAction, _Action
+from .text import echo
 
 #: Version of the wire format and instruction text; bump on any change of meaning.
-PROTOCOL_VERSION = "1.0"
+PROTOCOL_VERSION = "1.1"  # 1.1: `action;none;question`
 
 _PREFIX = "action;"
-_NO_ARGUMENTS = {"acquire": Acquire, "stop": Stop, "reset": Reset, "open_collimation": OpenCollimation,
-                 "none": NoAction}
-_KINDS = tuple(model.model_fields["kind"].default for model in ACTION_MODELS)
+_MODELS = {model.model_fields["kind"].default: model for model in ACTION_MODELS}
+_KINDS = tuple(_MODELS)
+# Kinds whose only field is `kind`; `none` takes an optional question, so it is not among them.
+_NO_ARGUMENTS = frozenset(k for k, m in _MODELS.items() if set(m.model_fields) == {"kind"})
 _AXES = get_args(Move.model_fields["axis"].annotation)
 _VIEW_NAMES = get_args(ViewAction.model_fields["view_name"].annotation)
 
@@ -101,9 +91,9 @@ def _parse_amount(field: str) -> tuple[float, bool]:
     try:
         value = float(text)
     except ValueError:
-        raise ValueError(f"amount: expected a number ('=number' for absolute), got {field!r}") from None
+        raise ValueError(f"amount: expected a number ('=number' for absolute), got {echo(field)}") from None
     if not math.isfinite(value):
-        raise ValueError(f"amount: expected a finite number, got {field!r}")
+        raise ValueError(f"amount: expected a finite number, got {echo(field)}")
     return value, relative
 
 
@@ -114,7 +104,7 @@ def _parse_line(line: str) -> Action:
     kind = fields[1].lower()
     args = fields[2:]
     if kind not in _KINDS:
-        raise ValueError(f"kind: expected one of {', '.join(_KINDS)}, got {fields[1]!r}")
+        raise ValueError(f"kind: expected one of {', '.join(_KINDS)}, got {echo(fields[1])}")
 
     def arity(names: Sequence[str]) -> None:
         if len(args) != len(names):
@@ -123,22 +113,27 @@ def _parse_line(line: str) -> Action:
 
     if kind in _NO_ARGUMENTS:
         arity(())
-        return _NO_ARGUMENTS[kind]()
+        return _MODELS[kind]()
+    if kind == "none":
+        if len(args) > 1:
+            raise ValueError("none: expected 'action;none' or 'action;none;question', "
+                             f"got {len(args)} arguments")
+        return NoAction(question=args[0] if args else None)
     if kind == "move":
         arity(("axis", "amount"))
         axis = args[0].lower()
         if axis not in _AXES:
-            raise ValueError(f"axis: expected one of {', '.join(_AXES)}, got {args[0]!r}")
+            raise ValueError(f"axis: expected one of {', '.join(_AXES)}, got {echo(args[0])}")
         amount, relative = _parse_amount(args[1])
         return Move(axis=axis, amount=amount, relative=relative)
     if kind == "view":
         arity(("view_name", "prompt"))
         view_name = args[0].lower()
         if view_name not in _VIEW_NAMES:
-            raise ValueError(f"view_name: expected one of {', '.join(_VIEW_NAMES)}, got {args[0]!r}")
+            raise ValueError(f"view_name: expected one of {', '.join(_VIEW_NAMES)}, got {echo(args[0])}")
         return ViewAction(view_name=view_name, prompt=args[1])
     arity(("prompt",))
-    return (Highlight if kind == "highlight" else Collimate)(prompt=args[0])
+    return _MODELS[kind](prompt=args[0])  # highlight, collimate
 
 
 def parse_actions(text: str) -> list[Action]:
@@ -172,16 +167,28 @@ def parse_actions(text: str) -> list[Action]:
             actions.append(_parse_line(line))
         except ValidationError as error:
             detail = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors())
-            raise ProtocolError(f"line {number} {line!r}: {detail}", number, line) from None
+            raise ProtocolError(f"line {number} {echo(line)}: {detail}", number, line) from None
         except ValueError as error:
-            raise ProtocolError(f"line {number} {line!r}: {error}", number, line) from None
+            raise ProtocolError(f"line {number} {echo(line)}: {error}", number, line) from None
     if not actions:
         raise ProtocolError(f"reply: expected at least one line starting with {_PREFIX!r}, got none in "
-                            f"{text[:200]!r}")
+                            f"{echo(text)}")
     if len(actions) > 1 and any(isinstance(a, NoAction) for a in actions):
         raise ProtocolError("reply: `action;none` must be the only action of a reply, got it among "
                             f"{len(actions)} actions")
     return actions
+
+
+def has_stop_line(text: str) -> bool:
+    """True when a reply has an ``action;stop`` line, however malformed its other lines are.
+
+    The salvage of a reply that `parse_actions` rejects: a stop must never be lost to a typo elsewhere.
+    """
+    for raw in text.splitlines():
+        fields = [f.strip().lower() for f in _clean(raw).split(";")]
+        if len(fields) >= 2 and fields[0] == "action" and fields[1] == "stop":
+            return True
+    return False
 
 
 def _format_number(value: float) -> str:
@@ -195,10 +202,12 @@ def format_action(action: _Action) -> str:
     """The wire line of one action (no newline)."""
     if isinstance(action, Move):
         return f"action;move;{action.axis};{'' if action.relative else '='}{_format_number(action.amount)}"
-    if isinstance(action, Highlight | Collimate):
+    if "prompt" in type(action).model_fields and not isinstance(action, ViewAction):
         return f"action;{action.kind};{action.prompt}"
     if isinstance(action, ViewAction):
         return f"action;view;{action.view_name};{action.prompt}"
+    if isinstance(action, NoAction) and action.question is not None:
+        return f"action;none;{action.question}"
     if isinstance(action, _Action):
         return f"action;{action.kind}"
     raise TypeError(f"action: expected an Action model, got {type(action).__name__}")
@@ -247,6 +256,8 @@ def instructions(vocabulary: Sequence[str] | None = None) -> str:
         "- Reply ONLY with action lines, one action per line, in the order they should be executed.\n"
         "- Every line starts with `action;` and separates fields with `;`. Never put `;` inside a field.\n"
         "- If the utterance is not a command for you, reply with the single line `action;none`.\n"
+        "- Never guess a direction, an axis or an amount: when the user's sign or axis is ambiguous (e.g. "
+        "both LAO and RAO said), reply with the single line `action;none;<short question>`.\n"
         "- Anatomy prompts are short lowercase descriptions such as `liver`, `right lung`, "
         "`lower lumbar vertebrae`, `l4 vertebra`.",
     ]

@@ -23,7 +23,8 @@ from typing import TextIO
 import torch
 
 from .assistant import Assistant, Result
-from .interpreters import Interpreter, OpenAIInterpreter
+from .interpreters import Interpreter
+from .llm import OpenAIInterpreter
 
 _QUIT = {"quit", "exit", "q"}
 

@@ -182,7 +182,8 @@ def test_refused_confirmation_skips_the_rest():
         return action.kind != "move"
 
     result = Assistant(None, FakeTwin(), device, confirm=deny_moves)("roll over 30 degrees and take a shot")
-    assert not result.ok and asked == ["action;move;primary;30"]
+    # The hook hears the move in clinical words, sign and target included (issue 17).
+    assert not result.ok and asked == ["Rotating 30° toward LAO, to LAO 30."]
     assert result.steps[0].message == "Not confirmed: action;move;primary;30 not done."
     assert result.steps[1].message == "Skipped the rest (action;acquire)."
     assert device.exposures == 0 and device.pose == device.home

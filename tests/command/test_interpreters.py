@@ -98,6 +98,8 @@ class _Server:
         server = self
 
         class Handler(BaseHTTPRequestHandler):
+            timeout = 5.0  # a stuck connection ends by itself: the server never outlives its test by much
+
             def log_message(self, *args):  # keep test output clean
                 pass
 
@@ -109,6 +111,10 @@ class _Server:
                 if model == "error500":
                     self._send(500, b'{"error": "boom"}')
                     return
+                if model == "echo-auth":  # a server whose error page echoes the request's credentials
+                    echoed = {"error": f"bad key {self.headers.get('Authorization')}"}
+                    self._send(500, json.dumps(echoed).encode())
+                    return
                 if model == "slow":
                     time.sleep(1.0)
                 reply = {
@@ -116,6 +122,9 @@ class _Server:
                     "fix-once": "I think you mean rotate" if attempt == 1 else "action;move;primary;=-15",
                     "malformed": "action;move;primary;lots",
                     "slow": "action;acquire",
+                    "stop-and-garbage": "action;stop\naction;move;primary;lots",
+                    "none": "action;none",
+                    "leak": f"action;move;primary;{SECRET}",
                 }[model]
                 payload = {"choices": [{"message": {"role": "assistant", "content": reply}}]}
                 self._send(200, json.dumps(payload).encode())

@@ -1,0 +1,425 @@
+"""The embedded rule-based interpreter: an utterance -> actions, with no network and no model.
+
+How `RuleInterpreter` reads an utterance
+---------------------------------------
+1. A stop word anywhere (`fluorotwin.command.text.says_stop`: "stop", "halt", "hold on", ... in any
+   Unicode form, spelled out or inside a sentence) makes the whole reply ``[Stop()]``.
+2. Normalize (`fluorotwin.command.text.tokens`): speech-to-text fixes ("column 8" -> "collimate",
+   "l a o" -> "lao"), number words as digits ("twenty five" -> 25, "one twenty" -> 120, "two and a half"
+   -> 2.5), signs ("minus 30", "negative ten", "-30"), units ("30°", "2cm", "centimetres", "mil"),
+   misspellings corrected by closest match (difflib ratio >= 0.8).
+3. Split into clauses at sentence ends (. ? ! ;) and at "and"/"then"; a clause with no command cue of its
+   own ("... the liver and the spleen") is joined back to the one before.
+4. Per clause, the first matching intent wins, in the order open_collimation > reset > collimate > view >
+   highlight > move; an acquire cue ("take a shot", "fluoro", "shoot", "x-ray") adds an `acquire` after a
+   move or view in the same clause ("take a lateral shot" = view lateral + acquire). No intent at all
+   gives ``[NoAction()]``.
+5. Anatomy is the longest run of words that `fluorotwin.anatomy.canonical` accepts, reported in its
+   canonical wording; an unresolved run is passed on verbatim (the twin then reports the unknown prompt
+   with suggestions). References resolve through the `Context`: "it", "that", "there", "same" -> the
+   current anatomy; "the left one" / "the other side" -> the current anatomy with its side set or
+   mirrored; "same view" -> the last view's orientation. Without a context, a reference becomes the
+   protocol's ``current``.
+6. Moves, with the signs of DESIGN §3 (positive = LAO, cranial, patient's left, head, up):
+
+   * axis: LAO/RAO, "roll (over)", "rotate" -> primary; cranial/caudal, "tilt" -> secondary (a
+     cranial/caudal word names the secondary axis whatever the verb); "move/shift/slide" with
+     left/right -> lateral, with head/feet/superior/inferior -> longitudinal, up/down/raise/lower ->
+     vertical. Degrees for angles, mm for translations (cm converted);
+   * sign: the direction word's ("thirty RAO" = "RAO thirty" = -30; "roll over to the right" = RAO). A
+     number's own sign composes with a positive direction ("LAO minus thirty" = RAO 30 = -30) and stands
+     alone without one ("roll over minus thirty" = -30). A number with no direction and no sign is the
+     positive amount ("roll over 30 degrees" = +30, the paper's example);
+   * never a guess: opposite directions in one clause ("LAO ... RAO"), a minus with a negative direction
+     ("RAO minus thirty"), two angular axes at once ("LAO 30 cranial 20") and "back 30" with no earlier
+     move give ``[NoAction(question=...)]`` ("LAO or RAO?"): no motion, and no other action of the
+     utterance;
+   * "to <number>", "to RAO 30" or "set ... to" is absolute, anything else relative. No number:
+     `default_angle` (5 degrees) or `default_translation` (10 mm); "straighten"/"level"/"zero" -> absolute
+     0. A bare amount ("ten more degrees") repeats the axis and direction of the last move in the
+     context; "back thirty" reverses it.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from .. import anatomy
+from .actions import (
+    CURRENT,
+    Acquire,
+    Action,
+    Collimate,
+    Highlight,
+    Move,
+    NoAction,
+    OpenCollimation,
+    Reset,
+    Stop,
+    ViewAction,
+)
+from .interpreters import Context
+from .text import COMMAND_WORDS, anatomy_words, says_stop
+from .text import tokens as _tokens
+
+_REFERENCE_WORDS = frozenset({"it", "that", "this", "there", "same", "them", "those", "its"})
+_MIRROR_WORDS = frozenset({"other", "opposite", "contralateral"})
+_RUN_FILLERS = frozenset({"the", "a", "an", "of", "please", "now", "just", "me"})
+
+
+# ------------------------------------------------------------------------------------------- anatomy
+@functools.lru_cache(maxsize=8192)
+def _canonical(phrase: str) -> str | None:
+    try:
+        return anatomy.canonical(phrase)
+    except ValueError:
+        return None
+
+
+def _anatomy_runs(tokens: list[str]) -> list[list[str]]:
+    runs: list[list[str]] = [[]]
+    for token in tokens:
+        breaker = (token in COMMAND_WORDS and token not in anatomy_words() and token not in _RUN_FILLERS
+                   and token not in ("and", "to"))
+        if breaker or (re.fullmatch(r"[\d.]+", token) and not (runs[-1] and runs[-1][-1] in "ctl")):
+            runs.append([])
+        else:
+            runs[-1].append(token)
+    return [r for r in runs if any(t not in _RUN_FILLERS and t not in ("and", "to") for t in r)]
+
+
+def _find_anatomy(tokens: list[str]) -> tuple[str | None, str | None]:
+    """(canonical prompt, raw words) of the best anatomy run: a resolvable one first, the longest first."""
+    best_raw: str | None = None
+    for run in _anatomy_runs(tokens):
+        n = len(run)
+        for length in range(n, 0, -1):
+            for start in range(n - length + 1):
+                span = run[start:start + length]
+                if span[0] in _RUN_FILLERS | {"and", "to"} or span[-1] in _RUN_FILLERS | {"and", "to"}:
+                    continue
+                found = _canonical(" ".join(span))
+                if found is not None:
+                    return found, " ".join(span)
+        words = [t for t in run if t not in _RUN_FILLERS | _REFERENCE_WORDS | _MIRROR_WORDS | {"one", "side"}]
+        if words and best_raw is None and not set(words) <= {"left", "right", "and", "to"}:
+            best_raw = " ".join(words)
+    return None, best_raw
+
+
+def _with_side(prompt: str, side: str | None) -> str:
+    """`prompt` mirrored (side None) or set to `side` ("left"/"right"), in canonical wording if possible."""
+    words = prompt.split()
+    swap = {"left": "right", "right": "left"}
+    if side is None:
+        words = [swap.get(w, w) for w in words]
+    elif "left" in words or "right" in words:
+        words = [side if w in swap else w for w in words]
+    else:
+        words = [side, *words]
+    mirrored = " ".join(words)
+    return _canonical(mirrored) or mirrored
+
+
+# ------------------------------------------------------------------------------------------- intents
+def _has(tokens: Sequence[str], *phrases: str) -> bool:
+    joined = f" {' '.join(tokens)} "
+    return any(f" {p} " in joined for p in phrases)
+
+
+def _is_open(t: list[str]) -> bool:
+    collimation = _has(t, "collimation", "collimator", "collimate", "shutters", "field")
+    return (_has(t, "open") and collimation) or _has(
+        t, "full field", "uncollimate", "remove collimation", "remove the collimation", "open up",
+        "open it up", "wide open", "no collimation", "open the field", "undo collimation",
+        "undo the collimation")
+
+
+def _is_reset(t: list[str]) -> bool:
+    return _has(t, "reset", "home", "default position", "starting position", "start position",
+                "original position", "park", "start over")
+
+
+def _is_collimate(t: list[str]) -> bool:
+    return _has(t, "collimate", "collimation", "collimator", "cone down", "cone in", "narrow", "tighten",
+                "focus", "zoom in", "zoom on", "zoom to", "close in", "restrict", "crop")
+
+
+_VIEW_CUES = ("view", "lateral", "ap", "center on", "center over", "center", "line up", "look at",
+              "bring up", "get me", "position over", "position on", "go to", "go over", "move to",
+              "move over", "take me to", "navigate to", "over the", "projection")
+
+
+def _view_name(t: list[str], context: Context | None) -> str:
+    if _has(t, "lateral", "side view", "side on", "from the side"):
+        return "lateral"
+    if _has(t, "ap", "front", "straight on"):
+        return "ap"
+    if _has(t, "same view", "same angle", "same orientation", "same projection") and context is not None:
+        return context.last_view_name or "current"
+    return "current"
+
+
+def _is_highlight(t: list[str]) -> bool:
+    return _has(t, "show", "highlight", "where", "segment", "outline", "display", "mark", "point out", "find",
+                "identify", "locate", "visualize", "overlay", "see")
+
+
+def _is_acquire(t: list[str]) -> bool:
+    return _has(t, "shot", "shoot", "fluoro", "acquire", "xray", "exposure", "snap", "fire", "radiograph",
+                "picture", "take an image", "take one", "take another", "another one", "grab an image",
+                "get an image", "take the image", "image please", "expose")
+
+
+_ROTATE = ("roll", "rotate", "swing", "spin", "turn")
+_TILT = ("tilt", "angle", "orbit")
+_TRANSLATE = ("move", "shift", "slide", "translate", "pan", "bring", "go", "raise", "lower", "drop", "lift")
+
+
+# ------------------------------------------------------------------------------------------- moves
+@dataclass(frozen=True)
+class _Amount:
+    magnitude: float  # >= 0, degrees or mm (cm converted)
+    negative: bool  # said with "minus"/"negative"/"-"
+    unit: str | None  # 'deg', 'mm' or None (not said)
+    absolute: bool
+
+
+# Words that may stand between "to" and the number of an absolute move ("rotate to RAO 30").
+_BETWEEN_TO_AND_NUMBER = frozenset({"lao", "rao", "cranial", "caudal", "minus", "negative", "plus", "the"})
+
+
+def _amount(t: list[str]) -> _Amount | None:
+    """The first number of a clause, with its sign, unit and whether it is a target."""
+    for i, token in enumerate(t):
+        if re.fullmatch(r"=?\d+(?:\.\d+)?", token) and not (i and t[i - 1] in "ctl"):
+            k = i - 1
+            while k >= 0 and t[k] in _BETWEEN_TO_AND_NUMBER:
+                k -= 1
+            absolute = token.startswith("=") or (k >= 0 and t[k] in ("to", "at")) or _has(t, "set")
+            magnitude = float(token.lstrip("="))
+            negative = i > 0 and t[i - 1] in ("minus", "negative")
+            unit = None
+            following = t[i + 1:i + 2]
+            if following == ["degrees"]:
+                unit = "deg"
+            elif following in (["mm"], ["cm"]):
+                unit = "mm"
+                magnitude *= 10.0 if following == ["cm"] else 1.0
+            return _Amount(magnitude, negative, unit, absolute)
+    return None
+
+
+def _is_move(t: list[str]) -> bool:
+    amount = _amount(t)
+    return (_has(t, *_ROTATE, *_TILT, "lao", "rao", "primary", "secondary", "cranial", "caudal", "caudad",
+                 "cephalad", "raise", "lower it", "lower the", "straighten", "level")
+            or (_has(t, *_TRANSLATE) and _has(t, "left", "right", "up", "down", "head", "feet", "foot",
+                                              "superior", "inferior", "superiorly", "inferiorly"))
+            or (amount is not None and _has(t, "degrees", "mm", "more", "left", "right", "up", "down",
+                                            "back")))
+
+
+# Direction words of each axis: (positive, negative) phrases and their names for a question back.
+_CRANIAL = ("cranial", "cephalad", "toward the head", "towards the head", "headward")
+_CAUDAL = ("caudal", "caudad", "toward the feet", "towards the feet", "footward")
+_HEAD = ("head", "superior", "superiorly", "up the table")
+_FEET = ("feet", "foot", "inferior", "inferiorly", "down the table")
+_UP = ("up", "raise", "higher", "lift")
+_DOWN = ("down", "lower", "drop")
+_NAMES = {"primary": ("LAO", "RAO"), "secondary": ("cranial", "caudal"),
+          "lateral": ("patient's left", "right"), "longitudinal": ("head", "feet"),
+          "vertical": ("up", "down")}
+
+
+def _direction(t: list[str], positive: Sequence[str], negative: Sequence[str]) -> int | None:
+    """+1 or -1 for the one direction said, 0 for both (ambiguous), None for neither."""
+    pos, neg = _has(t, *positive), _has(t, *negative)
+    return 0 if pos and neg else 1 if pos else -1 if neg else None
+
+
+def _ask(axis: str) -> NoAction:
+    pos, neg = _NAMES[axis]
+    return NoAction(question=f"{pos[0].upper()}{pos[1:]} or {neg}?")
+
+
+_CORRECTIONS = ("no", "sorry", "i mean", "actually", "rather", "correction", "not")
+
+
+def _corrected_direction(actions: list[Action], t: list[str]) -> NoAction | None:
+    """A question when a correction ("30 LAO and shoot, no, RAO") leaves opposite moves of one axis."""
+    if not _has(t, *_CORRECTIONS):
+        return None
+    signs: dict[str, set[bool]] = {}
+    for action in actions:
+        if isinstance(action, Move) and action.amount != 0:
+            signs.setdefault(action.axis, set()).add(action.amount > 0)
+    axis = next((a for a, s in signs.items() if len(s) == 2), None)
+    return _ask(axis) if axis is not None else None
+
+
+class RuleInterpreter:
+    """The embedded rule-based interpreter (the default): no network, no model.
+
+    Parameters
+    ----------
+    default_angle : float, degrees
+        Step of an angular move with no number ("tilt a bit cranial").
+    default_translation : float, mm
+        Step of a translation with no number ("move up a little").
+
+    See the module docstring for the grammar. Calls are deterministic and side-effect free.
+    """
+
+    def __init__(self, *, default_angle: float = 5.0, default_translation: float = 10.0) -> None:
+        for name, value in (("default_angle", default_angle), ("default_translation", default_translation)):
+            if not isinstance(value, int | float) or not value > 0:
+                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        self.default_angle = float(default_angle)
+        self.default_translation = float(default_translation)
+
+    def __repr__(self) -> str:
+        return (f"RuleInterpreter(default_angle={self.default_angle}, "
+                f"default_translation={self.default_translation})")
+
+    def __call__(self, text: str, context: Context | None = None) -> list[Action]:
+        """Actions for one utterance (see the module docstring); ``[NoAction()]`` when not a command."""
+        if not isinstance(text, str):
+            raise TypeError(f"text: expected a str utterance, got {type(text).__name__}")
+        if context is not None and not isinstance(context, Context):
+            raise TypeError(f"context: expected a Context or None, got {type(context).__name__}")
+        if says_stop(text):
+            return [Stop()]
+        actions: list[Action] = []
+        for clause in self._clauses(_tokens(text)):
+            actions.extend(self._clause(clause, context, actions))
+        # An ambiguous move asks back, and nothing of the utterance runs (no motion, no exposure).
+        question = next((a for a in actions if isinstance(a, NoAction) and a.question), None)
+        if question is None:
+            question = _corrected_direction(actions, _tokens(text))
+        return [question] if question is not None else actions or [NoAction()]
+
+    def _has_intent(self, t: list[str]) -> bool:
+        return (_is_open(t) or _is_reset(t) or _is_collimate(t) or _has(t, *_VIEW_CUES) or _is_highlight(t)
+                or _is_acquire(t) or _is_move(t))
+
+    def _clauses(self, tokens: list[str]) -> list[list[str]]:
+        pieces: list[list[str]] = [[]]
+        for i, token in enumerate(tokens):
+            if token == "|" or token in ("then", "also") or (
+                    token == "and" and i + 1 < len(tokens) and tokens[i + 1] != "then"):
+                pieces.append([])
+            elif token != "and":
+                pieces[-1].append(token)
+        clauses: list[list[str]] = []
+        for piece in pieces:
+            if not piece:
+                continue
+            if clauses and not self._has_intent(piece):
+                clauses[-1] = [*clauses[-1], "and", *piece]  # "the liver and the spleen"
+            else:
+                clauses.append(piece)
+        return clauses
+
+    def _prompt(self, t: list[str], context: Context | None) -> str:
+        found, raw = _find_anatomy(t)
+        side = ("left" if _has(t, "left one", "left side") else
+                "right" if _has(t, "right one", "right side") else None)
+        mirror = any(w in _MIRROR_WORDS for w in t)
+        current = context.current_prompt if context is not None else None
+        if found is None and (side or mirror):
+            return _with_side(current, side) if current else CURRENT
+        if found is not None:
+            sided = set(found.split()) & {"left", "right"}
+            hint = "left" if _has(t, "on the left") else "right" if _has(t, "on the right") else None
+            return _with_side(found, hint) if hint and not sided else found
+        if raw is not None and not set(raw.split()) <= _REFERENCE_WORDS:
+            return raw
+        return current or CURRENT
+
+    def _clause(self, t: list[str], context: Context | None, so_far: list[Action]) -> list[Action]:
+        # References inside one utterance ("highlight the liver and collimate to it") see earlier actions.
+        local = Context([*(context.history if context else []), *so_far]) if (context or so_far) else None
+        if _is_open(t):
+            return [OpenCollimation()]
+        if _is_reset(t):
+            return [Reset()]
+        if _is_collimate(t):
+            return [Collimate(prompt=self._prompt(t, local))]
+        acquire = [Acquire()] if _is_acquire(t) else []
+        found, _ = _find_anatomy(t)
+        view_cue = _has(t, *_VIEW_CUES) and not (_is_move(t) and _amount(t) is not None)
+        if view_cue and (found is not None or _has(t, "view", "lateral", "ap", "center", "projection")
+                         or any(w in _REFERENCE_WORDS | _MIRROR_WORDS for w in t)):
+            return [ViewAction(view_name=_view_name(t, local), prompt=self._prompt(t, local)), *acquire]
+        if _is_highlight(t) and not (acquire and found is None):
+            return [Highlight(prompt=self._prompt(t, local))]
+        if _is_move(t):
+            move = self._move(t, local)
+            return [move, *acquire] if move is not None else acquire
+        if not acquire and local is not None and _has(t, "left one", "right one", "other one", "other side"):
+            # "Now the left one": the last anatomy action again, on the named (or the other) side.
+            last = next((a for a in reversed(local.history) if hasattr(a, "prompt")), None)
+            if last is not None:
+                return [last.model_copy(update={"prompt": self._prompt(t, local)})]
+        return acquire
+
+    def _axis(self, t: list[str], unit: str | None,
+              context: Context | None) -> tuple[str, int | None] | NoAction | None:
+        """(axis, direction +1/-1/None) of a move clause, a question when ambiguous, None if no axis."""
+        left_right = ("left",), ("right",)
+        cranial, caudal = _has(t, *_CRANIAL), _has(t, *_CAUDAL)
+        named_oblique = _has(t, "lao", "rao")
+        if _has(t, "primary", "secondary"):
+            axis = "primary" if _has(t, "primary") else "secondary"
+            if axis == "primary":
+                return axis, _direction(t, ("lao", "left"), ("rao", "right"))
+            return axis, _direction(t, _CRANIAL, _CAUDAL)
+        if named_oblique and (cranial or caudal):
+            return NoAction(question="One axis at a time: LAO/RAO or cranial/caudal?")
+        if named_oblique:
+            return "primary", _direction(t, ("lao",), ("rao",))
+        if unit == "deg" or _has(t, *_ROTATE, *_TILT) or ((cranial or caudal) and unit != "mm"):
+            if _has(t, *_TILT) or cranial or caudal:
+                return "secondary", _direction(t, (*_CRANIAL, "up", "head"), (*_CAUDAL, "down", "feet"))
+            return "primary", _direction(t, *left_right)
+        if _has(t, "left", "right"):
+            return "lateral", _direction(t, *left_right)
+        if cranial or caudal or _has(t, *_HEAD, *_FEET):
+            return "longitudinal", _direction(t, (*_CRANIAL, *_HEAD), (*_CAUDAL, *_FEET))
+        if _has(t, *_UP, *_DOWN):
+            return "vertical", _direction(t, _UP, _DOWN)
+        last = context.last_move if context is not None else None
+        if _has(t, "back"):
+            if last is None:
+                return NoAction(question="Back along which axis, and which way?")
+            return last.axis, -1 if last.amount >= 0 else 1
+        if _amount(t) is not None and last is not None:
+            return last.axis, 1 if last.amount >= 0 else -1
+        return None
+
+    def _move(self, t: list[str], context: Context | None) -> Move | NoAction | None:
+        amount = _amount(t)
+        axis = self._axis(t, amount.unit if amount is not None else None, context)
+        if axis is None or isinstance(axis, NoAction):
+            return axis
+        name, direction = axis
+        if direction == 0:
+            return _ask(name)
+        if amount is None:
+            if _has(t, "straighten", "level", "neutral", "zero"):
+                return Move(axis=name, amount=0.0, relative=False)
+            step = self.default_angle if name in ("primary", "secondary") else self.default_translation
+            amount = _Amount(step, False, None, False)
+        if amount.negative and direction == -1:
+            # "RAO minus thirty": RAO 30 (the minus as emphasis) or LAO 30 (a double negative)?
+            pos, neg = _NAMES[name]
+            return NoAction(question=f"{neg} {amount.magnitude:g} or {pos} {amount.magnitude:g}?")
+        sign = -1.0 if amount.negative or direction == -1 else 1.0
+        return Move(axis=name, amount=sign * amount.magnitude, relative=not amount.absolute)
+
+
+__all__ = ["RuleInterpreter"]

@@ -1,0 +1,312 @@
+"""Text of utterances: Unicode folding, speech-to-text fixes, number words, fuzzy correction, stop words.
+
+Everything an interpreter or the assistant needs to read a typed or transcribed utterance, and nothing
+about what it means (that is `fluorotwin.command.rules`):
+
+* `fold` — NFKC (full-width "ＳＴＯＰ" -> "STOP"), case folding, accents stripped ("stóp" -> "stop");
+* `STOP_WORDS` and `says_stop` — the one stop vocabulary, shared by `RuleInterpreter` and the
+  assistant's interpreter-independent check that runs before anything else;
+* `tokens` — the normalized token list the rule interpreter parses: speech-to-text fixes of our
+  vocabulary ("column 8" -> "collimate"), number words as digits ("one twenty" -> 120, "two and a half"
+  -> 2.5), misspelled command and anatomy words corrected by closest match;
+* `CONFUSABLE_NUMBERS` and `confusable_numbers` — number words that speech recognition confuses
+  ("fifteen"/"fifty"), so that a move using one is restated with a warning before it runs;
+* `echo` — user input quoted for an error message, cut to about 200 characters with its length noted.
+"""
+
+from __future__ import annotations
+
+import difflib
+import functools
+import re
+import unicodedata
+
+from .. import anatomy
+
+#: How many characters of user input an error message quotes.
+ECHO_LIMIT = 200
+
+
+def echo(text: object, limit: int = ECHO_LIMIT, *, quote: bool = True) -> str:
+    """User input (or a message quoting it) for a message: cut to `limit` characters, length noted.
+
+    Parameters
+    ----------
+    text : object
+        A str, else its `repr` is echoed.
+    limit : int
+        Characters kept.
+    quote : bool
+        True: the `repr` of the kept part (for a value); False: the text as is (for a sentence).
+
+    >>> echo("x" * 300_000)[-21:]
+    '… (300000 characters)'
+    """
+    value = text if isinstance(text, str) else repr(text)
+    if len(value) <= limit:
+        return repr(value) if quote else value
+    kept = repr(value[:limit]) if quote else value[:limit]
+    return f"{kept}… ({len(value)} characters)"
+
+
+def fold(text: str) -> str:
+    """Lower-case ASCII-ish text: NFKC (full-width, ligatures), case folding, accents stripped."""
+    text = unicodedata.normalize("NFKC", text).casefold()
+    text = "".join(c for c in unicodedata.normalize("NFD", text) if not unicodedata.combining(c))
+    return text.replace("’", "'").replace("‘", "'")
+
+
+# ------------------------------------------------------------------------------------------ stop
+#: Every word or phrase that stops the device, wherever it stands in an utterance ("don't stop" stops
+#: too: a false stop costs a repeated command, a missed one can cost a collision or dose).
+STOP_WORDS: tuple[str, ...] = ("stop", "halt", "abort", "wait", "hold on", "hold it", "freeze", "cancel",
+                               "emergency")
+# Inflections and mis-hearings of the stop words seen from speech recognizers and typists.
+_STOP_FORMS = frozenset("""
+stop stops stopped stopping stopp stob stahp stap shtop stoop halt halts halted halting hault abort
+aborts aborted aborting abord wait waits waiting freeze freezes freezing froze cancel cancels canceled
+cancelled canceling cancelling emergency
+""".split())
+_STOP_PHRASES = ("hold on", "hold it", "hang on")
+
+
+def _stop_tokens(text: str) -> list[str]:
+    words = re.sub(r"[^a-z0-9']+", " ", fold(text)).split()
+    # Spelled-out letters ("s t o p", "S.T.O.P", "s-t-o-p") are one word.
+    joined: list[str] = []
+    run: list[str] = []
+    for word in [*words, ""]:
+        if len(word) == 1 and word.isalpha():
+            run.append(word)
+            continue
+        if run:
+            joined.append("".join(run))
+            run = []
+        if word:
+            joined.append(word)
+    return joined
+
+
+def says_stop(text: str) -> bool:
+    """True when `text` contains a stop word (`STOP_WORDS`, their inflections and common mis-hearings).
+
+    Interpreter-independent: Unicode-folded (`fold`), punctuation and spelled-out letters ignored; words
+    match whole ("stopcock", "nonstop" and "waiter" do not stop), phrases ("hold on") anywhere.
+    """
+    words = _stop_tokens(text)
+    if any(w.strip("'") in _STOP_FORMS for w in words):
+        return True
+    joined = f" {' '.join(words)} "
+    return any(f" {phrase} " in joined for phrase in _STOP_PHRASES)
+
+
+# --------------------------------------------------------------------------------------- numbers
+_NUMBER_WORDS = {
+    "zero": 0, "oh": 0, "one": 1, "two": 2, "three": 3, "four": 4, "five": 5, "six": 6, "seven": 7,
+    "eight": 8, "nine": 9, "ten": 10, "eleven": 11, "twelve": 12, "thirteen": 13, "fourteen": 14,
+    "fifteen": 15, "sixteen": 16, "seventeen": 17, "eighteen": 18, "nineteen": 19, "twenty": 20,
+    "thirty": 30, "forty": 40, "fourty": 40, "fifty": 50, "sixty": 60, "seventy": 70, "eighty": 80,
+    "ninety": 90,
+}
+
+#: Number words that speech recognition confuses with each other (teen <-> ten-multiple).
+CONFUSABLE_NUMBERS: dict[str, str] = {}
+for _teen, _tens in (("thirteen", "thirty"), ("fourteen", "forty"), ("fifteen", "fifty"),
+                     ("sixteen", "sixty"), ("seventeen", "seventy"), ("eighteen", "eighty"),
+                     ("nineteen", "ninety")):
+    CONFUSABLE_NUMBERS[_teen] = _tens
+    CONFUSABLE_NUMBERS[_tens] = _teen
+
+
+def confusable_numbers(text: str) -> list[tuple[str, int, int]]:
+    """(word, its value, the value it is confused with) for each confusable number word in `text`."""
+    return [(w, _NUMBER_WORDS[w], _NUMBER_WORDS[CONFUSABLE_NUMBERS[w]])
+            for w in re.findall(r"[a-z]+", fold(text)) if w in CONFUSABLE_NUMBERS]
+
+
+def _number_run(tokens: list[str], i: int) -> tuple[float, int] | None:
+    """(value, index after) of the spoken cardinal starting at `tokens[i]`, or None."""
+    j, value = i, 0
+    if tokens[j] in ("a", "one") and j + 1 < len(tokens) and tokens[j + 1] == "hundred":
+        value, j = 100, j + 2
+        if j + 1 < len(tokens) and tokens[j] == "and" and tokens[j + 1] in _NUMBER_WORDS:
+            j += 1
+    elif tokens[j] not in _NUMBER_WORDS:
+        return None
+    while j < len(tokens) and tokens[j] in _NUMBER_WORDS:
+        step = _NUMBER_WORDS[tokens[j]]
+        if value % 100 >= 20 and value % 10 == 0 and step < 10:
+            value += step  # "twenty five"
+        elif 1 <= value <= 9 and j == i + 1 and step >= 20 and step % 10 == 0:
+            value = value * 100 + step  # "one twenty" = 120, as angles are said
+        elif value % 100 == 0 and (value == 0 or step < 100):
+            if value and step == 0:
+                break
+            value += step
+        else:
+            break
+        j += 1
+        if j < len(tokens) and tokens[j] == "hundred" and value < 10:
+            value *= 100
+            j += 1
+            if j + 1 < len(tokens) and tokens[j] == "and" and tokens[j + 1] in _NUMBER_WORDS:
+                j += 1
+    if j == i + 1 and tokens[i] == "oh":
+        return None  # "oh" alone is an interjection
+    return float(value), j
+
+
+def _fraction(tokens: list[str], j: int) -> tuple[float, int]:
+    """(fractional part, index after) of "point five", "and a half", "and a quarter" at `tokens[j]`."""
+    if tokens[j:j + 1] == ["point"]:
+        digits = []
+        k = j + 1
+        while k < len(tokens) and (_NUMBER_WORDS.get(tokens[k], 10) < 10 or re.fullmatch(r"\d", tokens[k])):
+            digits.append(str(_NUMBER_WORDS.get(tokens[k], tokens[k])))
+            k += 1
+        if digits:
+            return float("0." + "".join(digits)), k
+    if tokens[j:j + 3] in (["and", "a", "half"], ["and", "one", "half"]):
+        return 0.5, j + 3
+    if tokens[j:j + 3] == ["and", "a", "quarter"]:
+        return 0.25, j + 3
+    return 0.0, j
+
+
+# "the left one", "that one", "take one": 'one' is a pronoun, not a number, after these words.
+_PRONOUN_ONE_AFTER = frozenset({"left", "right", "other", "that", "this", "same", "take", "another", "new",
+                                "the", "a"})
+
+
+def _words_to_numbers(tokens: list[str]) -> list[str]:
+    out: list[str] = []
+    i = 0
+    while i < len(tokens):
+        word = tokens[i]
+        following = tokens[i + 1] if i + 1 < len(tokens) else ""
+        # "the left one" is a pronoun; "left one twenty", "left one hundred", "left one mm" are numbers.
+        number_follows = (following in ("hundred", "mm", "cm", "degrees", "point")
+                          or _NUMBER_WORDS.get(following, 0) >= 20)
+        if word == "one" and out and out[-1] in _PRONOUN_ONE_AFTER and not number_follows:
+            out.append(word)
+            i += 1
+            continue
+        if re.fullmatch(r"\d+(?:\.\d+)?", word):
+            run: tuple[float, int] | None = (float(word), i + 1)
+        else:
+            run = _number_run(tokens, i)
+        if run is None:
+            out.append(word)
+            i += 1
+            continue
+        value, j = run
+        part, j = _fraction(tokens, j) if j < len(tokens) and "." not in word else (0.0, j)
+        value += part
+        out.append(repr(value) if value != int(value) else str(int(value)))
+        i = j
+    return out
+
+
+# -------------------------------------------------------------------------------- normalization
+# Phrase-level corrections of speech-to-text errors seen for our vocabulary (regex -> replacement);
+# applied before tokenizing. The paper saw "collimate" transcribed as "column 8".
+_SPEECH_FIXES: tuple[tuple[str, str], ...] = (
+    (r"\bx[\s-]?rays?\b", "xray"),
+    (r"\bcolumn[\s-]?(?:8|eight|ate|it|mate|made)\b", "collimate"),
+    (r"\b(?:call|cole?|coll?y|collie|kali|cali)[\s-]?(?:a|uh|the)?[\s-]?(?:mate|mates|made)\b", "collimate"),
+    (r"\bcollimate?or\b", "collimator"),
+    (r"\b(?:sake|sac|sack|say)[\s-]?(?:rum|crum|crumb|rum's)\b", "sacrum"),
+    (r"\bsacred\b", "sacrum"),
+    (r"\blumber\b", "lumbar"),
+    (r"\bverte[\s-]?(?:bray|bree|brae|bra)\b", "vertebrae"),
+    (r"\bvertebrates?\b", "vertebrae"),
+    (r"\b(left|right) long\b", r"\1 lung"),
+    (r"\b(?:high|hi)[\s-]?lights?\b", "highlight"),
+    (r"\b(?:flora|floral|floro|fluro|flouro|flur oh|floor oh)\b", "fluoro"),
+    (r"\bl\.?\s?a\.?\s?o\b\.?", "lao"),
+    (r"\br\.?\s?a\.?\s?o\b\.?", "rao"),
+    (r"\ba\.?\s?p\b\.?", "ap"),
+    (r"\bp\.?\s?a\b\.?", "ap"),
+    (r"\b(?:later all|lateral-?ly)\b", "lateral"),
+    (r"\b(?:cordial|cranially|cranium)\b", "cranial"),
+    (r"\b(?:caudally|caudle|cottle|coddle)\b", "caudal"),
+    (r"\bcentre\b", "center"),
+    (r"\bcentered|centred\b", "center"),
+    (r"\b(?:millimet(?:er|re)s?|mils?|mms)\b", "mm"),
+    (r"\b(?:centimet(?:er|re)s?|cms)\b", "cm"),
+    (r"\b(?:degree|degs?)\b", "degrees"),
+    (r"\bright anterior oblique\b", "rao"),
+    (r"\bleft anterior oblique\b", "lao"),
+    (r"\banteroposterior|anterior posterior|antero posterior|posteroanterior|frontal\b", "ap"),
+)
+
+#: Words the command grammar uses. They end anatomy runs, and misspellings are corrected toward them.
+COMMAND_WORDS = frozenset("""
+primary secondary stop halt abort freeze cancel wait emergency reset home position default original start park
+open collimation collimator collimate uncollimate full field wide remove close cone narrow tighten focus zoom
+restrict crop view lateral ap side true current same center line look go bring get give move shift slide
+translate pan roll rotate tilt angle swing orbit over lao rao cranial caudal caudad cephalad toward towards
+head feet foot superior inferior superiorly inferiorly up down raise lower higher table by to degrees mm cm
+more another again show highlight where segment outline display mark point find identify locate visualize
+overlay see take shot shoot fluoro acquire xray image picture exposure snap fire radiograph one me us please
+now can could you would will i want need let lets let's a an the of on in into at it that this there its
+for and then also with bit little slightly some just quickly okay ok so back neutral level straight zero
+straighten set make put over onto minus negative plus
+""".split())
+# Common words that must never be "corrected" toward a command word ("about" is 0.8 from "abort",
+# "minus" 0.83 from the anatomy word "minimus").
+_PLAIN_WORDS = frozenset("""
+ahead about other others think thing things there their these those where which while would could should
+after again before below above under thank thanks great good right left looks look looking fine think
+today maybe little point first second third later sorry hello patient doctor nurse drill screw guide
+guidewire table there's where's what's that's it's let's please great stable sound sounds hmm okay
+primary secondary angle angles mean done part everyone work nice pass minus negative half quarter
+""".split())
+
+
+@functools.lru_cache(maxsize=1)
+def anatomy_words() -> frozenset[str]:
+    """Every word of the anatomy vocabulary's prompts and common synonyms (digits excluded)."""
+    words: set[str] = set()
+    for prompt in anatomy.known_prompts():
+        words.update(prompt.split())
+    # Synonyms the vocabulary accepts that its canonical prompts do not spell out.
+    words.update({"spine", "vertebrae", "vertebra", "shoulder", "blade", "thigh", "collarbone", "breastbone",
+                  "backbone", "lumbar", "thoracic", "cervical", "kidneys", "lungs", "ribs", "hips", "bladder",
+                  "pelvic", "spinal", "cord", "sacral", "lobe", "upper", "lower", "middle", "gall"})
+    return frozenset(w for w in words if not w.isdigit())
+
+
+@functools.lru_cache(maxsize=1)
+def _correctable_words() -> tuple[str, ...]:
+    return tuple(sorted((COMMAND_WORDS | anatomy_words()) - {"a", "an", "i"}))
+
+
+@functools.lru_cache(maxsize=4096)
+def _correct_word(word: str) -> str:
+    if (len(word) < 5 or not word.isalpha() or word in COMMAND_WORDS or word in _PLAIN_WORDS
+            or word in anatomy_words()):
+        return word
+    match = difflib.get_close_matches(word, _correctable_words(), n=1, cutoff=0.8)
+    return match[0] if match else word
+
+
+def tokens(text: str) -> list[str]:
+    """The normalized tokens of an utterance (see the module docstring); ``|`` marks a sentence end."""
+    text = fold(text).replace("°", " degrees ")
+    text = re.sub(r"\b(where|what|that|it|there|here)'s\b", r"\1 is", text)
+    for pattern, replacement in _SPEECH_FIXES:
+        text = re.sub(pattern, replacement, text)
+    text = re.sub(r"(\d)\s*(degrees|mm|cm|deg)\b", r"\1 \2", text)
+    text = re.sub(r"(?<![\w.])[-−]\s*(\d)", r"minus \1", text)
+    text = re.sub(r"(?<![\w.])\+\s*(\d)", r"plus \1", text)
+    text = re.sub(r"[?!;]", " | ", text)  # sentence ends split clauses; commas do not ("20 degrees, LAO")
+    text = re.sub(r"[^a-z0-9.'=\s|]", " ", text.replace("-", " "))
+    text = re.sub(r"(?<!\d)\.|\.(?!\d)", " | ", text)  # sentence stops (not decimal points) split clauses
+    words = [t.strip("'") for t in text.split()]
+    words = _words_to_numbers([t for t in words if t])
+    return [_correct_word(t) for t in words]
+
+
+__all__ = ["COMMAND_WORDS", "CONFUSABLE_NUMBERS", "ECHO_LIMIT", "STOP_WORDS", "anatomy_words",
+           "confusable_numbers", "echo", "fold", "says_stop", "tokens"]
