@@ -26,9 +26,9 @@ import time
 import numpy as np
 import torch
 
+from fluorotwin.estimators import BEST, PAPER, FusionConfig
 from fluorotwin.evaluate import PAPER_AVERAGE, paper_protocol
 from fluorotwin.phantom import torso
-from fluorotwin.estimators import BEST, PAPER, FusionConfig
 
 #: The configurations compared in docs/evaluation.md.
 CONFIGS = (
@@ -113,19 +113,10 @@ def main() -> None:
 
 def _per_phantom(result, index: int, names: list[str]) -> dict:
     """Average rows of one phantom (its subsets only), on the subsets where every config is non-empty."""
-    keep = result.phantom == index
-    sub = type(result)(result.prompts, result.configs, result.metrics[keep], result.empty[keep],
-                       result.n_views[keep], result.phantom[keep], result.single)
-    return {n: sub.summary(n, common=names) for n in names} | {
-        "by_n_views": {int(k): {n: _by_n(sub, n, k, names) for n in names}
-                       for k in np.unique(sub.n_views)}}
-
-
-def _by_n(sub, name: str, k: int, names: list[str]) -> float:
-    keep = sub.n_views == k
-    part = type(sub)(sub.prompts, sub.configs, sub.metrics[keep], sub.empty[keep], sub.n_views[keep],
-                     sub.phantom[keep], sub.single)
-    return part.summary(name, common=names)["centroid_error"][0]
+    sub = result.select(result.phantom == index)
+    by_n = {int(k): {n: sub.select(sub.n_views == k).summary(n, common=names)["centroid_error"][0]
+                     for n in names} for k in np.unique(sub.n_views)}
+    return {n: sub.summary(n, common=names) for n in names} | {"by_n_views": by_n}
 
 
 if __name__ == "__main__":

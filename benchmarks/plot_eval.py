@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-from fluorotwin.evaluate import PAPER_AVERAGE, PAPER_TABLE2
+from fluorotwin.evaluate import PAPER_AVERAGE, PAPER_TABLE1, PAPER_TABLE2
 
 
 def main() -> None:
@@ -113,11 +113,8 @@ def main() -> None:
     print(f"wrote {path}", file=sys.stderr)
 
 
-
 def markdown(data: dict, best: str) -> str:
     """The tables of docs/evaluation.md, from bench_eval's JSON (so that no number is copied by hand)."""
-    from fluorotwin.evaluate import PAPER_TABLE1
-
     out = []
     summary = data["summary_common"]
     base = summary["paper"]

@@ -42,7 +42,7 @@ from .boxes import Box3D
 from .geometry.camera import Camera, angle_between
 from .pixels import pixel_centroid, sample_voxels
 from .reconstruction import Reconstruction
-from .uncertainty import Uncertainty, ray_information, ray_sigma
+from .uncertainty import Uncertainty, ray_chi2, ray_information, ray_sigma
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
@@ -428,8 +428,8 @@ def _uncertainty(ev: _Evidence, config: FusionConfig, centroid: torch.Tensor) ->
     weight = torch.sigmoid(lg[rows, cols])
     offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
     spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
-    _, direction = current.rays(uv)
-    directions = [direction.numpy()]
+    origin, direction = current.rays(uv)
+    origins, directions = [origin.numpy()], [direction.numpy()]
     sigmas = [ray_sigma(spread_px * depth / focal, _confidence(ev, 0))]
     for j, pair in enumerate(ev.pairs, start=1):
         if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
@@ -440,12 +440,20 @@ def _uncertainty(ev: _Evidence, config: FusionConfig, centroid: torch.Tensor) ->
         d = d / torch.linalg.norm(d)
         rel = pts - pts.mean(0)
         across = rel - (rel @ d)[:, None] * d
+        origins.append(src.numpy())
         directions.append(d.numpy())
         sigmas.append(ray_sigma(float(torch.sqrt((across**2).sum(-1).mean())), _confidence(ev, j)))
     information = ray_information(np.stack(directions), np.array(sigmas))
-    if config.centroid == "pairwise" and ev.isocenter is not None and config.prior_weight > 0:
+    prior = config.centroid == "pairwise" and ev.isocenter is not None and config.prior_weight > 0
+    if prior:
         a = axis.numpy()
         information = information + np.outer(a, a) / PRIOR_SIGMA_MM**2
+    # Views that disagree with each other widen the region: the rays' chi-square per degree of freedom
+    # (2 per ray, 1 for the prior, 3 for the point), when above 1, scales the covariance.
+    chi2 = ray_chi2(centroid.numpy(), np.stack(origins), np.stack(directions), np.array(sigmas))
+    dof = 2 * len(sigmas) + int(prior) - 3
+    if dof > 0:
+        information = information / max(1.0, chi2 / dof)
     return Uncertainty.from_information(centroid, information)
 
 

@@ -15,8 +15,10 @@ view to s: the e / sin(theta) growth of the depth error is in the model, not add
 s_r is the segmentation's 2D centroid error carried to the structure's depth: `scale_mm` (a floor for a
 point-like structure) plus `extent_fraction` times the structure's spread across the ray (bigger masks
 have bigger centroid errors), divided by the segmenter's confidence for that view when it gives one.
-The two constants are calibrated so that the 90% region holds the true centroid 90% of the time on
-phantoms (docs/evaluation.md, "Uncertainty"); nothing is fitted per image.
+Views that disagree widen the region: when the rays' chi-square per degree of freedom (2 per ray, minus
+3 for the point) exceeds 1, the covariance is scaled by it. The two constants are calibrated so that
+the 90% region holds the true centroid 90% of the time on phantoms (docs/evaluation.md,
+"Uncertainty"); nothing is fitted per image.
 
 The 2D fallback has no depth: its `Uncertainty` has an infinite standard deviation along the current
 view's principal axis, and `covariance` is None.
@@ -123,6 +125,14 @@ def ray_information(directions: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
     return ((np.eye(3)[None] - d[:, :, None] * d[:, None, :]) * w[:, None, None]).sum(0)
 
 
+def ray_chi2(point: np.ndarray, origins: np.ndarray, directions: np.ndarray, sigmas: np.ndarray) -> float:
+    """Sum over rays of (distance of `point` from the ray / sigma)^2; (R, 3) origins and directions, mm."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    rel = np.asarray(point, dtype=np.float64)[None] - origins
+    across = rel - (rel * d).sum(1, keepdims=True) * d
+    return float(((across**2).sum(1) / np.asarray(sigmas, dtype=np.float64) ** 2).sum())
+
+
 def ray_sigma(spread_mm: float, confidence: float | None = None) -> float:
     """The across-ray error (mm) of a view's ray for a structure of the given spread (RMS, mm)."""
     sigma = SCALE_MM + EXTENT_FRACTION * spread_mm
@@ -131,4 +141,4 @@ def ray_sigma(spread_mm: float, confidence: float | None = None) -> float:
     return sigma
 
 
-__all__ = ["EXTENT_FRACTION", "SCALE_MM", "Uncertainty", "ray_information", "ray_sigma"]
+__all__ = ["EXTENT_FRACTION", "SCALE_MM", "Uncertainty", "ray_chi2", "ray_information", "ray_sigma"]

@@ -1,37 +1,37 @@
 """Pictures (matplotlib, the `viz` extra): overlays on X-ray views, 3D scenes, per-prompt result plots.
 
-Every function draws into a new figure (or into `ax` when given) and returns the `matplotlib.figure.Figure`;
-none calls `show()`, so they work the same in scripts, tests and notebooks.
+Every plotting function draws into a new figure (or into `ax` when given) and returns the
+`matplotlib.figure.Figure`; none calls `show()`, so they work the same in scripts, tests and notebooks.
+For notebooks, `view_png` and `localization_png` render PNG bytes and `scene_html` an interactive
+three.js view (trimesh's notebook viewer): what `View`, `Localization` and `DigitalTwin` show as their
+`_repr_png_` / `_repr_html_`.
 
 Image convention: images are drawn **as seen from the X-ray source** (the library's convention), row 0
 at the top, with axes in pixels (u = column, v = row) and the continuous pixel convention: the image
 covers [0, W) x [0, H), pixel (r, c) is the square [c, c+1) x [r, r+1). A logits map at a lower resolution
-is stretched over the same detector area, as the segmenter protocol defines it.
+is stretched over the same detector area, as `fluorotwin.segment` defines logits.
 
 3D convention: world LPS millimetres, x = patient's left, y = posterior, z = superior (head).
 """
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
+from io import BytesIO
 from typing import Any
 
 import numpy as np
 import torch
 
+from .evaluate.tables import PAPER_TABLES, paper_table
 from .geometry.camera import Camera
+from .geometry.carm import angles_from_direction
 from .views import View
 
 #: Corner pairs of a box whose corner i has coordinates (lo or hi per bit of i): the 12 edges join
 #: corners that differ in exactly one bit.
 _BOX_EDGES = [(i, i ^ (1 << b)) for i in range(8) for b in range(3) if not i & (1 << b)]
-
-#: The paper's per-prompt tables (Killeen et al.), shipped as package data: 3D localization with the
-#: digital twin (Table 2) and the single-image FluoroSAM baseline.
-PAPER_TABLES = {"3d": "digital_twin_3d.csv", "2d": "fluorosam_single_image.csv"}
 
 _WORLD_LABELS = ("x (mm, patient left +)", "y (mm, posterior +)", "z (mm, head +)")
 
@@ -188,10 +188,15 @@ def overlay(
     ax.set_ylabel("v (pixels, row)")
     ax.set_title(title if title is not None else "view as seen from the source")
     if handles:
-        legend = ax.legend(handles=handles, loc="lower right", fontsize="x-small", framealpha=0.6,
-                           facecolor="black", labelcolor="white")
-        legend.get_frame().set_edgecolor("none")
+        _image_legend(ax, handles)
     return fig
+
+
+def _image_legend(ax: Any, handles: list) -> None:
+    """A small legend in the image's lower right corner, white on translucent black."""
+    legend = ax.legend(handles=handles, loc="lower right", fontsize="x-small", framealpha=0.6,
+                       facecolor="black", labelcolor="white")
+    legend.get_frame().set_edgecolor("none")
 
 
 def _probability(scores: Any, kind: str) -> np.ndarray:
@@ -319,18 +324,9 @@ def plot_scene(
     if len(names) != len(cams):
         raise ValueError(f"labels: expected {len(cams)} labels (one per camera), got {len(names)}")
     for i, cam in enumerate(cams):
-        source = cam.center.detach().cpu().to(torch.float64).numpy()
-        axis = cam.principal_axis.detach().cpu().to(torch.float64).numpy()
-        depth = frustum_depth
-        if depth is None:
-            depth = float((target - source) @ axis) if target is not None else 1000.0
-        h, w = cam.image_size
-        corners_uv = torch.tensor([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], dtype=cam.dtype,
-                                  device=cam.device)
-        _, directions = cam.rays(corners_uv)
-        directions = directions.detach().cpu().to(torch.float64).numpy()
-        # Scale each corner ray to reach the plane at `depth` along the principal axis.
-        far = source + directions * (depth / (directions @ axis))[:, None]
+        source = _numpy(cam.center, "camera.center")
+        depth = frustum_depth if frustum_depth is not None else _frustum_depth(cam, target)
+        far = _frustum_far_corners(cam, depth)
         color = colors(i % 8)
         ax.scatter(*source, color=color, s=25, marker="o")
         handles.append(mpl.lines.Line2D([], [], color=color, marker="o", ms=4,
@@ -357,6 +353,20 @@ def plot_scene(
     return fig
 
 
+def _frustum_depth(camera: Camera, target: np.ndarray | None) -> float:
+    """Camera depth (mm, along the principal axis) of `target` (3,) world mm; 1000 mm without one."""
+    if target is None:
+        return 1000.0
+    return float((target - _numpy(camera.center, "camera.center")) @ _numpy(camera.principal_axis, "axis"))
+
+
+def _frustum_far_corners(camera: Camera, depth: float) -> np.ndarray:
+    """(4, 3) world mm: image corners (0, 0), (W, 0), (W, H), (0, H) at camera depth `depth` (mm)."""
+    h, w = camera.image_size
+    corners_uv = torch.tensor([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], dtype=torch.float64)
+    return _numpy(camera.unproject(corners_uv, torch.tensor(depth, dtype=torch.float64)), "corners")
+
+
 def _camera_list(cameras: Any) -> list[Camera]:
     if isinstance(cameras, Camera):
         return list(cameras) if cameras.batch_shape else [cameras]
@@ -381,24 +391,6 @@ def _equal_aspect(ax: Any) -> None:
     for setter, c in zip((ax.set_xlim3d, ax.set_ylim3d, ax.set_zlim3d), center):
         setter(c - radius, c + radius)
     ax.set_box_aspect((1, 1, 1))
-
-
-def paper_table(which: str = "3d") -> dict[str, dict[str, float]]:
-    """The paper's per-prompt table: prompt -> {column: value} (e.g. "centroid_error_mm_mean").
-
-    Parameters
-    ----------
-    which : "3d" (the digital twin's 3D localization, Table 2) or "2d" (single-image FluoroSAM).
-
-    The "Avg." row is kept under its name. Values are as printed in the paper (mm; precision, recall and
-    Dice in [0, 1]).
-    """
-    if which not in PAPER_TABLES:
-        raise ValueError(f"which: expected one of {sorted(PAPER_TABLES)}, got {which!r}")
-    # A plain path beside the module: importlib.resources fails under some editable installs.
-    text = (Path(__file__).parent / "data" / PAPER_TABLES[which]).read_text()
-    rows = csv.DictReader(text.splitlines())
-    return {row["prompt"]: {k: float(v) for k, v in row.items() if k != "prompt"} for row in rows}
 
 
 def plot_per_prompt(
@@ -481,5 +473,179 @@ def _mean_std(values: Any, name: str) -> tuple[float, float]:
     return float(array.mean()), float(array.std())
 
 
-__all__ = ["PALETTE", "PAPER_TABLES", "box_corners", "overlay", "paper_table", "plot_per_prompt",
-           "plot_scene"]
+# ============================================================================================ notebooks
+def _png(fig: Any, max_size: int) -> bytes:
+    """PNG bytes of a figure rendered with its larger side `max_size` pixels."""
+    dpi = max_size / max(fig.get_size_inches())
+    buffer = BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    return buffer.getvalue()
+
+
+def _check_max_size(max_size: object) -> int:
+    if isinstance(max_size, bool) or not isinstance(max_size, int | np.integer) or max_size < 64:
+        raise ValueError(f"max_size: expected an int >= 64 (pixels), got {max_size!r}")
+    return int(max_size)
+
+
+def _picture_of(view: View) -> Any:
+    """The view's image, or a black detector of its camera's size for a geometry-only view."""
+    return view.image if view.image is not None else np.zeros(view.camera.image_size)
+
+
+def _view_caption(view: View) -> str:
+    """'view <id> · t = <s> s · alpha <deg>, beta <deg>' (angles of the pose, else of the principal axis)."""
+    parts = [f"view {view.view_id}" if view.view_id is not None else "view"]
+    if view.timestamp is not None:
+        parts.append(f"t = {view.timestamp:g} s")
+    if view.pose is not None:
+        alpha, beta = view.pose.alpha, view.pose.beta
+    else:
+        alpha, beta = angles_from_direction(view.camera.principal_axis.detach().cpu())
+    parts.append(f"α {alpha:+.1f}°, β {beta:+.1f}°")
+    if view.image is None:
+        parts.append("no image")
+    return " · ".join(parts)
+
+
+def view_png(view: View, *, max_size: int = 512) -> bytes:
+    """A view as a PNG picture: its image as seen from the source, captioned with id, time and angles.
+
+    Parameters
+    ----------
+    view : View
+        A geometry-only view (no image) is drawn as a black detector of its camera's size.
+    max_size : int, pixels
+        The PNG's larger side.
+
+    Returns
+    -------
+    bytes, a PNG file. The angles are the pose's DICOM (alpha, beta) in degrees when the view has a pose,
+    else those of the camera's principal axis (`fluorotwin.geometry.carm.angles_from_direction`).
+    """
+    if not isinstance(view, View):
+        raise TypeError(f"view: expected a View, got {type(view).__name__}")
+    max_size = _check_max_size(max_size)
+    fig = overlay(_picture_of(view), camera=view.camera, title=_view_caption(view))
+    return _png(fig, max_size)
+
+
+def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int = 512) -> bytes:
+    """A localization drawn on a view as a PNG: the collimation rectangle, the projected box and centroid.
+
+    Parameters
+    ----------
+    loc : Localization
+        Drawn: `loc.rect` (dashed; it is in the pixels of the localization's current view, so pass that
+        view), `loc.bbox` projected through `view.camera` (3D mode), and `loc.centroid` projected (a
+        cross). Nothing found: the caption says why (`loc.reason`).
+    view : View
+        The picture (a geometry-only view gives a black detector).
+    scores : (h, w) mask, logits or probabilities, optional
+        The current view's segmentation of `loc.prompt`, overlaid when given (`overlay`).
+    max_size : int, pixels
+        The PNG's larger side.
+
+    Returns
+    -------
+    bytes, a PNG file.
+    """
+    if not isinstance(view, View):
+        raise TypeError(f"view: expected a View, got {type(view).__name__}")
+    for attribute in ("prompt", "mode", "views", "centroid", "bbox", "rect"):
+        if not hasattr(loc, attribute):
+            raise TypeError(f"loc: expected a Localization (with .{attribute}), got {type(loc).__name__}")
+    max_size = _check_max_size(max_size)
+    label = loc.prompt
+    found = loc.centroid is not None
+    caption = (f"{label}: {loc.mode.upper()} from {len(loc.views)} view(s)" if found
+               else f"{label}: not found" + (f" ({loc.reason})" if getattr(loc, "reason", "") else ""))
+    fig = overlay(_picture_of(view), {label: scores} if scores is not None else None, camera=view.camera,
+                  rect={label: loc.rect} if not loc.rect.is_empty else None,
+                  box={label: loc.bbox} if loc.bbox is not None else None,
+                  title=f"{caption}\n{_view_caption(view)}")
+    if found:
+        uv, depth = view.camera.project(loc.centroid.to(view.camera.dtype).to(view.camera.device))
+        if float(depth) > 0:  # a centroid behind the source has no place in the picture
+            ax = fig.axes[0]
+            u, v = _numpy(uv, "uv")
+            (marker,) = ax.plot([u], [v], marker="+", ms=14, mew=2.0, color=PALETTE[0], ls="",
+                                label="centroid")
+            legend = ax.get_legend()
+            _image_legend(ax, [*(legend.legend_handles if legend is not None else []), marker])
+    return _png(fig, max_size)
+
+
+def scene_html(
+    cameras: Camera | Sequence[Camera] | Sequence[View],
+    box: Any = None,
+    mesh: Any = None,
+    *,
+    points: Any = None,
+    frustum_depth: float | None = None,
+    height: int = 500,
+) -> str:
+    """An interactive 3D view (three.js, through trimesh's notebook viewer) of cameras, a box and anatomy.
+
+    Parameters
+    ----------
+    cameras : Camera (batched or not), or a sequence of Cameras or Views
+        Each is drawn as its frustum's edges from the source to the image corners at `frustum_depth`.
+    box : Box3D (anything with `.lo`, `.hi` (3,) world mm), optional
+        Drawn as its 12 edges.
+    mesh : trimesh.Trimesh, optional
+        A surface in world mm (e.g. a reconstruction's mesh).
+    points : (N, 3) world mm, optional
+        A point cloud (e.g. `Reconstruction.points`).
+    frustum_depth : float, mm, optional
+        Default: the camera depth of the centre of what is drawn (box, mesh, points), else 1000 mm.
+    height : int, pixels
+        Height of the viewer in the notebook.
+
+    Returns
+    -------
+    str, an HTML fragment: an iframe whose document embeds the scene as a base64 GLB (world LPS mm) and
+    the three.js viewer; geometry names "camera <i>", "box", "mesh", "points".
+    """
+    # trimesh is a core dependency, imported here because it takes about a second to import.
+    import trimesh
+    from trimesh.viewer.notebook import scene_to_html
+
+    cams = _camera_list(cameras)
+    if isinstance(height, bool) or not isinstance(height, int) or height < 50:
+        raise ValueError(f"height: expected an int >= 50 (pixels), got {height!r}")
+    scene = trimesh.Scene()
+    centres = []
+    if box is not None:
+        corners = box_corners(box)
+        scene.add_geometry(trimesh.load_path(corners[np.array(_BOX_EDGES)]), geom_name="box")
+        centres.append(corners.mean(0))
+    if mesh is not None:
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise TypeError(f"mesh: expected a trimesh.Trimesh, got {type(mesh).__name__}")
+        scene.add_geometry(mesh, geom_name="mesh")
+        centres.append(np.asarray(mesh.bounds).mean(0))
+    if points is not None:
+        cloud = _numpy(points, "points").reshape(-1, 3)
+        if len(cloud):
+            scene.add_geometry(trimesh.PointCloud(cloud, colors=[255, 127, 14, 255]), geom_name="points")
+            centres.append(cloud.mean(0))
+    target = np.mean(centres, 0) if centres else None
+    colors = _mpl().colormaps["Dark2"]
+    for i, cam in enumerate(cams):
+        depth = frustum_depth if frustum_depth is not None else _frustum_depth(cam, target)
+        far = _frustum_far_corners(cam, depth)
+        source = _numpy(cam.center, "camera.center")
+        # The four rays, the far rectangle: one path per camera, in its colour.
+        segments = [np.stack([source, c]) for c in far] + [far[[k, (k + 1) % 4]] for k in range(4)]
+        path = trimesh.load_path(np.stack(segments))
+        rgba = np.round(np.array(colors(i % 8)) * 255).astype(np.uint8)
+        path.colors = np.tile(rgba, (len(path.entities), 1))
+        scene.add_geometry(path, geom_name=f"camera {i}")
+    document = scene_to_html(scene, escape_quotes=True)
+    return (f'<div><iframe srcdoc="{document}" width="100%" height="{height}px" style="border:none;">'
+            "</iframe></div>")
+
+
+__all__ = ["PALETTE", "PAPER_TABLES", "box_corners", "localization_png", "overlay", "paper_table",
+           "plot_per_prompt", "plot_scene", "scene_html", "view_png"]

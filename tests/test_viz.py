@@ -159,3 +159,89 @@ def test_overlay_labels_keep_one_colour_across_layers():
     heart_fill = ax.images[2].get_array()
     assert tuple(heart_fill[25, 5, :3]) == pytest.approx(to_rgba(viz.PALETTE[1])[:3])
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["liver", "heart", "collimation"]
+
+
+def _png_size(data):
+    from io import BytesIO
+
+    import matplotlib.image
+
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return matplotlib.image.imread(BytesIO(data), format="png").shape
+
+
+def test_view_png_is_a_png_of_the_asked_size_captioned_with_id_time_and_angles(monkeypatch):
+    pose = MOBILE_CARM.binned(16).replace(alpha=20.0, beta=5.0)
+    view = View(torch.rand(96, 96, generator=torch.Generator().manual_seed(0)), pose.camera(), 12.5, "v3",
+                pose=pose)
+    captions = []
+    real = viz.overlay
+    monkeypatch.setattr(viz, "overlay", lambda *a, **k: captions.append(k["title"]) or real(*a, **k))
+    assert _png_size(viz.view_png(view, max_size=300))[:2] == (300, 300)
+    # Without a pose the angles come from the camera's principal axis; without an image, a black detector.
+    geometry_only = View(None, pose.camera(), view_id=7)
+    assert _png_size(viz.view_png(geometry_only))[:2] == (512, 512)
+    assert captions == ["view v3 · t = 12.5 s · α +20.0°, β +5.0°", "view 7 · α +20.0°, β +5.0° · no image"]
+    with pytest.raises(ValueError, match="max_size"):
+        viz.view_png(view, max_size=10)
+    with pytest.raises(TypeError, match="view"):
+        viz.view_png(torch.zeros(4, 4))
+
+
+def test_localization_png_draws_rect_box_and_the_projected_centroid(monkeypatch):
+    from fluorotwin.estimators import PAPER
+    from fluorotwin.twin import Localization
+
+    camera = _camera()
+    box = Box3D(torch.tensor([-30.0, -20.0, -40.0], dtype=torch.float64),
+                torch.tensor([25.0, 30.0, 35.0], dtype=torch.float64))
+    loc = Localization("liver", "3d", ("v3", "v1"), PAPER, None, box.center, box, box.project(camera))
+    figures = []
+    real = viz._png
+    monkeypatch.setattr(viz, "_png", lambda fig, size: figures.append(fig) or real(fig, size))
+    mask = torch.zeros(96, 96, dtype=torch.bool)
+    mask[30:50, 40:60] = True
+    assert _png_size(viz.localization_png(loc, View(torch.zeros(96, 96), camera, view_id="v3"), scores=mask,
+                                          max_size=256))[:2] == (256, 256)
+    ax = figures[-1].axes[0]
+    assert ax.get_title().startswith("liver: 3D from 2 view(s)")
+    marker = ax.lines[-1]
+    np.testing.assert_allclose(marker.get_xydata()[0], _project_by_hand(camera, box.center[None].numpy())[0])
+    assert len(ax.lines) == 12 + 1 and len(ax.patches) == 1 and len(ax.images) == 2  # box, centroid, rect
+    assert [t.get_text() for t in ax.get_legend().get_texts()][-1] == "centroid"
+    nothing = Localization("liver", "2d", ("v3",), PAPER, None, None, None, Rect.empty(), reason="no views")
+    viz.localization_png(nothing, View(None, camera))
+    ax = figures[-1].axes[0]
+    assert ax.get_title().startswith("liver: not found (no views)") and not ax.lines and not ax.patches
+
+
+def test_scene_html_embeds_the_frusta_box_and_points():
+    import base64
+    import html
+    import re
+    from io import BytesIO
+
+    import trimesh
+    cameras = [MOBILE_CARM.binned(32).replace(alpha=a).camera() for a in (0.0, 90.0)]
+    box = Box3D(torch.tensor([-10.0, -20.0, -30.0]), torch.tensor([10.0, 20.0, 30.0]))
+    points = torch.randn(40, 3, generator=torch.Generator().manual_seed(3))
+    page = viz.scene_html(cameras, box, points=points, frustum_depth=600.0, height=320)
+    assert page.startswith("<div><iframe srcdoc=") and 'height="320px"' in page
+    document = html.unescape(re.search(r'srcdoc="([^"]*)"', page).group(1))
+    glb = base64.b64decode(max(re.findall(r"[A-Za-z0-9+/=]{1000,}", document), key=len))
+    scene = trimesh.load(BytesIO(glb), file_type="glb")
+    assert set(scene.geometry) == {"camera 0", "camera 1", "box", "points"}
+    nodes = [node for node in scene.graph.to_flattened().values() if node["geometry"] is not None]
+    assert len(nodes) == 4 and all(np.allclose(node["transform"], np.eye(4)) for node in nodes)  # world mm
+    assert len(scene.geometry["points"].vertices) == 40 and len(scene.geometry["box"].vertices) == 24
+    for i, camera in enumerate(cameras):
+        vertices = scene.geometry[f"camera {i}"].vertices  # float32 world mm
+        # The far ends of the frustum: the image corners, at camera depth 600 mm.
+        depth = (vertices - camera.center.numpy()) @ camera.principal_axis.numpy()
+        far = vertices[np.abs(depth - 600.0) < 1e-3]
+        assert np.allclose(vertices[np.abs(depth - 600.0) >= 1e-3], camera.center.numpy(), atol=1e-3)
+        uv = _project_by_hand(camera, far)
+        h, w = camera.image_size
+        assert {tuple(c) for c in np.round(uv).astype(int)} == {(0, 0), (w, 0), (w, h), (0, h)}
+    with pytest.raises(TypeError, match="mesh"):
+        viz.scene_html(cameras, mesh="not a mesh")

@@ -224,7 +224,14 @@ def _image(dataset: Any, frame: int, frames: int, image_size: tuple[int, int], d
     except (AttributeError, ValueError, TypeError, RuntimeError, NotImplementedError) as error:
         raise ValueError(f"{where}: PixelData (7FE0,0010): cannot decode ({type(error).__name__}: "
                          f"{error})") from error
-    image = torch.from_numpy(np.array(pixels[frame] if frames > 1 else pixels, dtype=np.float64)).to(dtype)
+    values = np.array(pixels[frame] if frames > 1 else pixels, dtype=np.float64)
+    if not dtype.is_floating_point and values.size:
+        # A cast to a narrower integer type wraps silently (40000 -> -25536 in int16): refuse it instead.
+        info = torch.iinfo(dtype)
+        if values.min() < info.min or values.max() > info.max:
+            raise ValueError(f"dtype: {dtype} cannot hold the pixel values of {where} (range "
+                             f"{values.min():g}..{values.max():g}); use a float dtype or a wider integer one")
+    image = torch.from_numpy(values).to(dtype)
     if tuple(image.shape) != image_size:
         raise ValueError(f"{where}: PixelData (7FE0,0010): a frame of shape {tuple(image.shape)} does not "
                          f"match Rows x Columns {image_size}")

@@ -378,3 +378,15 @@ def test_standard_attribute_errors_name_file_and_tag(tmp_path):
     (tmp_path / "junk.dcm").write_bytes(b"\x00" * 10)
     with pytest.raises(ValueError, match=r"junk\.dcm: not a readable DICOM file"):
         io.view_from_dicom(tmp_path / "junk.dcm")
+
+
+def test_an_integer_dtype_too_narrow_for_the_pixels_is_refused(tmp_path):
+    pytest.importorskip("pydicom")
+    camera = _loopx_camera().resized((60, 62))
+    image = np.full((60, 62), 40000, dtype=np.uint16)  # 16-bit raw, as the device stores it
+    path = io.write_loopx_dicom(tmp_path / "hot.dcm", camera, image,
+                                pixel_spacing=(0.3 * 1365 / 60, 0.3 * 1385 / 62))
+    with pytest.raises(ValueError, match=r"dtype: torch.int8 cannot hold the pixel values .* 40000"):
+        io.view_from_dicom(path, dtype=torch.int8)
+    assert int(io.view_from_dicom(path, dtype=torch.int32).image.max()) == 40000
+    assert float(io.view_from_dicom(path).image.max()) == 40000.0

@@ -252,3 +252,18 @@ def test_the_archive_names_its_owner(tmp_path):
         assert sorted(archive.namelist()) == ["fluorotwin_owner.npy", "image_0.npy", "image_1.npy"]
     with np.load(tmp_path / "a.json.npz") as archive:
         assert str(archive["fluorotwin_owner"]) == path.name
+
+
+def test_bad_session_settings_fail_at_load_not_at_the_first_localization(tmp_path):
+    from fluorotwin.twin import DigitalTwin
+
+    def segmenter(view, prompts):
+        return torch.zeros(len(prompts), 8, 8)
+
+    twin = DigitalTwin(segmenter)
+    path = io.save_session(twin, tmp_path / "session.json")
+    document = json.loads(path.read_text())
+    document["data"]["max_views"] = 0
+    path.write_text(json.dumps(document))
+    with pytest.raises(io.DocumentError, match=r"session\.json.*max_views: expected an integer >= 1, got 0"):
+        io.load_session(path, segmenter)

@@ -1,6 +1,4 @@
-"""The evaluation's scores against plain references and `fluorotwin.metrics`; determinism and executors."""
-
-from concurrent.futures import ThreadPoolExecutor
+"""`evaluate_primary` and the single-image scores against plain references and `fluorotwin.metrics`."""
 
 import numpy as np
 import pytest
@@ -8,32 +6,18 @@ import torch
 
 from fluorotwin import metrics
 from fluorotwin.backproject import backproject
-from fluorotwin.estimators import PAPER, FusionConfig, postprocess
-from fluorotwin.evaluate import build_scene, draw_subsets, evaluate_primary, paper_protocol
+from fluorotwin.boxes import Box3D
+from fluorotwin.estimators import PAPER, Estimate, FusionConfig, postprocess
+from fluorotwin.evaluate import evaluate_primary, single_image_stats
+from fluorotwin.evaluate.scoring import _scores, _truth
+from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import Reconstruction
-from fluorotwin.segment import OracleSegmenter
-from tests.segment.spheres import GridSpheres, make_views
+from tests.evaluate.conftest import CONFIGS, PROMPTS
 
-PROMPTS = ["liver", "lower lumbar vertebrae", "L4"]
-CONFIGS = (PAPER, FusionConfig("mean", rule="mean"), FusionConfig("vote1", rule="vote", quorum=1.0),
-           FusionConfig("cons", weight="consensus", gamma=2.0, trim=0.1))
 ALL_CONFIGS = (*CONFIGS, FusionConfig("largest", component="largest", weight="score"),
                FusionConfig("consistent", rule="vote", quorum=0.6, component="consistent", trim=0.05),
                FusionConfig("pairwise", rule="mean", centroid="pairwise", box="window"))
 
-
-@pytest.fixture(scope="module")
-def setup():
-    phantom = GridSpheres(spacing=6.0, extent=240.0)
-    views = make_views(8, 48)
-    oracle = OracleSegmenter(phantom, severity=0.8, seed=2, output_size=(32, 32))
-    scene = build_scene(phantom, views, PROMPTS, oracle)
-    return phantom, views, oracle, scene
-
-
-@pytest.fixture(scope="module")
-def truths(setup):
-    return [setup[0].mask(p) for p in PROMPTS]
 
 
 def bilinear_border(image, u, v):
@@ -75,21 +59,6 @@ def reference_mask(scene, subset, p, rule, quorum=0.5):
     elif rule == "vote":
         keep &= k >= quorum * m
     return torch.from_numpy(keep.reshape(grid.shape))
-
-
-def test_draw_subsets_counts_uniqueness_and_determinism():
-    subsets = draw_subsets(12, total=200, n_range=(2, 5), seed=3)
-    flat = [s for per in subsets for s in per]
-    assert len(flat) == 200
-    assert all(s[0] == i for i, per in enumerate(subsets) for s in per)
-    assert all(len(set(s)) == len(s) for s in flat)
-    for per in subsets:
-        assert len({frozenset(s) for s in per}) == len(per)
-    sizes = np.bincount([len(s) for s in flat])
-    assert sizes[2:6].min() >= 48 and sizes[2:6].max() <= 52
-    assert draw_subsets(12, total=200, seed=3) == subsets
-    with pytest.raises(ValueError, match="n_range"):
-        draw_subsets(3, n_range=(2, 5))
 
 
 REFERENCE_SUBSETS = [(1, 4, 6), (1, 0, 2, 5, 7)]
@@ -191,55 +160,6 @@ def test_evaluated_prompts_are_those_with_enough_truth_in_the_primary_view(setup
     assert np.isnan(out["metrics"][:, skipped]).all() and not out["empty"][:, skipped].any()
 
 
-def test_protocol_deterministic_whatever_the_executor(setup):
-    phantom, views, _, _ = setup
-    kwargs = dict(views=[views], total_subsets=40, configs=CONFIGS, severity=0.8, logits_size=32, seed=5,
-                  progress=False, min_dice=0.0)
-    progress = []
-    with ThreadPoolExecutor(1) as pool:
-        one = paper_protocol([phantom], PROMPTS, executor=pool,
-                             **{**kwargs, "progress": lambda d, t: progress.append((d, t))})
-    two = paper_protocol([phantom], PROMPTS, max_workers=2, **kwargs)
-    assert one.n_subsets == two.n_subsets == 40
-    np.testing.assert_array_equal(one.metrics, two.metrics)
-    table = two.table("paper")
-    assert set(table) <= set(PROMPTS) and table
-    row = table["liver"]
-    c = 0
-    vals = two.metrics[:, 0, c, 0]
-    assert row["centroid_error"][0] == pytest.approx(np.nanmean(vals))
-    assert row["n"] == int(np.isfinite(vals).sum())
-    summary = two.summary("cons", common=["paper", "cons"])
-    assert summary["prompts"] == len(table)
-    single = two.single_image()
-    assert 0 < single["liver"][0] < 1
-    tasks = progress[-1][1]
-    assert progress == [(d, tasks) for d in range(1, tasks + 1)] and tasks == len(views)
-
-
-def test_protocol_on_a_local_dask_cluster(setup):
-    distributed = pytest.importorskip("dask.distributed")
-    phantom, views, _, _ = setup
-    kwargs = dict(views=[views], total_subsets=16, configs=CONFIGS[:2], severity=0.8, logits_size=32, seed=1,
-                  progress=False, min_dice=0.0)
-    reference = paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(1), **kwargs)
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
-    with cluster, distributed.Client(cluster) as client:
-        result = paper_protocol([phantom], PROMPTS, executor=client.get_executor(), **kwargs)
-    np.testing.assert_array_equal(reference.metrics, result.metrics)
-
-
-def test_protocol_errors(setup):
-    phantom, views, _, _ = setup
-    with pytest.raises(ValueError, match="phantoms"):
-        paper_protocol([], PROMPTS)
-    with pytest.raises(ValueError, match="unique names"):
-        paper_protocol([phantom], PROMPTS, views=[views], configs=(PAPER, PAPER))
-    with pytest.raises(ValueError, match="one sequence of views per phantom"):
-        paper_protocol([phantom], PROMPTS, views=[views, views])
-
-
 def test_no_positive_voxel_gives_empty_results_for_every_config(setup):
     from dataclasses import replace
 
@@ -250,40 +170,102 @@ def test_no_positive_voxel_gives_empty_results_for_every_config(setup):
     assert np.isnan(out["metrics"]).all()
 
 
-def test_own_process_pool_after_numba_ran_its_openmp_threads_here(setup):
-    # GNU OpenMP aborts a worker forked from a process that has used it; the protocol's own pool must then
-    # start its workers clean. Last in the file: from here on this process has OpenMP threads.
-    numba = pytest.importorskip("numba")
-    from fluorotwin import evaluate
-    from fluorotwin.grid import VoxelGrid
-
-    phantom, views, _, _ = setup
-    grid = VoxelGrid.covering([-120.0] * 3, [120.0] * 3, 3.0)  # enough voxels for the parallel kernel
-    backproject([torch.full((2, 48, 48), 5.0)] * 2, [v.camera for v in views[:2]], grid)
-    assert evaluate._numba_threads_started()
-    if numba.threading_layer() != "omp":
-        pytest.skip(f"numba's threading layer here is {numba.threading_layer()!r}, not GNU OpenMP")
-    kwargs = dict(views=[views], total_subsets=8, configs=CONFIGS[:2], severity=0.8, logits_size=32, seed=4,
-                  progress=False, min_dice=0.0)
-    reference = paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(1), **kwargs)
-    result = paper_protocol([phantom], PROMPTS, max_workers=2, **kwargs)
-    np.testing.assert_array_equal(reference.metrics, result.metrics)
-
-
 def test_a_box_without_voxel_centres_has_no_voxel_precision():
     # A 1 mm-thick box lying between voxel centres (3 mm grid, centres at 0, 3, 6, ...): the box-to-box
     # numbers are defined, the voxel-wise precision 0/0 is NaN (as metrics.bbox_precision_recall says).
-    from fluorotwin.estimators import Estimate
-    from fluorotwin.evaluate import _scores, _summed_volume, _Truth
-    from fluorotwin.reconstruction import Box3D
-
-    ijk = np.array([[1, 1, 1], [2, 1, 1]])
-    origin, spacing, shape = np.zeros(3), np.full(3, 3.0), (4, 4, 4)
-    truth = _Truth(np.array([4.5, 3.0, 3.0]), np.array([1.5, 1.5, 1.5]), np.array([7.5, 4.5, 4.5]), 2,
-                   *_summed_volume(ijk))
+    grid = VoxelGrid((4, 4, 4), torch.diag(torch.tensor([3.0, 3.0, 3.0, 1.0], dtype=torch.float64)))
+    mask = torch.zeros(grid.shape, dtype=torch.bool)
+    mask[1:3, 1, 1] = True  # voxel faces: [1.5, 7.5] x [1.5, 4.5] x [1.5, 4.5]
+    truth = _truth(mask, grid)
     thin = Box3D(torch.tensor([4.0, 1.5, 1.5], dtype=torch.float64),
                  torch.tensor([5.0, 4.5, 4.5], dtype=torch.float64))
     est = Estimate(None, torch.tensor([4.5, 3.0, 3.0], dtype=torch.float64), thin)
-    got = _scores(est, truth, origin, spacing, shape, np.array([0.0, 1.0, 0.0]))
+    got = _scores(est, truth, np.zeros(3), np.full(3, 3.0), grid.shape,
+                  torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
     np.testing.assert_allclose(got[[0, 1, 2, 4, 5]], [0.0, 1.0, 1.0 / 6.0, 0.0, 0.0])
     assert np.isnan(got[3])
+
+
+def _random_blob(rng, shape):
+    """A random bool volume: a random sub-box, each voxel in it kept with probability 0.4."""
+    lo = rng.integers(0, np.array(shape) // 2)
+    hi = lo + rng.integers(1, np.array(shape) - lo + 1)
+    mask = np.zeros(shape, dtype=bool)
+    inner = tuple(slice(a, b) for a, b in zip(lo, hi))
+    mask[inner] = rng.random(hi - lo) < 0.4
+    mask[tuple(lo)] = True  # never empty
+    return torch.from_numpy(mask)
+
+
+def test_the_fast_scores_equal_fluorotwin_metrics_bit_for_bit():
+    # The evaluation's one re-implementation (the voxel-wise box count by summed-volume table) and the
+    # rest of `_scores` against `fluorotwin.metrics` on random anisotropic grids, masks and boxes: boxes
+    # of whole voxels (faces on half-voxels), arbitrary boxes reaching past the grid, boxes outside it and
+    # an empty (flat) box. Equality is exact (NaN where metrics gives NaN).
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(12):
+        shape = tuple(int(n) for n in rng.integers(3, 14, 3))
+        spacing = rng.uniform(0.5, 4.0, 3)
+        origin = rng.uniform(-50.0, 50.0, 3)
+        world_from_index = torch.eye(4, dtype=torch.float64)
+        world_from_index[:3, :3] = torch.diag(torch.from_numpy(spacing))
+        world_from_index[:3, 3] = torch.from_numpy(origin)
+        grid = VoxelGrid(shape, world_from_index)
+        mask = _random_blob(rng, shape)
+        truth = _truth(mask, grid)
+        axis = torch.from_numpy(rng.normal(size=3))
+        axis = axis / torch.linalg.norm(axis)
+        extent = np.array(shape) * spacing
+        boxes = []
+        for _ in range(10):
+            a, b = np.sort(rng.integers(-1, np.array(shape) + 1, (2, 3)), 0)
+            boxes.append((origin + (a - 0.5) * spacing, origin + (b + 0.5) * spacing))  # whole voxels
+            lo = origin + rng.uniform(-0.3, 1.0, 3) * extent
+            boxes.append((lo, lo + rng.uniform(0.0, 0.8, 3) * extent))  # anywhere, any size
+        boxes.append((origin - 10 * extent, origin - 9 * extent))  # outside the grid
+        half_side = np.array([1.0, 0.0, 1.0])
+        boxes.append((origin + extent / 2 - half_side, origin + extent / 2 + half_side))  # a zero side
+        for lo, hi in boxes:
+            box = Box3D(torch.from_numpy(lo), torch.from_numpy(np.maximum(lo, hi)))
+            centroid = torch.from_numpy(origin + rng.uniform(0, 1, 3) * extent)
+            got = _scores(Estimate(None, centroid, box), truth, origin, spacing, shape, axis)
+            target = metrics.mask_centroid(mask, grid)
+            expected = [metrics.centroid_error(centroid, target),
+                        *metrics.bbox_precision_recall(box, mask, grid, definition="box"),
+                        *metrics.bbox_precision_recall(box, mask, grid, definition="voxel"),
+                        abs(float((centroid - target) @ axis))]
+            np.testing.assert_array_equal(got, expected)
+            checked += np.isfinite(got).all()
+    assert checked > 100  # most boxes give six defined numbers, so the comparison is not of NaNs
+
+
+def test_single_image_scores_are_dice_and_weighted_centroid_distances(setup):
+    # DICE and the 2D centroid error written out in numpy: the logits' centroid weighted by the sigmoid
+    # of the positive logits, the ground truth's the plain mean of its pixel centres (weights 1).
+    _, views, oracle, scene = setup
+    pixel_mm = [0.5 + 0.1 * v for v in range(len(views))]
+    got = single_image_stats(scene, oracle, views, pixel_mm)
+    assert list(got) == PROMPTS
+    size = tuple(scene.logits.shape[-2:])
+    for p, prompt in enumerate(PROMPTS):
+        dice, err = [], []
+        for v, view in enumerate(views):
+            truth = oracle.ground_truth(view, prompt, size)
+            if not truth.any():
+                continue
+            logits = scene.logits[v, p].astype(np.float64)
+            positive = logits > 0
+            dice.append(2 * (positive & truth).sum() / (positive.sum() + truth.sum()))
+            rows, cols = np.nonzero(truth)
+            c_true = np.array([cols.mean(), rows.mean()]) + 0.5
+            weight = np.where(positive, 1 / (1 + np.exp(-logits)), 0.0)
+            if weight.sum() == 0:
+                err.append(np.nan)
+                continue
+            r, c = np.indices(weight.shape) + 0.5
+            c_pred = np.array([(weight * c).sum(), (weight * r).sum()]) / weight.sum()
+            err.append(np.linalg.norm(c_pred - c_true) * pixel_mm[v])
+        assert len(dice) >= 3
+        np.testing.assert_allclose(got[prompt]["dice"], dice, rtol=1e-12)
+        np.testing.assert_allclose(got[prompt]["centroid_error_2d"], err, rtol=1e-9, atol=1e-9)
