@@ -81,6 +81,8 @@ class Localization:
         infinite (the depth is unknown). None when nothing was found.
     box_confidence : float
         Probability, under `uncertainty`, that the centroid lies inside `bbox` (NaN in 2D mode).
+    current : View or None
+        The view localized in (what a notebook draws the result on).
     """
 
     prompt: str
@@ -96,6 +98,17 @@ class Localization:
     reason: str = ""
     uncertainty: Uncertainty | None = None
     box_confidence: float = math.nan
+    current: View | None = field(default=None, repr=False, compare=False)
+
+    def _repr_png_(self) -> bytes | None:
+        """The result drawn on its current view in a notebook (`fluorotwin.viz.localization_png`)."""
+        if self.current is None:
+            return None
+        try:
+            from .viz import localization_png
+        except ImportError:
+            return None
+        return localization_png(self, self.current)
 
     @property
     def found(self) -> bool:
@@ -222,6 +235,16 @@ class DigitalTwin:
 
     def __repr__(self) -> str:
         return f"DigitalTwin({len(self.history)} views, config={self.config.name!r})"
+
+    def _repr_html_(self) -> str | None:
+        """An interactive 3D scene of the history's cameras in a notebook (`fluorotwin.viz.scene_html`)."""
+        if not self.history:
+            return None
+        try:
+            from .viz import scene_html
+        except ImportError:
+            return None
+        return scene_html([v.camera for v in self.history])
 
     # ------------------------------------------------------------------ history
     def add(self, view: View) -> None:
@@ -395,7 +418,7 @@ class DigitalTwin:
                                     est.bbox.project(views[0].camera),
                                     timings={"segment": t1 - t0, "fuse": t2 - t1, "postprocess": t4 - t3,
                                              "total": (t2 - t0) + (t4 - t3)},
-                                    uncertainty=est.uncertainty, box_confidence=confidence))
+                                    uncertainty=est.uncertainty, box_confidence=confidence, current=views[0]))
         return out
 
     def _fallback(self, prompt: str, view: View, logits: torch.Tensor, t0: float, t1: float,
@@ -417,7 +440,7 @@ class DigitalTwin:
         return Localization(prompt, "2d", (view.view_id,), self.config, None, centroid, None, rect, fb,
                             timings={"segment": t1 - t0, "fuse": 0.0, "postprocess": t2 - t1,
                                      "total": t2 - t0},
-                            reason=reason, uncertainty=_lateral_uncertainty(fb, centroid))
+                            reason=reason, uncertainty=_lateral_uncertainty(fb, centroid), current=view)
 
     # ------------------------------------------------------------------ actions
     def collimation(self, prompt: str, camera: Camera | None = None, *, margin_mm: float = 0.0) -> Rect:

@@ -42,6 +42,14 @@ class View:
     pose: CArmPose | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
 
+    def _repr_png_(self) -> bytes | None:
+        """The view as a picture in a notebook (`fluorotwin.viz.view_png`); None without matplotlib."""
+        try:
+            from .viz import view_png
+        except ImportError:
+            return None
+        return view_png(self)
+
     def __post_init__(self) -> None:
         if not isinstance(self.camera, Camera):
             raise TypeError(f"camera: expected a Camera, got {type(self.camera).__name__}")

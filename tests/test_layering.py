@@ -42,13 +42,28 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+# Notebook picture hooks (`_repr_png_`, `_repr_html_`) of core objects may import the pictures module
+# lazily: it is what a notebook asks them for, and nothing else of the core can reach it.
+PICTURE_HOOKS = ("_repr_png_", "_repr_html_")
+
+
+def _hook_nodes(tree: ast.AST) -> set[int]:
+    return {id(n) for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) and f.name in PICTURE_HOOKS
+            for n in ast.walk(f) if isinstance(n, ast.ImportFrom) and (n.module or "").endswith("viz")}
+
+
 def _imports(path: Path) -> list[str]:
-    """Every fluorotwin module a file imports, at any depth of the file (functions included)."""
+    """Every fluorotwin module a file imports, at any depth of the file (functions included), except the
+    pictures module in notebook hooks (`PICTURE_HOOKS`)."""
     package_parts = _module_name(path).split(".")
     if path.name != "__init__.py":
         package_parts = package_parts[:-1]
     names = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    hooks = _hook_nodes(tree)
+    for node in ast.walk(tree):
+        if id(node) in hooks:
+            continue
         if isinstance(node, ast.Import):
             names += [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -93,13 +108,16 @@ def test_the_core_never_imports_the_command_layer_or_pictures():
 
 def test_the_check_sees_relative_and_lazy_imports():
     assert "fluorotwin.command.actions" in _imports(PACKAGE / "command" / "assistant.py")
-    # DigitalTwin imports the fusion entry point inside a method.
+    # DigitalTwin imports the fusion entry point inside a method; its notebook hook's viz import is exempt.
     assert "fluorotwin.backproject" in _imports(PACKAGE / "twin.py")
+    assert "fluorotwin.viz" not in _imports(PACKAGE / "twin.py")
+    assert "from .viz import scene_html" in (PACKAGE / "twin.py").read_text()
 
 
 def test_import_fluorotwin_is_light():
+    # (multiprocessing is not in the list: `import torch` loads it.)
     heavy = ["fluorotwin.evaluate", "fluorotwin.phantom", "fluorotwin.io", "fluorotwin.metrics",
-             "fluorotwin.viz", "fluorotwin.command", "scipy.ndimage", "multiprocessing", "matplotlib",
+             "fluorotwin.viz", "fluorotwin.command", "scipy.ndimage", "scipy.stats", "matplotlib",
              "numba"]
     code = f"import sys, fluorotwin; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -521,3 +521,17 @@ def test_suggest_view_picks_the_view_that_pins_the_depth(phantom):
     assert float((after.sigmas**2).sum()) < 0.5 * float((before.sigmas**2).sum())
     with pytest.raises(ValueError, match=r"limits\.primary: expected lo <= hi"):
         twin.suggest_view("L4", limits={"primary": (50, 10), "secondary": (0, 0)})
+
+
+def test_views_localizations_and_twins_show_themselves_in_a_notebook(phantom, views):
+    pytest.importorskip("matplotlib")
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    for v in views[:3]:
+        twin.add(v)
+    loc = twin.localize("L4")
+    assert loc.current is views[2]
+    for png in (views[0]._repr_png_(), loc._repr_png_()):
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    html = twin._repr_html_()
+    assert "<iframe" in html and len(html) > 1000
+    assert DigitalTwin(OracleSegmenter(phantom))._repr_html_() is None  # nothing to draw yet
