@@ -495,7 +495,10 @@ def _picture_of(view: View) -> Any:
 
 def _view_caption(view: View) -> str:
     """'view <id> · t = <s> s · alpha <deg>, beta <deg>' (angles of the pose, else of the principal axis)."""
-    parts = [f"view {view.view_id}" if view.view_id is not None else "view"]
+    # Long ids (a DICOM SOP Instance UID) keep their distinctive end.
+    name = str(view.view_id)
+    name = name if len(name) <= 24 else f"…{name[-20:]}"
+    parts = [f"view {name}" if view.view_id is not None else "view"]
     if view.timestamp is not None:
         parts.append(f"t = {view.timestamp:g} s")
     if view.pose is not None:
@@ -536,9 +539,10 @@ def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int 
     Parameters
     ----------
     loc : Localization
-        Drawn: `loc.rect` (dashed; it is in the pixels of the localization's current view, so pass that
-        view), `loc.bbox` projected through `view.camera` (3D mode), and `loc.centroid` projected (a
-        cross). Nothing found: the caption says why (`loc.reason`).
+        Drawn: the collimation rectangle (dashed: `loc.rect` in the localization's current view — the
+        one whose `view_id` is `loc.views[0]` —, in any other view `loc.bbox` projected into it; none for
+        a 2D result in another view), `loc.bbox` projected through `view.camera` (3D mode), and
+        `loc.centroid` projected (a cross). Nothing found: the caption says why (`loc.reason`).
     view : View
         The picture (a geometry-only view gives a black detector).
     scores : (h, w) mask, logits or probabilities, optional
@@ -560,8 +564,11 @@ def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int 
     found = loc.centroid is not None
     caption = (f"{label}: {loc.mode.upper()} from {len(loc.views)} view(s)" if found
                else f"{label}: not found" + (f" ({loc.reason})" if getattr(loc, "reason", "") else ""))
+    # loc.rect is in the current view's pixels; another view's rectangle is the box projected into it.
+    is_current = bool(loc.views) and view.view_id == loc.views[0]
+    rect = loc.rect if is_current else (loc.bbox.project(view.camera) if loc.bbox is not None else None)
     fig = overlay(_picture_of(view), {label: scores} if scores is not None else None, camera=view.camera,
-                  rect={label: loc.rect} if not loc.rect.is_empty else None,
+                  rect={label: rect} if rect is not None and not rect.is_empty else None,
                   box={label: loc.bbox} if loc.bbox is not None else None,
                   title=f"{caption}\n{_view_caption(view)}")
     if found:

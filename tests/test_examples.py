@@ -61,3 +61,23 @@ def test_example_evaluate_your_ct_from_nifti(tmp_path, capsys):
     assert (tmp_path / "ct.nii.gz").exists() and (tmp_path / "labels.nii.gz").exists()
     assert summary["subsets"] > 0 and summary["tables"]["paper"]
     assert "paper" in capsys.readouterr().out
+
+
+def test_the_loopx_notebook_runs(tmp_path, monkeypatch):
+    """examples/loopx_series.ipynb, cell by cell in one namespace, at its SMALL size (no Jupyter needed)."""
+    import json
+
+    pytest.importorskip("IPython")
+    pytest.importorskip("pydicom")
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    notebook = json.loads((ROOT / "examples" / "loopx_series.ipynb").read_text())
+    namespace: dict = {}
+    for i, cell in enumerate(notebook["cells"]):
+        if cell["cell_type"] == "code":
+            exec(compile("".join(cell["source"]), f"loopx_series.ipynb[{i}]", "exec"), namespace)
+    assert namespace["SMALL"] is True
+    views, found, phantom = namespace["views"], namespace["found"], namespace["phantom"]
+    assert len(views) == 3 and all(v.pose is None for v in views)
+    loc = found["lumbar vertebrae"]
+    assert loc.mode == "3d" and len(loc.views) == 3
+    assert float((loc.centroid - phantom.centroid("lumbar vertebrae")).norm()) < 15.0
