@@ -36,7 +36,9 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Conventions: conventions.md
+  - Architecture: architecture.md
   - Method: method.md
+  - Safety: safety.md
   - Benchmarks: benchmarks.md
   - Evaluation: evaluation.md
   - API reference:
