@@ -1,28 +1,36 @@
-"""DRR speed: a 512 x 512 x 133 CT (0.7 x 0.7 x 2.5 mm) rendered at 256^2, 512^2 and 1024^2.
+"""DRR and exact mask projection speed: a 512 x 512 x 133 CT (0.7 x 0.7 x 2.5 mm) rendered at 256^2 and up.
 
-The target (issue 4): a 256^2 DRR at least twice as fast as DiffDRR's renderer, which takes about 2.8 s
-for that CT on the 2-core development machine, i.e. <= 1.4 s, without resampling the volume. DiffDRR is not
-a dependency, so its time is the quoted reference, not measured here.
+Targets (issue 16): a 256^2 DRR of this CT in <= 80 ms on CPU at Joseph's sampler's fidelity, the exact
+`project_mask` in <= 60 ms, both also on CUDA through the same API. Each CPU case runs on both backends
+in one run: "numba" (the fused kernels, extra ``fast``) and "torch" (the batched ``grid_sample``
+implementation, the one before issue 16), so the ratio of the two compares like with like on the same
+machine and load. DiffDRR is not installed here, so no ratio against it is measured (the earlier
+quoted 2.8 s was never measured in this script).
 
 Usage::
 
-    python benchmarks/bench_drr.py                 # full sizes, CPU (and CUDA when available)
-    python benchmarks/bench_drr.py --smoke         # tiny sizes, seconds (CI)
-    python benchmarks/bench_drr.py --json out.json --device cpu --threads 2
+    python benchmarks/bench_drr.py                      # 256^2 and 512^2, CPU (and CUDA when available)
+    python benchmarks/bench_drr.py --smoke              # tiny sizes, seconds (CI)
+    python benchmarks/bench_drr.py --json out.json --device cpu --threads 2 --sizes 256
+    python benchmarks/bench_drr.py --march              # also the 3D ray marcher (slow: ~10 s a call)
 
 Timing: torch.utils.benchmark.Timer.blocked_autorange (warm-up, CUDA synchronization, median and IQR).
-The CT is seeded smooth random blobs inside an elliptic body, in 1/mm; the camera is the Cios-like
-MOBILE_CARM preset at AP with its 1536^2 detector read out at the image size.
+The first call of each numba kernel in the process (compilation, or loading numba's cache) is reported
+apart. The CT is seeded smooth random blobs inside an elliptic body, in 1/mm; the camera is the
+Cios-like MOBILE_CARM preset at AP with its 1536^2 detector read out at the image size; the mask is
+the CT's "bone" (mu > 0.04 /mm).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -34,8 +42,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fluorotwin.geometry.carm import MOBILE_CARM
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.phantom.render import drr, project_mask
-
-DIFFDRR_256_S = 2.8  # DiffDRR's renderer, 256^2 of this CT on the development machine (issue 4)
 
 
 def synthetic_ct(shape: tuple[int, int, int], spacing: tuple[float, float, float], seed: int = 0):
@@ -70,14 +76,22 @@ def commit() -> str:
         return "unknown"
 
 
+def timed(fn, min_run: float) -> dict:
+    timer = Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
+    m = timer.blocked_autorange(min_run_time=min_run)
+    return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--smoke", action="store_true", help="tiny sizes for CI (no speed claim)")
     parser.add_argument("--device", action="append",
                         help="cpu and/or cuda (default: cpu, and cuda if present)")
-    parser.add_argument("--sizes", type=int, nargs="+", help="image sizes (default 256 512 1024)")
+    parser.add_argument("--sizes", type=int, nargs="+", help="image sizes (default 256 512)")
     parser.add_argument("--min-run-time", type=float, default=1.0, help="seconds per measurement")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=int,
+                        help="torch CPU threads, also the numba kernels' (default: torch's)")
+    parser.add_argument("--march", action="store_true", help="also time the 3D ray marcher (first size only)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     if args.threads:
@@ -87,33 +101,48 @@ def main(argv: list[str] | None = None) -> int:
     if args.smoke:
         shape, spacing, sizes, min_run = (64, 64, 20), (5.6, 5.6, 16.6), args.sizes or [64], 0.05
     else:
-        shape, spacing, sizes, min_run = (512, 512, 133), (0.7, 0.7, 2.5), args.sizes or [256, 512, 1024], \
+        shape, spacing, sizes, min_run = (512, 512, 133), (0.7, 0.7, 2.5), args.sizes or [256, 512], \
             args.min_run_time
     devices = args.device or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
+    has_numba = importlib.util.find_spec("numba") is not None
     torch.manual_seed(0)
     mu, grid = synthetic_ct(shape, spacing)
     mask = mu > 0.04
-    rows = []
+    rows, first_calls = [], {}
     for device in devices:
-        vol = mu.to(device)
-        vmask = mask.to(device)
+        vol, vmask = mu.to(device), mask.to(device)
+        backends = (["numba"] if has_numba and device == "cpu" else []) + ["torch"]
         for size in sizes:
             camera = MOBILE_CARM.replace(pixels=(size, size)).camera()
-            cases = [("slices", lambda v=vol, c=camera, d=device: drr(v, grid, c, device=d))]
-            if size == sizes[0]:
-                # The 3D ray marcher at half the smallest voxel, for the ratio (slow: only the first size).
-                cases.append(("march",
-                              lambda v=vol, c=camera, d=device: drr(v, grid, c, method="march", device=d)))
-                cases.append(("project_mask",
-                              lambda m=vmask, c=camera, d=device: project_mask(m, grid, c, device=d)))
-            for name, fn in cases:
-                fn()  # warm-up (CUDA context, allocator)
-                timer = Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
-                m = timer.blocked_autorange(min_run_time=min_run)
-                row = {"device": device, "method": name, "image": size, "median_s": m.median, "iqr_s": m.iqr,
-                       "runs": len(m.times)}
+            cases = []
+            for backend in backends:
+                cases.append(("drr", backend, lambda v=vol, c=camera, d=device, b=backend:
+                              drr(v, grid, c, device=d, backend=b)))
+                cases.append(("project_mask", backend, lambda m=vmask, c=camera, d=device, b=backend:
+                              project_mask(m, grid, c, device=d, backend=b)))
+            if args.march and size == sizes[0]:
+                cases.append(("drr_march", "torch", lambda v=vol, c=camera, d=device:
+                              drr(v, grid, c, method="march", device=d)))
+            for name, backend, fn in cases:
+                start = time.perf_counter()
+                fn()  # warm-up (CUDA context, allocator; numba compilation or cache load)
+                if backend == "numba" and name not in first_calls:
+                    first_calls[name] = time.perf_counter() - start
+                row = {"device": device, "case": name, "backend": backend, "image": size,
+                       **timed(fn, min_run)}
                 rows.append(row)
-                print(f"{device:5s} {name:13s} {size:5d}^2  median {m.median:8.4f} s  IQR {m.iqr:.4f} s")
+                print(f"{device:5s} {name:13s} {backend:6s} {size:5d}^2  "
+                      f"median {row['median_s'] * 1e3:9.1f} ms  IQR {row['iqr_s'] * 1e3:7.1f} ms")
+    for row in rows:
+        if row["backend"] == "numba":
+            ref = [r for r in rows if r["backend"] == "torch" and r["case"] == row["case"]
+                   and r["image"] == row["image"] and r["device"] == row["device"]]
+            if ref:
+                row["torch_over_numba"] = ref[0]["median_s"] / row["median_s"]
+                print(f"{row['case']:13s} {row['image']:5d}^2: numba {row['torch_over_numba']:.1f}x faster "
+                      "than torch on CPU")
+    for name, seconds in first_calls.items():
+        print(f"first numba call of {name} (compile or cache load): {seconds:.2f} s")
     result = {
         "benchmark": "drr",
         "commit": commit(),
@@ -123,16 +152,15 @@ def main(argv: list[str] | None = None) -> int:
         "load_average": [load_before, os.getloadavg()[0]],
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "torch": torch.__version__,
+        "numba": importlib.import_module("numba").__version__ if has_numba else None,
         "dtype": "float32",
         "ct_shape": list(shape),
         "ct_spacing_mm": list(spacing),
+        "images": sizes,
         "smoke": args.smoke,
-        "diffdrr_256_reference_s": DIFFDRR_256_S,
+        "numba_first_call_s": first_calls,
         "results": rows,
     }
-    first = [r for r in rows if r["method"] == "slices" and r["image"] == 256 and r["device"] == "cpu"]
-    if first and not args.smoke:
-        print(f"256^2 on CPU: {DIFFDRR_256_S / first[0]['median_s']:.1f}x faster than DiffDRR's quoted 2.8 s")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

@@ -36,21 +36,25 @@ import torch
 import fluorotwin as ft
 from fluorotwin.estimators import BEST, CONFIGS, config_from
 from fluorotwin.evaluate.tables import PAPER_TABLE1
-from fluorotwin.geometry.carm import LOOP_X
+from fluorotwin.geometry.carm import LOOP_X, MOBILE_CARM
 from fluorotwin.metrics import bbox_precision_recall, mask_centroid, restrict_to_view
 from fluorotwin.segment.oracle import OracleSegmenter, calibrate
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 
 
-def _session(seed: int, n_views: int, spacing: float, logits: int):
+def _session(seed, n_views, spacing, logits, preset="loopx", exact=False, strip_poses=False):
     phantom = ft.phantom.torso(seed=seed, spacing_mm=spacing)
-    views = ft.phantom.random_views(
-        phantom, n_views, preset=LOOP_X, seed=seed, downsample=10, repeat_fraction=0.0
-    )
+    device = LOOP_X if preset == "loopx" else MOBILE_CARM
+    views = ft.phantom.random_views(phantom, n_views, preset=device, seed=seed,
+                                    downsample=10 if preset == "loopx" else 8, repeat_fraction=0.0)
+    if strip_poses:  # cameras only, as from DICOM, DeepDRR, DiffDRR or OpenCV
+        views = [ft.View(v.image, v.camera, v.timestamp, v.view_id) for v in views]
     size = (logits, logits)
     prompts = [p for p in PAPER_TABLE1 if bool(phantom.mask(p).any())]
     base = OracleSegmenter(phantom, 0.0, seed, output_size=size, ground_truth="sampled")
+    if exact:
+        return phantom, views, base, prompts
     targets = {p: PAPER_TABLE1[p][0] for p in prompts}
     cal = calibrate(
         phantom, prompts, views, targets, seed=seed, output_size=size, iterations=8, oracle=base, max_views=12
@@ -126,7 +130,8 @@ def _score(loc, truth_mask, truth_centre, grid):
 
 def run_seed(seed, args, configs):
     t0 = time.perf_counter()
-    phantom, views, oracle, prompts = _session(seed, args.views, args.spacing, args.logits)
+    phantom, views, oracle, prompts = _session(seed, args.views, args.spacing, args.logits, args.preset,
+                                               args.exact, args.strip_poses)
     visible = np.array([[bool(oracle.ground_truth(v, p).sum() >= 20) for p in prompts] for v in views])
     rng = np.random.default_rng(1000 + seed)
     subsets = _draw_subsets(views, visible, rng, args.subsets)
@@ -246,6 +251,8 @@ def summarize(records, configs):
                 ]
         rows[config.name] = {
             "evaluations": len(rs),
+            "median_error": float(np.nanmedian([r["error"] for r in rs])),
+            "pooled_recall": float(np.mean([r["recall"] for r in rs])),
             "prompts": len(per_prompt),
             "centroid_error": float(np.nanmean(arr[:, 0])),
             "precision": float(np.nanmean(arr[:, 1])),
@@ -267,6 +274,10 @@ def main(argv=None):
     parser.add_argument("--logits", type=int, default=128)
     parser.add_argument("--configs", nargs="+", default=["paper", "best"])
     parser.add_argument("--output", default="benchmarks/bench_twin.json")
+    parser.add_argument("--preset", choices=("loopx", "mobile"), default="loopx",
+                        help="device of the session: Loop-X (SID 747 mm) or a mobile C-arm (SID 530 mm)")
+    parser.add_argument("--exact", action="store_true", help="exact masks (oracle severity 0)")
+    parser.add_argument("--strip-poses", action="store_true", help="give the twin cameras only, no poses")
     parser.add_argument("--smoke", action="store_true")
     args = parser.parse_args(argv)
     if args.smoke:
@@ -303,7 +314,8 @@ def main(argv=None):
             print(
                 f"{name:>10}: centroid {row['centroid_error']:6.1f} mm  precision {row['precision']:.3f}  "
                 f"recall {row['recall']:.3f}  (pooled {row['pooled_error']:.1f} mm, "
-                f"{row['evaluations']} evals)"
+                f"{row['evaluations']} evals; median {row['median_error']:.1f} mm, pooled recall "
+                f"{row['pooled_recall']:.2f})"
                 f"  modes {row['modes']}"
             )
             for n, cov in row["coverage"].items():

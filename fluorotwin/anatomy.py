@@ -1,9 +1,12 @@
 """Anatomy vocabulary: TotalSegmentator structure names and the prompts that name them.
 
 A *structure* is one TotalSegmentator v2 class name (``vertebrae_L3``, ``femur_left``,
-``lung_upper_lobe_right``, ...). A *prompt* is free text naming one structure or a group of them
-("lower lumbar vertebrae", "the left thigh bone", "L4", "rib 5", "kidneys"). `resolve` turns a prompt
-into the frozenset of structure names it denotes.
+``lung_upper_lobe_right``, ...): the 117 classes of its ``total`` task (`STRUCTURES`) and the classes of
+its other CT tasks a surgeon would prompt (`TOTALSEGMENTATOR_V2_TASKS`: appendicular bones, tissue types,
+vertebral bodies, heart chambers, head glands and cavities, head and neck bones and vessels, lung and
+liver vessels, ...); `KNOWN_STRUCTURES` is their union. A *prompt* is free text naming one structure
+or a group of them ("lower lumbar vertebrae", "the left thigh bone", "L4", "rib 5", "kidneys").
+`resolve` turns a prompt into the frozenset of structure names it denotes.
 
 Matching
 --------
@@ -15,6 +18,10 @@ plurals become singular ("vertebrae" -> "vertebra", "ribs" -> "rib"); a few word
 words ("femur left" = "left femur") when that bag names one set only. Failing that, a prompt joined by
 "and" resolves to the union of its parts, and a level range ("L3-L5", "T1 to T6") to its levels.
 An unsided name of a paired structure means both sides ("femur" = "femurs" = both femurs).
+
+Structures outside the vocabulary (a label map's own names, e.g. a phantom's): ``resolve(prompt,
+structures=names)`` also takes each of ``names`` as a prompt for itself, exactly or normalized
+("Lung vessels" = ``lung_vessels``), so a name that a label table brings can always be prompted.
 
 Group decisions (the paper's tables do not define them)
 -------------------------------------------------------
@@ -41,9 +48,11 @@ import re
 from collections.abc import Iterable, Mapping
 
 __all__ = [
+    "KNOWN_STRUCTURES",
     "LATERAL_PAIRS",
     "STRUCTURES",
     "TOTALSEGMENTATOR_V2_LABELS",
+    "TOTALSEGMENTATOR_V2_TASKS",
     "UnknownPromptError",
     "Vocabulary",
     "canonical",
@@ -98,7 +107,44 @@ TOTALSEGMENTATOR_V2_LABELS: Mapping[int, str] = _totalsegmentator_v2()
 """Label id -> structure name of TotalSegmentator v2's multi-label "total" output (ids 1..117)."""
 
 STRUCTURES: frozenset[str] = frozenset(TOTALSEGMENTATOR_V2_LABELS.values())
-"""Every structure name the vocabulary knows: the 117 TotalSegmentator v2 "total" classes."""
+"""The 117 TotalSegmentator v2 "total" classes (the names of `TOTALSEGMENTATOR_V2_LABELS`)."""
+
+
+def _paired(*bases: str) -> list[str]:
+    return [f"{base}_{side}" for base in bases for side in ("left", "right")]
+
+
+TOTALSEGMENTATOR_V2_TASKS: Mapping[str, tuple[str, ...]] = {
+    # Class names of TotalSegmentator v2's other CT tasks, in its label order (ids 1, 2, ... for most;
+    # source: totalsegmentator/map_to_binary.py, github.com/wasserth/TotalSegmentator). Only names are
+    # used here: ids of a label file come from its own table.
+    "appendicular_bones": ("patella", "tibia", "fibula", "tarsal", "metatarsal", "phalanges_feet", "ulna",
+                           "radius", "carpal", "metacarpal", "phalanges_hand"),
+    "tissue_types": ("subcutaneous_fat", "torso_fat", "skeletal_muscle"),
+    "tissue_4_types": ("subcutaneous_fat", "torso_fat", "skeletal_muscle", "intermuscular_fat"),
+    "vertebrae_body": ("vertebrae_body", "intervertebral_discs"),
+    "heartchambers_highres": ("heart_myocardium", "heart_atrium_left", "heart_ventricle_left",
+                              "heart_atrium_right", "heart_ventricle_right", "aorta", "pulmonary_artery"),
+    "head_glands_cavities": (*_paired("eye", "eye_lens", "optic_nerve", "parotid_gland",
+                                      "submandibular_gland"),
+                             "nasopharynx", "oropharynx", "hypopharynx",
+                             *_paired("nasal_cavity", "auditory_canal"), "soft_palate", "hard_palate"),
+    "headneck_bones_vessels": ("larynx_air", "thyroid_cartilage", "hyoid", "cricoid_cartilage",
+                               *_paired("zygomatic_arch", "styloid_process", "internal_carotid_artery",
+                                        "internal_jugular_vein")),
+    "lung_vessels": ("lung_vessels", "lung_trachea_bronchia"),
+    "liver_vessels": ("liver_vessels", "liver_tumor"),
+    "liver_segments": tuple(f"liver_segment_{n}" for n in range(1, 9)),
+    "pleural_pericard_effusion": ("pleural_effusion", "pericardial_effusion"),
+    "coronary_arteries": ("coronary_arteries",),
+    "hip_implant": ("hip_implant",),
+    "kidney_cysts": ("kidney_cyst_left", "kidney_cyst_right"),
+    "breasts": ("breast",),
+}
+"""TotalSegmentator v2 task -> its class names (left/right order within a pair may differ from the tool's)."""
+
+KNOWN_STRUCTURES: frozenset[str] = STRUCTURES.union(*TOTALSEGMENTATOR_V2_TASKS.values())
+"""Every structure name the vocabulary knows: `STRUCTURES` and the classes of `TOTALSEGMENTATOR_V2_TASKS`."""
 
 LATERAL_PAIRS: Mapping[str, str] = {
     name: name[: -len(side)] + other
@@ -110,7 +156,8 @@ LATERAL_PAIRS: Mapping[str, str] = {
     for side, other in (("left", "right"), ("right", "left"))
     for n in range(1, 13)
 }
-"""Structure name -> its mirror image across the midsagittal plane (``femur_left`` <-> ``femur_right``)."""
+"""Structure name -> its mirror image across the midsagittal plane (``femur_left`` <-> ``femur_right``),
+for the paired classes of the ``total`` task."""
 
 # ----------------------------------------------------------------------------------------- normalizing
 _ORDINALS = {
@@ -127,6 +174,9 @@ _PLURALS = {
     "glutes": "glute", "cartilages": "cartilage", "veins": "vein", "glands": "gland", "bowels": "bowel",
     "intestines": "intestine", "autochthons": "autochthon", "cysts": "cyst", "sides": "side",
     "iliopsoases": "iliopsoas", "psoases": "psoas", "thighs": "thigh", "blades": "blade",
+    "lens": "lens", "lenses": "lens", "arches": "arch", "cavities": "cavity", "atria": "atrium",
+    "tibiae": "tibia", "fibulae": "fibula", "ulnae": "ulna", "radii": "radius", "patellae": "patella",
+    "phalanx": "phalange", "processes": "process", "disks": "disc", "discs": "disc",
 }
 # Words ending in "s" that are singular already: the generic "strip a final s" rule must not touch them.
 _SINGULAR_ENDINGS = ("us", "is", "ss", "as", "os")
@@ -134,7 +184,8 @@ _WORD_SYNONYMS = {
     "clavicula": "clavicle", "collarbone": "clavicle", "thighbone": "femur", "femoral": "femur",
     "breastbone": "sternum", "oesophagus": "esophagus", "windpipe": "trachea", "glute": "gluteal",
     "backbone": "spine", "lt": "left", "rt": "right", "sinister": "left",
-    "dexter": "right", "lumbal": "lumbar", "dorsal": "thoracic",
+    "dexter": "right", "lumbal": "lumbar", "dorsal": "thoracic", "disk": "disc", "tumour": "tumor",
+    "kneecap": "patella",
 }
 _NOISE = frozenset({
     "the", "a", "an", "of", "bone", "muscle", "all", "both", "whole", "entire", "patient", "s", "my",
@@ -307,6 +358,48 @@ def _builtin_groups() -> tuple[dict[str, frozenset[str]], dict[str, str]]:
     for name, (phrase, *alias) in singles.items():
         add(phrase, [name], *alias)
     add("bowel", ["small_bowel", "duodenum", "colon"], "intestine", "gut")
+
+    # The other tasks' classes (TOTALSEGMENTATOR_V2_TASKS): paired ones get left, right and both prompts;
+    # every class is also its own prompt (Vocabulary.__init__). Groups a surgeon names as a whole:
+    head_pairs = {
+        "eye": ("eyeball",), "eye_lens": ("lens",), "optic_nerve": (), "parotid_gland": ("parotid",),
+        "submandibular_gland": (), "nasal_cavity": (), "auditory_canal": ("ear canal",),
+        "zygomatic_arch": (), "styloid_process": (), "internal_carotid_artery": (),
+        "internal_jugular_vein": ("jugular vein", "jugular"),
+    }
+    for base, synonyms in head_pairs.items():
+        words = base.replace("_", " ")
+        add(words, [f"{base}_left", f"{base}_right"], *synonyms)
+        for side in ("left", "right"):
+            add(f"{side} {words}", [f"{base}_{side}"], *(f"{side} {s}" for s in synonyms))
+    for side in ("left", "right"):
+        add(f"{side} atrium", [f"heart_atrium_{side}"], f"{side} heart atrium")
+        add(f"{side} ventricle", [f"heart_ventricle_{side}"], f"{side} heart ventricle")
+    add("heart chambers", ["heart_atrium_left", "heart_atrium_right", "heart_ventricle_left",
+                           "heart_ventricle_right"], "cardiac chambers")
+    add("myocardium", ["heart_myocardium"], "heart muscle", "heart myocardium")
+    add("pulmonary artery", ["pulmonary_artery"], "pulmonary trunk")
+    add("forearm", ["radius", "ulna"], "forearm bones")
+    add("lower leg", ["tibia", "fibula"], "lower leg bones", "shank", "crus")
+    add("patella", ["patella"], "kneecap")
+    add("carpal", ["carpal"], "carpus", "carpal bones", "wrist")
+    add("tarsal", ["tarsal"], "tarsus", "tarsal bones")
+    add("hand phalanges", ["phalanges_hand"], "fingers", "finger", "phalanges hand")
+    add("foot phalanges", ["phalanges_feet"], "toes", "toe", "phalanges feet")
+    add("hand", ["carpal", "metacarpal", "phalanges_hand"], "hand bones")
+    add("foot", ["tarsal", "metatarsal", "phalanges_feet"], "feet", "foot bones")
+    add("intervertebral discs", ["intervertebral_discs"], "intervertebral disc", "disc", "spinal discs")
+    add("vertebral bodies", ["vertebrae_body"], "vertebral body", "vertebrae body")
+    add("subcutaneous fat", ["subcutaneous_fat"], "subcutaneous tissue")
+    add("skeletal muscle", ["skeletal_muscle"], "skeletal muscles")
+    add("lung vessels", ["lung_vessels"], "pulmonary vessels", "pulmonary vasculature")
+    add("bronchi", ["lung_trachea_bronchia"], "bronchial tree", "bronchus", "lung trachea bronchia")
+    add("liver vessels", ["liver_vessels"], "hepatic vessels")
+    add("liver segments", [f"liver_segment_{n}" for n in range(1, 9)], "couinaud segments")
+    add("larynx", ["larynx_air"], "laryngeal airway", "larynx air")
+    add("hyoid", ["hyoid"], "hyoid bone", "os hyoideum")
+    add("cricoid cartilage", ["cricoid_cartilage"], "cricoid")
+    add("coronary arteries", ["coronary_arteries"], "coronaries", "coronary artery")
     return groups, aliases
 
 
@@ -343,7 +436,7 @@ class Vocabulary:
         self._builtin: frozenset[str] = frozenset(groups)
         self._registered: set[str] = set()
         for phrase, structures in groups.items():
-            unknown = structures - STRUCTURES
+            unknown = structures - KNOWN_STRUCTURES
             if unknown:  # a bug in the tables above, not a user error
                 raise RuntimeError(f"built-in prompt {phrase!r} names unknown structures {sorted(unknown)}")
             self._groups[phrase] = structures
@@ -355,7 +448,7 @@ class Vocabulary:
         by_set: dict[frozenset[str], str] = {}
         for phrase, structures in self._groups.items():
             by_set.setdefault(structures, phrase)
-        for name in sorted(STRUCTURES):
+        for name in sorted(KNOWN_STRUCTURES):
             key = normalize(name.replace("_", " "))
             if key in self._keys:
                 continue
@@ -387,16 +480,19 @@ class Vocabulary:
         return bags
 
     # ------------------------------------------------------------------ lookup
-    def _lookup(self, key: str) -> str | None:
+    def _lookup(self, key: str, own: Mapping[str, str]) -> str | None:
         if key in self._keys:
             return self._keys[key]
-        return self._bags.get(_bag(key))
+        phrase = self._bags.get(_bag(key))
+        return phrase if phrase is not None else own.get(key)
 
-    def _canonical_parts(self, prompt: str) -> list[str]:
+    def _canonical_parts(self, prompt: str, own: Mapping[str, str] | None = None) -> list[str]:
+        """Canonical phrases of a prompt's parts; `own` maps normalized key -> extra structure name."""
+        own = own or {}
         key = normalize(prompt)
         if not key:
             raise UnknownPromptError(prompt, self.suggest(prompt), "no anatomical words in")
-        phrase = self._lookup(key)
+        phrase = self._lookup(key, own)
         if phrase is not None:
             return [phrase]
         words = key.split()
@@ -412,7 +508,7 @@ class Vocabulary:
                     current = []
                 else:
                     current.append(word)
-            found = [self._lookup(p) for p in parts]
+            found = [self._lookup(p, own) for p in parts]
             if parts and all(f is not None for f in found):
                 return [f for f in found if f is not None]
         raise UnknownPromptError(prompt, self.suggest(prompt))
@@ -430,7 +526,7 @@ class Vocabulary:
             return None
         return [f"{letter}{n} vertebra" for n in range(lo, hi + 1)]
 
-    def resolve(self, prompt: str) -> frozenset[str]:
+    def resolve(self, prompt: str, structures: Iterable[str] = ()) -> frozenset[str]:
         """The structures a prompt names.
 
         Parameters
@@ -438,20 +534,39 @@ class Vocabulary:
         prompt : str
             Free text, case- and punctuation-insensitive ("Lower lumbar vertebrae", "the left thigh bone",
             "L4 vertebra bone", "rib 5", "liver and spleen", "L3-L5").
+        structures : iterable of str, optional
+            Structure names that exist where the prompt is asked (a label map's, e.g.
+            ``phantom.structures``), known or not. A prompt equal to one of them gives that name alone;
+            a name outside `KNOWN_STRUCTURES` is also a prompt for itself after normalization
+            ("Lung vessels" for ``lung_vessels``, "carpal and liver") where no vocabulary prompt has its
+            words.
 
         Returns
         -------
         frozenset of str
-            TotalSegmentator v2 structure names (a subset of `STRUCTURES`), never empty.
+            Structure names (of `KNOWN_STRUCTURES` or `structures`), never empty.
 
         Raises
         ------
         UnknownPromptError
             (a ValueError) when nothing matches; its message lists the closest known prompts.
         """
+        if not isinstance(prompt, str):
+            raise TypeError(f"prompt: expected a str, got {type(prompt).__name__}")
+        if isinstance(structures, str) or not isinstance(structures, Iterable):
+            raise TypeError(f"structures: expected an iterable of structure names (not a str), "
+                            f"got {type(structures).__name__}")
+        names = [n for n in structures if isinstance(n, str)]
+        if prompt in names:
+            return frozenset({prompt})
+        own: dict[str, str] = {}
+        for name in names:
+            key = normalize(name.replace("_", " ")) if name not in KNOWN_STRUCTURES else ""
+            if key:
+                own.setdefault(key, name)
         out: frozenset[str] = frozenset()
-        for phrase in self._canonical_parts(prompt):
-            out |= self._groups[phrase]
+        for phrase in self._canonical_parts(prompt, own):
+            out |= self._groups[phrase] if phrase in self._groups else {phrase}
         return out
 
     def canonical(self, prompt: str) -> str:
@@ -491,7 +606,7 @@ class Vocabulary:
             The prompt; matched after normalization like the built-ins. It may not shadow a built-in
             prompt or alias; an earlier registration under the same normalized name needs ``replace=True``.
         structures : iterable of str
-            TotalSegmentator structure names (each in `STRUCTURES`), at least one. A single str is
+            TotalSegmentator structure names (each in `KNOWN_STRUCTURES`), at least one. A single str is
             rejected (it would be read as characters): pass ``[name]``.
         """
         if not isinstance(name, str):
@@ -504,9 +619,9 @@ class Vocabulary:
                 f"structures: expected an iterable of structure names (not a str), got {structures!r}"
             )
         members = list(structures)
-        bad = [s for s in members if not isinstance(s, str) or s not in STRUCTURES]
+        bad = [s for s in members if not isinstance(s, str) or s not in KNOWN_STRUCTURES]
         if bad:
-            hints = {str(b): difflib.get_close_matches(str(b), sorted(STRUCTURES), n=3) for b in bad}
+            hints = {str(b): difflib.get_close_matches(str(b), sorted(KNOWN_STRUCTURES), n=3) for b in bad}
             raise ValueError(f"structures: unknown TotalSegmentator names {bad!r} (closest: {hints})")
         if not members:
             raise ValueError("structures: expected at least one structure name, got none")
@@ -560,9 +675,9 @@ def default_vocabulary() -> Vocabulary:
     return _DEFAULT
 
 
-def resolve(prompt: str) -> frozenset[str]:
+def resolve(prompt: str, structures: Iterable[str] = ()) -> frozenset[str]:
     """`Vocabulary.resolve` on the default vocabulary."""
-    return _DEFAULT.resolve(prompt)
+    return _DEFAULT.resolve(prompt, structures)
 
 
 def canonical(prompt: str) -> str:

@@ -255,3 +255,51 @@ def test_normalize():
     assert anatomy.normalize("The Left Thigh-Bone!") == "left thigh"
     assert anatomy.normalize("L-4 vertebrae") == "l4 vertebra"
     assert anatomy.normalize("Fifth ribs") == "5 rib"
+
+
+def test_known_structures_hold_the_other_tasks_classes():
+    assert anatomy.STRUCTURES < anatomy.KNOWN_STRUCTURES
+    for task, classes in anatomy.TOTALSEGMENTATOR_V2_TASKS.items():
+        assert set(classes) <= anatomy.KNOWN_STRUCTURES, task
+    # Facts of TotalSegmentator v2's class maps (map_to_binary.py).
+    assert anatomy.TOTALSEGMENTATOR_V2_TASKS["appendicular_bones"][8] == "carpal"  # id 9
+    assert anatomy.TOTALSEGMENTATOR_V2_TASKS["tissue_types"] == ("subcutaneous_fat", "torso_fat",
+                                                                 "skeletal_muscle")
+    assert anatomy.TOTALSEGMENTATOR_V2_TASKS["vertebrae_body"] == ("vertebrae_body", "intervertebral_discs")
+
+
+@pytest.mark.parametrize(
+    ("prompt", "expected"),
+    [
+        ("carpal bones", {"carpal"}),
+        ("wrist", {"carpal"}),
+        ("left eye", {"eye_left"}),
+        ("eyes", {"eye_left", "eye_right"}),
+        ("right lenses", {"eye_lens_right"}),
+        ("the left ventricle", {"heart_ventricle_left"}),
+        ("intervertebral disks", {"intervertebral_discs"}),
+        ("vertebral bodies", {"vertebrae_body"}),
+        ("forearm", {"radius", "ulna"}),
+        ("tibia and fibula", {"tibia", "fibula"}),
+        ("fingers", {"phalanges_hand"}),
+        ("liver tumour", {"liver_tumor"}),
+        ("zygomatic arches", {"zygomatic_arch_left", "zygomatic_arch_right"}),
+        ("pulmonary vessels", {"lung_vessels"}),
+        ("liver segment 4", {"liver_segment_4"}),
+    ],
+)
+def test_other_task_prompts(prompt, expected):
+    assert anatomy.resolve(prompt) == expected
+
+
+def test_resolve_with_structures_outside_the_vocabulary():
+    present = ["liver", "My ROI 3", "lesion_2", "vertebrae"]  # "vertebrae": TotalSegmentator MR's one class
+    assert anatomy.resolve("My ROI 3", present) == {"My ROI 3"}  # the exact name
+    assert anatomy.resolve("my roi 3", present) == {"My ROI 3"}  # its normalized words
+    assert anatomy.resolve("Lesion 2 and liver", present) == {"lesion_2", "liver"}
+    assert anatomy.resolve("vertebrae", present) == {"vertebrae"}  # exact wins over the group
+    assert anatomy.resolve("spine", present) == anatomy.resolve("spine")  # the vocabulary comes first
+    with pytest.raises(UnknownPromptError):
+        anatomy.resolve("my roi 3")  # only where the structure exists
+    with pytest.raises(TypeError, match="structures: expected an iterable"):
+        anatomy.resolve("liver", "liver")

@@ -12,7 +12,9 @@ Label maps, in the two layouts TotalSegmentator writes:
   the ``names`` argument (a dict, the string ``"total"`` for TotalSegmentator v2's ``total`` task, or a
   sidecar file path: JSON ``{"1": "spleen", ...}`` (or ``{"spleen": 1, ...}``) or text lines
   ``<id> <name> [anything]`` as in a 3D Slicer colour table, ``#`` comments), else the label table
-  TotalSegmentator stores in the NIfTI header extension (a CaretExtension XML ``LabelTable``);
+  TotalSegmentator stores in the NIfTI header extension (a CaretExtension XML ``LabelTable``), else
+  none: the ids stay unnamed (`Phantom` calls them ``label_<id>``). Any names load, TotalSegmentator's
+  other tasks and a user's own alike (`fluorotwin.phantom.phantom`);
 * a **folder** of one binary NIfTI per structure, ``<structure>.nii.gz`` (or ``.nii``): ids are given
   1, 2, ... in sorted name order, or by ``names`` (id -> structure, selecting those files).
 
@@ -36,6 +38,7 @@ import numpy as np
 import torch
 
 from ..anatomy import TOTALSEGMENTATOR_V2_LABELS
+from .phantom import check_names
 
 #: diag(-1, -1, 1, 1): LPS <-> RAS (its own inverse).
 LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -96,7 +99,8 @@ def load_ct_and_labels(
     ct : (I, J, K) float32 tensor, HU
     labels : (I, J, K) int32 tensor, label ids (0 = background)
     world_from_index : (4, 4) float64 tensor, voxel-centre index -> world LPS mm
-    names : dict[int, str], id -> TotalSegmentator structure name, for the ids present in the table
+    names : dict[int, str], id -> structure name, for the ids present in the table (empty when a
+        multi-label file has no table and `names` is None)
     """
     ct_img, ct_shape, ct_affine = _load(Path(ct_path), "ct_path")
     ct = np.asarray(ct_img.get_fdata(dtype=np.float32)).reshape(ct_shape)
@@ -128,8 +132,10 @@ def load_ct_and_labels(
 def _integer_array(img, shape: tuple[int, int, int], path: Path) -> np.ndarray:
     data = np.asarray(img.dataobj).reshape(shape)
     if data.dtype.kind == "f":
+        if not np.all(np.isfinite(data)):
+            raise ValueError(f"labels_path: expected integer label ids, got NaN or inf in {path}")
         rounded = np.rint(data)
-        if not np.all(np.isfinite(data)) or np.any(np.abs(rounded - data) > 1e-3):
+        if np.any(np.abs(rounded - data) > 1e-3):
             raise ValueError(f"labels_path: expected integer label ids, got fractional values in {path}")
         data = rounded
     elif data.dtype.kind not in "iub":
@@ -166,10 +172,7 @@ def _on_ct_grid(labels, shape, affine, ct_shape, ct_affine, resample: bool, path
 def _name_table(names, img, path: Path) -> dict[int, str]:
     if names is None:
         table = _header_label_table(img)
-        if table is None:
-            raise ValueError(f"names: {path} has no label table in its header; give names as a dict "
-                             "id -> structure, 'total' (TotalSegmentator v2) or a JSON/text sidecar path")
-        return table
+        return {} if table is None else table
     if isinstance(names, str) and names == "total":
         return dict(TOTALSEGMENTATOR_TOTAL)
     if isinstance(names, str | Path):
@@ -181,14 +184,7 @@ def _check_table(names: object) -> dict[int, str]:
     if not isinstance(names, Mapping):
         raise TypeError("names: expected a dict id -> structure name, 'total' or a path, "
                         f"got {type(names).__name__}")
-    table = {}
-    for key, value in names.items():
-        if isinstance(key, bool) or not isinstance(key, int | np.integer) or key <= 0:
-            raise ValueError(f"names: expected positive integer label ids as keys, got {key!r}")
-        if not isinstance(value, str) or not value.strip():
-            raise ValueError(f"names: expected a structure name for id {key}, got {value!r}")
-        table[int(key)] = value.strip()
-    return table
+    return check_names(names)
 
 
 def _read_sidecar(path: Path) -> dict[int, str]:
@@ -229,7 +225,7 @@ def _header_label_table(img) -> dict[int, str] | None:
         # nibabel pads extensions to 16 bytes with NULs.
         root = ET.fromstring(str(content).strip("\x00 \t\r\n"))
         table = {int(label.get("Key")): (label.text or "").strip() for label in root.iter("Label")}
-        return _check_table({k: v for k, v in table.items() if k > 0})
+        return _check_table({k: v for k, v in table.items() if k > 0 and v})
     return None
 
 

@@ -12,11 +12,25 @@ mu_water = 0.0193 / mm (water at ~70 keV effective energy; `fluorotwin.phantom.r
 radiograph, -ln(I / I0)) windowed per image to [0, 1] between their 0.5th and 99.5th percentiles,
 bone bright and air dark (`render.display`, mode "neglog"); ``output="line_integral"`` returns the raw
 optical depth.
+
+Label tables: any table loads. Names outside `fluorotwin.anatomy.KNOWN_STRUCTURES` (a user's own names,
+a task the vocabulary does not cover) are kept as they are, and label ids without a name are called
+``label_<id>``; one warning lists both. Every structure is found by a prompt that names it exactly, and
+by its normalized words where no vocabulary prompt has them (``anatomy.resolve(prompt,
+structures=phantom.structures)``).
+
+On-disk variants accepted by `Phantom.from_volumes` (and so `Phantom.from_nifti`): label maps of any
+integer dtype (uint8, uint16, int32, ...), bool (one structure, id 1), or floats that hold whole
+numbers (within 1e-3, as scaled NIfTI data can); volumes of shape (I, J, K, 1) (a 4-D file with one
+time point). Refused, with the argument named: fractional, NaN or infinite label values, negative ids,
+4-D volumes with more than one volume.
 """
 
 from __future__ import annotations
 
 import difflib
+import sys
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,15 +49,46 @@ __all__ = ["Phantom"]
 DrrOutput = Literal["display", "line_integral"]
 
 
+#: Label values of a float label map may differ from whole numbers by this much (scaled NIfTI data).
+_INTEGRAL_TOL = 1e-3
+
+
 def _as_volume(value: object, name: str) -> torch.Tensor:
+    """An (I, J, K) tensor from a tensor or array of shape (I, J, K) or (I, J, K, 1) (a view if possible)."""
     if isinstance(value, np.ndarray):
+        if value.dtype.kind == "u" and value.dtype.itemsize > 1:
+            # torch's unsigned 16/32/64-bit tensors lack most operations: widen to the next signed type.
+            value = value.astype(np.int32 if value.dtype.itemsize == 2 else np.int64)
         value = torch.from_numpy(np.ascontiguousarray(value))
     if not isinstance(value, torch.Tensor):
         raise TypeError(f"{name}: expected a tensor or numpy array of shape (I, J, K), "
                         f"got {type(value).__name__}")
+    if value.ndim == 4 and value.shape[3] == 1:
+        value = value[..., 0]
     if value.ndim != 3:
-        raise ValueError(f"{name}: expected shape (I, J, K), got {tuple(value.shape)}")
+        raise ValueError(f"{name}: expected shape (I, J, K) or (I, J, K, 1), got {tuple(value.shape)}")
     return value
+
+
+def _as_label_ids(labels: torch.Tensor) -> torch.Tensor:
+    """An integer label map from an integer, bool or whole-number float one (a new tensor for floats)."""
+    if labels.dtype == torch.bool:
+        return labels.to(torch.uint8)
+    if labels.is_complex():
+        raise TypeError(f"labels: expected an integer label map, got dtype {labels.dtype}")
+    if not labels.is_floating_point():
+        return labels
+    if not bool(torch.isfinite(labels).all()):
+        raise ValueError("labels: expected integer label ids, got NaN or inf")
+    rounded = torch.round(labels)
+    off = float((rounded - labels).abs().max()) if labels.numel() else 0.0
+    if off > _INTEGRAL_TOL:
+        raise ValueError(f"labels: expected integer label ids (floats within {_INTEGRAL_TOL} of whole "
+                         f"numbers), got values up to {off:.3g} away from one")
+    if labels.numel() and not (float(rounded.min()) >= -(2**31) and float(rounded.max()) < 2**31):
+        raise ValueError(f"labels: expected label ids in [0, 2^31), got [{float(rounded.min()):g}, "
+                         f"{float(rounded.max()):g}]")
+    return rounded.to(torch.int32)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,9 +103,10 @@ class Phantom:
         Label ids, 0 = background. Stored as int16 when the ids fit, else int32.
     grid : VoxelGrid
         Geometry of both volumes (voxel-centre index -> world LPS mm); its shape must be (I, J, K).
-    names : mapping int -> str
-        Label id -> TotalSegmentator structure name (`fluorotwin.anatomy.STRUCTURES`); several ids may
-        share a name. Every non-zero id in `labels` needs an entry; entries for absent ids are dropped.
+    names : mapping int -> str, or None
+        Label id -> structure name, usually a TotalSegmentator one (`fluorotwin.anatomy.KNOWN_STRUCTURES`);
+        several ids may share a name. Other names are kept as they are; ids of `labels` without an
+        entry are named ``label_<id>`` (module docstring); entries for absent ids are dropped.
 
     The constructor keeps tensors that already have the stored dtype without copying them (the torso
     builder hands over fresh volumes); `from_volumes` always copies.
@@ -76,7 +122,7 @@ class Phantom:
     ct: torch.Tensor
     labels: torch.Tensor
     grid: VoxelGrid
-    names: Mapping[int, str]
+    names: Mapping[int, str] | None
     structures: dict[str, tuple[int, ...]] = field(init=False)
     _cache: dict = field(init=False, repr=False)
 
@@ -87,8 +133,6 @@ class Phantom:
             raise TypeError(f"grid: expected a VoxelGrid, got {type(self.grid).__name__}")
         if not ct.is_floating_point():
             raise TypeError(f"ct: expected floating Hounsfield units, got dtype {ct.dtype}")
-        if labels.is_floating_point() or labels.is_complex() or labels.dtype == torch.bool:
-            raise TypeError(f"labels: expected an integer label map, got dtype {labels.dtype}")
         if tuple(ct.shape) != self.grid.shape:
             raise ValueError(f"ct: expected shape {self.grid.shape} (the grid's), got {tuple(ct.shape)}")
         if tuple(labels.shape) != self.grid.shape:
@@ -97,18 +141,18 @@ class Phantom:
         ct = ct.detach().to(device="cpu", dtype=torch.float32)
         if not bool(torch.isfinite(ct).all()):
             raise ValueError("ct: expected finite Hounsfield units, got NaN or inf")
-        labels = labels.detach().cpu()
+        labels = _as_label_ids(labels.detach().cpu())
         present = _present_ids(labels)
         if present and present[0] < 0:
             raise ValueError(f"labels: expected non-negative ids, got minimum {present[0]}")
-        table = _check_names(self.names)
+        if present and present[-1] >= 2**31:
+            raise ValueError(f"labels: expected label ids in [0, 2^31), got maximum {present[-1]}")
+        table = {} if self.names is None else check_names(self.names)
         missing = [i for i in present if i != 0 and i not in table]
-        if missing:
-            raise ValueError(f"names: expected a structure name for every label id in labels, "
-                             f"ids {missing[:10]} have none")
         dtype = torch.int16 if (not present or present[-1] <= torch.iinfo(torch.int16).max) else torch.int32
         labels = labels.to(dtype).contiguous()
-        names = {i: table[i] for i in present if i != 0}
+        names = {i: table.get(i, f"label_{i}") for i in present if i != 0}
+        _warn_unknown(names, missing)
         structures: dict[str, list[int]] = {}
         for label_id, name in names.items():
             structures.setdefault(name, []).append(label_id)
@@ -121,16 +165,19 @@ class Phantom:
     # ------------------------------------------------------------------ constructors
     @classmethod
     def from_volumes(
-        cls, ct: object, labels: object, world_from_index: object, names: Mapping[int, str]
+        cls, ct: object, labels: object, world_from_index: object, names: Mapping[int, str] | None = None
     ) -> Phantom:
         """A phantom from arrays: CT (HU), label map, their index -> world LPS affine and the name table.
 
         Parameters
         ----------
-        ct : (I, J, K) float tensor or array, HU
-        labels : (I, J, K) integer tensor or array
+        ct : (I, J, K) or (I, J, K, 1) float tensor or array, HU
+        labels : (I, J, K) or (I, J, K, 1) tensor or array of label ids
+            Any integer dtype, bool, or floats holding whole numbers (module docstring).
         world_from_index : (4, 4) float, voxel-centre index -> world LPS mm (oblique allowed)
-        names : mapping int -> str, label id -> TotalSegmentator structure name
+        names : mapping int -> str, or None
+            Label id -> structure name (TotalSegmentator's or any other); ids without one are named
+            ``label_<id>``.
         """
         labels_t = _as_volume(labels, "labels").clone()
         grid = VoxelGrid(tuple(labels_t.shape), world_from_index)
@@ -170,15 +217,16 @@ class Phantom:
         """The label ids of the structures a prompt names that are present in this phantom.
 
         A prompt equal to a structure name of this phantom is taken as is; anything else goes through
-        `fluorotwin.anatomy.resolve`. Raises `anatomy.UnknownPromptError` for an unknown prompt and
-        ValueError when none of its structures is present (a group partly present, e.g. "vertebrae"
-        in a torso without the cervical spine, gives the present part).
+        `fluorotwin.anatomy.resolve` with this phantom's structure names (so names outside the
+        vocabulary are found by their normalized words too). Raises `anatomy.UnknownPromptError` for
+        an unknown prompt and ValueError when none of its structures is present (a group partly
+        present, e.g. "vertebrae" in a torso without the cervical spine, gives the present part).
         """
         if not isinstance(prompt, str):
             raise TypeError(f"prompt: expected a str, got {type(prompt).__name__}")
         if prompt in self.structures:
             return self.structures[prompt]
-        wanted = anatomy.resolve(prompt)
+        wanted = anatomy.resolve(prompt, self.structures)
         ids = tuple(i for name in sorted(wanted) for i in self.structures.get(name, ()))
         if not ids:
             shown = ", ".join(sorted(wanted)[:8]) + (", ..." if len(wanted) > 8 else "")
@@ -244,7 +292,7 @@ class Phantom:
             Attenuation of water for the HU -> mu conversion.
         **options
             Passed to `fluorotwin.phantom.render.drr` (``method``, ``step_mm``, ``chunk_rays``,
-            ``supersample``).
+            ``supersample``, ``backend``).
 
         Returns
         -------
@@ -281,7 +329,12 @@ def _present_ids(labels: torch.Tensor) -> list[int]:
     return torch.nonzero(counts).reshape(-1).tolist()
 
 
-def _check_names(names: object) -> dict[int, str]:
+def check_names(names: object) -> dict[int, str]:
+    """A label table as ``{int id: name}``: positive integer ids, non-empty str names (stripped).
+
+    Any name is accepted (`Phantom` warns about names outside the vocabulary); shared by `Phantom` and
+    `fluorotwin.phantom.nifti`.
+    """
     if not isinstance(names, Mapping):
         raise TypeError(f"names: expected a mapping label id -> structure name, got {type(names).__name__}")
     table: dict[int, str] = {}
@@ -290,9 +343,32 @@ def _check_names(names: object) -> dict[int, str]:
             raise ValueError(f"names: expected positive integer label ids as keys, got {key!r}")
         if not isinstance(value, str):
             raise TypeError(f"names: expected a str structure name for id {key}, got {type(value).__name__}")
-        if value not in anatomy.STRUCTURES:
-            close = difflib.get_close_matches(value, sorted(anatomy.STRUCTURES), n=3)
-            raise ValueError(f"names: id {key} has {value!r}, not a TotalSegmentator v2 structure name "
-                             f"(closest: {close})")
-        table[int(key)] = value
+        if not value.strip():
+            raise ValueError(f"names: expected a non-empty structure name for id {key}, got {value!r}")
+        table[int(key)] = value.strip()
     return table
+
+
+def _warn_unknown(names: Mapping[int, str], unnamed: list[int]) -> None:
+    """One warning for the names outside the vocabulary and the ids that had no name."""
+    unknown = sorted({n for i, n in names.items() if n not in anatomy.KNOWN_STRUCTURES and i not in unnamed})
+    parts = []
+    if unknown:
+        shown = ", ".join(repr(n[:60]) for n in unknown[:20]) + (", ..." if len(unknown) > 20 else "")
+        parts.append(f"{len(unknown)} structure name(s) outside the anatomy vocabulary, kept as they are "
+                     f"(prompt them by name): {shown}")
+    if unnamed:
+        shown = ", ".join(str(i) for i in unnamed[:20]) + (", ..." if len(unnamed) > 20 else "")
+        parts.append(f"{len(unnamed)} label id(s) without a name, called label_<id>: {shown}")
+    if parts:
+        warnings.warn("names: " + "; ".join(parts), UserWarning, stacklevel=_outside_stacklevel())
+
+
+def _outside_stacklevel() -> int:
+    """The `warnings.warn` stacklevel of the first caller outside this package (and dataclass code)."""
+    here = str(Path(__file__).parent)
+    frame, level = sys._getframe(1), 1
+    while frame is not None and (frame.f_code.co_filename.startswith(here)
+                                 or frame.f_code.co_filename.startswith("<")):
+        frame, level = frame.f_back, level + 1
+    return level

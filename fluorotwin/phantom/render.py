@@ -39,12 +39,18 @@ whose peak is 0 for rays that meet no mask voxel and above 3/4 only for rays thr
 `_mask_block`), so it is needed in a band about a voxel wide along the silhouette. Only rays through
 the projected bounding box of the mask are traced, through the mask's bounding box only.
 
-Kernels run in float32 on the chosen device (same code on CPU and CUDA); ray set-up is float64.
+Backends: on CPU, when numba is installed (extra ``fast``), "slices" and `project_mask` run as fused
+scalar loops (`fluorotwin.phantom._render_numba`: one thread per image row, float64 positions and sums
+over float32 voxels, the exact test for every ray of the pixel window without the first pass); else,
+and on CUDA, as batched torch kernels (``grid_sample`` in float32, ray set-up in float64). The two give
+the same integrals to float32 rounding and the same masks (``backend=`` picks one; docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
 import numpy as np
@@ -55,6 +61,7 @@ from ..geometry.camera import Camera
 from ..grid import VoxelGrid
 
 Method = Literal["auto", "slices", "march"]
+Backend = Literal["auto", "numba", "torch"]
 DisplayMode = Literal["neglog", "intensity"]
 
 #: Samples (rays x samples per ray) per chunk: bounds the kernel's temporaries to about
@@ -155,9 +162,15 @@ def _check_volume(volume: object, name: str, grid: VoxelGrid, *, boolean: bool) 
     else:
         if volume.dtype == torch.bool or volume.is_complex():
             raise TypeError(f"{name}: expected a real floating volume (1/mm), got dtype {volume.dtype}")
-        if not bool(torch.isfinite(volume).all()):
-            raise ValueError(f"{name}: expected finite attenuation values, got NaN or inf")
     return volume
+
+
+def _check_finite_result(image: torch.Tensor) -> torch.Tensor:
+    # NaN or inf voxels reach the image through any ray that samples them (a zero bilinear weight
+    # keeps NaN), so checking the H x W result instead of the whole volume costs no pass over it.
+    if not bool(torch.isfinite(image).all()):
+        raise ValueError("attenuation: expected finite attenuation values, got NaN or inf on the rays")
+    return image
 
 
 def _check_camera(camera: object) -> Camera:
@@ -228,6 +241,56 @@ def _norm_coefficients(source_1d: float, slope: torch.Tensor, s_dominant: float,
     return a, b
 
 
+def _backend(backend: object, dev: torch.device) -> str:
+    """"numba" or "torch": ``backend`` checked, "auto" resolved (numba on CPU when installed)."""
+    if backend not in ("auto", "numba", "torch"):
+        raise ValueError(f"backend: expected 'auto', 'numba' or 'torch', got {backend!r}")
+    if backend == "auto":
+        return "numba" if dev.type == "cpu" and importlib.util.find_spec("numba") is not None else "torch"
+    if backend == "numba":
+        if dev.type != "cpu":
+            raise ValueError(f"backend: numba runs on CPU only, got device {dev}")
+        if importlib.util.find_spec("numba") is None:
+            raise ImportError("backend='numba' needs numba: pip install fluorotwin[fast]")
+    return str(backend)
+
+
+def _pixel_matrices(camera: Camera, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(source in index coordinates (3,), index_from_pixel (3, 3), world_from_pixel (3, 3)), float64.
+
+    Pixel point (u, v) has the world ray direction world_from_pixel (u, v, 1) = R^T K^-1 (u, v, 1);
+    index_from_pixel = index_from_world[:3, :3] @ world_from_pixel maps it to index space.
+    """
+    cam = camera.to(dtype=torch.float64, device="cpu")
+    world_from_pixel = cam.rotation.T @ torch.linalg.inv(cam.intrinsic)
+    index_from_world = grid.index_from_world
+    source = index_from_world[:3, :3] @ cam.center + index_from_world[:3, 3]
+    index_from_pixel = index_from_world[:3, :3] @ world_from_pixel
+    return (source.numpy().copy(), np.ascontiguousarray(index_from_pixel.numpy()),
+            np.ascontiguousarray(world_from_pixel.numpy()))
+
+
+def _flat(volume: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(flat numpy view, shape (3,) int64, element strides (3,) int64) of a CPU tensor (C-ordered copy if
+    it is not contiguous)."""
+    volume = volume.contiguous()
+    return (volume.reshape(-1).numpy(), np.array(volume.shape, dtype=np.int64),
+            np.array(volume.stride(), dtype=np.int64))
+
+
+def _threaded(kernel, out: np.ndarray, *args) -> None:
+    """Run a tiled numba kernel (`_render_numba`) on torch's number of threads, each on every n-th tile."""
+    from . import _render_numba
+
+    workers = max(1, min(torch.get_num_threads(), _render_numba.n_tiles(out)))
+    if workers == 1:
+        kernel(*args, 0, 1)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for done in [pool.submit(kernel, *args, first, workers) for first in range(workers)]:
+            done.result()
+
+
 def _auto_chunk(chunk_rays: int | None, samples_per_ray: int, device: torch.device) -> int:
     if chunk_rays is not None:
         return chunk_rays
@@ -246,6 +309,7 @@ def drr(
     device: torch.device | str | None = None,
     chunk_rays: int | None = None,
     supersample: int = 1,
+    backend: Backend = "auto",
 ) -> torch.Tensor:
     """Line integrals of attenuation along the ray through each pixel centre.
 
@@ -272,11 +336,15 @@ def drr(
         up 64K at a time).
     supersample : int
         s: trace s x s rays per pixel at the centres of its sub-pixels and average their line integrals.
+    backend : "auto", "numba" or "torch"
+        Implementation of "slices" (module docstring); "auto" is numba on CPU when installed, else torch.
+        "march" always runs on torch.
 
     Returns
     -------
     (H, W) float32 tensor: dimensionless optical depth ∫ mu dl, >= 0 for non-negative mu. Rays that miss
-    the volume give 0. `display` turns it into an image.
+    the volume give 0. `display` turns it into an image. NaN or inf voxels that a ray samples raise
+    ValueError; the volume itself is not scanned for them (a pass as long as the DRR's own).
     """
     volume = _check_volume(attenuation, "attenuation", grid, boolean=False)
     camera = _check_camera(camera)
@@ -295,6 +363,7 @@ def drr(
     if method == "auto":
         method = "march" if step_mm is not None else "slices"
     dev = torch.device(device) if device is not None else volume.device
+    use = _backend(backend, dev)
     vol = volume.to(device=dev, dtype=torch.float32)
 
     h, w = camera.image_size
@@ -306,6 +375,15 @@ def drr(
     step = float(step_mm) if step_mm is not None else 0.5 * float(grid.spacing.min())
     if rows.stop <= rows.start or cols.stop <= cols.start:
         return image
+    if method == "slices" and use == "numba":
+        from . import _render_numba
+
+        source, index_from_pixel, world_from_pixel = _pixel_matrices(camera, grid)
+        out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=np.float32)
+        _threaded(_render_numba.drr_slices, out, *_flat(vol), source, index_from_pixel, world_from_pixel,
+                  rows.start, cols.start, out, supersample)
+        image[rows, cols] = torch.from_numpy(out)
+        return _check_finite_result(image)
     for block in _row_blocks(rows, (cols.stop - cols.start) * supersample**2):
         uv = _pixel_uv((h, w), supersample, block, cols)
         source, velocity = _index_rays(camera, grid, uv)
@@ -315,7 +393,7 @@ def drr(
         else:
             values = _drr_march(vol, source, velocity, t_near, t_far, step, chunk_rays)
         image[block, cols] = values.reshape(block.stop - block.start, -1, supersample**2).mean(dim=-1)
-    return image
+    return _check_finite_result(image)
 
 
 def _row_blocks(rows: slice, rays_per_row: int):
@@ -421,6 +499,7 @@ def project_mask(
     *,
     device: torch.device | str | None = None,
     chunk_rays: int | None = None,
+    backend: Backend = "auto",
 ) -> torch.Tensor:
     """The pixels whose ray (source -> pixel centre) passes through a voxel of a 3D mask.
 
@@ -432,7 +511,9 @@ def project_mask(
     device : torch device, optional
         Where to compute; default the device of `mask`. The result lives there.
     chunk_rays : int, optional
-        Rays per kernel call (default: about 4M slab samples per chunk on CPU).
+        Rays per kernel call of the torch backend (default: about 4M slab samples per chunk on CPU).
+    backend : "auto", "numba" or "torch"
+        As for `drr`; both give the same mask.
 
     Returns
     -------
@@ -444,6 +525,7 @@ def project_mask(
     if chunk_rays is not None:
         chunk_rays = _check_positive_int(chunk_rays, "chunk_rays")
     dev = torch.device(device) if device is not None else mask.device
+    use = _backend(backend, dev)
     h, w = camera.image_size
     result = torch.zeros(h, w, dtype=torch.bool, device=dev)
     occupied = [torch.nonzero(mask.any(dim=tuple(d for d in range(3) if d != axis))).squeeze(1)
@@ -452,6 +534,8 @@ def project_mask(
         return result
     lo = [int(o[0]) for o in occupied]
     hi = [int(o[-1]) for o in occupied]
+    if use == "numba":
+        return _project_mask_numba(mask.cpu(), grid, camera, lo, hi, result)
     crop = mask[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1].to(device=dev, dtype=torch.float32)
     offset = torch.eye(4, dtype=torch.float64)
     offset[:3, 3] = torch.tensor(lo, dtype=torch.float64)
@@ -463,6 +547,24 @@ def project_mask(
         return result
     for block in _row_blocks(rows, cols.stop - cols.start):
         result[block, cols] = _mask_block(crop, sub, camera, block, cols, chunk_rays)
+    return result
+
+
+def _project_mask_numba(mask, grid, camera, lo, hi, result):
+    from . import _render_numba
+
+    box_lo = torch.tensor(lo, dtype=torch.float64) - 0.5
+    box_hi = torch.tensor(hi, dtype=torch.float64) + 0.5
+    rows, cols = _pixel_window(grid, camera, box_lo, box_hi)
+    if rows.stop <= rows.start or cols.stop <= cols.start:
+        return result
+    source, index_from_pixel, world_from_pixel = _pixel_matrices(camera, grid)
+    out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=np.bool_)
+    flat, _, strides = _flat(mask.view(torch.uint8))
+    bounds = np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64)
+    _threaded(_render_numba.mask_rays, out, flat, strides, *bounds, source, index_from_pixel,
+              world_from_pixel, rows.start, cols.start, out)
+    result[rows, cols] = torch.from_numpy(out)
     return result
 
 

@@ -38,17 +38,16 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import ndimage
-from scipy.interpolate import CubicSpline, PchipInterpolator
 
 from ..anatomy import TOTALSEGMENTATOR_V2_LABELS
 from ..grid import VoxelGrid
 from .phantom import Phantom
+from .shapes import Canvas, Curve, Hit, axis_rotation, orthonormal_frame, superquadric, tube
 
 __all__ = ["LABEL_IDS", "torso"]
 
@@ -67,271 +66,12 @@ _RIB_A = [62, 86, 104, 116, 125, 132, 137, 140, 141, 139, 131, 120]
 _RIB_COSTOCHONDRAL_X = [30, 42, 52, 60, 67, 74, 80, 86, 91, 96]
 
 
-# --------------------------------------------------------------------------------------------- canvas
-class _Canvas:
-    """Label and HU volumes on an axis-aligned isotropic grid; `lo` is the world centre of voxel 0."""
-
-    def __init__(self, lo: np.ndarray, shape: tuple[int, int, int], h: float) -> None:
-        self.lo = lo
-        self.h = h
-        self.shape = shape
-        self.labels = np.zeros(shape, dtype=np.int16)
-        self.ct = np.full(shape, -1000.0, dtype=np.float32)
-        self.axes = [lo[d] + h * np.arange(shape[d]) for d in range(3)]
-
-    def box(self, lo: np.ndarray, hi: np.ndarray) -> tuple[slice, slice, slice] | None:
-        start = np.maximum(np.ceil((lo - self.lo) / self.h), 0).astype(int)
-        stop = np.minimum(np.floor((hi - self.lo) / self.h) + 1, self.shape).astype(int)
-        if np.any(stop <= start):
-            return None
-        return tuple(slice(int(a), int(b)) for a, b in zip(start, stop))  # type: ignore[return-value]
-
-    def world(self, idx: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
-        return np.stack([self.lo[d] + self.h * idx[d] for d in range(3)], axis=-1)
-
-    def paint(self, name: str | None, hit: _Hit, hu: float | np.ndarray | None,
-              where: np.ndarray | None = None) -> None:
-        idx, values = hit.idx, hu
-        if where is not None:
-            idx = tuple(i[where] for i in idx)
-            if isinstance(values, np.ndarray):
-                values = values[where]
-        if name is not None:
-            self.labels[idx] = LABEL_IDS[name]
-        if values is not None:
-            self.ct[idx] = values
-
-
-@dataclass
-class _Hit:
-    """Voxels inside a primitive: indices, normalized radius rho (< 1 inside), curve parameter."""
-
-    idx: tuple[np.ndarray, np.ndarray, np.ndarray]
-    rho: np.ndarray
-    size: float  # the primitive's smallest semi-axis, mm: (1 - rho) * size ~ depth below the surface
-    param: np.ndarray | None = None  # tubes: index of the nearest centre-curve sample
-
-    def subset(self, keep: np.ndarray) -> _Hit:
-        return _Hit(tuple(i[keep] for i in self.idx), self.rho[keep], self.size,
-                    None if self.param is None else self.param[keep])
-
-    def union(self, other: _Hit) -> _Hit:
-        return _Hit(tuple(np.concatenate([a, b]) for a, b in zip(self.idx, other.idx)),
-                    np.concatenate([self.rho, other.rho]), min(self.size, other.size))
-
-
-def _bone_hu(hit: _Hit, cortex_mm: float, cortical: float, cancellous: float, h: float) -> np.ndarray:
+def _bone_hu(hit: Hit, cortex_mm: float, cortical: float, cancellous: float, h: float) -> np.ndarray:
     # Box-filtered indicator of "within cortex_mm of the surface": the voxel-mean HU of a thin cortex
     # that a coarse voxel cannot resolve, so thin shells keep their attenuation at any spacing.
     depth = (1.0 - hit.rho) * hit.size
     fraction = np.clip((cortex_mm - depth) / h + 0.5, 0.0, 1.0)
     return (cancellous + (cortical - cancellous) * fraction).astype(np.float32)
-
-
-def _frame(w: Sequence[float], hint: Sequence[float] = (1.0, 0.0, 0.0)) -> np.ndarray:
-    """Rotation whose third column is the unit vector along `w` and first column is near `hint`."""
-    w = np.asarray(w, dtype=float)
-    w = w / np.linalg.norm(w)
-    u = np.asarray(hint, dtype=float) - np.dot(hint, w) * w
-    u = u / np.linalg.norm(u)
-    return np.stack([u, np.cross(w, u), w], axis=1)
-
-
-def _rot(axis: str, degrees: float) -> np.ndarray:
-    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-    return {
-        "x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
-        "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-        "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
-    }[axis]
-
-
-# ------------------------------------------------------------------------------------------ primitives
-def _superquadric(cv: _Canvas, center: Sequence[float], axes: Sequence[float],
-                  rotation: np.ndarray | None = None, n_xy: float = 2.0, n_z: float = 2.0) -> _Hit:
-    """Voxels with ((|u/a|^n_xy + |v/b|^n_xy)^(n_z/n_xy) + |w/c|^n_z)^(1/n_z) <= 1 in the local frame."""
-    c = np.asarray(center, dtype=float)
-    a = np.asarray(axes, dtype=float)
-    r = np.eye(3) if rotation is None else rotation
-    half = np.abs(r) @ a
-    sl = cv.box(c - half, c + half)
-    if sl is None:
-        return _Hit((np.empty(0, int),) * 3, np.empty(0), float(a.min()))
-    x = (cv.axes[0][sl[0]] - c[0])[:, None, None].astype(np.float32)
-    y = (cv.axes[1][sl[1]] - c[1])[None, :, None].astype(np.float32)
-    z = (cv.axes[2][sl[2]] - c[2])[None, None, :].astype(np.float32)
-    # Python floats keep the float32 blocks float32 (numpy scalars would promote them to float64).
-    local = [(float(r[0, m]) * x + float(r[1, m]) * y + float(r[2, m]) * z) * (1.0 / float(a[m]))
-             for m in range(3)]
-    if n_xy == 2.0 and n_z == 2.0:
-        rho2 = local[0] ** 2 + local[1] ** 2 + local[2] ** 2
-        inside = rho2 <= 1.0
-        rho = np.sqrt(rho2[inside])
-    else:
-        uv = np.abs(local[0]) ** n_xy + np.abs(local[1]) ** n_xy
-        f = uv ** (n_z / n_xy) + np.abs(local[2]) ** n_z
-        inside = f <= 1.0
-        rho = f[inside] ** (1.0 / n_z)
-    nz = np.nonzero(inside)
-    idx = tuple(nz[d] + sl[d].start for d in range(3))
-    return _Hit(idx, rho.astype(np.float64), float(a.min()))  # type: ignore[arg-type]
-
-
-@dataclass
-class _Curve:
-    """A smooth curve densely sampled (every `step` mm) with a moving frame and per-sample semi-axes."""
-
-    points: np.ndarray  # (M, 3)
-    tangent: np.ndarray  # (M, 3)
-    normal: np.ndarray  # (M, 3), the direction of semi-axis a
-    binormal: np.ndarray  # (M, 3), the direction of semi-axis b
-    a: np.ndarray  # (M,)
-    b: np.ndarray  # (M,)
-    step: float
-
-    @classmethod
-    def through(cls, control: Sequence[Sequence[float]], a: Sequence[float] | float,
-                b: Sequence[float] | float, reference: Sequence[float] | Sequence[Sequence[float]],
-                step: float) -> _Curve:
-        ctrl = np.asarray(control, dtype=float)
-        chord = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ctrl, axis=0), axis=1))]
-        spline = CubicSpline(chord, ctrl, bc_type="natural") if len(ctrl) > 2 else None
-        fine = np.linspace(0.0, chord[-1], max(int(chord[-1] / (step / 4)), 8))
-        if spline is not None:
-            pts = spline(fine)
-        else:
-            pts = ctrl[0] + (fine / chord[-1])[:, None] * (ctrl[1] - ctrl[0])
-        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
-        s = np.linspace(0.0, arc[-1], max(math.ceil(arc[-1] / step) + 1, 2))
-        t_of_s = np.interp(s, arc, fine)
-        points = spline(t_of_s) if spline is not None else ctrl[0] + (t_of_s / chord[-1])[:, None] * (
-            ctrl[1] - ctrl[0])
-        tangent = np.gradient(points, axis=0)
-        tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-        ref = np.asarray(reference, dtype=float)
-        ref = np.broadcast_to(ref, (len(ctrl), 3)) if ref.ndim == 1 else ref
-        ref = np.stack([np.interp(t_of_s, chord, ref[:, d]) for d in range(3)], axis=1)
-        normal = ref - np.sum(ref * tangent, axis=1, keepdims=True) * tangent
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-        binormal = np.cross(tangent, normal)
-
-        def per_sample(v: Sequence[float] | float) -> np.ndarray:
-            arr = np.asarray(v, dtype=float)
-            return np.full(len(s), float(arr)) if arr.ndim == 0 else np.interp(t_of_s, chord, arr)
-
-        return cls(points, tangent, normal, binormal, per_sample(a), per_sample(b), float(s[1] - s[0]))
-
-    def at(self, fraction: float) -> np.ndarray:
-        return self.points[round(fraction * (len(self.points) - 1))]
-
-
-def _tube(cv: _Canvas, curve: _Curve, n: float = 2.0) -> _Hit:
-    """Voxels within the swept (super)ellipse (|u/a|^n + |v/b|^n <= 1) around `curve`, flat-capped.
-
-    Each voxel near the curve is matched to its nearest curve sample, whose frame gives the voxel's
-    cross-section coordinates (u, v) and its offset along the curve. Two matchers, by cost:
-
-    * thin tubes (ribs, processes, vessels) touch a small part of their bounding box: the curve is cut
-      into pieces about one radius long, each matching the voxels of a ball around it to its own
-      samples (a small dense distance matrix); a voxel keeps its nearest sample over all pieces. A voxel
-      inside the tube lies within one radius of its nearest sample, so that sample's piece ball holds it.
-    * fat or flat tubes (sacrum, iliac wing, colon, paraspinal muscles) fill much of their box: one
-      Euclidean distance transform over the box (scipy.ndimage, linear time) gives each voxel its nearest
-      sample voxel (within half a voxel diagonal of the nearest sample).
-    """
-    radius = float(max(curve.a.max(), curve.b.max()))
-    h = cv.h
-    size = float(min(curve.a.min(), curve.b.min()))
-    reach = radius + h
-    sl = cv.box(curve.points.min(axis=0) - reach, curve.points.max(axis=0) + reach)
-    if sl is None:
-        return _Hit((np.empty(0, int),) * 3, np.empty(0), size, np.empty(0, int))
-    start = np.array([s.start for s in sl])
-    shape = tuple(s.stop - s.start for s in sl)
-    origin = cv.lo + h * start  # world of block voxel (0, 0, 0)
-    piece = max(1, int(radius / curve.step))
-    r_vox = (radius + piece * curve.step / 2 + h) / h
-    ball = (4.0 / 3.0) * math.pi * r_vox**3
-    if math.ceil(len(curve.points) / piece) * ball < 0.3 * math.prod(shape):
-        local, j = _match_pieces(curve, origin, shape, h, piece, r_vox, reach)
-    else:
-        local, j = _match_edt(curve, origin, shape, h, reach)
-    idx = tuple(local[d] + start[d] for d in range(3))
-    d = cv.world(idx) - curve.points[j]  # type: ignore[arg-type]
-    along = np.sum(d * curve.tangent[j], axis=1)
-    u = np.sum(d * curve.normal[j], axis=1) / curve.a[j]
-    v = np.sum(d * curve.binormal[j], axis=1) / curve.b[j]
-    f = np.abs(u) ** n + np.abs(v) ** n if n != 2.0 else u * u + v * v
-    inside = (f <= 1.0) & (np.abs(along) <= curve.step)
-    rho = f[inside] ** (1.0 / n)
-    return _Hit(tuple(i[inside] for i in idx), rho, size, j[inside])  # type: ignore[arg-type]
-
-
-def _match_pieces(curve: _Curve, origin: np.ndarray, shape: tuple[int, ...], h: float, piece: int,
-                  r_vox: float, reach: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-    best = np.full(shape, np.inf, dtype=np.float32)
-    nearest = np.full(shape, -1, dtype=np.int32)
-    g = np.arange(-math.ceil(r_vox), math.ceil(r_vox) + 1)
-    off = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    off = off[np.sum(off**2, axis=1) <= r_vox**2]
-    for c0 in range(0, len(curve.points), piece):
-        samples = curve.points[c0 : c0 + piece]
-        middle = samples[len(samples) // 2]
-        cand = np.rint((middle - origin) / h).astype(np.int64) + off
-        cand = cand[np.all((cand >= 0) & (cand < shape), axis=1)]
-        if len(cand) == 0:
-            continue
-        rel = origin + h * cand - middle  # world offsets from the piece middle (small numbers)
-        srel = samples - middle
-        # A C-contiguous right operand keeps matmul on its fast path (a transposed view is ~100x slower).
-        cross = rel @ np.ascontiguousarray(srel.T)
-        d2 = np.sum(rel * rel, axis=1)[:, None] - 2.0 * cross + np.sum(srel * srel, axis=1)[None, :]
-        j = np.argmin(d2, axis=1)
-        dmin = d2[np.arange(len(j)), j].astype(np.float32)
-        flat = np.ravel_multi_index(tuple(cand.T), shape)
-        better = dmin < best.reshape(-1)[flat]
-        best.reshape(-1)[flat[better]] = dmin[better]
-        nearest.reshape(-1)[flat[better]] = c0 + j[better]
-    local = np.nonzero(best <= reach * reach)
-    return local, nearest[local]
-
-
-def _match_edt(curve: _Curve, origin: np.ndarray, shape: tuple[int, ...], h: float,
-               reach: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-    vox = np.rint((curve.points - origin) / h).astype(np.int64)
-    ok = np.all((vox >= 0) & (vox < shape), axis=1)
-    ids = np.full(shape, -1, dtype=np.int32)
-    ids[tuple(vox[ok].T)] = np.flatnonzero(ok)
-    dist, inds = ndimage.distance_transform_edt(ids < 0, sampling=h, return_indices=True)
-    local = np.nonzero(dist <= reach + h)  # a sample voxel is within 0.87 h of its sample
-    j = ids[inds[0][local], inds[1][local], inds[2][local]]
-    # The nearest sample *voxel* can sit several samples along the curve from the nearest sample (the
-    # distance to a curve is flat along it far from the axis): walk to the nearest sample, one sample at
-    # a time (the squared distance is unimodal along a smooth curve within a tube radius).
-    pts = (origin + h * np.stack(local, axis=1)).astype(np.float32)
-    samples = curve.points.astype(np.float32)
-    last = len(samples) - 1
-
-    def dist2(jj: np.ndarray, where: np.ndarray) -> np.ndarray:
-        d = pts[where] - samples[jj]
-        return d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
-
-    active = np.arange(len(j))
-    best = dist2(j, active)
-    for _ in range(math.ceil(3 * h / curve.step) + 1):
-        moved = np.zeros(len(active), dtype=bool)
-        for step in (-1, 1):
-            jj = np.clip(j[active] + step, 0, last)
-            d2 = dist2(jj, active)
-            better = d2 < best[active]
-            j[active[better]] = jj[better]
-            best[active[better]] = d2[better]
-            moved |= better
-        active = active[moved]
-        if len(active) == 0:
-            break
-    keep = best <= reach * reach
-    return tuple(i[keep] for i in local), j[keep]
 
 
 # ----------------------------------------------------------------------------------------- parameters
@@ -393,6 +133,8 @@ class _Spine:
     """Sagittal spine curve c(s) = (0, y(z), z) and the vertebrae placed along it by arc length."""
 
     def __init__(self, body: _Body) -> None:
+        from scipy.interpolate import PchipInterpolator
+
         hs = body.height
         # (z, y) control points of the vertebral-body centre line, mm (nominal, before the height factor):
         # lumbar lordosis (L3 most anterior), thoracic kyphosis (T6-T8 most posterior).
@@ -437,7 +179,7 @@ class _Spine:
         y = float(self._y(z))
         dy = float(self._y(z, 1))
         point = np.array([0.0, y, z])
-        return point, _frame([0.0, dy, 1.0])
+        return point, orthonormal_frame([0.0, dy, 1.0])
 
     def y_at(self, z: np.ndarray | float) -> np.ndarray:
         return self._y(np.clip(z, self._y.x[0], self._y.x[-1]))
@@ -499,7 +241,7 @@ class _Outline:
         return np.array([-xmax, ymin, self.z_bottom]), np.array([xmax, ymax, self.kz[-1]])
 
 
-def _paint_outline(cv: _Canvas, outline: _Outline, fat: Callable[[np.ndarray], np.ndarray],
+def _paint_outline(cv: Canvas, outline: _Outline, fat: Callable[[np.ndarray], np.ndarray],
                    cavity_z: tuple[float, float]) -> np.ndarray:
     """Fat, muscle and visceral-fat HU inside the outline, slab by slab; returns the 'deep' mask.
 
@@ -603,7 +345,7 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     lo, hi = outline.bounds()
     lo, hi = lo - 10.0, hi + 10.0
     shape = tuple(math.ceil((hi[d] - lo[d]) / spacing) for d in range(3))
-    cv = _Canvas(lo + spacing / 2, shape, spacing)  # type: ignore[arg-type]
+    cv = Canvas(lo + spacing / 2, shape, spacing, LABEL_IDS)  # type: ignore[arg-type]
     h = spacing
     # Curve samples every 0.75 voxel (at most 1.5 mm): the nearest sample is then within 0.4 voxel
     # of the true foot point along the curve, and flat caps are accurate to that.
@@ -630,10 +372,10 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
 
     deep = _paint_outline(cv, outline, fat_at, (crotch + 10, dome_r[2]))
 
-    def world(hit: _Hit) -> np.ndarray:
+    def world(hit: Hit) -> np.ndarray:
         return cv.world(hit.idx)
 
-    def in_deep(hit: _Hit) -> np.ndarray:
+    def in_deep(hit: Hit) -> np.ndarray:
         return deep[hit.idx]
 
     # ---- lungs (five lobes)
@@ -654,8 +396,8 @@ def _build(seed: int, spacing: float, variation: float) -> tuple[np.ndarray, np.
     top = v["C7"]
     canal_pts = [v[level].canal for level in ["L2", "L1", "T12", "T10", "T8", "T6", "T4", "T2", "T1", "C7"]]
     canal_pts = [canal_pts[0] - v["L2"].frame[:, 2] * 10, *canal_pts, top.canal + top.frame[:, 2] * 20]
-    cord = _Curve.through(canal_pts, 5.5 * ws, 4.5 * ds, [0, 1, 0], step)
-    cv.paint("spinal_cord", _tube(cv, cord), 35.0)
+    cord = Curve.through(canal_pts, 5.5 * ws, 4.5 * ds, [0, 1, 0], step)
+    cv.paint("spinal_cord", tube(cv, cord), 35.0)
 
     # ---- bones
     _paint_spine(cv, spine, step)
@@ -721,12 +463,12 @@ def _rib_geometry(spine: _Spine, body: _Body, st_y: Callable[[float], float], z_
     return out
 
 
-def _paint_ribs(cv: _Canvas, ribs: dict, step: float) -> None:
-    cartilage_curves: dict[tuple[int, int], _Curve] = {}
+def _paint_ribs(cv: Canvas, ribs: dict, step: float) -> None:
+    cartilage_curves: dict[tuple[int, int], Curve] = {}
     for (side, n), rib in sorted(ribs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
         a, b = (3.5, 7.0) if n == 1 else (5.5, 3.2) if n < 11 else (4.5, 3.0)
-        curve = _Curve.through(rib["control"], a, b, [0, 0, 1], step)
-        hit = _tube(cv, curve)
+        curve = Curve.through(rib["control"], a, b, [0, 0, 1], step)
+        hit = tube(cv, curve)
         cv.paint(f"rib_{'left' if side == 1 else 'right'}_{n}", hit, _bone_hu(hit, 1.6, 1300.0, 320.0, cv.h))
         if n <= 10:
             end = rib["end"]
@@ -740,25 +482,25 @@ def _paint_ribs(cv: _Canvas, ribs: dict, step: float) -> None:
             ctrl = [end - direction * 2.0, mid, target]
             if np.linalg.norm(target - mid) < 8:
                 ctrl = [end - direction * 2.0, target]
-            cart = _Curve.through(ctrl, 5.0, 3.5, [0, 0, 1], step)
+            cart = Curve.through(ctrl, 5.0, 3.5, [0, 0, 1], step)
             cartilage_curves[side, n] = cart
-            hit = _tube(cv, cart)
+            hit = tube(cv, cart)
             cv.paint("costal_cartilages", hit, 130.0, cv.labels[hit.idx] == 0)
 
 
-def _paint_sternum(cv: _Canvas, st_y: Callable[[float], float], z_j: float, z_xs: float, z_tip: float,
+def _paint_sternum(cv: Canvas, st_y: Callable[[float], float], z_j: float, z_xs: float, z_tip: float,
                    ws: float, step: float) -> None:
     zs = np.array([z_j + 4, z_j - 20, z_j - 48, (z_j - 48 + z_xs) / 2, z_xs, z_tip])
     ctrl = [[0.0, st_y(z), z] for z in zs]
     half_width = np.array([27, 26, 15, 16, 13, 6]) * ws
     half_thick = np.array([7, 7, 5.5, 6, 5, 3])
-    curve = _Curve.through(ctrl, half_width, half_thick, [1, 0, 0], step)
-    hit = _tube(cv, curve, n=3.0)
+    curve = Curve.through(ctrl, half_width, half_thick, [1, 0, 0], step)
+    hit = tube(cv, curve, n=3.0)
     cv.paint("sternum", hit, _bone_hu(hit, 1.2, 800.0, 260.0, cv.h))
 
 
 # ----------------------------------------------------------------------------------------------- lungs
-def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tuple[np.ndarray, ...],
+def _paint_lungs(cv: Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tuple[np.ndarray, ...],
                  diaphragm: Callable, st_y: Callable[[float], float]) -> None:
     cage_z, cage_a, cage_b, cage_yc, cage_cx = cage
     v = spine.vertebrae
@@ -822,7 +564,7 @@ def _paint_lungs(cv: _Canvas, spine: _Spine, body: _Body, ribs: dict, cage: tupl
 
 
 # ----------------------------------------------------------------------------------------------- bowel
-def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: np.ndarray,
+def _paint_bowel(cv: Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: np.ndarray,
                  in_deep: Callable, world: Callable, step: float) -> None:
     v = spine.vertebrae
     ws, ds = body.width, body.depth
@@ -832,7 +574,7 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
     off = body.offset("bowel", 10.0)
     size = body.size("bowel", 0.08)
     center = np.array([-5.0, yb["L4"] - 78 * ds, zb["L4"] + 8]) + off
-    hit = _superquadric(cv, center, np.array([88 * ws, 48 * ds, 72]) * size, _rot("y", 8), 2.0, 2.0)
+    hit = superquadric(cv, center, np.array([88 * ws, 48 * ds, 72]) * size, axis_rotation("y", 8), 2.0, 2.0)
     pts = world(hit)
     keep = in_deep(hit) & (pts[:, 1] < spine.y_at(pts[:, 2]) - 22)
     cv.paint("small_bowel", hit, 25.0, keep)
@@ -840,7 +582,7 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
     rng = np.random.default_rng(np.random.SeedSequence([body.seed, 0xB0]))
     for _ in range(28):
         c = center + rng.uniform(-0.8, 0.8, 3) * np.array([80, 40, 65]) * size
-        bubble = _superquadric(cv, c, rng.uniform(5, 11, 3), None)
+        bubble = superquadric(cv, c, rng.uniform(5, 11, 3), None)
         cv.paint(None, bubble, -750.0, cv.labels[bubble.idx] == LABEL_IDS["small_bowel"])
     # Colon frame: cecum, ascending, hepatic flexure, transverse, splenic flexure, descending, sigmoid,
     # rectum along the sacrum.
@@ -861,8 +603,8 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
         [0.0, hip[1] + 45, hip[2] - 45],
     ]) + np.r_[co[0], co[1], co[2]] * np.array([1, 1, 1])
     radii = np.array([30, 26, 25, 24, 22, 22, 22, 19, 18, 16, 15, 20, 16.0])
-    curve = _Curve.through(ctrl, radii, radii, [0, 0, 1], step)
-    hit = _tube(cv, curve)
+    curve = Curve.through(ctrl, radii, radii, [0, 0, 1], step)
+    hit = tube(cv, curve)
     # Gas where the colon is anterior/superior (transverse, flexures), stool elsewhere.
     # Supine: gas rises to the anterior (-y) half of the lumen, mostly in the transverse colon and the
     # flexures; stool elsewhere.
@@ -876,22 +618,22 @@ def _paint_bowel(cv: _Canvas, spine: _Spine, body: _Body, hip: np.ndarray, sym: 
 
 
 # ---------------------------------------------------------------------------------------------- organs
-def _paint_organs(cv: _Canvas, spine: _Spine, body: _Body, dome_r: np.ndarray, dome_l: np.ndarray,
+def _paint_organs(cv: Canvas, spine: _Spine, body: _Body, dome_r: np.ndarray, dome_l: np.ndarray,
                   diaphragm: Callable, sym: np.ndarray, in_deep: Callable, world: Callable) -> None:
     v = spine.vertebrae
     ws, ds = body.width, body.depth
     yb = {k: float(x.center[1]) for k, x in v.items()}
     zb = {k: float(x.center[2]) for k, x in v.items()}
 
-    def below_diaphragm(hit: _Hit, margin: float = 2.0) -> np.ndarray:
+    def below_diaphragm(hit: Hit, margin: float = 2.0) -> np.ndarray:
         p = world(hit)
         return (p[:, 2] < diaphragm(p[:, 0], p[:, 1]) - margin) & in_deep(hit)
 
     # Stomach (left upper quadrant, gas in the fundus).
     c = np.array([55 * ws, dome_l[1] - 45 * ds, dome_l[2] - 62]) + body.offset("stomach", 8.0)
     ax = np.array([42 * ws, 32 * ds, 62]) * body.size("stomach", 0.1)
-    rot = _rot("y", -25 + body.angle("stomach", 8)[0]) @ _rot("x", 15)
-    hit = _superquadric(cv, c, ax, rot)
+    rot = axis_rotation("y", -25 + body.angle("stomach", 8)[0]) @ axis_rotation("x", 15)
+    hit = superquadric(cv, c, ax, rot)
     pts = world(hit)
     hu = np.where(pts[:, 2] > c[2] + 0.45 * ax[2], -900.0, 30.0).astype(np.float32)
     cv.paint("stomach", hit, hu, below_diaphragm(hit))
@@ -899,35 +641,37 @@ def _paint_organs(cv: _Canvas, spine: _Spine, body: _Body, dome_r: np.ndarray, d
     # Liver: right lobe and left lobe, cut by the right dome.
     size = body.size("liver", 0.07)
     off = body.offset("liver", 7.0)
-    right = _superquadric(cv, np.array([-60 * ws, dome_r[1] + 8, dome_r[2] - 72]) + off,
-                          np.array([80 * ws, 78 * ds, 78]) * size, _rot("y", -12 + body.angle("liver", 6)[0]))
-    left = _superquadric(cv, np.array([22 * ws, dome_r[1] - 38 * ds, dome_r[2] - 52]) + off,
-                         np.array([58 * ws, 36 * ds, 34]) * size, _rot("y", 18))
+    right = superquadric(cv, np.array([-60 * ws, dome_r[1] + 8, dome_r[2] - 72]) + off,
+                         np.array([80 * ws, 78 * ds, 78]) * size,
+                         axis_rotation("y", -12 + body.angle("liver", 6)[0]))
+    left = superquadric(cv, np.array([22 * ws, dome_r[1] - 38 * ds, dome_r[2] - 52]) + off,
+                        np.array([58 * ws, 36 * ds, 34]) * size, axis_rotation("y", 18))
     hit = right.union(left)
     cv.paint("liver", hit, 60.0, below_diaphragm(hit))
 
     # Spleen: posterolateral under the left dome, along the 10th rib.
     c = np.array([92 * ws, yb["T11"] + 5, dome_l[2] - 58]) + body.offset("spleen", 7.0)
-    rot = _rot("z", 35 + body.angle("spleen", 8)[0]) @ _rot("x", -20)
-    hit = _superquadric(cv, c, np.array([24, 45, 55]) * body.size("spleen", 0.1), rot)
+    rot = axis_rotation("z", 35 + body.angle("spleen", 8)[0]) @ axis_rotation("x", -20)
+    hit = superquadric(cv, c, np.array([24, 45, 55]) * body.size("spleen", 0.1), rot)
     cv.paint("spleen", hit, 50.0, below_diaphragm(hit))
 
     # Kidneys: retroperitoneal beside the psoas, upper pole medial and posterior; right ~15 mm lower.
     for side, name in ((1, "kidney_left"), (-1, "kidney_right")):
         z = (zb["L1"] if side == 1 else (zb["L1"] + zb["L2"]) / 2 - 8) + body.offset(name, 8.0)[2]
         c = np.array([side * 74 * ws, yb["L1"] + 22 * ds, z]) + body.offset(name, 5.0) * np.array([1, 1, 0])
-        rot = _rot("z", side * (-30 + body.angle(name, 6)[0])) @ _rot("y", side * -14) @ _rot("x", 12)
-        hit = _superquadric(cv, c, np.array([27, 22, 55]) * body.size(name, 0.08), rot)
+        rot = (axis_rotation("z", side * (-30 + body.angle(name, 6)[0])) @ axis_rotation("y", side * -14)
+               @ axis_rotation("x", 12))
+        hit = superquadric(cv, c, np.array([27, 22, 55]) * body.size(name, 0.08), rot)
         cv.paint(name, hit, 35.0, in_deep(hit))
 
     # Urinary bladder: behind the symphysis.
     fill = body.size("bladder", 0.15)
     c = np.array([0.0, sym[1] + 42 * ds, sym[2] + 28]) + body.offset("bladder", 4.0)
-    hit = _superquadric(cv, c, np.array([40, 33, 30]) * fill, None, 2.0, 2.4)
+    hit = superquadric(cv, c, np.array([40, 33, 30]) * fill, None, 2.0, 2.4)
     cv.paint("urinary_bladder", hit, 10.0, in_deep(hit))
 
 
-def _paint_mediastinum(cv: _Canvas, spine: _Spine, body: _Body, dome_l: np.ndarray, diaphragm: Callable,
+def _paint_mediastinum(cv: Canvas, spine: _Spine, body: _Body, dome_l: np.ndarray, diaphragm: Callable,
                        st_y: Callable[[float], float], world: Callable, step: float, c7_top: float) -> None:
     v = spine.vertebrae
     ws = body.width
@@ -936,9 +680,10 @@ def _paint_mediastinum(cv: _Canvas, spine: _Spine, body: _Body, dome_l: np.ndarr
     db = {k: float(x.depth) for k, x in v.items()}
     # Heart: long axis from right-posterior-superior to the apex left-anterior-inferior, on the diaphragm.
     ang = body.angle("heart", 6)
-    axis = _rot("z", ang[0]) @ np.array([0.58, -0.45, -0.68])
+    axis = axis_rotation("z", ang[0]) @ np.array([0.58, -0.45, -0.68])
     c = np.array([22 * ws, st_y(zb["T8"]) + 62, dome_l[2] + 48]) + body.offset("heart", 6.0)
-    hit = _superquadric(cv, c, np.array([50, 45, 66]) * body.size("heart", 0.07), _frame(axis, [0, 0, 1]))
+    hit = superquadric(cv, c, np.array([50, 45, 66]) * body.size("heart", 0.07),
+                       orthonormal_frame(axis, [0, 0, 1]))
     p = world(hit)
     cv.paint("heart", hit, 45.0, p[:, 2] > diaphragm(p[:, 0], p[:, 1]) + 1.0)
     # Aorta: root, ascending, arch over to the left of the spine, descending to the L4 bifurcation.
@@ -952,27 +697,27 @@ def _paint_mediastinum(cv: _Canvas, spine: _Spine, body: _Body, dome_l: np.ndarr
         [4, front("L4", 12), zb["L4"]],
     ]
     r = [15, 15, 14, 13, 12, 12, 11, 10, 9, 9]
-    hit = _tube(cv, _Curve.through(ctrl, r, r, [1, 0, 0], step))
+    hit = tube(cv, Curve.through(ctrl, r, r, [1, 0, 0], step))
     cv.paint("aorta", hit, 45.0)
     # Esophagus: behind the trachea, in front of the spine, through the hiatus into the stomach.
     ctrl = [[0, front("C7", 8), c7_top + 6], [2, front("T2", 8), zb["T2"]], [4, front("T5", 6), zb["T5"]],
             [4, front("T8", 26), zb["T8"]], [14, front("T10", 34), zb["T10"]],
             [34 * ws, front("T11", 40), zb["T11"]]]
-    hit = _tube(cv, _Curve.through(ctrl, 8, 6, [1, 0, 0], step))
+    hit = tube(cv, Curve.through(ctrl, 8, 6, [1, 0, 0], step))
     cv.paint("esophagus", hit, 40.0)
     # Trachea to the carina at T5, with the two main bronchi (air).
     carina = np.array([0.0, front("T5", 28), zb["T5"]])
     ctrl = [[0, front("C7", 26), c7_top + 6], [0, front("T2", 28), zb["T2"]], carina]
-    hit = _tube(cv, _Curve.through(ctrl, 9, 9, [1, 0, 0], step))
+    hit = tube(cv, Curve.through(ctrl, 9, 9, [1, 0, 0], step))
     cv.paint("trachea", hit, -1000.0)
     for side in (1, -1):
         ctrl = [carina, carina + np.array([side * 22, 4, -14]), carina + np.array([side * 42, 10, -26])]
-        hit = _tube(cv, _Curve.through(ctrl, 6, 6, [0, 0, 1], step))
+        hit = tube(cv, Curve.through(ctrl, 6, 6, [0, 0, 1], step))
         cv.paint("trachea", hit, -1000.0)
 
 
 # --------------------------------------------------------------------------------------------- muscles
-def _paint_muscles(cv: _Canvas, spine: _Spine, body: _Body, hip_centers: dict, s1_top: np.ndarray,
+def _paint_muscles(cv: Canvas, spine: _Spine, body: _Body, hip_centers: dict, s1_top: np.ndarray,
                    in_deep: Callable, step: float) -> None:
     v = spine.vertebrae
     ws, ds, hs = body.width, body.depth, body.height
@@ -982,14 +727,14 @@ def _paint_muscles(cv: _Canvas, spine: _Spine, body: _Body, hip_centers: dict, s
         sname = "left" if side == 1 else "right"
         hc = hip_centers[side]
         # Gluteus maximus (superficial, posterior), medius (on the outer ilium), minimus (deepest).
-        hit = _superquadric(cv, hc + np.array([side * -8, 72 * ds, -10 * hs]), np.array([72, 38, 92]) * ws,
-                            _rot("y", side * 28) @ _rot("x", -15), 2.0, 2.0)
+        hit = superquadric(cv, hc + np.array([side * -8, 72 * ds, -10 * hs]), np.array([72, 38, 92]) * ws,
+                           axis_rotation("y", side * 28) @ axis_rotation("x", -15), 2.0, 2.0)
         cv.paint(f"gluteus_maximus_{sname}", hit, 48.0, in_deep(hit))
-        hit = _superquadric(cv, hc + np.array([side * 30 * ws, 12, 62 * hs]), np.array([22, 58, 46]) * ws,
-                            _rot("y", side * -22))
+        hit = superquadric(cv, hc + np.array([side * 30 * ws, 12, 62 * hs]), np.array([22, 58, 46]) * ws,
+                           axis_rotation("y", side * -22))
         cv.paint(f"gluteus_medius_{sname}", hit, 48.0, in_deep(hit))
-        hit = _superquadric(cv, hc + np.array([side * 14 * ws, 10, 40 * hs]), np.array([12, 40, 30]) * ws,
-                            _rot("y", side * -22))
+        hit = superquadric(cv, hc + np.array([side * 14 * ws, 10, 40 * hs]), np.array([12, 40, 30]) * ws,
+                           axis_rotation("y", side * -22))
         cv.paint(f"gluteus_minimus_{sname}", hit, 48.0, in_deep(hit))
         # Iliopsoas: psoas from T12 along the lumbar spine, over the pelvic brim, in front of the hip,
         # to the lesser trochanter; iliacus in the iliac fossa.
@@ -1000,10 +745,10 @@ def _paint_muscles(cv: _Canvas, spine: _Spine, body: _Body, hip_centers: dict, s
             hc + np.array([side * 4, -6, -56]),
         ]
         r = [8, 14, 20, 23, 24, 19, 11]
-        hit = _tube(cv, _Curve.through(ctrl, r, r, [1, 0, 0], step))
+        hit = tube(cv, Curve.through(ctrl, r, r, [1, 0, 0], step))
         cv.paint(f"iliopsoas_{sname}", hit, 48.0, in_deep(hit))
-        hit = _superquadric(cv, hc + np.array([side * -8 * ws, -8, 62 * hs]), np.array([14, 38, 40]) * ws,
-                            _rot("y", side * 25))
+        hit = superquadric(cv, hc + np.array([side * -8 * ws, -8, 62 * hs]), np.array([14, 38, 40]) * ws,
+                           axis_rotation("y", side * 25))
         cv.paint(f"iliopsoas_{sname}", hit, 48.0, in_deep(hit) & (cv.labels[hit.idx] == 0))
         # Autochthon: lateral to the spinous processes, from the sacrum to the top.
         levels = ["L5", "L4", "L3", "L2", "L1", "T12", "T10", "T8", "T6", "T4", "T2", "C7"]
@@ -1011,37 +756,37 @@ def _paint_muscles(cv: _Canvas, spine: _Spine, body: _Body, hip_centers: dict, s
         ctrl += [v[lv].canal + np.array([side * (30 if lv[0] == "L" else 26) * ws, 22, 0]) for lv in levels]
         ap = [16] + [24 if lv[0] == "L" else 17 for lv in levels]
         lat = [14] + [24 if lv[0] == "L" else 18 for lv in levels]
-        curve = _Curve.through(ctrl, np.asarray(ap) * ds, np.asarray(lat) * ws, [0, 1, 0], step)
-        hit = _tube(cv, curve)
+        curve = Curve.through(ctrl, np.asarray(ap) * ds, np.asarray(lat) * ws, [0, 1, 0], step)
+        hit = tube(cv, curve)
         cv.paint(f"autochthon_{sname}", hit, 48.0, in_deep(hit))
 
 
 # ----------------------------------------------------------------------------------------------- spine
-def _paint_spine(cv: _Canvas, spine: _Spine, step: float) -> None:
+def _paint_spine(cv: Canvas, spine: _Spine, step: float) -> None:
     for c, frame, height, width, depth in spine.discs:
-        hit = _superquadric(cv, c, (width / 2 * 0.97, depth / 2 * 0.96, height / 2 + 0.8), frame, 2.3, 4.0)
+        hit = superquadric(cv, c, (width / 2 * 0.97, depth / 2 * 0.96, height / 2 + 0.8), frame, 2.3, 4.0)
         cv.paint(None, hit, 90.0, cv.labels[hit.idx] == 0)
     for level, vert in spine.vertebrae.items():
         u, vv, w = vert.frame[:, 0], vert.frame[:, 1], vert.frame[:, 2]
         lumbar = level[0] == "L"
-        hit = _superquadric(cv, vert.center, (vert.width / 2, vert.depth / 2, vert.height / 2), vert.frame,
-                            2.3, 6.0)
+        hit = superquadric(cv, vert.center, (vert.width / 2, vert.depth / 2, vert.height / 2), vert.frame,
+                           2.3, 6.0)
         cv.paint(vert.name, hit, _bone_hu(hit, 1.5, 800.0, 230.0, cv.h))
         # Posterior arch: pedicles and laminae as a ring around the canal.
         rx, ry = vert.canal_axes
         thick = 4.5 if lumbar else 3.5
         theta = np.linspace(-2.0, 2.0, 11)
         ring = [vert.canal + (rx + thick) * math.sin(t) * u + (ry + thick) * math.cos(t) * vv for t in theta]
-        arch = _Curve.through(ring, vert.height * 0.33, thick, w, step)
-        hits = [_tube(cv, arch)]
+        arch = Curve.through(ring, vert.height * 0.33, thick, w, step)
+        hits = [tube(cv, arch)]
         lamina = vert.canal + (ry + thick) * vv
         # Spinous process: posterior and inferior (steep in the mid-thoracic spine).
         tilt = math.radians(15 if lumbar else 40 if level in ("T1", "T2", "C7", "T11", "T12") else 55)
         length = 32 if lumbar else 40 if level != "C7" else 36
         direction = math.cos(tilt) * vv - math.sin(tilt) * w
-        sp = _Curve.through([lamina - direction * 2, lamina + direction * length], 8 if lumbar else 5, 3.0,
-                            w, step)
-        hits.append(_tube(cv, sp))
+        sp = Curve.through([lamina - direction * 2, lamina + direction * length], 8 if lumbar else 5, 3.0,
+                           w, step)
+        hits.append(tube(cv, sp))
         # Transverse processes.
         length = {"L3": 30, "L2": 27, "L4": 26, "L1": 22, "L5": 24}.get(level, 24)
         for side in (1, -1):
@@ -1052,12 +797,12 @@ def _paint_spine(cv: _Canvas, spine: _Spine, step: float) -> None:
                 d = side * 0.78 * u + 0.58 * vv + 0.12 * w
             d = d / np.linalg.norm(d)
             tip = base + d * length
-            hits.append(_tube(cv, _Curve.through([base, tip], 5.0 if lumbar else 4.5, 3.2, w, step)))
+            hits.append(tube(cv, Curve.through([base, tip], 5.0 if lumbar else 4.5, 3.2, w, step)))
         for hit in hits:
             cv.paint(vert.name, hit, _bone_hu(hit, 1.2, 850.0, 300.0, cv.h))
 
 
-def _paint_sacrum(cv: _Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, body: _Body, step: float) -> None:
+def _paint_sacrum(cv: Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, body: _Body, step: float) -> None:
     ws, hs = body.width, body.height
     # Sacral axis: from the S1 endplate down and back, curving forward at the coccyx.
     down = sacral_dir
@@ -1065,21 +810,21 @@ def _paint_sacrum(cv: _Canvas, s1_top: np.ndarray, sacral_dir: np.ndarray, body:
             s1_top + down * 88 * hs + np.array([0, 4, -4]), s1_top + down * 110 * hs + np.array([0, -6, -14])]
     half_width = np.array([52, 46, 33, 19, 8]) * ws * body.pelvis
     half_thick = np.array([19, 16, 12, 8, 4.5])
-    curve = _Curve.through(ctrl, half_width, half_thick, [1, 0, 0], step)
-    hit = _tube(cv, curve, n=3.0)
+    curve = Curve.through(ctrl, half_width, half_thick, [1, 0, 0], step)
+    hit = tube(cv, curve, n=3.0)
     cv.paint("sacrum", hit, _bone_hu(hit, 1.5, 800.0, 260.0, cv.h))
     # S1: the first sacral body, labelled apart as TotalSegmentator does.
-    frame = _frame(down * -1.0, [1, 0, 0])
-    hit = _superquadric(cv, s1_top + down * 14 * hs, (24 * ws, 17, 14 * hs), frame, 2.3, 6.0)
+    frame = orthonormal_frame(down * -1.0, [1, 0, 0])
+    hit = superquadric(cv, s1_top + down * 14 * hs, (24 * ws, 17, 14 * hs), frame, 2.3, 6.0)
     cv.paint("vertebrae_S1", hit, _bone_hu(hit, 1.5, 800.0, 240.0, cv.h))
 
 
-def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np.ndarray,
+def _paint_hip(cv: Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np.ndarray,
                sym: np.ndarray, body: _Body, step: float) -> None:
     name = "hip_left" if side == 1 else "hip_right"
     ws, ds, hs = body.width, body.depth, body.height * body.pelvis
     s = side
-    hits: list[_Hit] = []
+    hits: list[Hit] = []
     # Iliac wing: a fan of plate cross-sections from the crest toward the acetabulum.
     crest = np.array([
         [s * 38, s1_top[1] + 48 * ds, s1_top[2] - 28 * hs],  # PSIS
@@ -1093,21 +838,21 @@ def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np
     lengths = np.linalg.norm(to_target, axis=1)
     mid = crest + to_target * 0.5
     ref = to_target / lengths[:, None]
-    wing = _Curve.through(mid, lengths * 0.5 + 4, 5.0, ref, step)
-    hits.append(_tube(cv, wing, n=4.0))
-    rim = _Curve.through(crest, 6.5, 6.5, [0, 0, 1], step)
-    hits.append(_tube(cv, rim))
+    wing = Curve.through(mid, lengths * 0.5 + 4, 5.0, ref, step)
+    hits.append(tube(cv, wing, n=4.0))
+    rim = Curve.through(crest, 6.5, 6.5, [0, 0, 1], step)
+    hits.append(tube(cv, rim))
     # Sciatic buttress from the sacroiliac joint to the posterior acetabulum, and the auricular part.
     si = s1_top + np.array([s * 46 * ws, 28, -40 * hs])
-    buttress = _Curve.through([si, (si + hc) / 2 + np.array([s * 8, 6, 0]), hc + np.array([s * -8, 22, 12])],
-                              12, 12, [0, 0, 1], step)
-    hits.append(_tube(cv, buttress))
-    hits.append(_superquadric(cv, si + np.array([s * 2, -4, 6]), (12, 24, 30), _rot("x", 30)))
+    buttress = Curve.through([si, (si + hc) / 2 + np.array([s * 8, 6, 0]), hc + np.array([s * -8, 22, 12])],
+                             12, 12, [0, 0, 1], step)
+    hits.append(tube(cv, buttress))
+    hits.append(superquadric(cv, si + np.array([s * 2, -4, 6]), (12, 24, 30), axis_rotation("x", 30)))
     # Ilium body above the acetabulum, and the acetabular socket (opening lateral, anterior, inferior).
-    hits.append(_superquadric(cv, hc + np.array([s * -4, 6, 34 * hs]), (18, 24, 28)))
+    hits.append(superquadric(cv, hc + np.array([s * -4, 6, 34 * hs]), (18, 24, 28)))
     opening = np.array([s * 0.70, -0.35, -0.62])
     opening /= np.linalg.norm(opening)
-    socket = _superquadric(cv, hc, (head_r + 13,) * 3)
+    socket = superquadric(cv, hc, (head_r + 13,) * 3)
     d = cv.world(socket.idx) - hc
     r = np.linalg.norm(d, axis=1)
     keep = (r >= head_r + 1.5) & (d @ opening <= 0.25 * (head_r + 13))
@@ -1116,39 +861,39 @@ def _paint_hip(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, s1_top: np
     # ischium from the acetabulum down to the tuberosity.
     sup = [hc + np.array([s * -14, -22, -2]), np.array([s * 42 * ws, sym[1] + 4, sym[2] + 14]),
            np.array([s * 14, sym[1], sym[2] + 6])]
-    hits.append(_tube(cv, _Curve.through(sup, 9, 9, [0, 0, 1], step)))
-    hits.append(_superquadric(cv, np.array([s * 12, sym[1], sym[2] - 6]), (9, 12, 22)))
+    hits.append(tube(cv, Curve.through(sup, 9, 9, [0, 0, 1], step)))
+    hits.append(superquadric(cv, np.array([s * 12, sym[1], sym[2] - 6]), (9, 12, 22)))
     tuber = hc + np.array([s * -34 * ws, 26, -62 * hs])
     inf = [np.array([s * 14, sym[1] + 4, sym[2] - 22]), np.array([s * 34 * ws, sym[1] + 32, sym[2] - 44]),
            tuber]
-    hits.append(_tube(cv, _Curve.through(inf, 7.5, 7.5, [0, 0, 1], step)))
+    hits.append(tube(cv, Curve.through(inf, 7.5, 7.5, [0, 0, 1], step)))
     isch = [hc + np.array([s * -6, 20, -14]), tuber + np.array([0, -2, 10])]
-    hits.append(_tube(cv, _Curve.through(isch, 13, 13, [1, 0, 0], step)))
-    hits.append(_superquadric(cv, tuber, (12, 15, 18)))
+    hits.append(tube(cv, Curve.through(isch, 13, 13, [1, 0, 0], step)))
+    hits.append(superquadric(cv, tuber, (12, 15, 18)))
     for hit in hits:
         cv.paint(name, hit, _bone_hu(hit, 1.4, 900.0, 280.0, cv.h))
 
 
-def _paint_femur(cv: _Canvas, side: int, hc: np.ndarray, head_r: float, z_end: float, step: float) -> None:
+def _paint_femur(cv: Canvas, side: int, hc: np.ndarray, head_r: float, z_end: float, step: float) -> None:
     name = "femur_left" if side == 1 else "femur_right"
     s = side
-    hits: list[_Hit] = []
-    hits.append(_superquadric(cv, hc, (head_r,) * 3))
+    hits: list[Hit] = []
+    hits.append(superquadric(cv, hc, (head_r,) * 3))
     neck = [hc, hc + np.array([s * 26, 5, -17]), hc + np.array([s * 46, 10, -34])]
-    hits.append(_tube(cv, _Curve.through(neck, 16.5, 13.5, [0, 0, 1], step)))
-    hits.append(_superquadric(cv, hc + np.array([s * 62, 14, -26]), (15, 19, 24)))
-    hits.append(_superquadric(cv, hc + np.array([s * 30, 20, -62]), (9, 9, 11)))
+    hits.append(tube(cv, Curve.through(neck, 16.5, 13.5, [0, 0, 1], step)))
+    hits.append(superquadric(cv, hc + np.array([s * 62, 14, -26]), (15, 19, 24)))
+    hits.append(superquadric(cv, hc + np.array([s * 30, 20, -62]), (9, 9, 11)))
     for hit in hits:
         cv.paint(name, hit, _bone_hu(hit, 1.5, 1000.0, 330.0, cv.h))
     length = hc[2] - z_end
     shaft = [hc + np.array([s * 54, 12, -38]), hc + np.array([s * 48, 6, -110]),
              np.array([hc[0] + s * (54 - 0.13 * length), hc[1] + 2, z_end])]
-    curve = _Curve.through(shaft, [17, 15, 14], [17, 15, 14], [1, 0, 0], step)
-    hit = _tube(cv, curve)
+    curve = Curve.through(shaft, [17, 15, 14], [17, 15, 14], [1, 0, 0], step)
+    hit = tube(cv, curve)
     cv.paint(name, hit, _bone_hu(hit, 5.0, 1300.0, 30.0, cv.h))
 
 
-def _paint_scapulae_clavicles(cv: _Canvas, spine: _Spine, body: _Body, cage: tuple[np.ndarray, ...],
+def _paint_scapulae_clavicles(cv: Canvas, spine: _Spine, body: _Body, cage: tuple[np.ndarray, ...],
                               st_y: Callable[[float], float], z_j: float, step: float) -> None:
     cage_z, cage_a, cage_b, cage_yc, cage_cx = cage
     v = spine.vertebrae
@@ -1183,28 +928,28 @@ def _paint_scapulae_clavicles(cv: _Canvas, spine: _Spine, body: _Body, cage: tup
         for row in grid[:-1]:
             if np.linalg.norm(row[-1] - row[0]) > 4:
                 normal = np.cross(row[-1] - row[0], [0, 1, 0])
-                hits.append(_tube(cv, _Curve.through([*row[::3].tolist(), row[-1].tolist()], 6.0, 3.5,
-                                                     normal / np.linalg.norm(normal), step)))
+                hits.append(tube(cv, Curve.through([*row[::3].tolist(), row[-1].tolist()], 6.0, 3.5,
+                                                   normal / np.linalg.norm(normal), step)))
         # Lateral border (thick), glenoid, spine of the scapula and acromion, coracoid.
         lat3 = np.array([lat[0], chest_back(np.array([lat[0]]), np.array([lat[1]]))[0] + 14 - 17, lat[1]])
         inf3 = grid[-1, 0]
-        hits.append(_tube(cv, _Curve.through([lat3, (lat3 + inf3) / 2 + np.array([0, 4, 0]), inf3], 6, 6,
-                                             [0, 1, 0], step)))
+        hits.append(tube(cv, Curve.through([lat3, (lat3 + inf3) / 2 + np.array([0, 4, 0]), inf3], 6, 6,
+                                           [0, 1, 0], step)))
         glenoid = lat3 + np.array([s * 20 * ws, -14, 0])
-        hits.append(_superquadric(cv, glenoid, (12, 18, 20)))
+        hits.append(superquadric(cv, glenoid, (12, 18, 20)))
         medial = grid[4, 0] + np.array([0, 2, 0])
         acromion = np.array([s * 150 * ws, glenoid[1] + 24, glenoid[2] + 30])
         spine_of_scapula = [medial, (medial + acromion) / 2 + np.array([0, 14, 8]), acromion]
-        hits.append(_tube(cv, _Curve.through(spine_of_scapula, 7, 5, [0, 0, 1], step)))
+        hits.append(tube(cv, Curve.through(spine_of_scapula, 7, 5, [0, 0, 1], step)))
         coracoid = [glenoid + np.array([-s * 6, -8, 18]), glenoid + np.array([-s * 16, -34, 22])]
-        hits.append(_tube(cv, _Curve.through(coracoid, 6, 6, [0, 0, 1], step)))
+        hits.append(tube(cv, Curve.through(coracoid, 6, 6, [0, 0, 1], step)))
         for hit in hits:
             cv.paint(f"scapula_{sname}", hit, _bone_hu(hit, 1.2, 750.0, 300.0, cv.h))
         # Clavicle: S-shaped, from the sternal notch to the acromion.
         med = np.array([s * 24 * ws, st_y(z_j) - 2, z_j + 8])
         ctrl = [med, med + np.array([s * 36 * ws, -14, 10]), med + np.array([s * 80 * ws, -4, 18]),
                 acromion + np.array([-s * 22, -16, 6]), acromion + np.array([-s * 4, -6, 4])]
-        hit = _tube(cv, _Curve.through(ctrl, [9, 8, 7, 6, 6], [8, 7, 6, 5, 5], [0, 0, 1], step))
+        hit = tube(cv, Curve.through(ctrl, [9, 8, 7, 6, 6], [8, 7, 6, 5, 5], [0, 0, 1], step))
         cv.paint(f"clavicula_{sname}", hit, _bone_hu(hit, 1.5, 950.0, 300.0, cv.h))
 
 

@@ -97,8 +97,8 @@ def test_name_tables_dict_total_json_and_text(tmp_path):
                                     "2 aorta 1 2 3 4  # comment\n")
     for sidecar in ("a.json", "b.json", "c.txt"):
         assert load_ct_and_labels(ct_path, labels_path, tmp_path / sidecar)[3] == {1: "heart", 2: "aorta"}
-    with pytest.raises(ValueError, match=r"names: .* has no label table in its header"):
-        load_ct_and_labels(ct_path, labels_path)
+    # No table anywhere: the ids stay unnamed (Phantom numbers them).
+    assert load_ct_and_labels(ct_path, labels_path)[3] == {}
     with pytest.raises(ValueError, match="names: expected positive integer label ids"):
         load_ct_and_labels(ct_path, labels_path, {0: "background"})
     with pytest.raises(TypeError, match="names: expected a dict"):
@@ -143,6 +143,43 @@ def test_labels_on_another_grid_are_resampled_nearest(tmp_path):
     assert np.array_equal(lab.numpy(), np.repeat(coarse, 2, axis=1))
     with pytest.raises(ValueError, match="labels_path: expected the CT's grid"):
         load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "coarse.nii.gz", {1: "a"}, resample=False)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int32, np.float32, np.float64])
+def test_label_file_dtypes_and_4d_singleton(tmp_path, dtype):
+    from fluorotwin.phantom import Phantom
+
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct[..., None])  # (I, J, K, 1)
+    write(tmp_path / "labels.nii.gz", labels.astype(dtype)[..., None],
+          extension=caret_xml({1: "tibia", 2: "my_roi"}))
+    with pytest.warns(UserWarning, match="'my_roi'"):
+        phantom = Phantom.from_nifti(tmp_path / "ct.nii.gz", tmp_path / "labels.nii.gz")
+    assert np.array_equal(phantom.labels.numpy(), labels)
+    assert phantom.structures == {"my_roi": (2,), "tibia": (1,)}
+    assert torch.equal(phantom.mask("my roi"), torch.from_numpy(labels == 2))
+
+
+def test_label_file_without_a_table_is_numbered(tmp_path):
+    from fluorotwin.phantom import Phantom
+
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct)
+    write(tmp_path / "labels.nii.gz", labels)
+    with pytest.warns(UserWarning, match="2 label id"):
+        phantom = Phantom.from_nifti(tmp_path / "ct.nii.gz", tmp_path / "labels.nii.gz")
+    assert phantom.structures == {"label_1": (1,), "label_2": (2,)}
+
+
+def test_refused_label_files_name_the_argument(tmp_path):
+    ct, labels = ct_and_labels()
+    write(tmp_path / "ct.nii.gz", ct)
+    write(tmp_path / "nan.nii.gz", np.where(labels > 0, np.nan, 0).astype(np.float32))
+    write(tmp_path / "negative.nii.gz", -labels.astype(np.int16))
+    with pytest.raises(ValueError, match="labels_path: expected integer label ids, got NaN"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "nan.nii.gz", {1: "a"})
+    with pytest.raises(ValueError, match=r"labels_path: expected label ids in \[0, 2\^31\)"):
+        load_ct_and_labels(tmp_path / "ct.nii.gz", tmp_path / "negative.nii.gz", {1: "a"})
 
 
 def test_bad_files(tmp_path, monkeypatch):

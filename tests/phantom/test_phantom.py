@@ -106,13 +106,16 @@ def test_bbox_on_an_oblique_grid_covers_the_rotated_voxels():
     [
         (lambda ct, lab, a, n: (ct[..., 0], lab, a, n), ValueError, r"ct: expected shape \(I, J, K\)"),
         (lambda ct, lab, a, n: (ct[:-1], lab, a, n), ValueError, "ct: expected shape"),
-        (lambda ct, lab, a, n: (ct, lab.astype(np.float32), a, n), TypeError, "labels: expected an integer"),
+        (lambda ct, lab, a, n: (ct, lab + np.float32(0.25), a, n), ValueError, "labels: expected integer"),
+        (lambda ct, lab, a, n: (ct, np.where(lab > 0, np.nan, 0.0), a, n), ValueError, "labels: .*NaN"),
+        (lambda ct, lab, a, n: (ct, lab.astype(np.complex64), a, n), TypeError, "labels: expected an int"),
+        (lambda ct, lab, a, n: (ct, np.stack([lab, lab], axis=-1), a, n), ValueError,
+         r"labels: expected shape \(I, J, K\) or \(I, J, K, 1\)"),
         (lambda ct, lab, a, n: (ct.astype(np.int32), lab, a, n), TypeError, "ct: expected floating"),
         (lambda ct, lab, a, n: (np.where(lab > 0, np.nan, ct), lab, a, n), ValueError, "ct: expected finite"),
         (lambda ct, lab, a, n: (ct, -lab, a, n), ValueError, "labels: expected non-negative"),
-        (lambda ct, lab, a, n: (ct, lab, a, {**n, 5: "livr"}), ValueError, "not a TotalSegmentator"),
-        (lambda ct, lab, a, n: (ct, lab, a, {k: v for k, v in n.items() if v != "femur_left"}), ValueError,
-         "every label id"),
+        (lambda ct, lab, a, n: (ct, lab, a, {**n, 5: " "}), ValueError, "non-empty structure name for id 5"),
+        (lambda ct, lab, a, n: (ct, lab, a, {**n, 5: 5}), TypeError, "str structure name for id 5"),
         (lambda ct, lab, a, n: (ct, lab, a, {0: "liver"}), ValueError, "positive integer label ids"),
         (lambda ct, lab, a, n: (ct, lab, a, ["liver"]), TypeError, "names: expected a mapping"),
         (lambda ct, lab, a, n: (ct, lab, np.zeros((4, 4)), n), ValueError, "world_from_index"),
@@ -124,6 +127,92 @@ def test_from_volumes_validation(change, error, match):
     args = change(ct, labels, _affine().numpy(), names)
     with pytest.raises(error, match=match):
         Phantom.from_volumes(*args)
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [
+        lambda lab: lab.astype(np.uint8),
+        lambda lab: lab.astype(np.uint16),
+        lambda lab: lab.astype(np.int64),
+        lambda lab: lab.astype(np.float32),  # whole numbers stored as floats
+        lambda lab: lab.astype(np.float64) + 1e-4,  # ... within the scaled-data tolerance
+        lambda lab: lab[..., None],  # a 4-D file with one volume
+        lambda lab: torch.from_numpy(lab.astype(np.int16)),
+    ],
+    ids=["uint8", "uint16", "int64", "float32", "float64-rounding", "4d-singleton", "torch-int16"],
+)
+def test_on_disk_label_variants_load_like_int32(variant):
+    ct, labels, names = _toy()
+    reference = Phantom.from_volumes(ct, labels, _affine(), names)
+    phantom = Phantom.from_volumes(ct[..., None], variant(labels), _affine(), names)
+    assert torch.equal(phantom.labels, reference.labels) and phantom.labels.dtype == torch.int16
+    assert torch.equal(phantom.ct, reference.ct)
+    assert phantom.structures == reference.structures
+
+
+def test_bool_labels_are_one_structure():
+    ct, labels, _ = _toy()
+    with pytest.warns(UserWarning, match="'bones'") as record:
+        phantom = Phantom.from_volumes(ct, labels > 0, _affine(), {1: "bones"})
+    assert record[0].filename == __file__  # the warning points at the caller
+    assert phantom.structures == {"bones": (1,)}
+    assert torch.equal(phantom.mask("bones"), torch.from_numpy(labels > 0))
+
+
+def test_names_outside_the_vocabulary_are_kept_with_one_warning():
+    # The appendicular-bones task's "carpal" is in the vocabulary now; "My ROI" and "lesion_2" are not.
+    ct, labels, _ = _toy()
+    names = {ID["femur_left"]: "carpal", ID["vertebrae_L3"]: "My ROI", ID["vertebrae_L4"]: "lesion_2",
+             ID["vertebrae_L5"]: "vertebrae_L5"}
+    with pytest.warns(UserWarning, match="outside the anatomy vocabulary") as record:
+        phantom = Phantom.from_volumes(ct, labels, _affine(), names)
+    assert len(record) == 1
+    message = str(record[0].message)
+    assert "'My ROI'" in message and "'lesion_2'" in message and "carpal" not in message
+    assert set(phantom.structures) == set(names.values())
+    for label_id, name in names.items():
+        expected = torch.from_numpy(labels == label_id)
+        assert torch.equal(phantom.mask(name), expected)  # the exact name
+    # Normalized words find a kept name where no vocabulary prompt has them.
+    assert torch.equal(phantom.mask("my roi"), torch.from_numpy(labels == ID["vertebrae_L3"]))
+    assert torch.equal(phantom.mask("Lesion 2"), torch.from_numpy(labels == ID["vertebrae_L4"]))
+    assert torch.equal(phantom.mask("carpal bones"), torch.from_numpy(labels == ID["femur_left"]))
+    both = phantom.mask("my ROI and L5")
+    assert torch.equal(both, torch.from_numpy(np.isin(labels, [ID["vertebrae_L3"], ID["vertebrae_L5"]])))
+    with pytest.raises(UnknownPromptError):
+        phantom.mask("your roi")
+
+
+def test_label_ids_without_names_are_numbered():
+    ct, labels, names = _toy()
+    partial = {k: v for k, v in names.items() if v != "femur_left"}
+    femur = ID["femur_left"]
+    with pytest.warns(UserWarning, match=rf"1 label id\(s\) without a name, called label_<id>: {femur}"):
+        phantom = Phantom.from_volumes(ct, labels, _affine(), partial)
+    assert phantom.names[ID["femur_left"]] == f"label_{ID['femur_left']}"
+    assert torch.equal(phantom.mask(f"label_{femur}"), torch.from_numpy(labels == femur))
+    with pytest.warns(UserWarning, match="4 label id"):
+        unnamed = Phantom.from_volumes(ct, labels, _affine())
+    present = ("vertebrae_L3", "vertebrae_L4", "vertebrae_L5", "femur_left")
+    assert sorted(unnamed.structures) == sorted(f"label_{ID[n]}" for n in present)
+
+
+def test_every_totalsegmentator_task_table_loads_silently_and_resolves_by_name():
+    import warnings
+
+    from fluorotwin import anatomy
+
+    for task, classes in anatomy.TOTALSEGMENTATOR_V2_TASKS.items():
+        shape = (len(classes), 2, 2)
+        labels = np.repeat(np.arange(1, len(classes) + 1, dtype=np.uint8), 4).reshape(shape)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            phantom = Phantom.from_volumes(np.zeros(shape, np.float32), labels, np.eye(4),
+                                           dict(enumerate(classes, start=1)))
+        for label_id, name in enumerate(classes, start=1):
+            assert anatomy.resolve(name) >= {name}, (task, name)
+            assert torch.equal(phantom.mask(name), torch.from_numpy(labels == label_id)), (task, name)
 
 
 def test_constructor_checks_the_grid():

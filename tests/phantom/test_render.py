@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 
 import numpy as np
@@ -15,6 +16,10 @@ from fluorotwin.phantom.render import MU_WATER, display, drr, hu_to_mu, project_
 
 # A 1536^2 Cios-like detector binned 12x: 128^2 pixels of 2.33 mm, about 1.2 mm at the isocentre.
 POSE = MOBILE_CARM.binned(12)
+
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
+# Every CPU test of the slices sampler and of project_mask runs on both backends.
+BACKENDS = [pytest.param("numba", marks=pytest.mark.skipif(not HAS_NUMBA, reason="needs numba")), "torch"]
 
 
 def rotation(axis, degrees) -> np.ndarray:
@@ -117,6 +122,76 @@ def test_axis_aligned_ray_is_exact_to_float32():
                             sdd=1000.0, pixel_spacing=0.1)
     got = drr(vol, grid, camera)
     assert got.item() == pytest.approx(float(values.sum()) * 1.5, rel=1e-5)
+
+
+def dense_line_integrals(vol: np.ndarray, grid: VoxelGrid, camera: Camera, step: float = 0.05) -> np.ndarray:
+    """Independent reference: midpoint sums of the zero-padded trilinear interpolant every `step` voxel.
+
+    Rays from numpy's K, R, t (`pixel_rays`); the interpolant from scipy.ndimage.map_coordinates
+    (order 1, mode "grid-constant": zero padding, interpolated across the volume's edge).
+    """
+    from scipy import ndimage
+
+    source, dirs = pixel_rays(camera)
+    index_from_world = np.linalg.inv(grid.world_from_index.numpy())
+    s = index_from_world[:3, :3] @ source + index_from_world[:3, 3]
+    d = dirs.reshape(-1, 3) @ index_from_world[:3, :3].T  # index units per mm
+    n = np.array(vol.shape, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        t1, t2 = (-1.0 - s) / d, (n - s) / d
+    t_near = np.maximum(np.minimum(t1, t2).max(-1), 0.0)
+    t_far = np.maximum(t1, t2).min(-1)
+    out = np.zeros(len(d))
+    for ray in np.flatnonzero(t_far > t_near):
+        mm_per_sample = step / np.abs(d[ray]).max()
+        count = max(1, math.ceil((t_far[ray] - t_near[ray]) / mm_per_sample))
+        h = (t_far[ray] - t_near[ray]) / count
+        t = t_near[ray] + h * (np.arange(count) + 0.5)
+        points = s[:, None] + d[ray][:, None] * t[None]
+        out[ray] = ndimage.map_coordinates(vol, points, order=1, mode="grid-constant", cval=0.0).sum() * h
+    return out.reshape(camera.image_size)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_drr_rank_correlation_with_a_dense_independent_line_integral(backend):
+    from scipy.stats import spearmanr
+
+    gen = torch.Generator().manual_seed(4)
+    shape = (30, 26, 18)
+    grid = oblique_grid(shape, np.array([2.0, 2.4, 3.0]), (4.0, -3.0, 2.0), rotation((1, -2, 1), 25))
+    coarse = torch.rand((1, 1, 6, 5, 4), generator=gen, dtype=torch.float64)
+    blobs = torch.nn.functional.interpolate(coarse, size=shape, mode="trilinear", align_corners=False)[0, 0]
+    vol = (0.02 * blobs + 0.03 * (blobs > 0.6)).float()  # soft tissue with sharp "bone" edges
+    camera = POSE.replace(alpha=35, beta=-15, isocenter=(4.0, -3.0, 2.0), pixels=(40, 40),
+                          detector_size=(40 * 3.0, 40 * 3.0)).camera()
+    got = drr(vol, grid, camera, backend=backend).double().numpy()
+    reference = dense_line_integrals(vol.double().numpy(), grid, camera)
+    hit = reference > 0
+    assert hit.sum() > 800
+    assert spearmanr(got[hit], reference[hit]).statistic >= 0.99
+    # Joseph's sampler is the same integral at one sample per plane: within a few percent per ray.
+    inner = reference > 0.2 * reference.max()
+    assert np.median(np.abs(got[inner] - reference[inner]) / reference[inner]) < 0.02
+    assert np.all(got[~hit] == 0)
+
+
+def test_numba_and_torch_backends_agree():
+    if not HAS_NUMBA:
+        pytest.skip("needs numba")
+    gen = torch.Generator().manual_seed(7)
+    shape = (26, 22, 20)
+    grid = oblique_grid(shape, np.array([1.5, 2.0, 2.5]), (0.0, 0.0, 0.0), rotation((2, 1, -1), 40))
+    vol = torch.rand(shape, generator=gen) * 0.02
+    for alpha, beta in ((0, 0), (90, 0), (-35, 25)):
+        camera = POSE.replace(alpha=alpha, beta=beta, pixels=(48, 40),
+                              detector_size=(48 * 3.0, 40 * 3.0)).camera()
+        for supersample in (1, 2):  # tiles traced plane by plane (1) and ray by ray (2)
+            a = drr(vol, grid, camera, backend="numba", supersample=supersample)
+            b = drr(vol, grid, camera, backend="torch", supersample=supersample)
+            assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+        mask = vol > 0.018
+        assert torch.equal(project_mask(mask, grid, camera, backend="numba"),
+                           project_mask(mask, grid, camera, backend="torch"))
 
 
 @pytest.mark.parametrize("oblique", [False, True])
@@ -237,6 +312,12 @@ def test_drr_bad_input():
         drr(vol, grid, camera, supersample=0)
     with pytest.raises(ValueError, match="method: expected"):
         drr(vol, grid, camera, method="siddon")
+    with pytest.raises(ValueError, match="backend: expected 'auto', 'numba' or 'torch'"):
+        drr(vol, grid, camera, backend="cuda")
+    with pytest.raises(ValueError, match="backend: numba runs on CPU only"):
+        drr(vol, grid, camera, device="cuda", backend="numba")
+    with pytest.raises(ValueError, match="backend: expected"):
+        project_mask(vol > 0, grid, camera, backend="jax")
 
 
 def test_hu_to_mu_and_display():
@@ -269,15 +350,16 @@ def brute_force_mask(mask: np.ndarray, grid: VoxelGrid, camera: Camera) -> np.nd
     return (t_far > t_near).any(-1).reshape(camera.image_size)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("alpha, beta", [(0, 0), (90, 0), (33, -21), (-55, 28)])
-def test_project_mask_matches_brute_force_voxel_intersection(alpha, beta):
+def test_project_mask_matches_brute_force_voxel_intersection(alpha, beta, backend):
     gen = np.random.default_rng(5)
     shape = (14, 12, 10)
     grid = oblique_grid(shape, np.array([3.0, 2.0, 4.0]), (2.0, 1.0, -3.0), rotation((2, -1, 1), 25))
     mask = gen.random(shape) < 0.04
     camera = POSE.replace(alpha=alpha, beta=beta, isocenter=(2.0, 1.0, -3.0), pixels=(48, 48),
                           detector_size=(48 * 2.5, 48 * 2.5)).camera()
-    got = project_mask(torch.from_numpy(mask), grid, camera)
+    got = project_mask(torch.from_numpy(mask), grid, camera, backend=backend)
     expected = brute_force_mask(mask, grid, camera)
     assert got.dtype == torch.bool and got.shape == (48, 48)
     assert expected.sum() > 100

@@ -11,7 +11,7 @@ import torch
 from fluorotwin.geometry.camera import angle_between
 from fluorotwin.geometry.carm import LOOP_X, MOBILE_CARM
 from fluorotwin.grid import VoxelGrid
-from fluorotwin.phantom.views import random_views, render_views
+from fluorotwin.phantom.sessions import random_views, render_views
 from fluorotwin.views import View
 
 GRID = VoxelGrid.around((10.0, -20.0, 100.0), (360.0, 260.0, 700.0), 5.0)
