@@ -39,7 +39,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "benchmarks")]
 from common import metadata, peak_extra_bytes, run_json_subprocess, time_ms  # noqa: E402
 from reference_backproject import ellipsoid_logits, random_ellipsoids, reference_fuse, reference_samples  # noqa: E402
 
-from fluorotwin.backproject import _backproject, numba_available  # noqa: E402
+from fluorotwin.backproject import backproject, compile_numba, numba_available  # noqa: E402
 from fluorotwin.geometry.camera import angle_between  # noqa: E402
 from fluorotwin.geometry.carm import MOBILE_CARM  # noqa: E402
 from fluorotwin.grid import VoxelGrid  # noqa: E402
@@ -87,7 +87,7 @@ def variants(include_reference: bool) -> dict:
         out["numpy reference"] = lambda lg, cams, g: reference_call(lg, cams, g)
     for backend in (["numba"] if numba_available() else []) + ["torch"]:
         for method in ("dense", "hierarchical"):
-            out[f"{method} ({backend})"] = lambda lg, cams, g, b=backend, m=method: _backproject(
+            out[f"{method} ({backend})"] = lambda lg, cams, g, b=backend, m=method: backproject(
                 lg, cams, g, method=m, backend=b
             )
     return out
@@ -96,6 +96,8 @@ def variants(include_reference: bool) -> dict:
 # -------------------------------------------------------------------------------- fresh-process children
 def child_ratio(args) -> dict:
     """Hierarchical (auto backend) times for the three ratio targets, in this one process."""
+    # The "auto" backend is torch while the compiled kernels are not ready: have them ready first.
+    compile_numba(wait=True)
     scale = args.scale
     out = {}
     lg35, cams3, g3 = workload(3.0, 3, 35, seed=args.seed, scale=scale)
@@ -108,12 +110,12 @@ def child_ratio(args) -> dict:
     }
     for name, (lg, cams, g) in cases.items():
         out[name] = time_ms(
-            lambda lg=lg, cams=cams, g=g: _backproject(lg, cams, g, method="hierarchical"),
+            lambda lg=lg, cams=cams, g=g: backproject(lg, cams, g, method="hierarchical"),
             min_run_time=args.min_run_time,
         )["median_ms"]
         # The compiled backend computes values on first use: the same call with every value materialized.
         out[f"{name}_values"] = time_ms(
-            lambda lg=lg, cams=cams, g=g: [r.values for r in _as_list(_backproject(lg, cams, g))],
+            lambda lg=lg, cams=cams, g=g: [r.values for r in _as_list(backproject(lg, cams, g))],
             min_run_time=args.min_run_time,
         )["median_ms"]
     if args.with_reference:
@@ -132,7 +134,7 @@ def child_memory(args) -> dict:
         fn = lambda: reference_call(lg, cams, g)  # noqa: E731
     else:
         method, backend = args.variant.split(" (")
-        fn = lambda: _backproject(lg, cams, g, method=method, backend=backend.rstrip(")"))  # noqa: E731
+        fn = lambda: backproject(lg, cams, g, method=method, backend=backend.rstrip(")"))  # noqa: E731
         fn()  # warm-up: compilation, lazy imports
     extra = peak_extra_bytes(fn)
     result = fn()

@@ -20,6 +20,7 @@ are added, and why the hierarchical method is exact.
 from __future__ import annotations
 
 import importlib.util
+import threading
 from collections.abc import Sequence
 from typing import Literal
 
@@ -34,14 +35,62 @@ from .reconstruction import Reconstruction, _LazyValuesReconstruction
 
 Rule = Literal["paper", "mean", "vote"]
 Method = Literal["dense", "hierarchical", "auto"]
-Backend = Literal["numba", "torch"]
+Backend = Literal["auto", "numba", "torch"]
+
+#: Default of `backproject(max_bytes=...)`: 4 GiB.
+MAX_BYTES = 4 * 2**30
 
 _METHODS = ("dense", "hierarchical", "auto")
+_BACKENDS = ("auto", "numba", "torch")
 
 
 def numba_available() -> bool:
     """True when the optional compiled CPU backend (`pip install fluorotwin[fast]`) can be used."""
     return importlib.util.find_spec("numba") is not None
+
+
+_compiling: threading.Thread | None = None
+_compiling_lock = threading.Lock()
+
+
+def compile_numba(wait: bool = True) -> bool:
+    """Make the numba kernels ready: load them from numba's on-disk cache, or compile them in the background.
+
+    Where the cache holds them, loading takes a few seconds: with `wait` it is done here, else left to
+    their first call, as numba does. Where it does not (a fresh install, a new numba), compiling takes
+    tens of seconds on a small machine: the first call starts it on a background thread, and
+    `backproject(backend="auto")` uses torch until it is done. That thread is not a daemon: a process
+    that ends while it compiles waits for it, so that the next process finds the kernels in the cache.
+    An application may call this at start-up; `backproject(backend="auto")` calls it with `wait=False`.
+
+    Parameters
+    ----------
+    wait : bool
+        Return only once the kernels are loaded or compiled.
+
+    Returns
+    -------
+    bool
+        Whether the kernels are ready: False without numba installed, or while they compile.
+    """
+    global _compiling
+    if not numba_available():
+        return False
+    from ._kernels import fusion_numba  # imports numba (about a second)
+
+    with _compiling_lock:
+        if _compiling is None and not fusion_numba.ready.is_set():
+            if fusion_numba.cached():
+                fusion_numba.ready.set()
+            else:
+                _compiling = threading.Thread(target=fusion_numba.warm_up, name="fluorotwin-numba-compile")
+                _compiling.start()
+    if wait:
+        if _compiling is not None:
+            _compiling.join()
+        else:
+            fusion_numba.warm_up()
+    return fusion_numba.ready.is_set()
 
 
 def backproject(
@@ -54,6 +103,9 @@ def backproject(
     quorum: float = 0.5,
     device: torch.device | str | None = None,
     method: Method = "auto",
+    backend: Backend = "auto",
+    cell: int | None = None,
+    max_bytes: int | None = None,
 ) -> Reconstruction | list[Reconstruction]:
     """Back-project per-view logits into `grid` and keep the voxels the fusion rule accepts.
 
@@ -62,6 +114,9 @@ def backproject(
     logits : sequence of n tensors (H_i, W_i) or (C, H_i, W_i), float
         Segmentation logits of each view (probability = sigmoid); view 0 is the current image. All views
         have the same number C of prompts (the C prompts are fused in one pass). Finite values only.
+        float32 is what the kernels compute in; float16, bfloat16 and float64 logits are converted to
+        float32 (exactly for float16 and bfloat16; float64 is rounded). Integer and bool tensors are
+        refused: convert them explicitly (e.g. `mask.float() * 2 - 1`).
     cameras : sequence of n unbatched `Camera`
         `cameras[i].image_size` must equal (H_i, W_i); for logits at a lower resolution than the image,
         pass `camera.resized((H_i, W_i))`.
@@ -70,15 +125,34 @@ def backproject(
     min_views : int >= 1
         Fewest positive views a voxel needs; n >= min_views is required.
     rule : "paper" | "mean" | "vote"
-        The fusion rule (module docstring).
+        The voxel rule (module docstring): how one voxel's samples decide whether it is kept. (The
+        twin's whole configuration, rule plus post-processing, is a `fluorotwin.estimators.FusionConfig`.)
     quorum : float in (0, 1]
         Fraction of the seeing views that must be positive under "vote" (1.0 = visual hull).
     device : torch device, optional
         Where to compute and return results (default: the device of logits[0]).
     method : "dense" | "hierarchical" | "auto"
         "dense" evaluates every voxel that view 0 sees; "hierarchical" first settles whole cells with
-        conservative bounds (the same voxels, exactly); "auto" is "hierarchical". On CPU the compiled
-        numba backend is used when installed, else pure torch; the results are identical bit for bit.
+        conservative bounds (the same voxels, exactly); "auto" is "hierarchical".
+    backend : "auto" | "numba" | "torch"
+        "numba": the compiled CPU kernels (`pip install fluorotwin[fast]`); "torch": pure torch, on
+        any device; "auto": numba on CPU when it is installed, torch otherwise (and always on CUDA).
+        Every backend keeps the same voxels with the same values, bit for bit. Compiling the numba
+        kernels takes tens of seconds the first time (then numba's on-disk cache loads them in a few):
+        where the cache does not hold them, "auto" has them compiled on a background thread
+        (`compile_numba`) and uses torch until they are ready, so no call waits for the compiler;
+        "numba" waits.
+    cell : int >= 1, optional
+        Side in voxels of the cells of the per-voxel stage (default: the backend's own, 4 for numba,
+        8 for torch). A speed setting only: the result does not depend on it.
+    max_bytes : int, optional
+        The most memory (bytes) the call may allocate for its per-cell bookkeeping and for its result
+        (default `MAX_BYTES`, 4 GiB). Both are estimated before they are allocated: the bookkeeping from
+        the grid shape (a few bytes per cell of `cell`^3 voxels, per prompt and view), the result, once
+        the cells are classified, as 12 bytes (int64 index, float32 value) per voxel and prompt of every
+        cell that is not rejected (an upper bound of the kept voxels). A call over it raises ValueError
+        before allocating, so a large grid with a small object keeps working while, e.g., all-positive
+        logits over a 2000^3 grid are refused at once.
 
     Returns
     -------
@@ -90,53 +164,42 @@ def backproject(
     ------
     TypeError, ValueError
         Naming the argument: wrong types, shapes that do not match the cameras, C differing between
-        views, NaN/inf logits, fewer views than `min_views`, unknown `rule`/`method`, `quorum` outside
-        (0, 1]. Inputs are never modified.
+        views, NaN/inf logits, fewer views than `min_views`, unknown `rule`/`method`/`backend`, `quorum`
+        outside (0, 1], backend "numba" on a non-CPU device, a call that would need more than
+        `max_bytes`.
+    ImportError
+        backend "numba" without numba installed (naming the extra).
+
+    Inputs are never modified.
     """
-    return _backproject(
-        logits,
-        cameras,
-        grid,
-        min_views=min_views,
-        rule=rule,
-        quorum=quorum,
-        device=device,
-        method=method,
-        backend=None,
-    )
-
-
-def _backproject(
-    logits,
-    cameras,
-    grid,
-    *,
-    min_views=2,
-    rule="paper",
-    quorum=0.5,
-    device=None,
-    method="auto",
-    backend: Backend | None = None,
-    cell: int | None = None,
-):
-    """`backproject` with the backend ("numba" | "torch", default: numba on CPU when installed) and the cell
-    size (voxels per side) selectable, for tests and benchmarks."""
-    problem, batched = _prepare(logits, cameras, grid, min_views, rule, quorum, device)
+    if max_bytes is None:
+        max_bytes = MAX_BYTES
+    if isinstance(max_bytes, bool) or not isinstance(max_bytes, int | np.integer) or max_bytes < 1:
+        raise ValueError(f"max_bytes: expected a positive integer number of bytes or None, got {max_bytes!r}")
+    problem, batched = _prepare(logits, cameras, grid, min_views, rule, quorum, device, int(max_bytes))
     if method not in _METHODS:
         raise ValueError(f"method: expected one of {_METHODS}, got {method!r}")
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+    if cell is not None and (isinstance(cell, bool) or not isinstance(cell, int | np.integer) or cell < 1):
+        raise ValueError(f"cell: expected an integer >= 1 or None, got {cell!r}")
     hierarchical = method != "dense"
-    if backend is None:
-        backend = "numba" if problem.device.type == "cpu" and numba_available() else "torch"
+    if backend == "auto":
+        backend = "torch"
+        # The compiled kernels are used once compiled (or loaded from numba's cache) on the background
+        # thread that the first call starts; until then pure torch gives the same result.
+        if problem.device.type == "cpu" and numba_available() and compile_numba(wait=False):
+            backend = "numba"
     if backend == "numba":
         if problem.device.type != "cpu":
-            raise ValueError(f"backend: numba runs on CPU only, got device {problem.device}")
+            raise ValueError(f"backend: 'numba' runs on CPU only, got device {problem.device}; use 'torch'")
+        if not numba_available():
+            raise ImportError("backend 'numba' needs numba: pip install 'fluorotwin[fast]' (or use 'torch')")
         from ._kernels import fusion_numba
 
-        results = fusion_numba.fuse(problem, hierarchical, cell or fusion_numba.CELL)
-    elif backend == "torch":
-        results = fusion_torch.fuse(problem, hierarchical, cell or fusion_torch.CELL)
+        results = fusion_numba.fuse(problem, hierarchical, int(cell or fusion_numba.CELL))
     else:
-        raise ValueError(f"backend: expected 'numba', 'torch' or None, got {backend!r}")
+        results = fusion_torch.fuse(problem, hierarchical, int(cell or fusion_torch.CELL))
     # The compiled backend defers the values to first use (`_LazyValuesReconstruction`): most callers
     # need only the voxels (centroid, box), and listing accepted cells costs far less than evaluating them.
     recs = [
@@ -146,7 +209,9 @@ def _backproject(
     return recs if batched else recs[0]
 
 
-def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[FusionProblem, bool]:
+def _prepare(
+    logits, cameras, grid, min_views, rule, quorum, device, max_bytes=MAX_BYTES
+) -> tuple[FusionProblem, bool]:
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
     if isinstance(logits, torch.Tensor | np.ndarray) or not isinstance(logits, Sequence):
@@ -174,11 +239,14 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         if not isinstance(t, torch.Tensor):
             raise TypeError(f"logits[{i}]: expected a torch.Tensor, got {type(t).__name__}")
         if not t.is_floating_point():
-            raise TypeError(f"logits[{i}]: expected a floating-point tensor, got dtype {t.dtype}")
+            raise TypeError(
+                f"logits[{i}]: expected a floating-point tensor, got dtype {t.dtype} (integer or bool "
+                "maps are not logits: convert them explicitly, e.g. mask.float() * 2 - 1)"
+            )
     dev = torch.device(device) if device is not None else logits[0].device
     batched = logits[0].ndim == 3
     n_prompts = logits[0].shape[0] if batched else 1
-    prepared, sizes = [], []
+    prepared, sizes, converted = [], [], []
     for i, (t, cam) in enumerate(zip(logits, cameras)):
         if not isinstance(cam, Camera):
             raise TypeError(f"cameras[{i}]: expected a Camera, got {type(cam).__name__}")
@@ -205,12 +273,17 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
                 f"logits[{i}]: expected (H, W) = {cam.image_size} to match cameras[{i}].image_size, "
                 f"got {size}"
             )
+        # The kernels read float32: float16 and bfloat16 convert exactly, float64 is rounded (and may
+        # overflow, hence the check after the conversion). numpy has no bfloat16.
+        t = t.detach()
+        if t.dtype != torch.float32:
+            t = t.to(torch.float32)
         # On CPU numpy checks: torch's intra-op threads cost more than these small images on 2 cores.
-        finite = (
-            np.isfinite(t.detach().numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
-        )
+        finite = np.isfinite(t.numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
         if not finite:
-            raise ValueError(f"logits[{i}]: expected finite values, got NaN or inf")
+            extra = "" if logits[i].dtype == torch.float32 else f" (as float32, from {logits[i].dtype})"
+            raise ValueError(f"logits[{i}]: expected finite values{extra}, got NaN or inf")
+        converted.append(t)
         sizes.append(size)
     # Kernel layout: (H * W, C) float32 per view. On CPU all views share one buffer, planar (C, H, W) per
     # view (a plain copy, no transposition): the compiled backend reads it whole, and a prompt's image
@@ -221,18 +294,16 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         lengths = [h * w * n_prompts for h, w in sizes]
         flat = np.empty(sum(lengths), dtype=np.float32)
         start = 0
-        for t, length in zip(logits, lengths):
+        for t, length in zip(converted, lengths):
             view = flat[start : start + length].reshape(n_prompts, -1)
-            view[...] = t.detach().cpu().numpy().reshape(n_prompts, -1)
+            view[...] = t.cpu().numpy().reshape(n_prompts, -1)
             prepared.append(torch.from_numpy(view).T)
             start += length
     else:
-        for t in logits:
-            prepared.append(
-                t.detach().to(device=dev, dtype=torch.float32).reshape(n_prompts, -1).T.contiguous()
-            )
+        for t in converted:
+            prepared.append(t.to(device=dev).reshape(n_prompts, -1).T.contiguous())
     world_from_index = grid.world_from_index.to(torch.float64)
-    m64 = torch.stack(
+    pixel_from_index = torch.stack(
         [c.projection_matrix.to(device="cpu", dtype=torch.float64) @ world_from_index for c in cameras]
     )
     problem = FusionProblem(
@@ -240,14 +311,15 @@ def _prepare(logits, cameras, grid, min_views, rule, quorum, device) -> tuple[Fu
         n_views=n,
         n_prompts=n_prompts,
         device=dev,
-        m64=m64,
-        m32=m64.to(torch.float32),
+        pixel_from_index64=pixel_from_index,
+        pixel_from_index32=pixel_from_index.to(torch.float32),
         logits=prepared,
         flat_logits=flat,
         sizes=sizes,
         rule=RULES[rule],
         min_views=int(min_views),
         need=need_table(float(quorum), n),
-        err=error_bounds(m64, grid.shape),
+        err=error_bounds(pixel_from_index, grid.shape),
+        max_bytes=max_bytes,
     )
     return problem, batched

@@ -69,10 +69,11 @@ class FusionConfig:
         Exponent of the "consensus" weight.
     trim : float in [0, 0.5), optional
         Quantile trimmed from each end of each axis for the box.
-    centroid : "voxels" | "pairwise"
+    centroid : "voxels" | "pairwise" | "rays"
         The centroid of the (weighted) voxels, or the least-squares point of the current view's 2D
         centroid ray and the pairwise rays (module docstring; the voxels' centroid when the current view
-        has no positive pixel).
+        has no positive pixel): "pairwise" with the fixed weights below, "rays" with each ray weighted by
+        its own error (`fluorotwin.uncertainty`) and the prior by `PRIOR_SIGMA_MM`.
     current_weight : float > 0
         Weight of the current view's ray in "pairwise" (the other rays weigh 1).
     prior_weight : float >= 0
@@ -95,7 +96,7 @@ class FusionConfig:
     weight: Weight = "uniform"
     gamma: float = 2.0
     trim: float | None = None
-    centroid: Literal["voxels", "pairwise"] = "voxels"
+    centroid: Literal["voxels", "pairwise", "rays"] = "voxels"
     current_weight: float = 2.0
     prior_weight: float = 0.2
     box: Literal["voxels", "window", "intersection"] = "voxels"
@@ -117,8 +118,8 @@ class FusionConfig:
             raise ValueError(f"gamma: expected a finite exponent >= 0, got {self.gamma!r}")
         if self.trim is not None and not (isinstance(self.trim, int | float) and 0 <= self.trim < 0.5):
             raise ValueError(f"trim: expected a quantile in [0, 0.5) or None, got {self.trim!r}")
-        if self.centroid not in ("voxels", "pairwise"):
-            raise ValueError(f"centroid: expected 'voxels' or 'pairwise', got {self.centroid!r}")
+        if self.centroid not in ("voxels", "pairwise", "rays"):
+            raise ValueError(f"centroid: expected 'voxels', 'pairwise' or 'rays', got {self.centroid!r}")
         if self.box not in ("voxels", "window", "intersection"):
             raise ValueError(f"box: expected 'voxels', 'window' or 'intersection', got {self.box!r}")
         for name, low, high in (("current_weight", 0.0, math.inf), ("window_mm", 0.0, math.inf),
@@ -133,7 +134,7 @@ class FusionConfig:
     @property
     def needs_view_statistics(self) -> bool:
         """True when the post-processing samples the views again at the kept voxels."""
-        return (self.component == "consistent" or self.weight == "consensus" or self.centroid == "pairwise"
+        return (self.component == "consistent" or self.weight == "consensus" or self.centroid != "voxels"
                 or self.box != "voxels")
 
 
@@ -142,8 +143,10 @@ PAPER = FusionConfig("paper")
 #: The best configuration of docs/evaluation.md (the twin's default): the "mean" voxel rule, the pairwise
 #: least-squares centroid and the depth-window box (simulated segmentations; see that page for the numbers).
 BEST = FusionConfig("pairwise", rule="mean", centroid="pairwise", box="window")
+#: `BEST` with every ray weighted by its own error and the prior by `PRIOR_SIGMA_MM` (centroid="rays").
+RAYS = FusionConfig("rays", rule="mean", centroid="rays", box="window")
 #: Named configurations accepted by `DigitalTwin(rule=...)` and `fluorotwin.evaluate`.
-CONFIGS: dict[str, FusionConfig] = {c.name: c for c in (PAPER, BEST)}
+CONFIGS: dict[str, FusionConfig] = {c.name: c for c in (PAPER, BEST, RAYS)}
 
 
 def config_from(rule: str | FusionConfig) -> FusionConfig:
@@ -287,6 +290,66 @@ class _Evidence:
     def current(self) -> Camera:
         return self.cameras[0].to(dtype=torch.float64, device="cpu")
 
+    @cached_property
+    def rays(self) -> _Rays | None:
+        """The rays that fix the centroid, with their errors; None when the current view shows nothing.
+
+        Ray 0 runs from the current source through its 2D centroid (`pixel_centroid`); then, for every
+        other view with at least `_MIN_PAIRWISE_VOXELS` voxels positive in it and in the current view, the
+        ray from its source through those voxels' centroid. Each ray's error across it is
+        `fluorotwin.uncertainty.ray_sigma` of the structure's spread seen along it (mm) and of the
+        segmenter's confidence in that view.
+        """
+        lg = self.logits[0].detach().cpu().to(torch.float64)
+        uv = pixel_centroid(lg)
+        if bool(uv.isnan().any()):
+            return None
+        current = self.current
+        axis, source = current.principal_axis, current.center
+        depth = max(float(((self.points - source) @ axis).mean()), 1.0)
+        # Pixels -> mm at the structure's depth (the focal length in pixels, geometric mean of both axes).
+        focal = math.sqrt(abs(float(torch.linalg.det(current.intrinsic[:2, :2]))))
+        rows, cols = torch.nonzero(lg > 0, as_tuple=True)
+        weight = torch.sigmoid(lg[rows, cols])
+        offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
+        spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
+        origin, direction = current.rays(uv)
+        origins, directions = [origin.numpy()], [direction.numpy()]
+        sigmas = [ray_sigma(spread_px * depth / focal, _confidence(self, 0))]
+        for j, pair in enumerate(self.pairs, start=1):
+            if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
+                continue
+            pts = self.points[pair]
+            src = self.cameras[j].center.to(dtype=torch.float64, device="cpu")
+            d = pts.mean(0) - src
+            d = d / torch.linalg.norm(d)
+            rel = pts - pts.mean(0)
+            across = rel - (rel @ d)[:, None] * d
+            origins.append(src.numpy())
+            directions.append(d.numpy())
+            sigmas.append(ray_sigma(float(torch.sqrt((across**2).sum(-1).mean())), _confidence(self, j)))
+        return _Rays(np.stack(origins), np.stack(directions), np.array(sigmas))
+
+
+@dataclass(frozen=True)
+class _Rays:
+    """(R, 3) origins and unit directions (mm, world) and (R,) errors across each ray (mm)."""
+
+    origins: np.ndarray
+    directions: np.ndarray
+    sigmas: np.ndarray
+
+
+def _confidence(ev: _Evidence, view: int) -> float | None:
+    return ev.confidences[view] if view < len(ev.confidences) else None
+
+
+# A pairwise set of fewer voxels than this says nothing reliable about depth.
+_MIN_PAIRWISE_VOXELS = 3
+
+#: Standard deviation (mm) of the isocentre depth prior: how far anatomy sits from where the C-arm points.
+PRIOR_SIGMA_MM = 60.0
+
 
 # -- components: which connected part of the voxels to keep
 def _all_voxels(ev: _Evidence) -> Reconstruction:
@@ -332,32 +395,37 @@ def _voxel_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tensor)
     return weighted
 
 
-# A pairwise set of fewer voxels than this says nothing reliable about depth.
-_MIN_PAIRWISE_VOXELS = 3
-
-
 def _pairwise_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tensor) -> torch.Tensor:
-    """Least squares of the current view's 2D-centroid ray, the pairwise rays and the depth prior."""
-    uv = pixel_centroid(ev.logits[0]).cpu()
-    if bool(uv.isnan().any()):
+    """Least squares of the current view's 2D-centroid ray, the pairwise rays and the depth prior, with the
+    config's fixed weights (`current_weight` for the current ray, 1 for the others, `prior_weight`)."""
+    rays = ev.rays
+    if rays is None:
         return weighted
-    origin, direction = ev.current.rays(uv)
-    origins, directions, weights = [origin.numpy()], [direction.numpy()], [config.current_weight]
-    for j, pair in enumerate(ev.pairs, start=1):
-        if int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
-            source = ev.cameras[j].center.to(dtype=torch.float64, device="cpu").numpy()
-            origins.append(source)
-            directions.append(ev.points[pair].mean(0).numpy() - source)
-            weights.append(1.0)
+    weights = np.ones(len(rays.sigmas))
+    weights[0] = config.current_weight
     prior = None
     if ev.isocenter is not None and config.prior_weight > 0:
         prior = (ev.isocenter.numpy(), ev.current.principal_axis.numpy(), config.prior_weight)
-    point = triangulate(np.stack(origins), np.stack(directions), np.array(weights), prior=prior)
+    point = triangulate(rays.origins, rays.directions, weights, prior=prior)
+    return weighted if point is None else torch.from_numpy(point)
+
+
+def _ray_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tensor) -> torch.Tensor:
+    """The same least squares weighted by each ray's own error (`fluorotwin.uncertainty`: 1 / sigma^2, the
+    segmenter's confidence included) and the prior by 1 / `PRIOR_SIGMA_MM`^2: the maximum-likelihood point
+    of the uncertainty model, so that a doubtful or narrow view weighs what it is worth."""
+    rays = ev.rays
+    if rays is None:
+        return weighted
+    prior = None
+    if ev.isocenter is not None and config.prior_weight > 0:
+        prior = (ev.isocenter.numpy(), ev.current.principal_axis.numpy(), 1.0 / PRIOR_SIGMA_MM**2)
+    point = triangulate(rays.origins, rays.directions, 1.0 / rays.sigmas**2, prior=prior)
     return weighted if point is None else torch.from_numpy(point)
 
 
 _CENTROIDS: dict[str, Callable[[_Evidence, FusionConfig, torch.Tensor], torch.Tensor]] = {
-    "voxels": _voxel_centroid, "pairwise": _pairwise_centroid}
+    "voxels": _voxel_centroid, "pairwise": _pairwise_centroid, "rays": _ray_centroid}
 
 
 # -- boxes
@@ -405,53 +473,20 @@ _BOXES: dict[str, Callable[[_Evidence, FusionConfig, Box3D, torch.Tensor], Box3D
 
 
 # -- uncertainty (fluorotwin.uncertainty: one ray per view, information added up)
-#: Standard deviation (mm) of the isocentre depth prior: how far anatomy sits from where the C-arm points.
-PRIOR_SIGMA_MM = 60.0
-
-
-def _confidence(ev: _Evidence, view: int) -> float | None:
-    return ev.confidences[view] if view < len(ev.confidences) else None
-
-
 def _uncertainty(ev: _Evidence, config: FusionConfig, centroid: torch.Tensor) -> Uncertainty | None:
     """The centroid's Gaussian from the rays of the current view and of the views that agree with it."""
-    lg = ev.logits[0].detach().cpu().to(torch.float64)
-    uv = pixel_centroid(lg)
-    if bool(uv.isnan().any()):
+    rays = ev.rays
+    if rays is None:
         return None
-    current = ev.current
-    axis, source = current.principal_axis, current.center
-    depth = max(float((centroid - source) @ axis), 1.0)
-    # Pixel -> mm at the structure's depth (the detector's focal length in pixels, mean of both axes).
-    focal = math.sqrt(abs(float(torch.linalg.det(current.intrinsic[:2, :2]))))
-    rows, cols = torch.nonzero(lg > 0, as_tuple=True)
-    weight = torch.sigmoid(lg[rows, cols])
-    offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
-    spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
-    origin, direction = current.rays(uv)
-    origins, directions = [origin.numpy()], [direction.numpy()]
-    sigmas = [ray_sigma(spread_px * depth / focal, _confidence(ev, 0))]
-    for j, pair in enumerate(ev.pairs, start=1):
-        if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
-            continue
-        pts = ev.points[pair]
-        src = ev.cameras[j].center.to(dtype=torch.float64, device="cpu")
-        d = pts.mean(0) - src
-        d = d / torch.linalg.norm(d)
-        rel = pts - pts.mean(0)
-        across = rel - (rel @ d)[:, None] * d
-        origins.append(src.numpy())
-        directions.append(d.numpy())
-        sigmas.append(ray_sigma(float(torch.sqrt((across**2).sum(-1).mean())), _confidence(ev, j)))
-    information = ray_information(np.stack(directions), np.array(sigmas))
-    prior = config.centroid == "pairwise" and ev.isocenter is not None and config.prior_weight > 0
+    information = ray_information(rays.directions, rays.sigmas)
+    prior = config.centroid != "voxels" and ev.isocenter is not None and config.prior_weight > 0
     if prior:
-        a = axis.numpy()
+        a = ev.current.principal_axis.numpy()
         information = information + np.outer(a, a) / PRIOR_SIGMA_MM**2
     # Views that disagree with each other widen the region: the rays' chi-square per degree of freedom
     # (2 per ray, 1 for the prior, 3 for the point), when above 1, scales the covariance.
-    chi2 = ray_chi2(centroid.numpy(), np.stack(origins), np.stack(directions), np.array(sigmas))
-    dof = 2 * len(sigmas) + int(prior) - 3
+    chi2 = ray_chi2(centroid.numpy(), rays.origins, rays.directions, rays.sigmas)
+    dof = 2 * len(rays.sigmas) + int(prior) - 3
     if dof > 0:
         information = information / max(1.0, chi2 / dof)
     return Uncertainty.from_information(centroid, information)
@@ -539,6 +574,7 @@ __all__ = [
     "CONFIGS",
     "PAPER",
     "PRIOR_SIGMA_MM",
+    "RAYS",
     "Estimate",
     "FusionConfig",
     "config_from",

@@ -16,18 +16,56 @@ import torch
 
 from ._checks import as_tensor, check_finite, check_shape
 
+#: Most voxels along one index axis. The fusion kernels turn voxel indices into float32, which holds
+#: every integer up to 2^24 exactly; past it two voxels would project as one.
+MAX_AXIS = 2**24
+
+#: Most voxels of a grid, I * J * K (2^40, about a 10,000^3 grid). Flat indices are int64 and the
+#: hierarchical fusion keeps a few bytes of bookkeeping per 64 voxels, so this bounds what any call could
+#: be asked to track; what one fusion call may allocate is bounded separately, by
+#: `backproject(max_bytes=...)`. A module attribute, read at each construction: raise it to allow more.
+MAX_VOXELS = 2**40
+
 
 def _check_shape3(shape: object) -> tuple[int, int, int]:
     try:
         values = tuple(shape)  # type: ignore[arg-type]
     except TypeError as error:
-        raise TypeError(f"shape: expected three positive integers (I, J, K), got {shape!r}") from error
+        raise TypeError(f"shape: expected three positive integers (I, J, K), got {_cut(shape)}") from error
     if any(isinstance(v, bool | str | bytes) or not isinstance(v, numbers.Real | torch.Tensor)
            for v in values):
-        raise TypeError(f"shape: expected three positive integers (I, J, K), got {shape!r}")
-    if len(values) != 3 or any(not float(v).is_integer() or int(v) <= 0 for v in values):
-        raise ValueError(f"shape: expected three positive integers (I, J, K), got {shape!r}")
-    return int(values[0]), int(values[1]), int(values[2])
+        raise TypeError(f"shape: expected three positive integers (I, J, K), got {_cut(shape)}")
+    if len(values) != 3 or any(not _is_positive_integer(v) for v in values):
+        raise ValueError(f"shape: expected three positive integers (I, J, K), got {_cut(shape)}")
+    ints = (int(values[0]), int(values[1]), int(values[2]))
+    if max(ints) > MAX_AXIS:
+        raise ValueError(
+            f"shape: expected at most fluorotwin.grid.MAX_AXIS = 2^24 voxels per axis (float32 voxel "
+            f"indices are exact up to 2^24), got {_cut(ints)}"
+        )
+    total = ints[0] * ints[1] * ints[2]
+    if total > MAX_VOXELS:
+        raise ValueError(
+            f"shape: expected at most fluorotwin.grid.MAX_VOXELS = {MAX_VOXELS} voxels in all, got "
+            f"{_cut(ints)} = {total:.3g} voxels; set fluorotwin.grid.MAX_VOXELS to allow more"
+        )
+    return ints
+
+
+def _is_positive_integer(v: object) -> bool:
+    if isinstance(v, numbers.Integral):
+        return int(v) > 0
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except (OverflowError, ValueError, TypeError, RuntimeError):
+        return False
+    return math.isfinite(f) and f.is_integer() and f > 0
+
+
+def _cut(value: object, limit: int = 200) -> str:
+    """repr(value), cut to `limit` characters with its full length noted."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,6 +11,7 @@ probability within rounding of 1/2. Those ambiguous voxels are computed in float
 from __future__ import annotations
 
 import copy
+import importlib
 import math
 import pickle
 
@@ -20,7 +21,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fluorotwin.backproject import _backproject, backproject, numba_available
+from fluorotwin.backproject import backproject, compile_numba, numba_available
 from fluorotwin.geometry.camera import Camera
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import Reconstruction
@@ -112,7 +113,7 @@ def test_matches_float64_reference_on_random_scenes(backend, method, rule):
         samples = reference_samples(logits, cams, grid)
         ref = reference_fuse(samples, rule=rule, min_views=2, quorum=0.6)
         amb = ambiguous_voxels(samples, rule)
-        recs = _backproject(logits, cams, grid, rule=rule, quorum=0.6, method=method, backend=backend, cell=4)
+        recs = backproject(logits, cams, grid, rule=rule, quorum=0.6, method=method, backend=backend, cell=4)
         for c, rec in enumerate(recs):
             mask = as_mask(rec)
             kept, value = ref[c]
@@ -162,7 +163,7 @@ def test_hierarchical_equals_dense_and_backends_agree_bitwise(
     for backend in BACKENDS:
         for method in ("dense", "hierarchical"):
             recs = as_list(
-                _backproject(
+                backproject(
                     logits,
                     cams,
                     grid,
@@ -191,7 +192,7 @@ def test_hierarchical_equals_dense_where_cells_settle(rule):
         for quorum, min_views in ((1.0, 2), (0.75, 2), (0.5, 1)):
             for cell in (2, 4):
                 results = [
-                    _backproject(
+                    backproject(
                         logits,
                         cams,
                         grid,
@@ -262,7 +263,7 @@ def test_visual_hull_contains_the_object(backend):
     cams = [random_camera(rng, centre, (128, 128), fov_mm=220.0) for _ in range(4)]
     grid = VoxelGrid.around(torch.from_numpy(centre), 130.0, 2.5)
     logits = [ellipsoid_logits(c, objects) for c in cams]
-    rec = _backproject(logits, cams, grid, rule="vote", quorum=1.0, min_views=4, backend=backend)
+    rec = backproject(logits, cams, grid, rule="vote", quorum=1.0, min_views=4, backend=backend)
     points = []
     # Random points at Mahalanobis radius <= 0.6; rounding to the nearest voxel centre (<= 2.2 mm away,
     # semi-axes >= 15 mm) keeps them below 0.75, and the four pixel taps of their projections (~1.7 mm
@@ -286,8 +287,8 @@ def test_raising_logits_never_removes_a_voxel(backend, rule):
         logits, cams, grid = scene(200 + seed, n_views=4)
         rng = np.random.default_rng(seed)
         raised = [t + torch.from_numpy(rng.uniform(0, 3, size=t.shape).astype(np.float32)) for t in logits]
-        before = _backproject(logits, cams, grid, rule=rule, quorum=0.6, backend=backend)
-        after = _backproject(raised, cams, grid, rule=rule, quorum=0.6, backend=backend)
+        before = backproject(logits, cams, grid, rule=rule, quorum=0.6, backend=backend)
+        after = backproject(raised, cams, grid, rule=rule, quorum=0.6, backend=backend)
         assert bool(torch.isin(before.voxels, after.voxels).all())
         assert after.count > before.count
 
@@ -304,8 +305,8 @@ def test_rigid_motion_of_world_cameras_and_grid_moves_the_result(backend):
     moved_cams = [c.in_frame(new_from_world) for c in cams]
     moved_grid = VoxelGrid(grid.shape, new_from_world @ grid.world_from_index)
     for rule in RULES:
-        a = _backproject(logits, cams, grid, rule=rule, backend=backend)
-        b = _backproject(logits, moved_cams, moved_grid, rule=rule, backend=backend)
+        a = backproject(logits, cams, grid, rule=rule, backend=backend)
+        b = backproject(logits, moved_cams, moved_grid, rule=rule, backend=backend)
         amb = ambiguous_voxels(reference_samples(logits, cams, grid), rule)[0]
         assert not ((as_mask(a) != as_mask(b)) & ~amb).any()
         common = torch.isin(a.voxels, b.voxels)
@@ -319,10 +320,10 @@ def test_rigid_motion_of_world_cameras_and_grid_moves_the_result(backend):
 def test_multi_prompt_equals_per_prompt_loop(backend):
     logits, cams, grid = scene(21, n_views=4, n_prompts=3)
     for method in ("dense", "hierarchical"):
-        fused = _backproject(logits, cams, grid, rule="mean", method=method, backend=backend, cell=4)
+        fused = backproject(logits, cams, grid, rule="mean", method=method, backend=backend, cell=4)
         assert isinstance(fused, list) and len(fused) == 3
         for c in range(3):
-            single = _backproject(
+            single = backproject(
                 [t[c] for t in logits], cams, grid, rule="mean", method=method, backend=backend, cell=4
             )
             assert torch.equal(fused[c].voxels, single.voxels)
@@ -337,8 +338,8 @@ def test_paper_rule_is_the_count_rule():
     count_only = samples.seen[0] & ((samples.seen & (samples.logit[:, 0] > 0)).sum(0) >= 2)
     assert np.array_equal(literal, count_only)
     for backend in BACKENDS:
-        a = _backproject(logits, cams, grid, rule="paper", backend=backend)
-        b = _backproject(logits, cams, grid, rule="vote", quorum=1e-9, backend=backend)
+        a = backproject(logits, cams, grid, rule="paper", backend=backend)
+        b = backproject(logits, cams, grid, rule="vote", quorum=1e-9, backend=backend)
         assert torch.equal(a.voxels, b.voxels) and a.count > 0
 
 
@@ -369,7 +370,7 @@ def test_convention_bilinear_sample_and_half_pixel_border(backend):
     grid = _row_of_voxels(-1.75, 1.0, 4)
     # Voxel k at u = 0.25 + k, v = 1.5: row 1 exactly; columns x = u - 0.5 = -0.25 (border: clamps to 0),
     # 0.75, 1.75, 2.75 -> 5, 5.75, 6.75, 7.75.
-    rec = _backproject([image], [cam], grid, min_views=1, backend=backend)
+    rec = backproject([image], [cam], grid, min_views=1, backend=backend)
     expected = 1 / (1 + np.exp(-np.array([5.0, 5.75, 6.75, 7.75])))
     assert rec.voxels.tolist() == [0, 1, 2, 3]
     np.testing.assert_allclose(rec.values.numpy(), expected, rtol=1e-6)
@@ -380,7 +381,7 @@ def test_convention_image_area_is_half_open(backend):
     # u = x + 2 in a 4-wide image: x = -2 -> u = 0 (seen), x = 2 -> u = 4 (not seen), x = 1.5 -> u = 3.5.
     cam = _pinhole(4, 3)
     grid = _row_of_voxels(-2.0, 0.5, 9)
-    rec = _backproject([torch.ones(3, 4)], [cam], grid, min_views=1, backend=backend)
+    rec = backproject([torch.ones(3, 4)], [cam], grid, min_views=1, backend=backend)
     assert rec.voxels.tolist() == list(range(8))  # u = 0, 0.5, ..., 3.5 seen; u = 4 not
 
 
@@ -392,10 +393,10 @@ def test_only_voxels_view0_sees_are_candidates_and_behind_source_is_unseen(backe
     )
     grid = _row_of_voxels(-1.0, 3.0, 3)  # x = -1, 2, 5: u = 1, 4 (unseen: the area is [0, 4)), 7
     ones = torch.ones(3, 4)
-    assert _backproject([ones, ones], [cam0, cam0], grid, backend=backend).voxels.tolist() == [0]
+    assert backproject([ones, ones], [cam0, cam0], grid, backend=backend).voxels.tolist() == [0]
     # A second view looking away from the voxels (they are behind its source) adds no positive view.
-    assert _backproject([ones, ones], [cam0, behind], grid, backend=backend).count == 0
-    assert _backproject([ones, ones], [behind, cam0], grid, min_views=1, backend=backend).count == 0
+    assert backproject([ones, ones], [cam0, behind], grid, backend=backend).count == 0
+    assert backproject([ones, ones], [behind, cam0], grid, min_views=1, backend=backend).count == 0
 
 
 # ======================================================================== API, results, errors
@@ -425,7 +426,7 @@ def test_inputs_are_not_modified():
         grid.world_from_index.clone(),
     )
     for backend in BACKENDS:
-        _backproject(logits, cams, grid, rule="mean", backend=backend)
+        backproject(logits, cams, grid, rule="mean", backend=backend)
     assert all(torch.equal(a, b) for a, b in zip(before[0], logits))
     assert all(torch.equal(a, c.camera_from_world) for a, c in zip(before[1], cams))
     assert torch.equal(before[2], grid.world_from_index)
@@ -456,6 +457,20 @@ def _bad_inputs():
             (dict(logits=logits[0]), TypeError, "logits: expected a sequence"),
             (dict(logits=[logits[0], logits[1].numpy()]), TypeError, r"logits\[1\]: expected a torch.Tensor"),
             (dict(logits=[logits[0], logits[1] > 0]), TypeError, r"logits\[1\]: expected a floating-point"),
+            (
+                dict(logits=[logits[0], (logits[1] * 10).to(torch.int8)]),
+                TypeError,
+                r"logits\[1\]: expected a floating-point tensor, got dtype torch.int8",
+            ),
+            (
+                dict(logits=[logits[0], logits[1].double() * 1e300]),  # finite, but not as float32
+                ValueError,
+                r"logits\[1\]: expected finite values \(as float32, from torch.float64\)",
+            ),
+            (dict(backend="cuda"), ValueError, r"backend: expected one of \('auto', 'numba', 'torch'\)"),
+            (dict(cell=0), ValueError, "cell: expected an integer >= 1"),
+            (dict(max_bytes=0), ValueError, "max_bytes: expected a positive integer"),
+            (dict(max_bytes=1.5e9), ValueError, "max_bytes: expected a positive integer"),
             (
                 dict(logits=[logits[0], logits[1][None]]),
                 ValueError,
@@ -492,6 +507,85 @@ def test_bad_input_raises_naming_the_argument():
             backproject(kwargs.pop("logits"), kwargs.pop("cameras"), kwargs.pop("grid"), **kwargs)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_logits_fuse_as_their_float32_values(dtype):
+    """float16 and bfloat16 convert to float32 exactly: the result is the float32 one of the same values."""
+    logits, cams, grid = scene(45, n_views=3, n_prompts=2)
+    low = [t.to(dtype) for t in logits]
+    for backend in BACKENDS:
+        got = backproject(low, cams, grid, rule="mean", backend=backend)
+        expected = backproject([t.float() for t in low], cams, grid, rule="mean", backend=backend)
+        for a, b in zip(got, expected):
+            assert a.count > 0 and torch.equal(a.voxels, b.voxels) and torch.equal(a.values, b.values)
+
+
+def test_backend_choice():
+    from fluorotwin.reconstruction import _LazyValuesReconstruction
+
+    logits, cams, grid = scene(51, n_views=3)
+    auto = backproject(logits, cams, grid, backend="auto")
+    for backend in BACKENDS:
+        rec = backproject(logits, cams, grid, backend=backend)
+        assert torch.equal(rec.voxels, auto.voxels) and torch.equal(rec.values, auto.values)
+    if numba_available():
+        # Once its kernels are compiled (the first "auto" call started that), "auto" takes the compiled
+        # backend on CPU, recognizable by its deferred values.
+        assert compile_numba(wait=True)
+        assert isinstance(backproject(logits, cams, grid), _LazyValuesReconstruction)
+    else:
+        assert not isinstance(auto, _LazyValuesReconstruction)
+
+
+def test_numba_backend_refuses_a_device_it_cannot_run_on(monkeypatch):
+    module = importlib.import_module("fluorotwin.backproject")  # the package re-exports the function
+    logits, cams, grid = scene(53, n_views=2)
+    monkeypatch.setattr(module, "numba_available", lambda: False)
+    with pytest.raises(ImportError, match=r"fluorotwin\[fast\]"):
+        backproject(logits, cams, grid, backend="numba")
+    assert backproject(logits, cams, grid).count > 0  # "auto" falls back to torch
+    with pytest.raises(ValueError, match="backend: 'numba' runs on CPU only, got device meta"):
+        backproject(logits, cams, grid, backend="numba", device="meta")
+
+
+def _all_positive(shape: tuple[int, int, int], spacing: float, n_views: int = 2):
+    """A grid of `shape` at `spacing` mm seen whole by `n_views` cameras with all-positive logits."""
+    rng = np.random.default_rng(0)
+    grid = VoxelGrid.around((0.0, 0.0, 0.0), [s * spacing for s in shape], spacing)
+    extent = max(shape) * spacing
+    cams = [random_camera(rng, np.zeros(3), (16, 16), fov_mm=4 * extent) for _ in range(n_views)]
+    return [torch.ones(c.image_size) for c in cams], cams, grid
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_result_over_max_bytes_is_refused_before_it_is_allocated(backend):
+    logits, cams, grid = _all_positive((32, 32, 32), 3.0)
+    rec = backproject(logits, cams, grid, backend=backend)
+    assert rec.count == grid.num_voxels  # every voxel kept: 12 bytes each for index and value
+    need = 12 * grid.num_voxels
+    with pytest.raises(ValueError, match=r"max_bytes: the result \(up to 32768 voxel-prompt pairs"):
+        backproject(logits, cams, grid, backend=backend, max_bytes=need - 1)
+    with pytest.raises(ValueError, match="max_bytes: the result"):
+        backproject([torch.stack([t] * 3) for t in logits], cams, grid, backend=backend, max_bytes=2 * need)
+    assert backproject(logits, cams, grid, backend=backend, max_bytes=need).count == grid.num_voxels
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_huge_grid_is_refused_up_front_and_a_sparse_one_is_fused(backend):
+    # 2000^3 voxels, all positive: 96 GB of result. The per-cell bookkeeping alone is over 64 MiB, so the
+    # call is refused at once, before any kernel runs.
+    logits, cams, grid = _all_positive((2000, 2000, 2000), 0.25)
+    with pytest.raises(ValueError, match=r"max_bytes: the per-cell bookkeeping would need .* GiB"):
+        backproject(logits, cams, grid, backend=backend, max_bytes=2**26)
+    # A small object on a large grid (1.3e8 voxels; 1.7e7 for the slower torch backend): the hierarchical
+    # method settles the empty space in blocks, and the call stays far below the default limit.
+    rng = np.random.default_rng(1)
+    big = VoxelGrid.around((0.0, 0.0, 0.0), 256.0, 0.5 if backend == "numba" else 1.0)
+    objects = random_ellipsoids(rng, np.zeros(3), 5, (6, 10), 1)
+    cams = [random_camera(rng, np.zeros(3), (64, 64), fov_mm=300.0) for _ in range(3)]
+    rec = backproject([ellipsoid_logits(c, objects) for c in cams], cams, big, backend=backend)
+    assert 0 < rec.count < 1e-3 * big.num_voxels
+
+
 def test_batched_camera_is_rejected():
     logits, cams, grid = scene(49, n_views=2)
     with pytest.raises(ValueError, match=r"cameras\[0\]: expected an unbatched Camera"):
@@ -503,7 +597,7 @@ def test_batched_camera_is_rejected():
 def test_cuda_matches_cpu_bitwise():
     for seed, rule in ((1, "paper"), (2, "mean"), (3, "vote")):
         logits, cams, grid = scene(seed, n_views=4, n_prompts=2)
-        cpu = _backproject(logits, cams, grid, rule=rule, backend="torch")
+        cpu = backproject(logits, cams, grid, rule=rule, backend="torch")
         for method in ("dense", "hierarchical"):
             gpu = backproject([t.cuda() for t in logits], cams, grid, rule=rule, method=method, device="cuda")
             for a, b in zip(cpu, gpu):
@@ -516,11 +610,12 @@ def test_parallel_voxel_stage_equals_serial(monkeypatch):
     """Large grids run the compiled voxel stage on a thread pool, slab by slab: same output as one thread."""
     from fluorotwin._kernels import fusion_numba
 
+    assert compile_numba(wait=True)  # else the voxel stage stays serial until it is compiled
     cases = [scene(61 + s, n_views=3 + s, n_prompts=1 + s) for s in range(3)]
-    serial = [as_list(_backproject(lg, cams, g, rule="mean", backend="numba")) for lg, cams, g in cases]
+    serial = [as_list(backproject(lg, cams, g, rule="mean", backend="numba")) for lg, cams, g in cases]
     monkeypatch.setattr(fusion_numba, "PARALLEL_MIN_VOXELS", 0)
     for (lg, cams, g), expected in zip(cases, serial):
-        for a, b in zip(expected, as_list(_backproject(lg, cams, g, rule="mean", backend="numba"))):
+        for a, b in zip(expected, as_list(backproject(lg, cams, g, rule="mean", backend="numba"))):
             assert torch.equal(a.voxels, b.voxels) and torch.equal(a.values, b.values)
             assert a.count > 0
 
@@ -566,8 +661,8 @@ def test_lazy_values_equal_eager_values():
 
     logits, cams, grid = scene(71, n_views=4, n_prompts=3)
     for rule in RULES:
-        lazy = _backproject(logits, cams, grid, rule=rule, backend="numba")
-        eager = _backproject(logits, cams, grid, rule=rule, backend="torch")
+        lazy = backproject(logits, cams, grid, rule=rule, backend="numba")
+        eager = backproject(logits, cams, grid, rule=rule, backend="torch")
         for a, b in zip(lazy, eager):
             assert isinstance(a, _LazyValuesReconstruction) and isinstance(a, Reconstruction)
             assert a.count == b.count and a.count > 0
@@ -582,7 +677,7 @@ def test_lazy_values_equal_eager_values():
             assert torch.equal(a.filter(half).values, b.filter(half).values)
             assert type(a.to("cpu")) is Reconstruction
     # Pickling or copying a result whose values are still deferred gives a plain, equal Reconstruction.
-    fresh = _backproject(logits, cams, grid, rule="vote", backend="numba")
+    fresh = backproject(logits, cams, grid, rule="vote", backend="numba")
     assert fresh[0]._values_fn is not None
     copied = pickle.loads(pickle.dumps(fresh[0]))
     assert type(copied) is Reconstruction and torch.equal(copied.values, eager[0].values)

@@ -164,3 +164,23 @@ def test_constructors_reject_bad_input() -> None:
         grid.world_to_index(torch.zeros(3, 2))
     with pytest.raises(ValueError, match="index"):
         grid.index_to_world(torch.zeros(4))
+
+
+def test_shape_bounds_are_enforced_and_overridable(monkeypatch) -> None:
+    import fluorotwin.grid as grid_module
+
+    with pytest.raises(ValueError, match=r"MAX_AXIS = 2\^24 voxels per axis"):
+        VoxelGrid((10**30, 1, 1), torch.eye(4))
+    with pytest.raises(ValueError, match=r"MAX_AXIS = 2\^24 voxels per axis"):
+        VoxelGrid((1, 2**24 + 1, 1), torch.eye(4))
+    assert VoxelGrid((2**24, 1, 1), torch.eye(4)).num_voxels == 2**24  # the last exact float32 index fits
+    with pytest.raises(ValueError, match=r"MAX_VOXELS = 1099511627776 voxels in all, got \(16777216,"):
+        VoxelGrid((2**24, 2**24, 2**24), torch.eye(4))
+    with pytest.raises(ValueError, match="expected three positive integers"):
+        VoxelGrid((1e400, 1, 1), torch.eye(4))  # inf
+    # Metadata only: a 2000^3 grid is valid (what a fusion call may allocate is bounded by backproject).
+    assert VoxelGrid((2000, 2000, 2000), torch.eye(4)).num_voxels == 8 * 10**9
+    monkeypatch.setattr(grid_module, "MAX_VOXELS", 1000)
+    with pytest.raises(ValueError, match="MAX_VOXELS = 1000 voxels in all"):
+        VoxelGrid.around((0, 0, 0), 33.0, 3.0)  # 11^3 = 1331 voxels
+    assert VoxelGrid.around((0, 0, 0), 30.0, 3.0).num_voxels == 1000

@@ -15,6 +15,8 @@ the one `problem.py` specifies (numba, like LLVM without fast-math, neither reor
 from __future__ import annotations
 
 import math
+import threading
+import types
 from collections.abc import Callable
 
 import numba as nb
@@ -29,12 +31,12 @@ from .problem import (
     LN2_HI,
     LN2_LO,
     LOG2E,
-    MEAN,
-    PAPER,
     POW2_MIN,
     REJECT,
+    RULE_MEAN,
+    RULE_PAPER,
+    RULE_VOTE,
     SAFE_POSITIVE,
-    VOTE,
     FusionProblem,
 )
 
@@ -49,7 +51,7 @@ _P0, _P1, _P2, _P3, _P4, _P5 = (_F(c) for c in EXP_POLY)
 _POW2 = np.array([2.0**e for e in range(POW2_MIN, 1)], dtype=np.float32)
 _POW2_MIN = POW2_MIN
 _REJECT, _BOUNDARY, _ACCEPT = REJECT, BOUNDARY, ACCEPT
-_PAPER, _MEAN, _VOTE = PAPER, MEAN, VOTE
+_PAPER, _MEAN, _VOTE = RULE_PAPER, RULE_MEAN, RULE_VOTE
 
 
 @nb.njit(cache=True, nogil=True)
@@ -116,41 +118,41 @@ def _taps(lo_h, hi_h, d1, d2, size, e_r, e2):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def _box(
-    i0,
-    i1,
-    j0,
-    j1,
-    k0,
-    k1,
-    m,
-    err,
-    hs,
-    ws,
-    sat_strict,
-    sat_safe,
-    sat_off,
-    pbox,
-    n_prompts,
-    rule,
-    min_views,
-    need,
-    bounds,
-    st_out,
-    skip_out,
-    kmin,
-    kmax,
-    negpossible,
-    irrelevant,
-    none_v,
-    prior,
-    prior_irrelevant,
-):  # pragma: no cover
-    """Classify the voxel box [i0, i1] x [j0, j1] x [k0, k1] (inclusive): st_out (C,), skip_out (n,).
+def _copy(dst, src):  # pragma: no cover - compiled
+    """dst[...] = src for C-contiguous arrays of one shape. A loop, because numba's array-to-array slice
+    assignment compiles string formatting for its broadcast errors: seconds of compilation each."""
+    d = dst.reshape(-1)
+    s = src.reshape(-1)
+    for t in range(d.shape[0]):
+        d[t] = s[t]
 
-    Prompts whose `prior` status (that of an enclosing box) is settled keep it, with its per-view
-    `prior_irrelevant` flags: bounds that hold on a box hold on its sub-boxes.
+
+@nb.njit(cache=True, nogil=True)
+def _settled_alive(st):  # pragma: no cover - compiled
+    """(no prompt is BOUNDARY, some prompt is not REJECT) for statuses `st` (C,)."""
+    settled = True
+    alive = False
+    for c in range(st.shape[0]):
+        if st[c] == _BOUNDARY:
+            settled = False
+        if st[c] != _REJECT:
+            alive = True
+    return settled, alive
+
+
+@nb.njit(cache=True, nogil=True)
+def _box(lo, hi, scene, scratch, prior, prior_irrelevant, st_out, skip_out):  # pragma: no cover - compiled
+    """Classify the voxel box [lo, hi] (inclusive (i, j, k) corners): st_out (C,), skip_out (n,).
+
+    `scene` is the tuple `fuse` builds (matrices, error bounds, image sizes, cropped tables, positive
+    boxes, rule); `scratch` holds per-call work arrays. Prompts whose `prior` status (that of an enclosing
+    box) is settled keep it, with its per-view `prior_irrelevant` flags: bounds that hold on a box hold on
+    its sub-boxes. On return scratch[3] (`irrelevant`, (n, C)) holds this box's per-view flags.
     """
+    m, err, hs, ws, sat_strict, sat_safe, sat_off, pbox, n_prompts, rule, min_views, need, bounds = scene
+    kmin, kmax, negpossible, irrelevant, none_v = scratch
+    i0, j0, k0 = lo
+    i1, j1, k1 = hi
     n = m.shape[0]
     ic, jc, kc = 0.5 * (i0 + i1), 0.5 * (j0 + j1), 0.5 * (k0 + k1)
     ir, jr, kr = 0.5 * (i1 - i0), 0.5 * (j1 - j0), 0.5 * (k1 - k0)
@@ -258,190 +260,86 @@ def _box(
 
 
 @nb.njit(cache=True, nogil=True)
-def _classify(
-    shape,
-    cell,
-    factor,
-    m,
-    err,
-    hs,
-    ws,
-    sat_strict,
-    sat_safe,
-    sat_off,
-    pbox,
-    n_prompts,
-    rule,
-    min_views,
-    need,
-    bounds,
-    status,
-    skip,
-    col_ptr,
-    active_ck,
-    cap,
-):  # pragma: no cover - compiled
+def _classify(shape, cell, factor, scene, status, skip, col_ptr, active_ck, cap):  # pragma: no cover
     """Statuses of the cells of `cell` voxels, settled first on blocks of `factor`^3 cells.
 
     A block whose prompts are all settled (rejected or accepted) passes its status and view-skip flags to
-    its cells (the bounds of a box hold on its sub-boxes); only the cells of unsettled blocks are
-    classified one by one. Then the active cells are listed per (ci, cj) column (CSR) for `_fuse_voxels`.
+    its cells (the bounds of a box hold on its sub-boxes); the cells of unsettled blocks are settled on
+    sub-blocks of 2^3 cells, then one by one. Then the active cells are listed per (ci, cj) column (CSR)
+    for `_fuse_slab`; `cap` (slab, prompt) counts the voxels of the cells active for each prompt.
     """
     ni, nj, nk = shape[0], shape[1], shape[2]
-    n = m.shape[0]
+    n = scene[0].shape[0]
+    n_prompts = scene[8]
     nci, ncj, nck = (ni + cell - 1) // cell, (nj + cell - 1) // cell, (nk + cell - 1) // cell
-    kmin = np.zeros(n_prompts, np.int64)
-    kmax = np.zeros(n_prompts, np.int64)
-    negpossible = np.zeros(n_prompts, np.bool_)
-    irrelevant = np.zeros((n, n_prompts), np.bool_)
-    none_v = np.zeros(n, np.bool_)
+    scratch = (
+        np.zeros(n_prompts, np.int64),
+        np.zeros(n_prompts, np.int64),
+        np.zeros(n_prompts, np.bool_),
+        np.zeros((n, n_prompts), np.bool_),
+        np.zeros(n, np.bool_),
+    )
+    irrelevant = scratch[3]
+    # Status, skip flags and per-view irrelevant flags at each level: block, sub-block, cell.
     st_block = np.zeros(n_prompts, np.int8)
-    skip_block = np.zeros(n, np.bool_)
-    st_cell = np.zeros(n_prompts, np.int8)
-    skip_cell = np.zeros(n, np.bool_)
-    active = np.zeros(nci * ncj * nck, np.bool_)
-    unsettled = np.full(n_prompts, _BOUNDARY, np.int8)
-    irr_block = np.zeros((n, n_prompts), np.bool_)
     st_sub = np.zeros(n_prompts, np.int8)
+    st_cell = np.zeros(n_prompts, np.int8)
+    skip_block = np.zeros(n, np.bool_)
     skip_sub = np.zeros(n, np.bool_)
+    skip_cell = np.zeros(n, np.bool_)
+    irr_block = np.zeros((n, n_prompts), np.bool_)
     irr_sub = np.zeros((n, n_prompts), np.bool_)
+    unsettled = np.full(n_prompts, _BOUNDARY, np.int8)
+    active = np.zeros(nci * ncj * nck, np.bool_)
     big = cell * factor
+    # Sub-blocks of 2^3 cells settle the cells of a boundary region in fewer tests.
+    mid = 2 * cell if factor > 2 else big
     for bi in range(0, ni, big):
         for bj in range(0, nj, big):
             for bk in range(0, nk, big):
-                _box(
-                    bi,
-                    min(bi + big, ni) - 1,
-                    bj,
-                    min(bj + big, nj) - 1,
-                    bk,
-                    min(bk + big, nk) - 1,
-                    m,
-                    err,
-                    hs,
-                    ws,
-                    sat_strict,
-                    sat_safe,
-                    sat_off,
-                    pbox,
-                    n_prompts,
-                    rule,
-                    min_views,
-                    need,
-                    bounds,
-                    st_block,
-                    skip_block,
-                    kmin,
-                    kmax,
-                    negpossible,
-                    irrelevant,
-                    none_v,
-                    unsettled,
-                    irr_block,
-                )
-                irr_block[:, :] = irrelevant
-                settled = True
-                alive = False
-                for c in range(n_prompts):
-                    if st_block[c] == _BOUNDARY:
-                        settled = False
-                    if st_block[c] != _REJECT:
-                        alive = True
+                hi = (min(bi + big, ni) - 1, min(bj + big, nj) - 1, min(bk + big, nk) - 1)
+                _box((bi, bj, bk), hi, scene, scratch, unsettled, irr_block, st_block, skip_block)
+                _copy(irr_block, irrelevant)
+                settled, alive = _settled_alive(st_block)
                 if not alive:
                     continue
-                # Sub-blocks of 2^3 cells settle the cells of a boundary region in fewer tests.
-                mid = 2 * cell if factor > 2 else big
-                for si in range(bi, min(bi + big, ni), mid):
-                    for sj in range(bj, min(bj + big, nj), mid):
-                        for sk in range(bk, min(bk + big, nk), mid):
+                for si in range(bi, hi[0] + 1, mid):
+                    for sj in range(bj, hi[1] + 1, mid):
+                        for sk in range(bk, hi[2] + 1, mid):
+                            shi = (min(si + mid, ni) - 1, min(sj + mid, nj) - 1, min(sk + mid, nk) - 1)
                             sub_settled = settled or factor == 1
                             if sub_settled:
-                                st_sub[:] = st_block
-                                skip_sub[:] = skip_block
+                                _copy(st_sub, st_block)
+                                _copy(skip_sub, skip_block)
                             else:
-                                _box(
-                                    si,
-                                    min(si + mid, ni) - 1,
-                                    sj,
-                                    min(sj + mid, nj) - 1,
-                                    sk,
-                                    min(sk + mid, nk) - 1,
-                                    m,
-                                    err,
-                                    hs,
-                                    ws,
-                                    sat_strict,
-                                    sat_safe,
-                                    sat_off,
-                                    pbox,
-                                    n_prompts,
-                                    rule,
-                                    min_views,
-                                    need,
-                                    bounds,
-                                    st_sub,
-                                    skip_sub,
-                                    kmin,
-                                    kmax,
-                                    negpossible,
-                                    irrelevant,
-                                    none_v,
-                                    st_block,
-                                    irr_block,
-                                )
-                                irr_sub[:, :] = irrelevant
-                                sub_settled = True
-                                alive = False
-                                for c in range(n_prompts):
-                                    if st_sub[c] == _BOUNDARY:
-                                        sub_settled = False
-                                    if st_sub[c] != _REJECT:
-                                        alive = True
+                                _box((si, sj, sk), shi, scene, scratch, st_block, irr_block, st_sub, skip_sub)
+                                _copy(irr_sub, irrelevant)
+                                sub_settled, alive = _settled_alive(st_sub)
                                 if not alive:
                                     continue
-                            for ci in range(si // cell, (min(si + mid, ni) + cell - 1) // cell):
+                            for ci in range(si // cell, shi[0] // cell + 1):
                                 i0 = ci * cell
                                 i1 = min(i0 + cell, ni) - 1
-                                for cj in range(sj // cell, (min(sj + mid, nj) + cell - 1) // cell):
+                                for cj in range(sj // cell, shi[1] // cell + 1):
                                     j0 = cj * cell
                                     j1 = min(j0 + cell, nj) - 1
-                                    for ck in range(sk // cell, (min(sk + mid, nk) + cell - 1) // cell):
+                                    for ck in range(sk // cell, shi[2] // cell + 1):
                                         k0 = ck * cell
                                         k1 = min(k0 + cell, nk) - 1
                                         c_id = (ci * ncj + cj) * nck + ck
                                         if sub_settled:
-                                            st_cell[:] = st_sub
-                                            skip_cell[:] = skip_sub
+                                            _copy(st_cell, st_sub)
+                                            _copy(skip_cell, skip_sub)
                                         else:
                                             _box(
-                                                i0,
-                                                i1,
-                                                j0,
-                                                j1,
-                                                k0,
-                                                k1,
-                                                m,
-                                                err,
-                                                hs,
-                                                ws,
-                                                sat_strict,
-                                                sat_safe,
-                                                sat_off,
-                                                pbox,
-                                                n_prompts,
-                                                rule,
-                                                min_views,
-                                                need,
-                                                bounds,
-                                                st_cell,
-                                                skip_cell,
-                                                kmin,
-                                                kmax,
-                                                negpossible,
-                                                irrelevant,
-                                                none_v,
+                                                (i0, j0, k0),
+                                                (i1, j1, k1),
+                                                scene,
+                                                scratch,
                                                 st_sub,
                                                 irr_sub,
+                                                st_cell,
+                                                skip_cell,
                                             )
                                         nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
                                         for c in range(n_prompts):
@@ -462,28 +360,32 @@ def _classify(
 
 
 @nb.njit(cache=True, nogil=True)
-def _fuse_slab(
-    ci,
-    shape,
-    cell,
-    m,
-    logits,
-    l_off,
-    hs,
-    ws,
-    pbox,
-    n_prompts,
-    rule,
-    min_views,
-    need,
-    status,
-    skip,
-    col_ptr,
-    active_ck,
-    out_idx,
-    out_off,
-    counts,
-):  # pragma: no cover - compiled
+def _taps_of(u, y_, hh, ww, h_int, w_int):  # pragma: no cover - compiled
+    """Bilinear taps of a seen projection (u, y_) (problem.py): weights (wx, wy, 1 - wx, 1 - wy) and
+    pixel indices (c0, c1, r0, r1), with the border clamping of grid_sample(align_corners=False)."""
+    x = min(max(u - _HALF, _ZERO), ww - _ONE)
+    y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
+    x0 = np.floor(x)
+    y0 = np.floor(y)
+    wx = x - x0
+    wy = y - y0
+    c0 = int(x0)
+    r0 = int(y0)
+    return wx, wy, _ONE - wx, _ONE - wy, c0, min(c0 + 1, w_int - 1), r0, min(r0 + 1, h_int - 1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
+    """The voxel stage of slab `ci` (one cell layer along i): lists accepted cells' voxels and tests the
+    unsettled prompts' voxels of boundary cells, into the slab's regions of the output buffers.
+
+    voxel_scene = (float32 matrices, planar logits, their per-view offsets, heights, widths, positive
+    boxes, C, rule, min_views, need); cells = (status, skip, col_ptr, active_ck) from `_classify`;
+    out = (out_idx, out_off, counts).
+    """
+    m, logits, l_off, hs, ws, pbox, n_prompts, rule, min_views, need = voxel_scene
+    status, skip, col_ptr, active_ck = cells
+    out_idx, out_off, counts = out
     ni, nj, nk = shape[0], shape[1], shape[2]
     n = m.shape[0]
     ncj, nck = (nj + cell - 1) // cell, (nk + cell - 1) // cell
@@ -559,27 +461,15 @@ def _fuse_slab(
                                 continue
                             u = (b[v, 0] + fk * m[v, 0, 2]) / h2
                             y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
-                            hh, ww = hf[v], wf[v]
-                            if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
+                            if not (u >= _ZERO and u < wf[v] and y_ >= _ZERO and y_ < hf[v]):
                                 if v == 0:
                                     cand = False
                                     break
                                 continue
                             vis[v] = True
                             seen += 1
-                            x = min(max(u - _HALF, _ZERO), ww - _ONE)
-                            y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
-                            x0 = np.floor(x)
-                            y0 = np.floor(y)
-                            wx = x - x0
-                            wy = y - y0
-                            omx = _ONE - wx
-                            omy = _ONE - wy
                             w_int = ws[v]
-                            c0 = int(x0)
-                            r0 = int(y0)
-                            c1 = min(c0 + 1, w_int - 1)
-                            r1 = min(r0 + 1, hs[v] - 1)
+                            wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u, y_, hf[v], wf[v], hs[v], w_int)
                             base = l_off[v]
                             plane = hs[v] * w_int
                             t00 = base + r0 * w_int + c0
@@ -623,102 +513,25 @@ def _fuse_slab(
                                 counts[slot] += 1
 
 
-@nb.njit(cache=True, parallel=True)
-def _fuse_voxels(
-    shape,
-    cell,
-    m,
-    logits,
-    l_off,
-    hs,
-    ws,
-    pbox,
-    n_prompts,
-    rule,
-    min_views,
-    need,
-    status,
-    skip,
-    col_ptr,
-    active_ck,
-    out_idx,
-    out_off,
-    counts,
-):  # pragma: no cover - compiled
-    """Slabs (one cell layer along i) in parallel; each writes its own region of the output buffers."""
+def _fuse_voxels(shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
+    """Every slab; each writes its own region of the output buffers. Compiled twice (below): on a thread
+    pool, slabs handed out one at a time, and on one thread, where prange runs as range."""
     nci = (shape[0] + cell - 1) // cell
     for ci in nb.prange(nci):
-        _fuse_slab(
-            ci,
-            shape,
-            cell,
-            m,
-            logits,
-            l_off,
-            hs,
-            ws,
-            pbox,
-            n_prompts,
-            rule,
-            min_views,
-            need,
-            status,
-            skip,
-            col_ptr,
-            active_ck,
-            out_idx,
-            out_off,
-            counts,
-        )
+        _fuse_slab(ci, shape, cell, voxel_scene, cells, out)
 
 
-@nb.njit(cache=True, nogil=True)
-def _fuse_voxels_serial(
-    shape,
-    cell,
-    m,
-    logits,
-    l_off,
-    hs,
-    ws,
-    pbox,
-    n_prompts,
-    rule,
-    min_views,
-    need,
-    status,
-    skip,
-    col_ptr,
-    active_ck,
-    out_idx,
-    out_off,
-    counts,
-):  # pragma: no cover - compiled
-    """`_fuse_voxels` on one thread: small grids, where waking a thread pool costs more than it saves."""
-    nci = (shape[0] + cell - 1) // cell
-    for ci in range(nci):
-        _fuse_slab(
-            ci,
-            shape,
-            cell,
-            m,
-            logits,
-            l_off,
-            hs,
-            ws,
-            pbox,
-            n_prompts,
-            rule,
-            min_views,
-            need,
-            status,
-            skip,
-            col_ptr,
-            active_ck,
-            out_idx,
-            out_off,
-            counts,
-        )
+def _compiled(fn: Callable, suffix: str, **flags: bool) -> Callable:
+    """`fn` compiled by numba under its own name: numba's on-disk cache is keyed by the function's
+    qualified name and line, not by the compile flags, so two builds of one function must not share it."""
+    copy = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + suffix)
+    copy.__qualname__ = fn.__qualname__ + suffix
+    return nb.njit(cache=True, **flags)(copy)
+
+
+_fuse_voxels_parallel = _compiled(_fuse_voxels, "_parallel", parallel=True)
+# Small grids: waking a thread pool costs more than it saves.
+_fuse_voxels_serial = _compiled(_fuse_voxels, "_serial", nogil=True)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -801,35 +614,35 @@ def _values(voxels, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: n
     nj, nk = shape[1], shape[2]
     n = m.shape[0]
     out = np.empty(voxels.shape[0], np.float32)
+    # The voxels are sorted: runs share their row (i, j), whose partial sums ((M3 + M0 i) + M1 j) are
+    # computed once per run, as `_fuse_slab` does.
+    b = np.empty((n, 3), np.float32)
+    row = -1
     for t in range(voxels.shape[0]):
         flat = voxels[t]
-        fi = _F(flat // (nj * nk))
-        fj = _F((flat // nk) % nj)
-        fk = _F(flat % nk)
+        ij = flat // nk
+        fk = _F(flat - ij * nk)
+        if ij != row:
+            row = ij
+            i = ij // nj
+            fi = _F(i)
+            fj = _F(ij - i * nj)
+            for v in range(n):
+                for r in range(3):
+                    b[v, r] = (fi * m[v, r, 0] + m[v, r, 3]) + fj * m[v, r, 1]
         psum = _ZERO
         kc = 0
         for v in range(n):
-            h2 = ((fi * m[v, 2, 0] + m[v, 2, 3]) + fj * m[v, 2, 1]) + fk * m[v, 2, 2]
+            h2 = b[v, 2] + fk * m[v, 2, 2]
             if not h2 > _ZERO:
                 continue
-            u = (((fi * m[v, 0, 0] + m[v, 0, 3]) + fj * m[v, 0, 1]) + fk * m[v, 0, 2]) / h2
-            y_ = (((fi * m[v, 1, 0] + m[v, 1, 3]) + fj * m[v, 1, 1]) + fk * m[v, 1, 2]) / h2
+            u = (b[v, 0] + fk * m[v, 0, 2]) / h2
+            y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
             hh, ww = _F(hs[v]), _F(ws[v])
             if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
                 continue
-            x = min(max(u - _HALF, _ZERO), ww - _ONE)
-            y = min(max(y_ - _HALF, _ZERO), hh - _ONE)
-            x0 = np.floor(x)
-            y0 = np.floor(y)
-            wx = x - x0
-            wy = y - y0
-            omx = _ONE - wx
-            omy = _ONE - wy
             w_int = ws[v]
-            c0 = int(x0)
-            r0 = int(y0)
-            c1 = min(c0 + 1, w_int - 1)
-            r1 = min(r0 + 1, hs[v] - 1)
+            wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u, y_, hh, ww, hs[v], w_int)
             base = l_off[v] + c * hs[v] * w_int
             l00 = logits[base + r0 * w_int + c0]
             l01 = logits[base + r0 * w_int + c1]
@@ -848,14 +661,72 @@ def half_tanh(s: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(_half_tanh_array(s.contiguous().numpy()))
 
 
+# Compiling the kernels takes tens of seconds (numba's typing and LLVM, on 2 cores), loading them from
+# numba's on-disk cache a few: where the cache is cold, `fluorotwin.backproject.compile_numba` runs
+# `warm_up` on a background thread, and the "auto" backend uses torch until `ready` is set.
+ready = threading.Event()  # the kernels of `fuse` and `_values` (serial voxel stage) are usable
+_ready_parallel = threading.Event()  # and the parallel voxel stage
+_warming = False  # a warm-up has started: until it has compiled the parallel stage, `fuse` stays serial
+
+
+def cached() -> bool:
+    """Whether numba's on-disk cache holds current builds of the kernels a call needs: then their first
+    call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
+    through its private API, so any failure reads as "not cached" (the caller then compiles)."""
+    kernels = (_positive_boxes, _cropped_tables, _classify, _fuse_voxels_serial, _values)
+    try:
+        return all(bool(k._cache._cache_file._load_index()) for k in kernels)
+    except Exception:  # a private numba API: a change there must not break a call
+        return False
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel, by running each once on a tiny problem with the
+    argument types of real calls: 8^3 voxels seen by two 8 x 8 views (u = i + 1/2, v = j + 1/2, depth 1),
+    all-positive logits. Sets `ready` once the serial kernels are usable, then compiles the parallel one.
+    """
+    global _warming
+    _warming = True
+    m = torch.tensor([[1.0, 0.0, 0.0, 0.5], [0.0, 1.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+    m = torch.stack([m, m])
+    flat = np.ones(2 * 64, dtype=np.float32)
+    problem = FusionProblem(
+        shape=(8, 8, 8),
+        n_views=2,
+        n_prompts=1,
+        device=torch.device("cpu"),
+        pixel_from_index64=m,
+        pixel_from_index32=m.float(),
+        logits=[torch.from_numpy(flat[:64]).reshape(1, -1).T, torch.from_numpy(flat[64:]).reshape(1, -1).T],
+        flat_logits=flat,
+        sizes=[(8, 8), (8, 8)],
+        rule=RULE_PAPER,
+        min_views=2,
+        need=(0, 1, 1),
+        err=torch.zeros(2, 3, dtype=torch.float64),
+        max_bytes=2**30,
+    )
+    for _, values in fuse(problem, True, parallel=False):
+        values()
+    ready.set()
+    # The parallel voxel stage, for the same argument types: compiled, not run on the tiny problem (numba
+    # starts its thread pool as it compiles or loads a parallel kernel, as on a first large call).
+    for signature in _fuse_voxels_serial.signatures:
+        _fuse_voxels_parallel.compile(signature)
+    _ready_parallel.set()
+
+
 def fuse(
-    problem: FusionProblem, hierarchical: bool, cell: int = CELL
+    problem: FusionProblem, hierarchical: bool, cell: int = CELL, parallel: bool | None = None
 ) -> list[tuple[torch.Tensor, Callable[[], torch.Tensor]]]:
     """Per prompt: (voxels (N,) int64 sorted flat indices, a function computing their values (N,)
     float32), CPU tensors. The values are left to the caller to compute when needed (`_values`): the
     voxel stage then only tests the unsettled cells' voxels and lists the accepted cells' voxels.
 
     `cell` is the side of the cells of the per-voxel stage; the dense method culls cells of 2 * `cell`.
+    `parallel`: run the voxel stage on numba's thread pool; by default, when it has at least
+    `PARALLEL_MIN_VOXELS` voxel-prompt pairs to evaluate, unless a `warm_up` under way has not compiled
+    the parallel kernel yet (without a warm-up, it is compiled here).
     """
     if not hierarchical:
         cell *= 2
@@ -866,7 +737,6 @@ def fuse(
     hs = np.array([s[0] for s in problem.sizes], dtype=np.int64)
     ws = np.array([s[1] for s in problem.sizes], dtype=np.int64)
     need = np.array(problem.need, dtype=np.int64)
-    m64 = problem.m64.numpy()
     # The logits of every view, planar (C, H, W), back to back (`_prepare` builds them so on CPU).
     logits = problem.flat_logits
     lengths = [c_count * h * w for h, w in problem.sizes]
@@ -894,16 +764,16 @@ def fuse(
         sat_safe = np.concatenate(safe_parts)
     else:
         sat_strict = sat_safe = np.zeros(1, dtype=np.int32)
+    # Per cell: status (C bytes), view-skip flags (n), active flag and CSR entry (9); per slab and prompt:
+    # capacity, offset and count (24).
+    problem.require_bytes(ncells * (c_count + n + 9) + nci * c_count * 24, "the per-cell bookkeeping")
     status = np.zeros(ncells * c_count, dtype=np.int8)  # REJECT where no block reaches
     skip = np.zeros(ncells * n, dtype=np.bool_)
     col_ptr = np.zeros(nci * ncj + 1, dtype=np.int64)
     active_ck = np.empty(ncells, dtype=np.int64)
     cap = np.zeros(nci * c_count, dtype=np.int64)  # per (slab, prompt)
-    _classify(
-        shape,
-        cell,
-        BLOCK if hierarchical else 1,
-        m64,
+    scene = (
+        problem.pixel_from_index64.numpy(),
         problem.err.numpy(),
         hs,
         ws,
@@ -916,45 +786,25 @@ def fuse(
         problem.min_views,
         need,
         hierarchical,
-        status,
-        skip,
-        col_ptr,
-        active_ck,
-        cap,
     )
+    _classify(shape, cell, BLOCK if hierarchical else 1, scene, status, skip, col_ptr, active_ck, cap)
     # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
     cap_by_prompt = cap.reshape(nci, c_count).T.reshape(-1)
     out_off = np.zeros(nci * c_count, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(cap_by_prompt)[:-1]]).astype(np.int64)
     out_off[:] = starts.reshape(c_count, nci).T.reshape(-1)
     total = int(cap.sum())
+    problem.require_bytes(12 * total, f"the result (up to {total} voxel-prompt pairs, 12 bytes each)")
     out_idx = np.empty(total, dtype=np.int64)
     counts = np.zeros(nci * c_count, dtype=np.int64)
-    m32 = problem.m32.numpy()
+    m32 = problem.pixel_from_index32.numpy()
+    voxel_scene = (m32, logits, l_off, hs, ws, pbox, c_count, problem.rule, problem.min_views, need)
     # Slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
-    kernel = _fuse_voxels if total >= PARALLEL_MIN_VOXELS else _fuse_voxels_serial
+    if parallel is None:
+        parallel = total >= PARALLEL_MIN_VOXELS and (not _warming or _ready_parallel.is_set())
+    kernel = _fuse_voxels_parallel if parallel else _fuse_voxels_serial
     with nb.parallel_chunksize(1):
-        kernel(
-            shape,
-            cell,
-            m32,
-            logits,
-            l_off,
-            hs,
-            ws,
-            pbox,
-            c_count,
-            problem.rule,
-            problem.min_views,
-            need,
-            status,
-            skip,
-            col_ptr,
-            active_ck,
-            out_idx,
-            out_off,
-            counts,
-        )
+        kernel(shape, cell, voxel_scene, (status, skip, col_ptr, active_ck), (out_idx, out_off, counts))
     out = []
     for c in range(c_count):
         slots = [ci * c_count + c for ci in range(nci) if counts[ci * c_count + c]]

@@ -16,7 +16,16 @@ import math
 
 import torch
 
-from .problem import ACCEPT, BOUNDARY, MEAN, REJECT, VOTE, FusionProblem, half_tanh, summed_area_tables
+from .problem import (
+    ACCEPT,
+    BOUNDARY,
+    REJECT,
+    RULE_MEAN,
+    RULE_VOTE,
+    FusionProblem,
+    half_tanh,
+    summed_area_tables,
+)
 
 CELL = 8
 CHUNK_ELEMENTS = 1 << 20
@@ -56,7 +65,7 @@ def classify(
     none_views, irrelevant = [], []
     all_seen0 = cand = None
     for v in range(n):
-        m = problem.m64[v]
+        m = problem.pixel_from_index64[v]
         e0, e1, e2 = (float(x) for x in problem.err[v])
         h, w = problem.sizes[v]
         hc = centre4 @ m.T
@@ -117,10 +126,10 @@ def classify(
     m_views = problem.min_views
     reject = ~cand.unsqueeze(1) | (kmax < m_views)
     accept = all_seen0.unsqueeze(1) & (kmin >= m_views)
-    if problem.rule == VOTE:
+    if problem.rule == RULE_VOTE:
         reject |= kmax < need[smin].unsqueeze(1)
         accept &= kmin >= need[smax].unsqueeze(1)
-    elif problem.rule == MEAN:
+    elif problem.rule == RULE_MEAN:
         accept &= ~negpossible
     status = torch.full((ncells, c_count), BOUNDARY, dtype=torch.int8)
     status[accept] = ACCEPT
@@ -168,7 +177,7 @@ def evaluate(
     ps = torch.zeros(npts, c_count, dtype=F32, device=device)
     seen = torch.zeros(npts, dtype=torch.int64, device=device)
     active = status > REJECT
-    m32 = problem.m32.tolist()
+    m32 = problem.pixel_from_index32.tolist()
     cand = torch.ones(npts, dtype=torch.bool, device=device)
     for v in range(n):
         m = m32[v]
@@ -202,14 +211,14 @@ def evaluate(
         pos = counted & (s > 0)
         kc += pos.to(torch.int32)
         ps = ps + torch.where(pos, 0.5 + q, 0.0)
-        if problem.rule == MEAN:
+        if problem.rule == RULE_MEAN:
             qs = qs + torch.where(counted, q, 0.0)
     m_views = problem.min_views
     passed = kc >= m_views
-    if problem.rule == VOTE:
+    if problem.rule == RULE_VOTE:
         need = torch.tensor(problem.need, dtype=torch.int32, device=device)
         passed &= kc >= need[seen].unsqueeze(1)
-    elif problem.rule == MEAN:
+    elif problem.rule == RULE_MEAN:
         passed &= qs >= 0
     keep = cand.unsqueeze(1) & ((status == ACCEPT) | ((status == BOUNDARY) & passed))
     value = ps / kc.clamp(min=1).to(F32)
@@ -221,10 +230,19 @@ def fuse(
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per prompt: (voxels (N,) int64 sorted flat indices, values (N,) float32), on the problem's device."""
     shape = problem.shape
+    ncells = math.prod(math.ceil(s / cell) for s in shape)
+    n, c_count = problem.n_views, problem.n_prompts
+    # Per cell: corners and layout (~100 bytes), the bounds' float64 and int64 temporaries (~100), counts
+    # and flags per prompt (~20 C), per view and prompt (2 n (C + 1)).
+    problem.require_bytes(
+        ncells * (200 + 20 * c_count + 2 * n * (c_count + 1)), "the per-cell bookkeeping"
+    )
     counts, lo, hi = cell_layout(shape, cell)
     status, skip = classify(problem, lo, hi, hierarchical)
+    nvox = (hi - lo + 1).prod(1)
+    total = int(((status > REJECT).sum(1) * nvox).sum())
+    problem.require_bytes(12 * total, f"the result (up to {total} voxel-prompt pairs, 12 bytes each)")
     device = problem.device
-    c_count = problem.n_prompts
     active = (status > REJECT).any(1)
     nj, nk = shape[1], shape[2]
     offsets = torch.stack(torch.meshgrid(*[torch.arange(cell)] * 3, indexing="ij"), dim=-1).reshape(-1, 3)

@@ -11,7 +11,8 @@ fused multiply-add and never a library transcendental, so that
   with the dense per-voxel code), and
 * the backends agree bit for bit with each other.
 
-The per-voxel arithmetic, for view v with M = P_v @ world_from_index rounded to float32 (3 x 4):
+The per-voxel arithmetic, for view v with M = pixel_from_index32[v] = P_v @ world_from_index rounded to
+float32 (3 x 4, voxel index -> homogeneous pixel):
 
     h_r = ((M[r, 3] + M[r, 0] * i) + M[r, 1] * j) + M[r, 2] * k          r = 0, 1, 2
     seen  = h_2 > 0  and  0 <= u < W  and  0 <= v < H,   u = h_0 / h_2,  v = h_1 / h_2
@@ -32,8 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-PAPER, MEAN, VOTE = 0, 1, 2
-RULES = {"paper": PAPER, "mean": MEAN, "vote": VOTE}
+# Codes of the voxel rules (`backproject(rule=...)`, module docstring of `fluorotwin.backproject`) as the
+# kernels take them: plain ints, which numba compiles as constants.
+RULE_PAPER, RULE_MEAN, RULE_VOTE = 0, 1, 2
+RULES = {"paper": RULE_PAPER, "mean": RULE_MEAN, "vote": RULE_VOTE}
 
 # Cell status codes of the hierarchical method (per cell and prompt).
 REJECT, BOUNDARY, ACCEPT = 0, 1, 2
@@ -72,27 +75,31 @@ class FusionProblem:
     shape : (I, J, K) grid shape.
     n_views, n_prompts : int
     device : torch.device of the logits and of the results.
-    m64 : (n, 3, 4) float64, CPU: P_v @ world_from_index (voxel index -> pixel homogeneous).
-    m32 : (n, 3, 4) float32, CPU: m64 rounded, the matrices of the kernels.
+    pixel_from_index64 : (n, 3, 4) float64, CPU: P_v @ world_from_index, voxel index (i, j, k, 1) ->
+        homogeneous pixel (column, row, 1) * depth; the hierarchical bounds use it.
+    pixel_from_index32 : (n, 3, 4) float32, CPU: `pixel_from_index64` rounded, the matrices of the
+        per-voxel arithmetic (module docstring).
     logits : list of (H_v * W_v, C) float32 on `device` (one row per pixel, so one bilinear tap reads
         the C prompts together); contiguous (channels last) except on CPU, where they are transposed
         views of `flat_logits`.
     flat_logits : (sum_v C H_v W_v,) float32 numpy array holding the views back to back, each planar
         (C, H_v, W_v) (CPU), or None.
     sizes : list of (H_v, W_v).
-    rule : PAPER, MEAN or VOTE.
+    rule : RULE_PAPER, RULE_MEAN or RULE_VOTE: the voxel rule (not a `FusionConfig`).
     min_views : int.
     need : tuple of n + 1 ints: need[s] = the fewest positive views that satisfy `positive >= quorum * s`
         (evaluated in float64, as the plain reference does).
     err : (n, 3) float64: bound on |h_r(float32) - h_r(exact)| over the grid, for each view and row r.
+    max_bytes : int: the most memory the backend may allocate for its bookkeeping and for the result
+        (`require_bytes`).
     """
 
     shape: tuple[int, int, int]
     n_views: int
     n_prompts: int
     device: torch.device
-    m64: torch.Tensor
-    m32: torch.Tensor
+    pixel_from_index64: torch.Tensor
+    pixel_from_index32: torch.Tensor
     logits: list[torch.Tensor]
     flat_logits: np.ndarray | None
     sizes: list[tuple[int, int]]
@@ -100,6 +107,17 @@ class FusionProblem:
     min_views: int
     need: tuple[int, ...]
     err: torch.Tensor
+    max_bytes: int
+
+    def require_bytes(self, nbytes: int, what: str) -> None:
+        """Refuse (ValueError naming `max_bytes`) to allocate `nbytes` for `what` beyond `max_bytes`."""
+        if nbytes > self.max_bytes:
+            raise ValueError(
+                f"max_bytes: {what} would need {nbytes / 2**30:.3g} GiB, above max_bytes = "
+                f"{self.max_bytes / 2**30:.3g} GiB (grid {self.shape}, {self.n_prompts} prompt(s), "
+                f"{self.n_views} views); pass a larger max_bytes to backproject, or use a smaller or "
+                "coarser grid"
+            )
 
 
 def need_table(quorum: float, n_views: int) -> tuple[int, ...]:
@@ -114,10 +132,10 @@ def need_table(quorum: float, n_views: int) -> tuple[int, ...]:
     return tuple(table)
 
 
-def error_bounds(m64: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+def error_bounds(pixel_from_index64: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
     """(n, 3) bound on the float32 rounding error of h_r over every voxel index of the grid."""
     extent = torch.tensor([s - 1 for s in shape] + [1], dtype=torch.float64)
-    return H_REL_ERR * (m64.abs() * extent).sum(-1)
+    return H_REL_ERR * (pixel_from_index64.abs() * extent).sum(-1)
 
 
 def exp_neg(a: torch.Tensor) -> torch.Tensor:

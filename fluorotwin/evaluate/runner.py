@@ -208,6 +208,12 @@ def _process_pool(workers: int) -> ProcessPoolExecutor:
     # has run numba's parallel kernels (e.g. a `backproject` before the protocol) aborts at once. Such a
     # caller gets workers from a fork server, started clean (it imports the caller's main module, so
     # scripts need the __main__ guard).
+    # The kernels are compiled (or loaded from numba's disk cache) here first: a worker forked while the
+    # parent compiles in the background would inherit numba's compiler lock held, and every worker would
+    # otherwise compile the same kernels again.
+    from ..backproject import compile_numba
+
+    compile_numba(wait=True)
     context = multiprocessing.get_context("forkserver") if _numba_threads_started() else None
     return ProcessPoolExecutor(max_workers=workers, initializer=_single_threaded_worker, mp_context=context)
 
