@@ -47,6 +47,8 @@ import difflib
 import re
 from collections.abc import Iterable, Mapping
 
+from ._checks import clip_text
+
 __all__ = [
     "KNOWN_STRUCTURES",
     "LATERAL_PAIRS",
@@ -419,7 +421,8 @@ class UnknownPromptError(ValueError):
         self.prompt = prompt
         self.suggestions = list(suggestions)
         closest = ", ".join(repr(s) for s in self.suggestions) or "none"
-        super().__init__(f"prompt: {reason} {prompt!r}; closest known prompts: {closest}")
+        # The prompt is echoed cut to about 200 characters: a message stays readable whatever was sent.
+        super().__init__(f"prompt: {reason} {clip_text(repr(prompt))}; closest known prompts: {closest}")
 
 
 class Vocabulary:
@@ -583,7 +586,8 @@ class Vocabulary:
         """Up to `n` canonical prompts closest to `prompt` (difflib ratio on normalized words), best first."""
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ValueError(f"n: expected a positive int, got {n!r}")
-        key = normalize(prompt)
+        # No prompt is longer than 200 characters: a longer one is compared by its start (bounded work).
+        key = normalize(prompt[:200])
         matches = difflib.get_close_matches(key, list(self._keys), n=max(4 * n, 20), cutoff=0.3)
         out: list[str] = []
         for match in matches:

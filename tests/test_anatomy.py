@@ -303,3 +303,9 @@ def test_resolve_with_structures_outside_the_vocabulary():
         anatomy.resolve("my roi 3")  # only where the structure exists
     with pytest.raises(TypeError, match="structures: expected an iterable"):
         anatomy.resolve("liver", "liver")
+
+
+def test_a_huge_prompt_gives_a_short_message():
+    with pytest.raises(UnknownPromptError) as caught:
+        anatomy.resolve("x" * 300_000)
+    assert len(str(caught.value)) < 600 and "(300002 characters)" in str(caught.value)
