@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from .demo import DEFAULT_PROMPTS, format_table, progress
@@ -268,9 +268,11 @@ def _cmd_command(args: argparse.Namespace) -> int:
 
     if args.model and not args.llm_url:
         raise CliError("--model needs --llm-url (the OpenAI-compatible endpoint, e.g. http://localhost:8000/v1)")
+    if args.script and args.speech:
+        raise CliError("--script and --speech: give one source of commands, not both")
     _device(args.device)
     out = _output(args.output)
-    lines: list[str] | None = None
+    lines: Iterable[str] | None = None
     if args.script:
         script = Path(args.script)
         if not script.is_file():
@@ -283,6 +285,21 @@ def _cmd_command(args: argparse.Namespace) -> int:
                                         key_variables=[args.api_key_env] if args.api_key_env else [])
     assistant = simulated_assistant(interpreter, seed=args.seed, severity=args.severity,
                                     image_size=(args.image_size, args.image_size))
+    if args.speech:
+        from .command.speech import check_microphone, listen
+
+        sources = None if args.speech == ["mic"] else args.speech
+        if sources is None:
+            try:
+                check_microphone()
+            except (ImportError, OSError) as error:
+                raise CliError(f"--speech mic: {error}; pass WAV files instead (--speech command.wav)"
+                               ) from None
+        missing = [s for s in sources or [] if not Path(s).is_file()]
+        if missing:
+            raise CliError(f"--speech: no such WAV file: {', '.join(missing[:3])} ('mic' for the microphone)")
+        # Transcripts are re-scored in the assistant's own context, so "collimate to it" reads right.
+        lines = listen(sources, assistant.interpreter, assistant.context, seconds=args.listen_seconds)
     if lines is None:
         print(f"fluorotwin command ({type(assistant.interpreter).__name__}, simulated Loop-X over the torso "
               "phantom): one command a line, e.g. 'acquire', 'rotate 30 degrees LAO', 'collimate on the "
@@ -421,6 +438,11 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--api-key-env", metavar="VAR", default="OPENAI_API_KEY",
                          help="environment variable holding the API key (default: OPENAI_API_KEY)")
     command.add_argument("--script", metavar="FILE", help="read commands from FILE instead of the terminal")
+    command.add_argument("--speech", nargs="+", metavar="WAV",
+                         help="spoken commands: WAV files (one command each), or 'mic' for the microphone "
+                              "(needs sounddevice); offline PocketSphinx, extra 'speech'")
+    command.add_argument("--listen-seconds", type=float, default=4.0, metavar="S",
+                         help="with --speech mic: seconds recorded per command (default: 4)")
     command.add_argument("--severity", type=float, default=0.0, metavar="S",
                          help="oracle segmentation error (default: 0)")
     command.add_argument("--image-size", type=_int_at_least(16), default=128, metavar="PIXELS",

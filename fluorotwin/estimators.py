@@ -46,7 +46,6 @@ from .uncertainty import Uncertainty, ray_chi2, ray_information, ray_sigma
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
-Orientation = Literal["ap", "lateral", "current"]
 
 
 # ============================================================================================ config

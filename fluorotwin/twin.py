@@ -41,8 +41,6 @@ from .segment.protocol import check_prompts, logits_camera, segment_with_confide
 from .uncertainty import Uncertainty, ray_information, ray_sigma
 from .views import View, check_selection, select_views
 
-Component = Literal["all", "largest", "consistent"]
-Weight = Literal["uniform", "score", "consensus"]
 Orientation = Literal["ap", "lateral", "current"]
 
 

@@ -27,6 +27,7 @@ from .actions import (
     OpenCollimation,
     Reset,
     Stop,
+    Suggest,
     ViewAction,
 )
 from .assistant import Assistant, Result, Step, auto_confirm
@@ -67,6 +68,7 @@ __all__ = [
     "SimulatedCArm",
     "Step",
     "Stop",
+    "Suggest",
     "Transcriber",
     "ViewAction",
     "auto_confirm",

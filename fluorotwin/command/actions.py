@@ -1,10 +1,11 @@
 """Machine-readable actions for the C-arm assistant: pydantic models and one discriminated union.
 
 Low-level actions drive the device directly (`move`, `acquire`, `stop`, `reset`, `open_collimation`);
-high-level actions go through the digital twin (`highlight`, `collimate`, `view`); `none` is the reply to
-speech that is not a command. Each model carries its wire syntax, a description and worked examples as
-class variables: `fluorotwin.command.protocol` generates the LLM instruction text from them, so the
-models are the single source of truth of the protocol.
+high-level actions go through the digital twin (`highlight`, `collimate`, `view`, and `suggest`, which only
+advises and never moves the device); `none` is the reply to speech that is not a command. Each model
+carries its wire syntax, a description and worked examples as class variables:
+`fluorotwin.command.protocol` generates the LLM instruction text from them, so the models are the
+single source of truth of the protocol.
 
 Sign convention of `move` (DICOM positioner angles, world = LPS):
 
@@ -223,6 +224,30 @@ class ViewAction(_Action):
     )
 
 
+class Suggest(_Action):
+    """Advise the next shot of an anatomy (the twin's `suggest_view`), as a message: nothing moves.
+
+    Parameters
+    ----------
+    prompt : str
+        Anatomy description, or ``"current"`` for the session's anatomy.
+    """
+
+    kind: Literal["suggest"] = "suggest"
+    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+
+    syntax: ClassVar[str] = "action;suggest;prompt"
+    description: ClassVar[str] = (
+        "A `suggest` action asks the digital twin which reachable C-arm view would best pin down an "
+        "anatomy's 3D position next, and reports it; it does not move the C-arm (moving there is a later "
+        "`move` or `view` command). `prompt` is a concise description of the anatomy, or `current`."
+    )
+    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+        ("What's the best next shot for the kidneys?", "action;suggest;kidneys"),
+        ("Which view next?", "action;suggest;current"),
+    )
+
+
 def _check_question(value: str | None) -> str | None:
     if value is None:
         return None
@@ -260,17 +285,18 @@ class NoAction(_Action):
 
 #: Every action, discriminated on `.kind`.
 Action = Annotated[
-    Move | Acquire | Stop | Reset | OpenCollimation | Highlight | Collimate | ViewAction | NoAction,
+    Move | Acquire | Stop | Reset | OpenCollimation | Highlight | Collimate | ViewAction | Suggest | NoAction,
     Field(discriminator="kind"),
 ]
 
 #: The action models in protocol order (the order of the instruction text).
 ACTION_MODELS: tuple[type[_Action], ...] = (
-    Move, Acquire, Stop, Reset, OpenCollimation, Highlight, Collimate, ViewAction, NoAction,
+    Move, Acquire, Stop, Reset, OpenCollimation, Highlight, Collimate, ViewAction, Suggest, NoAction,
 )
 
 #: Validates a dict (e.g. JSON) into the right action model: `ACTION_ADAPTER.validate_python({...})`.
 ACTION_ADAPTER: TypeAdapter = TypeAdapter(Action)
 
-#: Actions that move the device or emit radiation, and so pass the assistant's confirmation hook.
+#: Actions that move the device or emit radiation, and so pass the assistant's confirmation hook
+#: (`suggest` is not one: it only reports a pose).
 DEVICE_KINDS = frozenset({"move", "acquire", "reset", "view"})

@@ -24,7 +24,10 @@ High-level actions (the paper's): `highlight` = the segmentation of the prompt o
 collimate in patient space and as its projection (`Rect`) to the others — re-projected before every
 later exposure so the field follows the C-arm — or, with one view only, the 2D rectangle of the
 current image (the paper's 2D fallback); `view` = the twin's viewfinding pose (AP, lateral, or the
-device's current angles), centred on the prompt.
+device's current angles), centred on the prompt; `suggest` = the twin's advice on the next shot
+(`DigitalTwin.suggest_view`, within the device's joint limits), reported as a message and as
+`Step.suggestion`: it moves nothing and needs no confirmation — going there is a later command, which
+passes the confirmation hook as usual.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ from .actions import (
     OpenCollimation,
     Reset,
     Stop,
+    Suggest,
     ViewAction,
 )
 from .device import CArmDevice, MoveResult
@@ -88,6 +92,9 @@ class Step:
         The pose after a move/view/reset.
     field : Rect, Box3D or None
         The field sent to the device by a `collimate`.
+    suggestion : ViewSuggestion or None
+        A `suggest`'s advice (`fluorotwin.twin.ViewSuggestion`: pose, current and predicted centroid
+        error); the device did not move.
     """
 
     action: Action
@@ -97,6 +104,7 @@ class Step:
     overlay: torch.Tensor | None = None
     pose: CArmPose | None = None
     field: Rect | Box3D | None = None
+    suggestion: Any = None
 
 
 @dataclass(frozen=True)
@@ -218,7 +226,8 @@ class Assistant:
         Default `RuleInterpreter()`.
     twin : DigitalTwin-like
         ``add(view)``, ``history``, ``current``, ``segment(view, prompts)``, ``localize(prompt)``,
-        ``collimation(prompt, camera)``, ``viewfinder(prompt, orientation, preset)``, ``min_separation``.
+        ``collimation(prompt, camera)``, ``viewfinder(prompt, orientation, preset)``, ``min_separation``;
+        ``suggest_view(prompt, limits=, preset=)`` for `suggest` (optional: without it, `suggest` fails).
     device : CArmDevice
     confirm : callable (action, description) -> bool
         Asked before each move/view/reset/acquire; default `auto_confirm` (simulation). A device with a
@@ -241,13 +250,15 @@ class Assistant:
         The estimate of one acquisition's DAP used for that check (required with a budget). The
         session's DAP adds the device's measured DAP per image (``view.metadata["dap_mgy_cm2"]``,
         mGy·cm²) where it reports one, else this estimate.
+    suggest_step_deg : float, degrees
+        Step of the angle grid a `suggest` searches (`DigitalTwin.suggest_view`'s `step_deg`).
     """
 
     def __init__(self, interpreter: Interpreter | None, twin: Any, device: CArmDevice, *,
                  confirm: Confirm = auto_confirm, max_exposures: int = 1, margin_mm: float = 5.0,
                  context: Context | None = None, allow_clipped: bool = False,
                  session_exposures: int | None = None, dap_budget_gy_cm2: float | None = None,
-                 dap_per_exposure_gy_cm2: float | None = None) -> None:
+                 dap_per_exposure_gy_cm2: float | None = None, suggest_step_deg: float = 5.0) -> None:
         self.interpreter = interpreter if interpreter is not None else RuleInterpreter()
         if not callable(self.interpreter):
             raise TypeError(f"interpreter: expected an Interpreter, got {type(interpreter).__name__}")
@@ -273,8 +284,13 @@ class Assistant:
         if dap_budget_gy_cm2 is not None and dap_per_exposure_gy_cm2 is None:
             raise ValueError("dap_per_exposure_gy_cm2: expected the per-exposure DAP estimate (Gy·cm²) that "
                              "dap_budget_gy_cm2 is checked with, got None")
+        if not (isinstance(suggest_step_deg, int | float) and math.isfinite(suggest_step_deg)
+                and suggest_step_deg > 0):
+            raise ValueError("suggest_step_deg: expected a finite angle > 0 degrees, "
+                             f"got {suggest_step_deg!r}")
         self.twin = twin
         self.device = device
+        self.suggest_step_deg = float(suggest_step_deg)
         self.confirm = confirm
         self.max_exposures = max_exposures
         self.margin_mm = float(margin_mm)
@@ -391,7 +407,7 @@ class Assistant:
                 return Step(action, True, "Collimation opened to the full field.")
             if isinstance(action, NoAction):
                 return Step(action, True, "Not a command; nothing done.")
-            if isinstance(action, Highlight | Collimate | ViewAction):
+            if isinstance(action, Highlight | Collimate | ViewAction | Suggest):
                 prompt = self._prompt(action)
                 if prompt is None and not isinstance(action, ViewAction):
                     return Step(action, False, "No anatomy named yet: say which structure.")
@@ -399,6 +415,8 @@ class Assistant:
                     return self._highlight(action.model_copy(update={"prompt": prompt}))
                 if isinstance(action, Collimate):
                     return self._collimate(action.model_copy(update={"prompt": prompt}))
+                if isinstance(action, Suggest):
+                    return self._suggest(action.model_copy(update={"prompt": prompt}))
                 return self._view(action if prompt is None else action.model_copy(update={"prompt": prompt}))
         except ValueError as error:  # unknown anatomy, nothing found, empty reconstruction, bad pose
             return Step(action, False, f"Could not {action.kind}: {echo(str(error), quote=False)}")
@@ -483,6 +501,28 @@ class Assistant:
         else:
             why = f"Collimating in 2D ({loc.reason})."
         return Step(action, True, f"{why} Collimated to {_name(action.prompt)}.", field=field)
+
+    def _suggest(self, action: Suggest) -> Step:
+        if self._no_image():
+            return Step(action, False, "No image yet: take a shot first.")
+        suggest_view = getattr(self.twin, "suggest_view", None)
+        if not callable(suggest_view):
+            return Step(action, False, f"Could not suggest: the twin ({type(self.twin).__name__}) has no "
+                                       "suggest_view().")
+        # The device's own joint limits, so that the advice is a pose it can reach; its pose as the preset,
+        # so that the advised view has this device's geometry.
+        advice = suggest_view(action.prompt, limits=getattr(self.device, "limits", None),
+                              step_deg=self.suggest_step_deg, preset=self.device.pose)
+        pose = advice.pose
+        if math.isfinite(advice.current_error_mm):
+            gain = f"down from {advice.current_error_mm:.0f} mm"
+        else:
+            gain = "its depth unknown from the views so far"
+        message = (f"Next shot for the {_name(action.prompt)}: {_oblique(round(pose.alpha, 1))}, "
+                   f"{_tilt(round(pose.beta, 1))} — predicted centroid error "
+                   f"{advice.predicted_error_mm:.0f} mm, {gain} ({advice.separation_deg:.0f}° from the "
+                   "nearest view). Not moved.")
+        return Step(action, True, message, suggestion=advice)
 
     def _view(self, action: ViewAction) -> Step:
         pose = self.device.pose

@@ -12,6 +12,7 @@ One action per line, fields separated by ``;`` (the format of Killeen et al.)::
     action;collimate;lower lumbar vertebrae
     action;view;lateral;sacrum
     action;view;ap;current          `current` = the anatomy the session is about
+    action;suggest;left kidney      advise the next shot of an anatomy (a message; nothing moves)
     action;none                     not a command; must be alone in its reply
     action;none;LAO or RAO?         an ambiguous command: nothing runs, the question is asked back
 
@@ -39,7 +40,7 @@ from .actions import ACTION_MODELS, Action, Move, NoAction, ViewAction, _Action
 from .text import echo
 
 #: Version of the wire format and instruction text; bump on any change of meaning.
-PROTOCOL_VERSION = "1.1"  # 1.1: `action;none;question`
+PROTOCOL_VERSION = "1.2"  # 1.1: `action;none;question`; 1.2: `action;suggest;prompt`
 
 _PREFIX = "action;"
 _MODELS = {model.model_fields["kind"].default: model for model in ACTION_MODELS}
@@ -133,7 +134,7 @@ def _parse_line(line: str) -> Action:
             raise ValueError(f"view_name: expected one of {', '.join(_VIEW_NAMES)}, got {echo(args[0])}")
         return ViewAction(view_name=view_name, prompt=args[1])
     arity(("prompt",))
-    return _MODELS[kind](prompt=args[0])  # highlight, collimate
+    return _MODELS[kind](prompt=args[0])  # highlight, collimate, suggest
 
 
 def parse_actions(text: str) -> list[Action]:

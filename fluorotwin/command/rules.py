@@ -10,10 +10,11 @@ How `RuleInterpreter` reads an utterance
    misspellings corrected by closest match (difflib ratio >= 0.8).
 3. Split into clauses at sentence ends (. ? ! ;) and at "and"/"then"; a clause with no command cue of its
    own ("... the liver and the spleen") is joined back to the one before.
-4. Per clause, the first matching intent wins, in the order open_collimation > reset > collimate > view >
-   highlight > move; an acquire cue ("take a shot", "fluoro", "shoot", "x-ray") adds an `acquire` after a
-   move or view in the same clause ("take a lateral shot" = view lateral + acquire). No intent at all
-   gives ``[NoAction()]``.
+4. Per clause, the first matching intent wins, in the order suggest > open_collimation > reset > collimate >
+   view > highlight > move (a request for advice — "best next shot", "which view next", "where should I
+   shoot next for the kidney" — is `suggest`, never an exposure or a move); an acquire cue ("take a
+   shot", "fluoro", "shoot", "x-ray") adds an `acquire` after a move or view in the same clause ("take a
+   lateral shot" = view lateral + acquire). No intent at all gives ``[NoAction()]``.
 5. Anatomy is the longest run of words that `fluorotwin.anatomy.canonical` accepts, reported in its
    canonical wording; an unresolved run is passed on verbatim (the twin then reports the unknown prompt
    with suggestions). References resolve through the `Context`: "it", "that", "there", "same" -> the
@@ -59,6 +60,7 @@ from .actions import (
     OpenCollimation,
     Reset,
     Stop,
+    Suggest,
     ViewAction,
 )
 from .interpreters import Context
@@ -128,6 +130,23 @@ def _with_side(prompt: str, side: str | None) -> str:
 def _has(tokens: Sequence[str], *phrases: str) -> bool:
     joined = f" {' '.join(tokens)} "
     return any(f" {p} " in joined for p in phrases)
+
+
+# Asking for advice on the next view. Bare "next shot" is not among them: "take the next shot" acquires.
+_SUGGEST_CUES = ("best next shot", "best shot", "best next view", "best view", "best angle",
+                 "best projection", "next best", "which view", "what view", "which angle", "what angle",
+                 "which projection", "what projection", "should i shoot", "should we shoot", "should i take",
+                 "should we take", "shoot next", "image next", "view next", "go next", "suggest", "recommend",
+                 "advise")
+# The cue words themselves, kept out of the anatomy search ("best next" is no structure).
+_SUGGEST_WORDS = frozenset("""
+best next shot view angle projection which what where should i we shoot take image go suggest suggested
+recommend recommended advise is the a for of to it would be me give us
+""".split())
+
+
+def _is_suggest(t: list[str]) -> bool:
+    return _has(t, *_SUGGEST_CUES)
 
 
 def _is_open(t: list[str]) -> bool:
@@ -303,8 +322,8 @@ class RuleInterpreter:
         return [question] if question is not None else actions or [NoAction()]
 
     def _has_intent(self, t: list[str]) -> bool:
-        return (_is_open(t) or _is_reset(t) or _is_collimate(t) or _has(t, *_VIEW_CUES) or _is_highlight(t)
-                or _is_acquire(t) or _is_move(t))
+        return (_is_suggest(t) or _is_open(t) or _is_reset(t) or _is_collimate(t) or _has(t, *_VIEW_CUES)
+                or _is_highlight(t) or _is_acquire(t) or _is_move(t))
 
     def _clauses(self, tokens: list[str]) -> list[list[str]]:
         pieces: list[list[str]] = [[]]
@@ -343,6 +362,9 @@ class RuleInterpreter:
     def _clause(self, t: list[str], context: Context | None, so_far: list[Action]) -> list[Action]:
         # References inside one utterance ("highlight the liver and collimate to it") see earlier actions.
         local = Context([*(context.history if context else []), *so_far]) if (context or so_far) else None
+        if _is_suggest(t):
+            kept = [w for w in t if w not in _SUGGEST_WORDS or w in ("it", "that", "this")]
+            return [Suggest(prompt=self._prompt(kept, local))]
         if _is_open(t):
             return [OpenCollimation()]
         if _is_reset(t):
@@ -372,6 +394,15 @@ class RuleInterpreter:
         """(axis, direction +1/-1/None) of a move clause, a question when ambiguous, None if no axis."""
         left_right = ("left",), ("right",)
         cranial, caudal = _has(t, *_CRANIAL), _has(t, *_CAUDAL)
+        last = context.last_move if context is not None else None
+        directed = _has(t, "lao", "rao", "left", "right", "primary", "secondary", *_CRANIAL, *_CAUDAL, *_HEAD,
+                        *_FEET, *_UP, *_DOWN)
+        other_axis = (_has(t, *_TILT) and last is not None and last.axis != "secondary") or (
+            _has(t, *_ROTATE) and last is not None and last.axis != "primary")
+        if last is not None and _has(t, "more", "another", "again") and not directed and not other_axis:
+            # "Another ten degrees" after RAO 20 is RAO 10: a repeat keeps the last move's way (it was
+            # read as LAO 10, a reversed direction, before).
+            return last.axis, 1 if last.amount >= 0 else -1
         named_oblique = _has(t, "lao", "rao")
         if _has(t, "primary", "secondary"):
             axis = "primary" if _has(t, "primary") else "secondary"
@@ -392,7 +423,6 @@ class RuleInterpreter:
             return "longitudinal", _direction(t, (*_CRANIAL, *_HEAD), (*_CAUDAL, *_FEET))
         if _has(t, *_UP, *_DOWN):
             return "vertical", _direction(t, _UP, _DOWN)
-        last = context.last_move if context is not None else None
         if _has(t, "back"):
             if last is None:
                 return NoAction(question="Back along which axis, and which way?")

@@ -3,15 +3,30 @@
 `PocketSphinxTranscriber` runs CMU PocketSphinx 5 with the US-English acoustic model and dictionary
 that its PyPI package ships (nothing is downloaded at run time). Out of the box its general language
 model is poor on command speech (synthesized "take a shot" came out as "do us all"), so by default it
-decodes against a JSGF grammar built from the command vocabulary — the verbs and cues of
-`RuleInterpreter`, numbers, directions, and the anatomy prompts of `SPEECH_PROMPTS` (digits spelled,
-"l4 vertebra" spoken "l four vertebra"). Words missing from the shipped dictionary get pronunciations
-from `_EXTRA_WORDS`; prompts with other unknown words are left out of the grammar.
+decodes against a JSGF grammar (`command_grammar`) built from:
 
-Limits (measured, see tests/data/command_speech/evaluate.py): a grammar forces speech into its
-commands, so talk that is not a command can come out as one — keep the confirmation hook on; a loop of
-common "chatter" words to absorb such talk made decoding 10-50x slower and was dropped. Phrasings
-outside the grammar come out truncated or empty (interpreted as `none`, or a prompt-less command).
+* the command vocabulary — the verbs and cues of `RuleInterpreter`, numbers, directions, and the
+  anatomy prompts of `SPEECH_PROMPTS` (digits spelled, "l4 vertebra" spoken "l four vertebra");
+* optionally, example phrases (`phrases`): each becomes a template with its anatomy, numbers and
+  direction words replaced by the grammar's rules, so "roll 45 degrees to the right" also admits
+  "roll twenty to the left". Words missing from the shipped dictionary get pronunciations from
+  `_EXTRA_WORDS`; prompts and templates with other unknown words are left out.
+
+Three things make a transcript more reliable than the grammar's best path alone:
+
+* optional keyword spotting of the stop words (`STOP_WORDS`, ``spot_stop=True``) in a second search: a
+  stop said inside talk the grammar cannot hold still comes out (its threshold is not tuned yet: see
+  `PocketSphinxTranscriber`);
+* the n-best list (`PocketSphinxTranscriber.hypotheses`), re-scored by an interpreter
+  (`choose_transcript`): the first hypothesis that reads as a command beats better-scored ones that
+  do not;
+* numbers that recognition confuses ("fifteen"/"fifty") are restated before a move runs: the
+  assistant's confirmation of a move warns about them (`fluorotwin.command.text.confusable_numbers`).
+
+Limits (measured, benchmarks/bench_speech.py and docs/speech.md): a grammar forces speech into its
+commands, so talk that is not a command can come out as one — keep the confirmation hook on.
+Phrasings outside the grammar come out truncated or empty (interpreted as `none`, or a prompt-less
+command).
 
 Audio is 16 kHz mono 16-bit PCM (`read_wav` resamples other rates).
 """
@@ -19,15 +34,22 @@ Audio is 16 kHz mono 16-bit PCM (`read_wav` resamples other rates).
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import os
 import re
+import sys
+import tempfile
 import wave
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TextIO, runtime_checkable
 
 import numpy as np
+
+from .actions import NoAction
+from .interpreters import Context, Interpreter
+from .text import STOP_WORDS, anatomy_words, echo, fold, says_stop
 
 SAMPLE_RATE = 16000
 
@@ -41,11 +63,12 @@ _EXTRA_WORDS = {
     "subclavian": "S AH B K L EY V IY AH N", "iliopsoas": "IH L IY OW S OW AH S",
     "medius": "M IY D IY AH S", "minimus": "M IH N IH M AH S", "humeri": "HH Y UW M ER AY",
     "atrial": "EY T R IY AH L", "autochthon": "AO T AA K TH AH N", "autochthons": "AO T AA K TH AH N Z",
-    "brachiocephalic": "B R EY K IY OW S AH F AE L IH K",
+    "brachiocephalic": "B R EY K IY OW S AH F AE L IH K", "uncollimate": "AH N K AA L AH M EY T",
 }
 
-_DIGITS = {"1": "one", "2": "two", "3": "three", "4": "four", "5": "five", "6": "six", "7": "seven",
-           "8": "eight", "9": "nine", "10": "ten", "11": "eleven", "12": "twelve"}
+_ONES = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten", "eleven",
+         "twelve", "thirteen", "fourteen", "fifteen", "sixteen", "seventeen", "eighteen", "nineteen")
+_TENS = ("", "", "twenty", "thirty", "forty", "fifty", "sixty", "seventy", "eighty", "ninety")
 
 # Spoken command phrases per intent, mirroring RuleInterpreter's cues (its tests cover their meaning).
 _PHRASES = {
@@ -64,6 +87,8 @@ _PHRASES = {
 }
 _NUMBERS = ["five", "ten", "fifteen", "twenty", "twenty five", "thirty", "thirty five", "forty",
             "forty five", "fifty", "sixty", "seventy", "eighty", "ninety", "one", "two", "three", "four"]
+# Direction words a template generalizes over (one word each, or a spelled oblique).
+_TEMPLATE_DIRECTIONS = ("l a o", "r a o", "left", "right", "cranial", "caudal", "up", "down", "head", "feet")
 #: Anatomy of the default grammar: the structures of the paper's tables and the common organs and
 #: bones. The whole vocabulary (~230 prompts) makes decoding several times slower and less accurate.
 SPEECH_PROMPTS = (
@@ -118,16 +143,140 @@ def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAM
         f.writeframes(samples.tobytes())
 
 
+# --------------------------------------------------------------------------------- spoken forms
+def _say_integer(n: int) -> list[str]:
+    """Words of 0 <= n < 1000 as angles and millimetres are said ("one twenty" for 120)."""
+    if n < 20:
+        return [_ONES[n]]
+    if n < 100:
+        return [_TENS[n // 10]] + ([_ONES[n % 10]] if n % 10 else [])
+    head, rest = divmod(n, 100)
+    if rest == 0:
+        return [_ONES[head], "hundred"]
+    # "one oh five" is not read back as 105 by the rule interpreter; "one hundred five" is.
+    return [_ONES[head], *(_say_integer(rest) if rest >= 10 else ["hundred", _ONES[rest]])]
+
+
+def _say_number(token: str) -> list[str]:
+    whole, _, fraction = token.partition(".")
+    if int(whole) >= 1000:
+        return [_ONES[int(d)] for d in whole]
+    words = _say_integer(int(whole))
+    return words + (["point", *(_ONES[int(d)] for d in fraction)] if fraction else [])
+
+
+# Written forms -> the words a speaker says for them.
+_SAID = {"ap": "a p", "pa": "p a", "lao": "l a o", "rao": "r a o", "mm": "millimeters", "cm": "centimeters",
+         "deg": "degrees", "c-arm": "c arm", "x-ray": "x ray", "xray": "x ray", "x-rays": "x rays",
+         "l-r": "l r", "&": "and"}
+
+
+def spoken_words(text: str) -> list[str]:
+    """The words a speaker says for a written command: the vocabulary of the recognizer's grammar.
+
+    Lower case, punctuation dropped, digits as number words ("20" -> "twenty", "120" -> "one twenty",
+    "2.5" -> "two point five"), vertebra levels spelled ("L4" -> "l four"), acronyms spelled ("AP" ->
+    "a p", "RAO" -> "r a o"), units said ("mm" -> "millimeters", "°" -> "degrees").
+
+    >>> spoken_words("Roll 30° RAO, center on L4")
+    ['roll', 'thirty', 'degrees', 'r', 'a', 'o', 'center', 'on', 'l', 'four']
+    """
+    if not isinstance(text, str):
+        raise TypeError(f"text: expected a str, got {type(text).__name__}")
+    folded = fold(text).replace("°", " degrees ")
+    folded = re.sub(r"(\d)(mm|cm|deg)\b", r"\1 \2", folded)
+    words: list[str] = []
+    for raw in re.findall(r"[a-z0-9'&.-]+", folded):
+        token = raw.strip(".'-")
+        if not token:
+            continue
+        if token in _SAID:
+            words += _SAID[token].split()
+            continue
+        level = re.fullmatch(r"([ctls])(\d{1,2})", token)
+        if level:
+            words += [level.group(1), *_say_number(level.group(2))]
+        elif re.fullmatch(r"\d+(?:\.\d+)?", token):
+            words += _say_number(token)
+        else:
+            words += [w for w in re.split(r"[.-]", token) if w]
+    return words
+
+
 def _spoken(prompt: str) -> str:
     # "l4 vertebra" -> "l four vertebra", "rib left 5" -> "rib left five".
-    words = []
-    for word in prompt.split():
-        level = re.fullmatch(r"([ctls])(\d+)", word)
-        if level:
-            words += [level.group(1), _DIGITS.get(level.group(2), level.group(2))]
+    return " ".join(spoken_words(prompt))
+
+
+def _anatomy_spans(words: list[str]) -> list[tuple[int, int]]:
+    """Non-overlapping (start, stop) spans of `words` that name anatomy (longest first, left to right)."""
+    from .. import anatomy
+
+    vocabulary = anatomy_words() | {"l", "t", "c", "s"} | set(_ONES) | set(_TENS[2:])
+    glue = ("the", "and", "of")
+    not_anatomy = set(_ONES) | set(_TENS) | {"left", "right", "upper", "lower", "middle"}
+    spans: list[tuple[int, int]] = []
+    i = 0
+    while i < len(words):
+        found = None
+        for j in range(min(len(words), i + 6), i, -1):
+            span = words[i:j]
+            if not set(span) <= vocabulary or span[0] in glue or span[-1] in glue:
+                continue
+            if set(span) <= not_anatomy:
+                continue  # a number or a bare side is not anatomy
+            try:
+                anatomy.canonical(" ".join(span))
+            except ValueError:
+                continue
+            found = j
+            break
+        if found is not None:
+            spans.append((i, found))
+            i = found
         else:
-            words.append(_DIGITS.get(word, word))
-    return " ".join(words)
+            i += 1
+    return spans
+
+
+def phrase_templates(phrases: Iterable[str]) -> tuple[list[str], list[str]]:
+    """(templates, anatomy wordings) of example command phrases, for `command_grammar`.
+
+    Each phrase's spoken words (`spoken_words`) with its anatomy spans replaced by ``<anatomy>``, its
+    number runs by ``<number>`` and its direction words by ``<side>``; the anatomy wordings met are
+    returned too, so the grammar can say them.
+    """
+    numbers = set(_ONES) | set(_TENS[2:]) | {"hundred", "point"}
+    templates: list[str] = []
+    wordings: list[str] = []
+    for phrase in phrases:
+        words = spoken_words(phrase)
+        out: list[str] = []
+        spans = dict(_anatomy_spans(words))
+        i = 0
+        while i < len(words):
+            if i in spans:
+                wordings.append(" ".join(words[i:spans[i]]))
+                out.append("<anatomy>")
+                i = spans[i]
+                continue
+            if words[i] in numbers and not (words[i] == "one" and i and words[i - 1] in ("another", "left",
+                                                                                          "right", "the")):
+                while i < len(words) and words[i] in numbers:
+                    i += 1
+                out.append("<number>")
+                continue
+            direction = next((d for d in _TEMPLATE_DIRECTIONS if words[i:i + len(d.split())] == d.split()),
+                             None)
+            if direction is not None:
+                out.append("<side>")
+                i += len(direction.split())
+                continue
+            out.append(words[i])
+            i += 1
+        if out:
+            templates.append(" ".join(out))
+    return sorted(set(templates)), sorted(set(wordings))
 
 
 def _alternatives(phrases: Iterable[str]) -> str:
@@ -142,7 +291,8 @@ def _dictionary() -> frozenset[str]:
         return frozenset(line.split(maxsplit=1)[0].split("(")[0] for line in f if line.strip())
 
 
-def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[str] | None = None) -> str:
+def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[str] | None = None,
+                    phrases: Iterable[str] | None = None) -> str:
     """The JSGF grammar of spoken commands (see the module docstring).
 
     Parameters
@@ -150,23 +300,30 @@ def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[
     prompts : sequence of str, optional
         Anatomy prompts; default `SPEECH_PROMPTS` (any of `fluorotwin.anatomy.known_prompts()` work).
     known_words : iterable of str, optional
-        Words the recognizer can pronounce; prompts with other words are left out. Default: no filter.
+        Words the recognizer can pronounce; prompts and templates with other words are left out.
+        Default: no filter.
+    phrases : iterable of str, optional
+        Example commands, written as typed ("Roll 30 degrees RAO"); each adds a template
+        (`phrase_templates`) and its anatomy wordings.
 
     Returns
     -------
     str
         A JSGF V1.0 grammar whose public rule is ``<utterance>``.
     """
-    spoken = sorted({_spoken(p) for p in (SPEECH_PROMPTS if prompts is None else prompts)})
+    templates, wordings = phrase_templates(phrases) if phrases is not None else ([], [])
+    spoken = {_spoken(p) for p in (SPEECH_PROMPTS if prompts is None else prompts)} | set(wordings)
     if known_words is not None:
         known = set(known_words)
-        spoken = [p for p in spoken if set(p.split()) <= known]
+        spoken = {p for p in spoken if set(p.split()) <= known}
+        templates = [t for t in templates if {w for w in t.split() if not w.startswith("<")} <= known]
     rules = {name: _alternatives(phrases) for name, phrases in _PHRASES.items()}
-    return "\n".join([
+    kinds = "<simple> | <acquire> | <prompted> | <motion>" + (" | <template>" if templates else "")
+    lines = [
         "#JSGF V1.0;",
         "grammar fluorotwin;",
         "public <utterance> = <command> [ ( and | then | and then ) <command> ];",
-        "<command> = [ now ] ( <simple> | <acquire> | <prompted> | <motion> ) [ please ];",
+        f"<command> = [ now ] ( {kinds} ) [ please ];",
         f"<simple> = {rules['simple']};",
         f"<acquire> = {rules['acquire']};",
         "<prompted> = ( <highlight> | <collimate> | <view> ) [ the ] <anatomy>;",
@@ -178,8 +335,98 @@ def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[
         f"<direction> = {rules['direction']};",
         f"<unit> = {rules['unit']};",
         f"<number> = {_alternatives(_NUMBERS)};",
-        f"<anatomy> = {_alternatives(spoken)};",
-    ]) + "\n"
+        f"<anatomy> = {_alternatives(sorted(spoken))};",
+    ]
+    if templates:
+        lines += [f"<side> = {_alternatives(_TEMPLATE_DIRECTIONS)};",
+                  f"<template> = {_alternatives(templates)};"]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------- re-scoring
+def choose_transcript(hypotheses: Sequence[str], interpreter: Interpreter,
+                      context: Context | None = None) -> str:
+    """The hypothesis to act on: the first that `interpreter` reads as a command, else the first.
+
+    Parameters
+    ----------
+    hypotheses : sequence of str
+        Transcripts, best-scored first (`PocketSphinxTranscriber.hypotheses`).
+    interpreter : Interpreter
+    context : Context, optional
+
+    Returns
+    -------
+    str
+        A stop anywhere in the list wins (a false stop is cheap, a missed one is not); then the first
+        hypothesis whose actions are not a bare ``none`` (a question back counts as a command: it runs
+        nothing and asks); else the first hypothesis ("" for an empty list).
+    """
+    if isinstance(hypotheses, str) or not all(isinstance(h, str) for h in hypotheses):
+        raise TypeError(f"hypotheses: expected a sequence of str, got {echo(hypotheses)}")
+    stop = next((h for h in hypotheses if says_stop(h)), None)
+    if stop is not None:
+        return stop
+    for hypothesis in hypotheses:
+        if list(interpreter(hypothesis, context)) != [NoAction()]:
+            return hypothesis
+    return hypotheses[0] if hypotheses else ""
+
+
+def check_microphone() -> None:
+    """Raise when no microphone can be recorded: `ImportError` (no ``sounddevice``/PortAudio) or
+    `OSError` (no audio input device); return None when one exists."""
+    try:
+        import sounddevice
+    except (ImportError, OSError) as error:  # OSError: the package is there, PortAudio is not
+        raise ImportError(f"the microphone needs sounddevice and PortAudio: pip install sounddevice ({error})"
+                          ) from None
+    try:
+        sounddevice.query_devices(kind="input")
+    except (ValueError, sounddevice.PortAudioError):
+        raise OSError("no microphone: this machine has no audio input device") from None
+
+
+def record_microphone(seconds: float) -> np.ndarray:
+    """(N,) int16 samples of `seconds` of the default microphone at 16 kHz (see `check_microphone`)."""
+    if not (isinstance(seconds, int | float) and math.isfinite(seconds) and 0 < seconds <= 60):
+        raise ValueError(f"seconds: expected a duration in (0, 60] s, got {seconds!r}")
+    check_microphone()
+    import sounddevice
+
+    audio = sounddevice.rec(int(seconds * SAMPLE_RATE), samplerate=SAMPLE_RATE, channels=1, dtype="int16")
+    sounddevice.wait()
+    return np.asarray(audio).reshape(-1)
+
+
+def listen(sources: Sequence[str | os.PathLike] | None, interpreter: Interpreter,
+           context: Context | None = None, *, transcriber: PocketSphinxTranscriber | None = None,
+           seconds: float = 4.0, report: TextIO | None = None) -> Iterator[str]:
+    """Transcripts of spoken commands: one per WAV file of `sources`, or per line of stdin (None: the
+    microphone, `seconds` recorded after each Enter).
+
+    Each transcript is chosen from the n-best list by `interpreter` in `context`
+    (`choose_transcript`; pass the assistant's own context so references re-score right), and
+    written to `report` ("file.wav: heard 'take a shot'"). Empty transcripts are skipped.
+    """
+    transcriber = transcriber if transcriber is not None else PocketSphinxTranscriber()
+    out = sys.stdout if report is None else report
+
+    def audio() -> Iterator[tuple[str, np.ndarray]]:
+        if sources is not None:
+            for source in sources:
+                yield str(source), read_wav(source)
+            return
+        out.write(f"Press Enter, then speak ({seconds:g} s); Ctrl-D ends.\n")
+        out.flush()
+        for _ in sys.stdin:
+            yield "microphone", record_microphone(seconds)
+
+    for source, samples in audio():
+        heard = choose_transcript(transcriber.hypotheses(samples), interpreter, context)
+        out.write(f"{source}: heard {heard!r}\n")
+        if heard:
+            yield heard
 
 
 class PocketSphinxTranscriber:
@@ -188,15 +435,27 @@ class PocketSphinxTranscriber:
     Parameters
     ----------
     grammar : bool or str
-        True (default): decode against `command_grammar()`; a str: that JSGF grammar; False: the
-        shipped general US-English language model.
+        True (default): decode against `command_grammar(prompts, phrases=phrases)`; a str: that JSGF
+        grammar; False: the shipped general US-English language model.
     prompts : sequence of str, optional
         Anatomy prompts of the default grammar.
+    phrases : iterable of str, optional
+        Example commands whose templates the default grammar adds (`command_grammar`).
+    spot_stop : bool
+        True: also spot the stop words in a keyword search of every utterance. Off by default: at
+        `stop_threshold` 1e-20 it heard "freeze"/"halt" in 3 of the 6 committed command WAVs (the
+        grammar itself holds the stop words).
+    stop_threshold : float
+        Keyword-spotting threshold of the stop words (smaller: more detections, more false stops).
+    n_best : int >= 1
+        Most distinct hypotheses `hypotheses` returns.
 
-    Calls are independent utterances (one `start_utt`/`end_utt` each).
+    Calls are independent utterances (one `start_utt`/`end_utt` per search).
     """
 
-    def __init__(self, grammar: bool | str = True, prompts: Sequence[str] | None = None) -> None:
+    def __init__(self, grammar: bool | str = True, prompts: Sequence[str] | None = None, *,
+                 phrases: Iterable[str] | None = None, spot_stop: bool = False, stop_threshold: float = 1e-20,
+                 n_best: int = 10) -> None:
         try:
             from pocketsphinx import Decoder
         except ImportError:
@@ -204,24 +463,38 @@ class PocketSphinxTranscriber:
                               "pip install fluorotwin[speech]") from None
         if not isinstance(grammar, bool | str):
             raise TypeError(f"grammar: expected a bool or a JSGF string, got {type(grammar).__name__}")
+        if not (isinstance(stop_threshold, float) and 0 < stop_threshold < 1):
+            raise ValueError(f"stop_threshold: expected a float in (0, 1), got {stop_threshold!r}")
+        if not isinstance(n_best, int) or isinstance(n_best, bool) or n_best < 1:
+            raise ValueError(f"n_best: expected an int >= 1, got {n_best!r}")
         self._decoder = Decoder(samprate=SAMPLE_RATE, loglevel="ERROR")
+        self.n_best = n_best
         self.grammar: str | None = None
-        if grammar is not False:
+        self.spot_stop = bool(spot_stop)
+        if grammar is not False or self.spot_stop:
             dictionary = _dictionary()
             for word, phones in _EXTRA_WORDS.items():
                 if word not in dictionary:
                     self._decoder.add_word(word, phones, False)
-            known = dictionary | set(_EXTRA_WORDS)
-            text = grammar if isinstance(grammar, str) else command_grammar(prompts, known)
+        if grammar is not False:
+            known = _dictionary() | set(_EXTRA_WORDS)
+            text = grammar if isinstance(grammar, str) else command_grammar(prompts, known, phrases)
             self._decoder.add_jsgf_string("commands", text)
-            self._decoder.activate_search("commands")
             self.grammar = text
+        self._main = "commands" if grammar is not False else self._decoder.current_search()
+        if self.spot_stop:
+            # One keyword a line with its threshold; the file is read at once, so it need not outlive this.
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / "stop.kws"
+                path.write_text("".join(f"{word} /{stop_threshold:g}/\n" for word in STOP_WORDS))
+                self._decoder.add_kws("stop", str(path))
+        self._decoder.activate_search(self._main)
 
     def __repr__(self) -> str:
-        return f"PocketSphinxTranscriber(grammar={'custom' if self.grammar else None!r})"
+        return (f"PocketSphinxTranscriber(grammar={'custom' if self.grammar else None!r}, "
+                f"spot_stop={self.spot_stop})")
 
-    def __call__(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> str:
-        """Transcribe one utterance: (N,) int16 PCM or float in [-1, 1], at `sample_rate` Hz."""
+    def _samples(self, audio: np.ndarray, sample_rate: int) -> bytes:
         samples = np.asarray(audio)
         if samples.ndim != 1 or samples.size == 0:
             raise ValueError(f"audio: expected (N,) mono samples with N > 0, got shape {samples.shape}")
@@ -233,16 +506,56 @@ class PocketSphinxTranscriber:
                 raise ValueError("audio: expected int16 PCM or finite floats in [-1, 1], "
                                  f"got {samples.dtype}")
             samples = np.clip(np.round(samples * 32767.0), -32768, 32767).astype(np.int16)
+        return samples.tobytes()
+
+    def _decode(self, search: str, raw: bytes) -> None:
+        self._decoder.activate_search(search)
         self._decoder.start_utt()
-        self._decoder.process_raw(samples.tobytes(), full_utt=True)
+        self._decoder.process_raw(raw, full_utt=True)
         self._decoder.end_utt()
+
+    def _spotted_stop(self, raw: bytes) -> str | None:
+        self._decode("stop", raw)
         hypothesis = self._decoder.hyp()
-        return hypothesis.hypstr.lower() if hypothesis is not None else ""
+        self._decoder.activate_search(self._main)
+        text = hypothesis.hypstr.lower().strip() if hypothesis is not None else ""
+        return text.split()[0] if text else None
+
+    def hypotheses(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> list[str]:
+        """Distinct transcripts of one utterance, best-scored first (at most `n_best`).
+
+        A spotted stop word comes first (alone) when the grammar's best path has none. Empty when
+        nothing was recognized.
+        """
+        raw = self._samples(audio, sample_rate)
+        self._decode(self._main, raw)
+        best = self._decoder.hyp()
+        found: list[str] = []
+        if best is not None and best.hypstr.strip():
+            found.append(best.hypstr.lower())
+            # The lattice repeats a word string once per segmentation: read past the repeats.
+            for entry in itertools.islice(self._decoder.nbest(), 30 * self.n_best):
+                text = " ".join(entry.hypstr.lower().split())
+                if text and text not in found:
+                    found.append(text)
+                if len(found) >= self.n_best:
+                    break
+        if self.spot_stop and not (found and says_stop(found[0])):
+            stop = self._spotted_stop(raw)
+            if stop is not None:
+                found.insert(0, stop)
+        return found[:self.n_best]
+
+    def __call__(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> str:
+        """Transcribe one utterance: (N,) int16 PCM or float in [-1, 1], at `sample_rate` Hz."""
+        found = self.hypotheses(audio, sample_rate)
+        return found[0] if found else ""
 
     def transcribe_file(self, path: str | os.PathLike) -> str:
         """Transcribe a WAV file (see `read_wav`)."""
         return self(read_wav(Path(path)))
 
 
-__all__ = ["SAMPLE_RATE", "PocketSphinxTranscriber", "Transcriber", "command_grammar", "read_wav",
-           "write_wav"]
+__all__ = ["SAMPLE_RATE", "SPEECH_PROMPTS", "PocketSphinxTranscriber", "Transcriber", "check_microphone",
+           "choose_transcript", "command_grammar", "listen", "phrase_templates", "read_wav",
+           "record_microphone", "spoken_words", "write_wav"]

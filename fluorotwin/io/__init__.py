@@ -19,6 +19,7 @@ Every public name of the submodules is importable from `fluorotwin.io` itself.
 
 from __future__ import annotations
 
+from . import schemas
 from .dicom import (
     LOOPX_CREATOR,
     LOOPX_GROUP,
@@ -44,43 +45,17 @@ from .documents import (
 )
 from .mesh import box_mesh, export_mesh, reconstruction_mesh
 from .nifti import save_nifti
-from .schemas import (
-    FORMAT,
-    CameraModel,
-    Document,
-    FallbackModel,
-    GridModel,
-    HistoryModel,
-    ImageRef,
-    LocalizationModel,
-    PoseModel,
-    ReconstructionModel,
-    RectModel,
-    SessionModel,
-    ViewModel,
-)
+from .schemas import *  # noqa: F403 - the pydantic models, listed once in schemas.__all__
 
 __all__ = [
+    *schemas.__all__,
     "ARCHIVE_SUFFIX",
-    "FORMAT",
     "LOOPX_CREATOR",
     "LOOPX_GROUP",
     "LOOPX_TOLERANCE_PX",
     "PATIENT_FROM_DEVICE",
     "ArchiveNotFoundError",
-    "CameraModel",
-    "Document",
     "DocumentError",
-    "FallbackModel",
-    "GridModel",
-    "HistoryModel",
-    "ImageRef",
-    "LocalizationModel",
-    "PoseModel",
-    "ReconstructionModel",
-    "RectModel",
-    "SessionModel",
-    "ViewModel",
     "archive_path",
     "box_mesh",
     "camera_from_json",

@@ -1,0 +1,288 @@
+"""Spoken commands end to end, offline: espeak-ng speech (+ sox noise) -> PocketSphinx -> rules -> C-arm.
+
+Every phrase of the typed corpus (tests/data/command_corpus.jsonl) is split once: every 4th phrase
+(index % 4 == 3) is held out, the others build the recognizer's grammar (`command_grammar(phrases=...)`)
+and are the only ones looked at while tuning. Each phrase is said by espeak-ng in several voices and
+rates (its written form read as a speaker says it, `spoken_words`: "AP" as "a p", "20" as "twenty"),
+with and without pink noise made by sox and mixed in at a fixed SNR, then
+
+    audio -> PocketSphinxTranscriber.hypotheses (grammar + stop keyword spotting, n-best)
+          -> choose_transcript (the first hypothesis the RuleInterpreter reads as a command)
+          -> RuleInterpreter (with the phrase's context) -> actions.
+
+Success: the simulated C-arm (`SimulatedCArm`, from home) ends in the pose the expected actions give —
+moves, resets and anatomy-free views executed on it — and the other actions (acquire, highlight,
+collimate, views of anatomy, stop, none) are the expected ones, prompts compared by the structures
+they name. A wrong direction is a spoken move whose sign or axis came out reversed (an axis moved the
+opposite way, or the expected amount on another axis); each is listed.
+
+Run: ``.venv/bin/python benchmarks/bench_speech.py`` (about 15 minutes on 2 cores; `--quick`, 4 minutes,
+one clean and one noisy condition; `--split train` the grammar's own phrases). Needs espeak-ng and sox
+(``apt-get install -y espeak-ng sox``) and the ``speech`` extra. WAVs are cached in `--cache`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import multiprocessing
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fluorotwin import anatomy  # noqa: E402
+from fluorotwin.command.actions import Move, Reset, ViewAction  # noqa: E402
+from fluorotwin.command.interpreters import Context  # noqa: E402
+from fluorotwin.command.protocol import format_actions, parse_actions  # noqa: E402
+from fluorotwin.command.rules import RuleInterpreter  # noqa: E402
+from fluorotwin.command.speech import (  # noqa: E402
+    SAMPLE_RATE,
+    PocketSphinxTranscriber,
+    choose_transcript,
+    read_wav,
+    spoken_words,
+    write_wav,
+)
+
+CORPUS = ROOT / "tests" / "data" / "command_corpus.jsonl"
+#: espeak-ng (voice, words per minute): two Klatt and two formant voices, US and British, male and female.
+VOICES = (("en-us+klatt", 160), ("en-us+klatt", 200), ("en-us+m3", 150), ("en-gb+f2", 170))
+#: Added pink noise, dB SNR (None: clean).
+NOISE = (None, 10.0)
+PAD_S = 0.3
+HELD_OUT_EVERY = 4
+
+
+def load() -> list[dict]:
+    records = [json.loads(line) for line in CORPUS.read_text().splitlines() if line.strip()]
+    for i, record in enumerate(records):
+        record["index"] = i
+        record["held_out"] = i % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
+    return records
+
+
+# ------------------------------------------------------------------------------------------ audio
+def _key(*parts: object) -> str:
+    return hashlib.sha1(repr(parts).encode()).hexdigest()[:16]
+
+
+def synthesize(text: str, voice: str, rate: int, cache: Path) -> Path:
+    """The cached clean 16 kHz WAV of `text` said by espeak-ng (`voice` at `rate` words/min), padded."""
+    path = cache / f"{_key(text, voice, rate)}.wav"
+    if path.exists():
+        return path
+    with tempfile.TemporaryDirectory() as tmp:
+        raw = Path(tmp) / "raw.wav"
+        said = " ".join(spoken_words(text))
+        subprocess.run(["espeak-ng", "-v", voice, "-s", str(rate), "-w", str(raw), said], check=True,
+                       capture_output=True)
+        samples = read_wav(raw)
+    pad = np.zeros(int(PAD_S * SAMPLE_RATE), dtype=np.int16)
+    partial = path.with_suffix(".part")
+    write_wav(partial, np.concatenate([pad, samples, pad]))
+    partial.rename(path)  # atomic: a killed run leaves no truncated WAV in the cache
+    return path
+
+
+def pink_noise(cache: Path, seconds: int = 60) -> Path:
+    """sox's pink noise (`-R`: the same samples on every run), 16 kHz mono 16-bit."""
+    path = cache / f"pink_{seconds}s.wav"
+    if not path.exists():
+        subprocess.run(["sox", "-R", "-n", "-r", str(SAMPLE_RATE), "-b", "16", "-c", "1", str(path), "synth",
+                        str(seconds), "pinknoise"], check=True, capture_output=True)
+    return path
+
+
+def noisy(clean: np.ndarray, noise: np.ndarray, snr_db: float, offset: int) -> np.ndarray:
+    """`clean` with `noise` (from `offset`, wrapped) scaled to `snr_db` against the speech's power."""
+    speech = clean.astype(np.float64)
+    voiced = speech[np.abs(speech) > 0]
+    power = float(np.mean(voiced**2)) if voiced.size else 1.0
+    part = np.take(noise.astype(np.float64), np.arange(offset, offset + clean.size), mode="wrap")
+    part *= math.sqrt(power / (float(np.mean(part**2)) * 10 ** (snr_db / 10)))
+    return np.clip(np.round(speech + part), -32768, 32767).astype(np.int16)
+
+
+# ------------------------------------------------------------------------------------------ decoding
+_WORKER: dict = {}
+
+
+def _init(phrases: list[str] | None, noise_path: str) -> None:
+    _WORKER["transcriber"] = PocketSphinxTranscriber(phrases=phrases)
+    _WORKER["noise"] = read_wav(noise_path)
+
+
+def _decode(job: tuple[str, float | None, int]) -> tuple[list[str], float]:
+    path, snr, offset = job
+    audio = read_wav(path)
+    if snr is not None:
+        audio = noisy(audio, _WORKER["noise"], snr, offset)
+    start = time.perf_counter()
+    found = _WORKER["transcriber"].hypotheses(audio)
+    return found, time.perf_counter() - start
+
+
+# ------------------------------------------------------------------------------------------ scoring
+def _same_prompt(a: str, b: str) -> bool:
+    try:
+        return anatomy.resolve(a) == anatomy.resolve(b)
+    except ValueError:
+        return " ".join(a.lower().split()) == " ".join(b.lower().split())
+
+
+def _moves_device(action) -> bool:
+    return isinstance(action, Move | Reset) or (isinstance(action, ViewAction) and action.prompt == "current")
+
+
+def _pose(device, actions) -> tuple[float, ...]:
+    """(alpha, beta, x, y, z) after running the device-level actions from home."""
+    device.move_to(device.home)
+    for action in actions:
+        if isinstance(action, Move):
+            device.move(action.axis, action.amount, action.relative)
+        elif isinstance(action, Reset):
+            device.move_to(device.home)
+        elif isinstance(action, ViewAction) and action.prompt == "current":
+            pose = device.pose
+            angles = {"ap": (0.0, 0.0), "lateral": (90.0, 0.0), "current": (pose.alpha, pose.beta)}
+            alpha, beta = angles[action.view_name]
+            device.move_to(pose.replace(alpha=alpha, beta=beta))
+    p = device.pose
+    return (p.alpha, p.beta, *p.isocenter)
+
+
+def _rest(actions) -> list:
+    return [a for a in actions if not _moves_device(a)]
+
+
+def judge(device, got, expected) -> tuple[bool, str | None]:
+    """(success, wrong direction or None) of `got` against `expected` (see the module docstring)."""
+    home = _pose(device, [])
+    want, have = _pose(device, expected), _pose(device, got)
+    same_pose = max(abs(a - b) for a, b in zip(want, have)) < 1e-6
+    rest_got, rest_want = _rest(got), _rest(expected)
+    same_rest = len(rest_got) == len(rest_want) and all(
+        g.kind == e.kind and (not hasattr(e, "prompt") or _same_prompt(g.prompt, e.prompt))
+        and g.model_dump(exclude={"prompt"}) == e.model_dump(exclude={"prompt"})
+        for g, e in zip(rest_got, rest_want))
+    names = ("primary", "secondary", "lateral", "vertical", "longitudinal")  # pose tuple order: x, y, z (LPS)
+    delta_want = [w - h for w, h in zip(want, home)]
+    delta_have = [g - h for g, h in zip(have, home)]
+    wrong = None
+    for i, name in enumerate(names):
+        if delta_want[i] * delta_have[i] < -1e-9:
+            wrong = f"{name} reversed ({delta_want[i]:+g} expected, {delta_have[i]:+g} done)"
+        elif abs(delta_want[i]) > 1e-9 and abs(delta_have[i]) < 1e-9:
+            other = next((n for j, n in enumerate(names) if j != i and abs(delta_have[j]) > 1e-9
+                          and abs(delta_want[j]) < 1e-9 and (i < 2) == (j < 2)), None)
+            if other is not None:
+                wrong = f"axis swapped ({name} expected, {other} moved)"
+    return same_pose and same_rest, wrong
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--split", choices=("held-out", "train"), default="held-out")
+    parser.add_argument("--quick", action="store_true", help="one voice, clean and 10 dB SNR")
+    parser.add_argument("--templates", action="store_true",
+                        help="add the train phrases' templates to the grammar (measured: ~20x slower)")
+    parser.add_argument("--workers", type=int, default=multiprocessing.cpu_count())
+    parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "fluorotwin-speech-cache")
+    parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "bench_speech.json")
+    args = parser.parse_args(argv)
+    for tool in ("espeak-ng", "sox"):
+        if shutil.which(tool) is None:
+            parser.error(f"{tool} is not installed (Debian: apt-get install -y espeak-ng sox)")
+    args.cache.mkdir(parents=True, exist_ok=True)
+    records = load()
+    phrases = [r["text"] for r in records if not r["held_out"]] if args.templates else None
+    chosen = [r for r in records if r["held_out"] == (args.split == "held-out")]
+    voices = VOICES[:1] if args.quick else VOICES
+    noise_levels = (None, 10.0) if args.quick else NOISE
+
+    started = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=max(2, args.workers)) as pool:
+        clean = {(r["index"], v, s): pool.submit(synthesize, r["text"], v, s, args.cache)
+                 for r in chosen for v, s in voices}
+        clean = {k: f.result() for k, f in clean.items()}
+    noise_path = pink_noise(args.cache)
+    synthesis_s = time.perf_counter() - started
+
+    jobs, keys = [], []
+    for r in chosen:
+        for v, s in voices:
+            for snr in noise_levels:
+                jobs.append((str(clean[(r["index"], v, s)]), snr, 7919 * r["index"]))
+                keys.append((r, v, s, snr))
+    started = time.perf_counter()
+    with multiprocessing.get_context("fork").Pool(args.workers, _init, (phrases, str(noise_path))) as pool:
+        decoded = pool.map(_decode, jobs, chunksize=4)
+    decode_wall_s = time.perf_counter() - started
+
+    from fluorotwin.command.device import LOOP_X_LIMITS, SimulatedCArm
+    from fluorotwin.geometry.carm import LOOP_X
+    from fluorotwin.phantom import torso
+
+    device = SimulatedCArm(torso(seed=0, spacing_mm=8.0), LOOP_X.binned(2), isocenter=(0.0, 0.0, 0.0),
+                           image_size=(32, 32), limits=LOOP_X_LIMITS)
+    rules = RuleInterpreter()
+    table: dict[str, dict] = {}
+    cases, wrong_directions = [], []
+    for (r, voice, rate, snr), (hypotheses, seconds) in zip(keys, decoded):
+        context = Context(parse_actions(r["context"])) if "context" in r else None
+        heard = choose_transcript(hypotheses, rules, context)
+        got = rules(heard, context)
+        expected = parse_actions(r["expected"])
+        ok, wrong = judge(device, got, expected)
+        name = f"{voice} {rate} wpm, " + ("clean" if snr is None else f"{snr:g} dB SNR")
+        row = table.setdefault(name, {"voice": voice, "rate_wpm": rate, "snr_db": snr, "n": 0, "ok": 0,
+                                      "decode_s": 0.0})
+        row["n"] += 1
+        row["ok"] += ok
+        row["decode_s"] += seconds
+        case = {"condition": name, "text": r["text"], "heard": heard, "top": hypotheses[:1],
+                "got": format_actions(got), "expected": r["expected"], "ok": ok}
+        cases.append(case)
+        if wrong is not None:
+            wrong_directions.append({**case, "wrong": wrong})
+    total = sum(row["ok"] for row in table.values()) / sum(row["n"] for row in table.values())
+    print(f"{args.split}: {len(chosen)} phrases x {len(voices)} voices x {len(noise_levels)} noise levels; "
+          f"synthesis {synthesis_s:.0f} s, decoding {decode_wall_s:.0f} s on {args.workers} workers")
+    print(f"{'condition':<36} {'rate':>7} {'n':>4} {'decode':>8}")
+    for name, row in table.items():
+        row["rate"] = row["ok"] / row["n"]
+        row["mean_decode_s"] = row.pop("decode_s") / row["n"]
+        print(f"{name:<36} {row['rate']:>7.1%} {row['n']:>4} {row['mean_decode_s']:>7.2f}s")
+    for snr in noise_levels:
+        rows = [row for row in table.values() if row["snr_db"] == snr]
+        rate_all = sum(row["ok"] for row in rows) / sum(row["n"] for row in rows)
+        print(f"{'all voices, ' + ('clean' if snr is None else f'{snr:g} dB SNR'):<36} {rate_all:>7.1%}")
+    print(f"{'all conditions':<36} {total:>7.1%}")
+    print(f"wrong directions: {len(wrong_directions)}")
+    for case in wrong_directions:
+        print(f"  [{case['condition']}] {case['text']!r} heard {case['heard']!r}: {case['wrong']}")
+    if args.output:
+        report = {"split": args.split, "templates": args.templates,
+                  "held_out": f"index % {HELD_OUT_EVERY} == {HELD_OUT_EVERY - 1}",
+                  "phrases": len(chosen), "rate": total, "conditions": table,
+                  "wrong_directions": wrong_directions, "failures": [c for c in cases if not c["ok"]],
+                  "python": platform.python_version(), "workers": args.workers,
+                  "synthesis_s": synthesis_s, "decode_wall_s": decode_wall_s}
+        args.output.write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
