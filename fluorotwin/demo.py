@@ -167,8 +167,16 @@ def run_demo(
     current = views[-1].camera
     from .backproject import numba_available
 
-    compile_note = (" (the first run also compiles the numba fusion kernels, about 30 s, cached after)"
-                    if device == "cpu" and numba_available() else "")
+    compile_note = ""
+    if device == "cpu" and numba_available():
+        from ._kernels import fusion_numba
+
+        if not fusion_numba.cached():
+            # backproject answers with its torch backend (bit-identical) while numba compiles; the process
+            # waits for that compile at exit so that the next run starts with the compiled kernels.
+            compile_note = (" (first run: the compiled fusion kernels are built in the background, about "
+                            "half a minute, and cached for the next runs; the pure-torch kernels answer "
+                            "meanwhile)")
     _status(f"localizing {len(prompts)} prompts from {len(views)} views{compile_note} ...", show_progress)
     start = time.perf_counter()
     # One fused pass for every prompt: each view is segmented once and the grid is shared.
