@@ -21,10 +21,10 @@ import argparse
 import json
 from pathlib import Path
 
+from fluorotwin.estimators import BEST, PAPER
 from fluorotwin.evaluate import paper_protocol
 from fluorotwin.phantom import Phantom, torso
 from fluorotwin.phantom.nifti import save_nifti
-from fluorotwin.estimators import BEST, PAPER
 from fluorotwin.viz import paper_table
 
 

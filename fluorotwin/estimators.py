@@ -85,6 +85,8 @@ class FusionConfig:
         Views at least this far from the current one set the depth window of `box="window"`.
     window_mm : float > 0
         Half-depth of the window around the centroid when no such view has pairwise voxels.
+    window_quantile : float in [0, 0.5)
+        The depth window spans the (q, 1 - q) depth quantiles of each wide view's pairwise voxels.
     """
 
     name: str
@@ -101,6 +103,7 @@ class FusionConfig:
     box: Literal["voxels", "window", "intersection"] = "voxels"
     wide_deg: float = 45.0
     window_mm: float = 80.0
+    window_quantile: float = 0.1
 
     def __post_init__(self) -> None:
         if self.rule not in ("paper", "mean", "vote"):
@@ -126,6 +129,9 @@ class FusionConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and low < value <= high):
                 raise ValueError(f"{name}: expected a number in ({low:g}, {high:g}], got {value!r}")
+        if not (isinstance(self.window_quantile, int | float) and 0 <= self.window_quantile < 0.5):
+            raise ValueError(f"window_quantile: expected a quantile in [0, 0.5), got "
+                             f"{self.window_quantile!r}")
         if not (isinstance(self.prior_weight, int | float) and math.isfinite(self.prior_weight)
                 and self.prior_weight >= 0):
             raise ValueError(f"prior_weight: expected a finite weight >= 0, got {self.prior_weight!r}")
@@ -142,10 +148,12 @@ PAPER = FusionConfig("paper")
 #: The best configuration of docs/evaluation.md (the twin's default): the "mean" voxel rule, the pairwise
 #: least-squares centroid and the depth-window box (simulated segmentations; see that page for the numbers).
 BEST = FusionConfig("pairwise", rule="mean", centroid="pairwise", box="window")
+#: `BEST` with a depth window from the 2-98% depth quantiles instead of 10-90% (a box that cuts less).
+WIDE = FusionConfig("wide", rule="mean", centroid="pairwise", box="window", window_quantile=0.02)
 #: `BEST` with every ray weighted by its own error and the prior by `PRIOR_SIGMA_MM` (centroid="rays").
 RAYS = FusionConfig("rays", rule="mean", centroid="rays", box="window")
 #: Named configurations accepted by `DigitalTwin(rule=...)` and `fluorotwin.evaluate`.
-CONFIGS: dict[str, FusionConfig] = {c.name: c for c in (PAPER, BEST, RAYS)}
+CONFIGS: dict[str, FusionConfig] = {c.name: c for c in (PAPER, BEST, WIDE, RAYS)}
 
 
 def config_from(rule: str | FusionConfig) -> FusionConfig:
@@ -441,7 +449,8 @@ def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: to
         other = ev.cameras[j].to(dtype=torch.float64, device="cpu")
         wide = float(angle_between(ev.current, other)) >= config.wide_deg
         if wide and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
-            q = torch.quantile(depth[pair], torch.tensor([0.1, 0.9], dtype=torch.float64))
+            q = torch.quantile(depth[pair], torch.tensor([config.window_quantile, 1 - config.window_quantile],
+                                                         dtype=torch.float64))
             lows.append(float(q[0]))
             highs.append(float(q[1]))
     if lows and max(lows) <= min(highs):
@@ -477,7 +486,13 @@ def _uncertainty(ev: _Evidence, config: FusionConfig, centroid: torch.Tensor) ->
     rays = ev.rays
     if rays is None:
         return None
-    information = ray_information(rays.directions, rays.sigmas)
+    # Every pairwise set is cut by the current view's mask, so the other views' rays share the current
+    # segmentation's error: their information is averaged, not added (fully correlated), while the
+    # spread of their directions still pins the depth.
+    others = len(rays.sigmas) - 1
+    information = ray_information(rays.directions[:1], rays.sigmas[:1])
+    if others:
+        information = information + ray_information(rays.directions[1:], rays.sigmas[1:]) / others
     prior = config.centroid != "voxels" and ev.isocenter is not None and config.prior_weight > 0
     if prior:
         a = ev.current.principal_axis.numpy()
@@ -574,6 +589,7 @@ __all__ = [
     "PAPER",
     "PRIOR_SIGMA_MM",
     "RAYS",
+    "WIDE",
     "Estimate",
     "FusionConfig",
     "config_from",

@@ -33,8 +33,8 @@ import numpy as np
 import torch
 
 #: Calibrated ray error model (docs/evaluation.md, "Uncertainty"): floor (mm) and fraction of the spread.
-SCALE_MM = 2.0
-EXTENT_FRACTION = 0.35
+SCALE_MM = 1.7
+EXTENT_FRACTION = 0.30
 
 
 @dataclass(frozen=True)

@@ -102,6 +102,14 @@ def as_list(result):
     return result if isinstance(result, list) else [result]
 
 
+def every_variant(
+    logits, cams, grid, **options
+) -> dict[tuple[str, str], Reconstruction | list[Reconstruction]]:
+    """`backproject` with ``options`` for every backend and both methods, keyed ``(backend, method)``."""
+    return {(backend, method): backproject(logits, cams, grid, method=method, backend=backend, **options)
+            for backend in BACKENDS for method in ("dense", "hierarchical")}
+
+
 # ======================================================================== exactness vs the reference
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("method", ["dense", "hierarchical"])
@@ -159,23 +167,8 @@ def test_hierarchical_equals_dense_and_backends_agree_bitwise(
     seed, kind, rule, min_views, quorum, n_prompts, cell
 ):
     logits, cams, grid = scene(seed, n_views=3, n_prompts=n_prompts, kind=kind, oblique=seed % 2 == 0)
-    results = {}
-    for backend in BACKENDS:
-        for method in ("dense", "hierarchical"):
-            recs = as_list(
-                backproject(
-                    logits,
-                    cams,
-                    grid,
-                    rule=rule,
-                    min_views=min_views,
-                    quorum=quorum,
-                    method=method,
-                    backend=backend,
-                    cell=cell,
-                )
-            )
-            results[backend, method] = recs
+    results = {key: as_list(result) for key, result in every_variant(
+        logits, cams, grid, rule=rule, min_views=min_views, quorum=quorum, cell=cell).items()}
     first = next(iter(results.values()))
     for key, recs in results.items():
         for a, b in zip(first, recs):
@@ -191,21 +184,8 @@ def test_hierarchical_equals_dense_where_cells_settle(rule):
         logits, cams, grid = scene(300 + seed, n_views=4 + seed % 2, radii=(25, 45), oblique=seed % 2 == 1)
         for quorum, min_views in ((1.0, 2), (0.75, 2), (0.5, 1)):
             for cell in (2, 4):
-                results = [
-                    backproject(
-                        logits,
-                        cams,
-                        grid,
-                        rule=rule,
-                        quorum=quorum,
-                        min_views=min_views,
-                        method=method,
-                        backend=backend,
-                        cell=cell,
-                    )
-                    for backend in BACKENDS
-                    for method in ("dense", "hierarchical")
-                ]
+                results = list(every_variant(
+                    logits, cams, grid, rule=rule, quorum=quorum, min_views=min_views, cell=cell).values())
                 for other in results[1:]:
                     assert torch.equal(results[0].voxels, other.voxels), (seed, quorum, min_views, cell)
                     assert torch.equal(results[0].values, other.values)

@@ -37,26 +37,20 @@ def test_ap_then_lateral_keeps_both():
     assert select_views([ap], lateral) == [lateral, ap]
 
 
-def test_near_duplicate_keeps_most_recent():
-    old_ap, new_ap = view(0, timestamp=1.0), view(4, timestamp=2.0)
-    current = view(90, timestamp=3.0)
-    assert select_views([old_ap, new_ap], current) == [current, new_ap]
-    # Listing order does not matter when timestamps are given.
-    assert select_views([new_ap, old_ap], current) == [current, new_ap]
-
-
-def test_without_timestamps_the_last_listed_is_most_recent():
-    first, second = view(0), view(5)
-    current = view(60)
-    assert select_views([first, second], current) == [current, second]
-    assert select_views([second, first], current) == [current, first]
-
-
-def test_equal_timestamps_break_ties_by_position():
-    a, b = view(0, timestamp=1.0), view(3, timestamp=1.0)
-    current = view(90, timestamp=2.0)
-    assert select_views([a, b], current) == [current, b]
-    assert select_views([b, a], current) == [current, a]
+@pytest.mark.parametrize(
+    ("alphas_deg", "timestamps", "kept"),
+    [
+        # Listing order does not matter when timestamps are given.
+        pytest.param((0, 4, 90), (1.0, 2.0, 3.0), ("b", "b"), id="the-later-timestamp-in-any-order"),
+        pytest.param((0, 5, 60), (None, None, None), ("b", "a"), id="no-timestamps-the-last-listed"),
+        pytest.param((0, 3, 90), (1.0, 1.0, 2.0), ("b", "a"), id="equal-timestamps-the-last-listed"),
+    ],
+)
+def test_of_two_near_duplicates_the_most_recent_is_kept(alphas_deg, timestamps, kept):
+    a, b, current = (view(alpha, timestamp=t) for alpha, t in zip(alphas_deg, timestamps, strict=True))
+    named = {"a": a, "b": b}
+    assert select_views([a, b], current) == [current, named[kept[0]]]
+    assert select_views([b, a], current) == [current, named[kept[1]]]
 
 
 def test_exactly_min_separation_is_separated():

@@ -45,8 +45,10 @@ def _check_prompt(value: str) -> str:
     return text
 
 
-#: An anatomy description: whitespace collapsed, non-empty, no ';'.
-Prompt = Annotated[str, AfterValidator(_check_prompt)]
+#: An anatomy description: whitespace collapsed, non-empty, no ';'. The field description is the one
+#: the LLM instruction text shows for every action with a prompt.
+Prompt = Annotated[str, AfterValidator(_check_prompt),
+                   Field(description="a concise description of the anatomy, or `current`")]
 
 
 class _Action(BaseModel):
@@ -81,15 +83,15 @@ class Move(_Action):
                           description="signed number, degrees for angles and mm for translations")
     relative: bool = Field(True, description="a plain number moves by the amount; a leading '=' moves to it")
 
-    syntax: ClassVar[str] = "action;move;axis;amount   or   action;move;axis;=amount"
-    description: ClassVar[str] = (
+    syntax = "action;move;axis;amount   or   action;move;axis;=amount"
+    description = (
         "A `move` action moves one axis of the C-arm. A plain `amount` moves BY that amount from the current "
         "position; `=amount` moves TO that absolute position. Angles are in degrees, translations in mm "
         "(convert cm to mm). Signs: primary LAO positive, RAO negative; secondary cranial positive, caudal "
         "negative; lateral toward the patient's left positive; longitudinal toward the head positive; "
         "vertical up positive. 'Roll over' and 'rotate' mean the primary axis, 'tilt' the secondary axis."
     )
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    examples = (
         ("Roll over 30 degrees", "action;move;primary;30"),
         ("Rotate 15 degrees RAO", "action;move;primary;-15"),
         ("Tilt ten degrees caudal", "action;move;secondary;-10"),
@@ -108,9 +110,9 @@ class Acquire(_Action):
 
     kind: Literal["acquire"] = "acquire"
 
-    syntax: ClassVar[str] = "action;acquire"
-    description: ClassVar[str] = "An `acquire` action takes one X-ray image at the current position."
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Take a shot", "action;acquire"),)
+    syntax = "action;acquire"
+    description = "An `acquire` action takes one X-ray image at the current position."
+    examples = (("Take a shot", "action;acquire"),)
 
 
 class Stop(_Action):
@@ -118,11 +120,10 @@ class Stop(_Action):
 
     kind: Literal["stop"] = "stop"
 
-    syntax: ClassVar[str] = "action;stop"
-    description: ClassVar[str] = ("A `stop` action halts all motion and radiation immediately. Use it "
-                                  "whenever the user says " + ", ".join(f"'{w}'" for w in STOP_WORDS)
-                                  + ", even inside a longer sentence.")
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Stop!", "action;stop"),)
+    syntax = "action;stop"
+    description = ("A `stop` action halts all motion and radiation immediately. Use it whenever the user "
+                   "says " + ", ".join(f"'{w}'" for w in STOP_WORDS) + ", even inside a longer sentence.")
+    examples = (("Stop!", "action;stop"),)
 
 
 class Reset(_Action):
@@ -130,9 +131,9 @@ class Reset(_Action):
 
     kind: Literal["reset"] = "reset"
 
-    syntax: ClassVar[str] = "action;reset"
-    description: ClassVar[str] = "A `reset` action returns the C-arm to its home position."
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (("Go back to the home position", "action;reset"),)
+    syntax = "action;reset"
+    description = "A `reset` action returns the C-arm to its home position."
+    examples = (("Go back to the home position", "action;reset"),)
 
 
 class OpenCollimation(_Action):
@@ -140,10 +141,10 @@ class OpenCollimation(_Action):
 
     kind: Literal["open_collimation"] = "open_collimation"
 
-    syntax: ClassVar[str] = "action;open_collimation"
-    description: ClassVar[str] = ("An `open_collimation` action opens the collimator to the full field. "
-                                  "Closing the collimator onto a structure is the `collimate` action.")
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    syntax = "action;open_collimation"
+    description = ("An `open_collimation` action opens the collimator to the full field. "
+                   "Closing the collimator onto a structure is the `collimate` action.")
+    examples = (
         ("Open the collimator all the way", "action;open_collimation"),
     )
 
@@ -158,15 +159,15 @@ class Highlight(_Action):
     """
 
     kind: Literal["highlight"] = "highlight"
-    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+    prompt: Prompt
 
-    syntax: ClassVar[str] = "action;highlight;prompt"
-    description: ClassVar[str] = (
+    syntax = "action;highlight;prompt"
+    description = (
         "A `highlight` action shows the segmentation of an anatomy on the current image, where `prompt` is a "
         "concise description of the desired anatomy or structure, derived from the user input, to be used "
         "as a language prompt for a segmentation model."
     )
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    examples = (
         ("Show me the right lung", "action;highlight;right lung"),
     )
 
@@ -181,15 +182,15 @@ class Collimate(_Action):
     """
 
     kind: Literal["collimate"] = "collimate"
-    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+    prompt: Prompt
 
-    syntax: ClassVar[str] = "action;collimate;prompt"
-    description: ClassVar[str] = (
+    syntax = "action;collimate;prompt"
+    description = (
         "A `collimate` action closes the collimator onto an anatomy, where `prompt` is a concise description "
         "of the desired anatomy or structure. If the user refers to the anatomy already being discussed, use "
         "`prompt=current`. 'Focus in on', 'cone down to' and 'collimate to' all mean `collimate`."
     )
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    examples = (
         ("Focus in on the lower lumbar vertebrae", "action;collimate;lower lumbar vertebrae"),
         ("Now collimate to it", "action;collimate;current"),
     )
@@ -208,16 +209,16 @@ class ViewAction(_Action):
 
     kind: Literal["view"] = "view"
     view_name: ViewName = Field(description="ap | lateral | current")
-    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+    prompt: Prompt
 
-    syntax: ClassVar[str] = "action;view;view_name;prompt"
-    description: ClassVar[str] = (
+    syntax = "action;view;view_name;prompt"
+    description = (
         "A `view` action requests a specific view, where `view_name={ap|lateral|current}` and `prompt` is "
         "derived from the user input to be used as a language prompt for a segmentation model. `prompt` "
         "should be a concise description of the desired anatomy or structure. If no anatomy is specified, "
         "use `prompt=current`."
     )
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    examples = (
         ("Give me a lateral view of the sacrum", "action;view;lateral;sacrum"),
         ("Centre on the heart", "action;view;current;heart"),
         ("Go to AP", "action;view;ap;current"),
@@ -234,15 +235,15 @@ class Suggest(_Action):
     """
 
     kind: Literal["suggest"] = "suggest"
-    prompt: Prompt = Field(description="a concise description of the anatomy, or `current`")
+    prompt: Prompt
 
-    syntax: ClassVar[str] = "action;suggest;prompt"
-    description: ClassVar[str] = (
+    syntax = "action;suggest;prompt"
+    description = (
         "A `suggest` action asks the digital twin which reachable C-arm view would best pin down an "
         "anatomy's 3D position next, and reports it; it does not move the C-arm (moving there is a later "
         "`move` or `view` command). `prompt` is a concise description of the anatomy, or `current`."
     )
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    examples = (
         ("What's the best next shot for the kidneys?", "action;suggest;kidneys"),
         ("Which view next?", "action;suggest;current"),
     )
@@ -272,12 +273,12 @@ class NoAction(_Action):
         None, description="optional: a short question back when the command's sign, axis or amount is "
                           "ambiguous (e.g. `LAO or RAO?`); never guess a direction")
 
-    syntax: ClassVar[str] = "action;none   or   action;none;question"
-    description: ClassVar[str] = (
+    syntax = "action;none   or   action;none;question"
+    description = (
         "A `none` action means the speech was not a command for you (conversation, questions to "
         "colleagues), or a command whose direction, axis or amount is ambiguous: then add the question to "
         "ask back. It must be the only action of its reply.")
-    examples: ClassVar[tuple[tuple[str, str], ...]] = (
+    examples = (
         ("Can you pass me the drill?", "action;none"),
         ("Rotate thirty degrees LAO, no, RAO", "action;none;LAO or RAO?"),
     )

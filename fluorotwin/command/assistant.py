@@ -42,22 +42,8 @@ import torch
 from ..geometry.carm import CArmPose
 from ..reconstruction import Box3D, Rect
 from ..views import View
-from .actions import (
-    ACTION_MODELS,
-    CURRENT,
-    DEVICE_KINDS,
-    Acquire,
-    Action,
-    Collimate,
-    Highlight,
-    Move,
-    NoAction,
-    OpenCollimation,
-    Reset,
-    Stop,
-    Suggest,
-    ViewAction,
-)
+from . import actions
+from .actions import Action
 from .device import CArmDevice, MoveResult
 from .interpreters import Context, Interpreter, InterpreterError
 from .protocol import ProtocolError, format_action
@@ -143,7 +129,8 @@ class Result:
     @property
     def question(self) -> str | None:
         """The interpreter's question back when the command was ambiguous ("LAO or RAO?"), else None."""
-        return next((a.question for a in self.actions if isinstance(a, NoAction) and a.question), None)
+        questions = (a.question for a in self.actions if isinstance(a, actions.NoAction) and a.question)
+        return next(questions, None)
 
     @property
     def views(self) -> list[View]:
@@ -166,7 +153,7 @@ _TOWARD = {"lateral": ("toward the patient's left", "toward the patient's right"
            "longitudinal": ("toward the head", "toward the feet"), "vertical": ("up", "down")}
 
 
-def restate(action: Move, pose: CArmPose) -> str:
+def restate(action: actions.Move, pose: CArmPose) -> str:
     """A move in clinical words, with its direction and, for angles, where it ends.
 
     Parameters
@@ -316,32 +303,32 @@ class Assistant:
         if says_stop(text):
             # Before and without the interpreter: a slow, failing or wrong interpreter cannot delay it.
             self.device.stop()
-            return Result(text, (Stop(),), (Step(Stop(), True, "Stopped."),))
+            return Result(text, (actions.Stop(),), (Step(actions.Stop(), True, "Stopped."),))
         try:
-            actions = list(self.interpreter(text, self.context))
+            parsed = list(self.interpreter(text, self.context))
         except (InterpreterError, ProtocolError) as error:
             return Result(text, error=f"Not understood, nothing done: {echo(str(error), quote=False)}")
-        if not actions or not all(isinstance(a, ACTION_MODELS) for a in actions):
+        if not parsed or not all(isinstance(a, actions.ACTION_MODELS) for a in parsed):
             return Result(text, error="Not understood, nothing done: the interpreter returned no valid "
-                                      f"action ({echo(repr(actions), quote=False)})")
-        if any(isinstance(a, Stop) for a in actions):
+                                      f"action ({echo(repr(parsed), quote=False)})")
+        if any(isinstance(a, actions.Stop) for a in parsed):
             self.device.stop()
-            return Result(text, tuple(actions), (Step(Stop(), True, "Stopped."),))
-        question = next((a for a in actions if isinstance(a, NoAction) and a.question), None)
+            return Result(text, tuple(parsed), (Step(actions.Stop(), True, "Stopped."),))
+        question = next((a for a in parsed if isinstance(a, actions.NoAction) and a.question), None)
         if question is not None:
             asked = Step(question, False, f"{question.question} Nothing done.")
-            return Result(text, tuple(actions), (asked,))
-        exposures = sum(isinstance(a, Acquire) for a in actions)
+            return Result(text, tuple(parsed), (asked,))
+        exposures = sum(isinstance(a, actions.Acquire) for a in parsed)
         refusal = self._over_budget(exposures)
         if refusal is not None:
-            return Result(text, tuple(actions), error=f"Refused, nothing done: {refusal}")
+            return Result(text, tuple(parsed), error=f"Refused, nothing done: {refusal}")
         notes = "".join(f' Heard "{word}" ({value}), not {other}: check the number.'
                         for word, value, other in confusable_numbers(text))
         steps: list[Step] = []
         done: list[Action] = []
         taken = 0
-        for i, action in enumerate(actions):
-            if isinstance(action, Acquire):
+        for i, action in enumerate(parsed):
+            if isinstance(action, actions.Acquire):
                 # Checked again before each shot: the device's measured DAP may exceed the estimate.
                 refusal = (self._over_budget(1) if taken < self.max_exposures
                            else f"at most {self.max_exposures} exposure(s) per command.")
@@ -353,13 +340,13 @@ class Assistant:
             if step.view is not None:
                 taken += 1
             if not step.ok:
-                if i + 1 < len(actions):
-                    skipped = ", ".join(format_action(a) for a in actions[i + 1:])
-                    steps.append(Step(actions[i + 1], False, f"Skipped the rest ({skipped})."))
+                if i + 1 < len(parsed):
+                    skipped = ", ".join(format_action(a) for a in parsed[i + 1:])
+                    steps.append(Step(parsed[i + 1], False, f"Skipped the rest ({skipped})."))
                 break
             done.append(step.action)
         self.context.record(done)
-        return Result(text, tuple(actions), tuple(steps))
+        return Result(text, tuple(parsed), tuple(steps))
 
     # ------------------------------------------------------------------------------- steps
     def _over_budget(self, exposures: int) -> str | None:
@@ -380,42 +367,43 @@ class Assistant:
         return None
 
     def _confirmed(self, action: Action, description: str) -> bool:
-        return action.kind not in DEVICE_KINDS or bool(self.confirm(action, description))
+        return action.kind not in actions.DEVICE_KINDS or bool(self.confirm(action, description))
 
     def _prompt(self, action: Action) -> str | None:
         prompt = action.prompt  # type: ignore[union-attr]
-        return self.context.current_prompt if prompt == CURRENT else prompt
+        return self.context.current_prompt if prompt == actions.CURRENT else prompt
 
     def _run(self, action: Action, notes: str = "") -> Step:
         """One action; `notes` (warnings about the utterance's numbers) go with a move's description."""
         wire = format_action(action)
-        description = restate(action, self.device.pose) + notes if isinstance(action, Move) else wire
+        description = restate(action, self.device.pose) + notes if isinstance(action, actions.Move) else wire
         if not self._confirmed(action, description):
             return Step(action, False, f"Not confirmed: {wire} not done.")
         try:
-            if isinstance(action, Move):
+            if isinstance(action, actions.Move):
                 return self._move(action)
-            if isinstance(action, Acquire):
+            if isinstance(action, actions.Acquire):
                 return self._acquire(action)
-            if isinstance(action, Reset):
+            if isinstance(action, actions.Reset):
                 self._collimation = None
                 self.device.collimate(None)
                 return self._moved(action, self.device.move_to(self.device.home), "Back to the home position")
-            if isinstance(action, OpenCollimation):
+            if isinstance(action, actions.OpenCollimation):
                 self._collimation = None
                 self.device.collimate(None)
                 return Step(action, True, "Collimation opened to the full field.")
-            if isinstance(action, NoAction):
+            if isinstance(action, actions.NoAction):
                 return Step(action, True, "Not a command; nothing done.")
-            if isinstance(action, Highlight | Collimate | ViewAction | Suggest):
+            if isinstance(action, actions.Highlight | actions.Collimate
+                          | actions.ViewAction | actions.Suggest):
                 prompt = self._prompt(action)
-                if prompt is None and not isinstance(action, ViewAction):
+                if prompt is None and not isinstance(action, actions.ViewAction):
                     return Step(action, False, "No anatomy named yet: say which structure.")
-                if isinstance(action, Highlight):
+                if isinstance(action, actions.Highlight):
                     return self._highlight(action.model_copy(update={"prompt": prompt}))
-                if isinstance(action, Collimate):
+                if isinstance(action, actions.Collimate):
                     return self._collimate(action.model_copy(update={"prompt": prompt}))
-                if isinstance(action, Suggest):
+                if isinstance(action, actions.Suggest):
                     return self._suggest(action.model_copy(update={"prompt": prompt}))
                 return self._view(action if prompt is None else action.model_copy(update={"prompt": prompt}))
         except ValueError as error:  # unknown anatomy, nothing found, empty reconstruction, bad pose
@@ -431,13 +419,13 @@ class Assistant:
         note = f" (limit reached, {result.reason})" if result.clipped else ""
         return Step(action, True, f"{what}: {_angles(result.pose)}{note}.", pose=result.pose)
 
-    def _move(self, action: Move) -> Step:
+    def _move(self, action: actions.Move) -> Step:
         result = self.device.move(action.axis, action.amount, action.relative)
         unit = "°" if action.unit == "deg" else " mm"
         how = f"by {action.amount:+g}{unit}" if action.relative else f"to {action.amount:g}{unit}"
         return self._moved(action, result, f"Moved {action.axis} {how}")
 
-    def _acquire(self, action: Acquire) -> Step:
+    def _acquire(self, action: actions.Acquire) -> Step:
         if self._collimation is not None:
             # Keep the field on the structure wherever the C-arm went since `collimate`.
             self.device.collimate(self._field(self._collimation))
@@ -462,7 +450,7 @@ class Assistant:
     def _no_image(self) -> bool:
         return not getattr(self.twin, "history", None)
 
-    def _highlight(self, action: Highlight) -> Step:
+    def _highlight(self, action: actions.Highlight) -> Step:
         if self._no_image():
             return Step(action, False, "No image yet: take a shot first.")
         view = self.twin.current
@@ -474,7 +462,7 @@ class Assistant:
         message = f"Highlighted {_name(action.prompt)} on the current image ({100 * share:.1f}% of it)."
         return Step(action, True, message, overlay=mask)
 
-    def _collimate(self, action: Collimate) -> Step:
+    def _collimate(self, action: actions.Collimate) -> Step:
         if self._no_image():
             return Step(action, False, "No image yet: take a shot first.")
         loc = self.twin.localize(action.prompt)
@@ -502,7 +490,7 @@ class Assistant:
             why = f"Collimating in 2D ({loc.reason})."
         return Step(action, True, f"{why} Collimated to {_name(action.prompt)}.", field=field)
 
-    def _suggest(self, action: Suggest) -> Step:
+    def _suggest(self, action: actions.Suggest) -> Step:
         if self._no_image():
             return Step(action, False, "No image yet: take a shot first.")
         suggest_view = getattr(self.twin, "suggest_view", None)
@@ -524,10 +512,10 @@ class Assistant:
                    "nearest view). Not moved.")
         return Step(action, True, message, suggestion=advice)
 
-    def _view(self, action: ViewAction) -> Step:
+    def _view(self, action: actions.ViewAction) -> Step:
         pose = self.device.pose
         orientation = action.view_name
-        if action.prompt == CURRENT:
+        if action.prompt == actions.CURRENT:
             # No anatomy: turn to the orientation about the current isocentre.
             angles = {"ap": (0.0, 0.0), "lateral": (90.0, 0.0),
                       "current": (pose.alpha, pose.beta)}[orientation]

@@ -41,6 +41,22 @@ def _is_loopback(host: str | None) -> bool:
         return False
 
 
+def _read(reply: str) -> list[Action]:
+    """The actions of an LLM reply; ``[Stop()]`` for a malformed one that still says stop (never lost).
+
+    Raises
+    ------
+    ProtocolError
+        The reply is malformed and has no stop line.
+    """
+    try:
+        return parse_actions(reply)
+    except ProtocolError:
+        if has_stop_line(reply):
+            return [Stop()]
+        raise
+
+
 class OpenAIInterpreter:
     """An interpreter backed by any OpenAI-compatible chat-completions endpoint (optional extra ``llm``).
 
@@ -160,19 +176,14 @@ class OpenAIInterpreter:
         messages = [{"role": "system", "content": self.system_prompt}, {"role": "user", "content": user}]
         reply = self._post(messages)
         try:
-            return parse_actions(reply)
+            return _read(reply)
         except ProtocolError as error:
-            if has_stop_line(reply):
-                return [Stop()]
             messages += [{"role": "assistant", "content": reply},
                          {"role": "user", "content": f"Your reply did not follow the protocol: {error}. "
                                                      "Reply again with action lines only."}]
-        second = self._post(messages)
         try:
-            return parse_actions(second)
+            return _read(self._post(messages))
         except ProtocolError as error:
-            if has_stop_line(second):
-                return [Stop()]
             raise InterpreterError("LLM reply malformed twice; no action taken. "
                                    f"Last error: {self._redact(str(error))}") from None
 

@@ -49,20 +49,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from .. import anatomy
-from .actions import (
-    CURRENT,
-    Acquire,
-    Action,
-    Collimate,
-    Highlight,
-    Move,
-    NoAction,
-    OpenCollimation,
-    Reset,
-    Stop,
-    Suggest,
-    ViewAction,
-)
+from . import actions
 from .interpreters import Context
 from .text import COMMAND_WORDS, anatomy_words, says_stop
 from .text import tokens as _tokens
@@ -260,21 +247,21 @@ def _direction(t: list[str], positive: Sequence[str], negative: Sequence[str]) -
     return 0 if pos and neg else 1 if pos else -1 if neg else None
 
 
-def _ask(axis: str) -> NoAction:
+def _ask(axis: str) -> actions.NoAction:
     pos, neg = _NAMES[axis]
-    return NoAction(question=f"{pos[0].upper()}{pos[1:]} or {neg}?")
+    return actions.NoAction(question=f"{pos[0].upper()}{pos[1:]} or {neg}?")
 
 
 _CORRECTIONS = ("no", "sorry", "i mean", "actually", "rather", "correction", "not")
 
 
-def _corrected_direction(actions: list[Action], t: list[str]) -> NoAction | None:
+def _corrected_direction(parsed: list[actions.Action], t: list[str]) -> actions.NoAction | None:
     """A question when a correction ("30 LAO and shoot, no, RAO") leaves opposite moves of one axis."""
     if not _has(t, *_CORRECTIONS):
         return None
     signs: dict[str, set[bool]] = {}
-    for action in actions:
-        if isinstance(action, Move) and action.amount != 0:
+    for action in parsed:
+        if isinstance(action, actions.Move) and action.amount != 0:
             signs.setdefault(action.axis, set()).add(action.amount > 0)
     axis = next((a for a, s in signs.items() if len(s) == 2), None)
     return _ask(axis) if axis is not None else None
@@ -304,22 +291,22 @@ class RuleInterpreter:
         return (f"RuleInterpreter(default_angle={self.default_angle}, "
                 f"default_translation={self.default_translation})")
 
-    def __call__(self, text: str, context: Context | None = None) -> list[Action]:
+    def __call__(self, text: str, context: Context | None = None) -> list[actions.Action]:
         """Actions for one utterance (see the module docstring); ``[NoAction()]`` when not a command."""
         if not isinstance(text, str):
             raise TypeError(f"text: expected a str utterance, got {type(text).__name__}")
         if context is not None and not isinstance(context, Context):
             raise TypeError(f"context: expected a Context or None, got {type(context).__name__}")
         if says_stop(text):
-            return [Stop()]
-        actions: list[Action] = []
+            return [actions.Stop()]
+        parsed: list[actions.Action] = []
         for clause in self._clauses(_tokens(text)):
-            actions.extend(self._clause(clause, context, actions))
+            parsed.extend(self._clause(clause, context, parsed))
         # An ambiguous move asks back, and nothing of the utterance runs (no motion, no exposure).
-        question = next((a for a in actions if isinstance(a, NoAction) and a.question), None)
+        question = next((a for a in parsed if isinstance(a, actions.NoAction) and a.question), None)
         if question is None:
-            question = _corrected_direction(actions, _tokens(text))
-        return [question] if question is not None else actions or [NoAction()]
+            question = _corrected_direction(parsed, _tokens(text))
+        return [question] if question is not None else parsed or [actions.NoAction()]
 
     def _has_intent(self, t: list[str]) -> bool:
         return (_is_suggest(t) or _is_open(t) or _is_reset(t) or _is_collimate(t) or _has(t, *_VIEW_CUES)
@@ -350,35 +337,37 @@ class RuleInterpreter:
         mirror = any(w in _MIRROR_WORDS for w in t)
         current = context.current_prompt if context is not None else None
         if found is None and (side or mirror):
-            return _with_side(current, side) if current else CURRENT
+            return _with_side(current, side) if current else actions.CURRENT
         if found is not None:
             sided = set(found.split()) & {"left", "right"}
             hint = "left" if _has(t, "on the left") else "right" if _has(t, "on the right") else None
             return _with_side(found, hint) if hint and not sided else found
         if raw is not None and not set(raw.split()) <= _REFERENCE_WORDS:
             return raw
-        return current or CURRENT
+        return current or actions.CURRENT
 
-    def _clause(self, t: list[str], context: Context | None, so_far: list[Action]) -> list[Action]:
+    def _clause(self, t: list[str], context: Context | None,
+                so_far: list[actions.Action]) -> list[actions.Action]:
         # References inside one utterance ("highlight the liver and collimate to it") see earlier actions.
         local = Context([*(context.history if context else []), *so_far]) if (context or so_far) else None
         if _is_suggest(t):
             kept = [w for w in t if w not in _SUGGEST_WORDS or w in ("it", "that", "this")]
-            return [Suggest(prompt=self._prompt(kept, local))]
+            return [actions.Suggest(prompt=self._prompt(kept, local))]
         if _is_open(t):
-            return [OpenCollimation()]
+            return [actions.OpenCollimation()]
         if _is_reset(t):
-            return [Reset()]
+            return [actions.Reset()]
         if _is_collimate(t):
-            return [Collimate(prompt=self._prompt(t, local))]
-        acquire = [Acquire()] if _is_acquire(t) else []
+            return [actions.Collimate(prompt=self._prompt(t, local))]
+        acquire = [actions.Acquire()] if _is_acquire(t) else []
         found, _ = _find_anatomy(t)
         view_cue = _has(t, *_VIEW_CUES) and not (_is_move(t) and _amount(t) is not None)
         if view_cue and (found is not None or _has(t, "view", "lateral", "ap", "center", "projection")
                          or any(w in _REFERENCE_WORDS | _MIRROR_WORDS for w in t)):
-            return [ViewAction(view_name=_view_name(t, local), prompt=self._prompt(t, local)), *acquire]
+            view = actions.ViewAction(view_name=_view_name(t, local), prompt=self._prompt(t, local))
+            return [view, *acquire]
         if _is_highlight(t) and not (acquire and found is None):
-            return [Highlight(prompt=self._prompt(t, local))]
+            return [actions.Highlight(prompt=self._prompt(t, local))]
         if _is_move(t):
             move = self._move(t, local)
             return [move, *acquire] if move is not None else acquire
@@ -390,7 +379,7 @@ class RuleInterpreter:
         return acquire
 
     def _axis(self, t: list[str], unit: str | None,
-              context: Context | None) -> tuple[str, int | None] | NoAction | None:
+              context: Context | None) -> tuple[str, int | None] | actions.NoAction | None:
         """(axis, direction +1/-1/None) of a move clause, a question when ambiguous, None if no axis."""
         left_right = ("left",), ("right",)
         cranial, caudal = _has(t, *_CRANIAL), _has(t, *_CAUDAL)
@@ -410,7 +399,7 @@ class RuleInterpreter:
                 return axis, _direction(t, ("lao", "left"), ("rao", "right"))
             return axis, _direction(t, _CRANIAL, _CAUDAL)
         if named_oblique and (cranial or caudal):
-            return NoAction(question="One axis at a time: LAO/RAO or cranial/caudal?")
+            return actions.NoAction(question="One axis at a time: LAO/RAO or cranial/caudal?")
         if named_oblique:
             return "primary", _direction(t, ("lao",), ("rao",))
         if unit == "deg" or _has(t, *_ROTATE, *_TILT) or ((cranial or caudal) and unit != "mm"):
@@ -425,31 +414,31 @@ class RuleInterpreter:
             return "vertical", _direction(t, _UP, _DOWN)
         if _has(t, "back"):
             if last is None:
-                return NoAction(question="Back along which axis, and which way?")
+                return actions.NoAction(question="Back along which axis, and which way?")
             return last.axis, -1 if last.amount >= 0 else 1
         if _amount(t) is not None and last is not None:
             return last.axis, 1 if last.amount >= 0 else -1
         return None
 
-    def _move(self, t: list[str], context: Context | None) -> Move | NoAction | None:
+    def _move(self, t: list[str], context: Context | None) -> actions.Move | actions.NoAction | None:
         amount = _amount(t)
         axis = self._axis(t, amount.unit if amount is not None else None, context)
-        if axis is None or isinstance(axis, NoAction):
+        if axis is None or isinstance(axis, actions.NoAction):
             return axis
         name, direction = axis
         if direction == 0:
             return _ask(name)
         if amount is None:
             if _has(t, "straighten", "level", "neutral", "zero"):
-                return Move(axis=name, amount=0.0, relative=False)
+                return actions.Move(axis=name, amount=0.0, relative=False)
             step = self.default_angle if name in ("primary", "secondary") else self.default_translation
             amount = _Amount(step, False, None, False)
         if amount.negative and direction == -1:
             # "RAO minus thirty": RAO 30 (the minus as emphasis) or LAO 30 (a double negative)?
             pos, neg = _NAMES[name]
-            return NoAction(question=f"{neg} {amount.magnitude:g} or {pos} {amount.magnitude:g}?")
+            return actions.NoAction(question=f"{neg} {amount.magnitude:g} or {pos} {amount.magnitude:g}?")
         sign = -1.0 if amount.negative or direction == -1 else 1.0
-        return Move(axis=name, amount=sign * amount.magnitude, relative=not amount.absolute)
+        return actions.Move(axis=name, amount=sign * amount.magnitude, relative=not amount.absolute)
 
 
 __all__ = ["RuleInterpreter"]

@@ -701,6 +701,43 @@ def views_from_dicom(
 _DX_FOR_PRESENTATION = "1.2.840.10008.5.1.4.1.1.1.1"
 
 
+def _monochrome_dataset(sop_class_uid: str, modality: str, pixels: np.ndarray) -> Any:
+    """A new single-frame 16-bit MONOCHROME2 dataset: file meta, fresh SOP instance UID, the pixels.
+
+    Parameters
+    ----------
+    sop_class_uid : str
+        Storage SOP class (e.g. Digital X-Ray For Presentation, X-Ray Angiographic Image).
+    modality : str
+        DICOM Modality ("DX", "XA", ...).
+    pixels : (H, W) uint16
+        Stored as Rows = H, Columns = W, row-major.
+
+    Returns
+    -------
+    pydicom.Dataset, little-endian explicit VR; the caller adds the geometry and the other UIDs.
+    """
+    pydicom = _pydicom()
+    from pydicom.dataset import FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = sop_class_uid
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = pydicom.Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = meta.MediaStorageSOPClassUID
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = modality
+    ds.Rows, ds.Columns = pixels.shape
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+    ds.PixelData = pixels.tobytes()
+    return ds
+
+
 def write_loopx_dicom(
     path: str | Path,
     camera: Camera,
@@ -748,9 +785,8 @@ def write_loopx_dicom(
     -------
     Path written.
     """
-    pydicom = _pydicom()
-    from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    _pydicom()  # the ImportError naming the extra, before any work
+    from pydicom.uid import generate_uid
 
     if not isinstance(camera, Camera) or camera.batch_shape:
         raise TypeError(f"camera: expected an unbatched Camera, got {type(camera).__name__}")
@@ -789,18 +825,10 @@ def write_loopx_dicom(
     device = {0x80: camera.center.detach().cpu().to(torch.float64).numpy(), 0x81: origin, 0x82: column,
               0x83: row}
 
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = _DX_FOR_PRESENTATION
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = pydicom.Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID = meta.MediaStorageSOPClassUID
-    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds = _monochrome_dataset(_DX_FOR_PRESENTATION, "DX", pixels)
     ds.StudyInstanceUID = study_instance_uid or generate_uid()
     ds.SeriesInstanceUID = generate_uid()
     ds.FrameOfReferenceUID = frame_of_reference_uid or generate_uid()
-    ds.Modality = "DX"
     ds.Manufacturer = "medPhoton"
     ds.ManufacturerModelName = "ImagingRing"
     ds.PatientPosition = "HFS"
@@ -810,11 +838,6 @@ def write_loopx_dicom(
     ds.PositionerPrimaryAngle = None
     ds.PositionerSecondaryAngle = None
     ds.ImagerPixelSpacing = [dv, du]
-    ds.Rows, ds.Columns = h, w
-    ds.SamplesPerPixel = 1
-    ds.PhotometricInterpretation = "MONOCHROME2"
-    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
-    ds.PixelData = pixels.tobytes()
     for element, creator in LOOPX_OTHER_CREATORS.items():
         ds.add_new((LOOPX_GROUP, element), "LO", creator)
     ds.add_new((LOOPX_GROUP, 0x0020), "LO", LOOPX_CREATOR)

@@ -9,19 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from fluorotwin.command.actions import (
-    ACTION_ADAPTER,
-    ACTION_MODELS,
-    Acquire,
-    Collimate,
-    Highlight,
-    Move,
-    NoAction,
-    OpenCollimation,
-    Reset,
-    Stop,
-    ViewAction,
-)
+from fluorotwin.command import actions
 from fluorotwin.command.protocol import (
     PROTOCOL_VERSION,
     ProtocolError,
@@ -35,11 +23,13 @@ _PROMPTS = st.lists(_WORD, min_size=1, max_size=4).map(" ".join)
 _AMOUNTS = st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6, max_value=1e6)
 
 _ACTIONS = st.one_of(
-    st.builds(Move, axis=st.sampled_from(["primary", "secondary", "lateral", "longitudinal", "vertical"]),
+    st.builds(actions.Move,
+              axis=st.sampled_from(["primary", "secondary", "lateral", "longitudinal", "vertical"]),
               amount=_AMOUNTS, relative=st.booleans()),
-    st.just(Acquire()), st.just(Stop()), st.just(Reset()), st.just(OpenCollimation()),
-    st.builds(Highlight, prompt=_PROMPTS), st.builds(Collimate, prompt=_PROMPTS),
-    st.builds(ViewAction, view_name=st.sampled_from(["ap", "lateral", "current"]), prompt=_PROMPTS),
+    st.just(actions.Acquire()), st.just(actions.Stop()), st.just(actions.Reset()),
+    st.just(actions.OpenCollimation()),
+    st.builds(actions.Highlight, prompt=_PROMPTS), st.builds(actions.Collimate, prompt=_PROMPTS),
+    st.builds(actions.ViewAction, view_name=st.sampled_from(["ap", "lateral", "current"]), prompt=_PROMPTS),
 )
 
 
@@ -51,32 +41,33 @@ action;collimate;lower lumbar vertebrae
 action;view;lateral;sacrum
 action;view;ap;current"""
     assert parse_actions(text) == [
-        Move(axis="primary", amount=20.0, relative=True), Acquire(), Highlight(prompt="liver"),
-        Collimate(prompt="lower lumbar vertebrae"), ViewAction(view_name="lateral", prompt="sacrum"),
-        ViewAction(view_name="ap", prompt="current"),
+        actions.Move(axis="primary", amount=20.0, relative=True), actions.Acquire(),
+        actions.Highlight(prompt="liver"), actions.Collimate(prompt="lower lumbar vertebrae"),
+        actions.ViewAction(view_name="lateral", prompt="sacrum"),
+        actions.ViewAction(view_name="ap", prompt="current"),
     ]
 
 
 def test_absolute_move_uses_leading_equals():
     (move,) = parse_actions("action;move;secondary;=-12.5")
-    assert move == Move(axis="secondary", amount=-12.5, relative=False)
+    assert move == actions.Move(axis="secondary", amount=-12.5, relative=False)
     assert format_actions([move]) == "action;move;secondary;=-12.5"
-    assert move.unit == "deg" and Move(axis="vertical", amount=1).unit == "mm"
+    assert move.unit == "deg" and actions.Move(axis="vertical", amount=1).unit == "mm"
 
 
 @given(st.lists(_ACTIONS, min_size=1, max_size=6))
-def test_round_trip(actions):
-    assert parse_actions(format_actions(actions)) == actions
+def test_round_trip(batch):
+    assert parse_actions(format_actions(batch)) == batch
 
 
 @given(st.lists(_ACTIONS, min_size=1, max_size=6))
-def test_round_trip_through_json_adapter(actions):
-    assert [ACTION_ADAPTER.validate_python(a.model_dump()) for a in actions] == actions
+def test_round_trip_through_json_adapter(batch):
+    assert [actions.ACTION_ADAPTER.validate_python(a.model_dump()) for a in batch] == batch
 
 
 def test_prose_and_fences_are_ignored_and_keywords_case_insensitive():
     reply = "Sure! Here you go:\n```\n Action;MOVE;Primary;-15 \n- `action;acquire;`\n```\nDone."
-    assert parse_actions(reply) == [Move(axis="primary", amount=-15), Acquire()]
+    assert parse_actions(reply) == [actions.Move(axis="primary", amount=-15), actions.Acquire()]
 
 
 @pytest.mark.parametrize(("reply", "pattern"), [
@@ -107,13 +98,13 @@ def test_error_carries_line_number():
 
 def test_models_validate_fields():
     with pytest.raises(ValidationError, match="prompt"):
-        Highlight(prompt="liver;kidney")
+        actions.Highlight(prompt="liver;kidney")
     with pytest.raises(ValidationError):
-        Move(axis="primary", amount=float("inf"))
+        actions.Move(axis="primary", amount=float("inf"))
     with pytest.raises(ValidationError):
-        Acquire(extra=1)
-    assert Highlight(prompt="  right \t lung ").prompt == "right lung"
-    assert parse_actions("action;none") == [NoAction()]
+        actions.Acquire(extra=1)
+    assert actions.Highlight(prompt="  right \t lung ").prompt == "right lung"
+    assert parse_actions("action;none") == [actions.NoAction()]
 
 
 def test_parse_rejects_non_string():
@@ -124,7 +115,7 @@ def test_parse_rejects_non_string():
 def test_instructions_are_generated_from_the_models_and_examples_parse():
     text = instructions(vocabulary=["liver", "sacrum"])
     assert f"version {PROTOCOL_VERSION}" in text
-    for model in ACTION_MODELS:
+    for model in actions.ACTION_MODELS:
         assert model.description in text and model.syntax in text
         for _, reply in model.examples:
             parsed = parse_actions(reply)
@@ -139,6 +130,6 @@ def test_instructions_are_generated_from_the_models_and_examples_parse():
     assert "Known anatomy prompts (prefer these wordings): liver, sacrum." in text
     # Every reply line of every example block parses.
     blocks = re.findall(r"Reply:\n((?:    .*\n?)+)", text)
-    assert len(blocks) >= len(ACTION_MODELS) + 3
+    assert len(blocks) >= len(actions.ACTION_MODELS) + 3
     for block in blocks:
         parse_actions(block)

@@ -12,33 +12,19 @@ from hypothesis import strategies as st
 from fluorotwin import io
 from fluorotwin.geometry.camera import Camera
 from fluorotwin.geometry.carm import LOOP_X, CArmPose
+from fluorotwin.io.dicom import _monochrome_dataset
 
 angles = st.floats(-180, 180, allow_nan=False)
 tilts = st.floats(-90, 90, allow_nan=False)
 coords = st.floats(-500, 500, allow_nan=False)
+_XA_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.12.1"  # X-Ray Angiographic Image Storage
 
 
 # ---------------------------------------------------------------------------------------------- DICOM
 def _dicom(tmp_path, name="x.dcm", *, drop=(), rows=6, columns=8, **attributes):
-    pydicom = pytest.importorskip("pydicom")
-    from pydicom.dataset import FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
-
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.12.1"  # X-Ray Angiographic Image Storage
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = pydicom.Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID = meta.MediaStorageSOPClassUID
-    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-    ds.Modality = "XA"
-    ds.Rows, ds.Columns = rows, columns
-    ds.SamplesPerPixel = 1
-    ds.PhotometricInterpretation = "MONOCHROME2"
-    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+    pytest.importorskip("pydicom")
     pixels = np.arange(rows * columns, dtype=np.uint16).reshape(rows, columns)
-    ds.PixelData = pixels.tobytes()
+    ds = _monochrome_dataset(_XA_IMAGE_STORAGE, "XA", pixels)
     ds.PositionerPrimaryAngle = 30.0
     ds.PositionerSecondaryAngle = -10.0
     ds.DistanceSourceToDetector = 1000.0

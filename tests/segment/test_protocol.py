@@ -2,15 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from fluorotwin.segment import (
-    CallableSegmenter,
-    ConfidentSegmenter,
-    Segmenter,
-    check_segmenter,
-    logits_camera,
-    segment_with_confidence,
-    tiny_view,
-)
+from fluorotwin import segment
 
 
 def zeros(view, prompts):
@@ -18,18 +10,18 @@ def zeros(view, prompts):
 
 
 def test_check_segmenter_accepts_a_valid_plugin_and_returns_its_output():
-    out = check_segmenter(zeros, prompts=["liver", "heart", "ribs"])
+    out = segment.check_segmenter(zeros, prompts=["liver", "heart", "ribs"])
     assert out.shape == (3, 32, 32)
-    assert isinstance(CallableSegmenter(zeros), Segmenter)
+    assert isinstance(segment.CallableSegmenter(zeros), segment.Segmenter)
 
 
 def test_check_segmenter_accepts_lower_resolution_of_same_aspect():
-    out = check_segmenter(lambda v, p: torch.zeros((len(p), 16, 16)))
+    out = segment.check_segmenter(lambda v, p: torch.zeros((len(p), 16, 16)))
     assert out.shape[1:] == (16, 16)
-    cam = logits_camera(tiny_view(), out)
+    cam = segment.logits_camera(segment.tiny_view(), out)
     assert cam.image_size == (16, 16)
     # The resized camera maps the image centre to the same ray.
-    full = tiny_view().camera
+    full = segment.tiny_view().camera
     assert torch.allclose(cam.rays(cam.image_center)[1], full.rays(full.image_center)[1])
 
 
@@ -47,21 +39,21 @@ def test_check_segmenter_accepts_lower_resolution_of_same_aspect():
 )
 def test_check_segmenter_rejects_bad_output(fn, error, match):
     with pytest.raises(error, match=match):
-        check_segmenter(fn)
+        segment.check_segmenter(fn)
 
 
 def test_check_segmenter_rejects_non_callables_and_bad_prompts():
     with pytest.raises(TypeError, match="callable"):
-        check_segmenter(42)
+        segment.check_segmenter(42)
     with pytest.raises(TypeError, match="sequence of strings"):
-        check_segmenter(zeros, prompts="liver")
+        segment.check_segmenter(zeros, prompts="liver")
     with pytest.raises(TypeError, match=r"prompts\[1\]"):
-        check_segmenter(zeros, prompts=["liver", ""])
+        segment.check_segmenter(zeros, prompts=["liver", ""])
 
 
 def test_check_segmenter_device_check():
     with pytest.raises(ValueError, match="device meta"):
-        check_segmenter(zeros, device="meta")
+        segment.check_segmenter(zeros, device="meta")
 
 
 def test_callable_per_prompt_and_numpy():
@@ -71,8 +63,8 @@ def test_callable_per_prompt_and_numpy():
         calls.append(prompt)
         return np.full(view.camera.image_size, float(len(prompt)))
 
-    seg = CallableSegmenter(one, per_prompt=True)
-    out = seg(tiny_view(), ["ab", "abcd"])
+    seg = segment.CallableSegmenter(one, per_prompt=True)
+    out = seg(segment.tiny_view(), ["ab", "abcd"])
     assert calls == ["ab", "abcd"]
     assert out.dtype == torch.float32
     assert out[0].unique().tolist() == [2.0] and out[1].unique().tolist() == [4.0]
@@ -80,11 +72,13 @@ def test_callable_per_prompt_and_numpy():
 
 def test_callable_errors_name_the_call():
     with pytest.raises(ValueError, match=r"fn\(view, prompts\[0\]\)"):
-        CallableSegmenter(lambda v, p: np.zeros((2, 32, 32)), per_prompt=True)(tiny_view(), ["x"])
+        wrong_count = segment.CallableSegmenter(lambda v, p: np.zeros((2, 32, 32)), per_prompt=True)
+        wrong_count(segment.tiny_view(), ["x"])
     with pytest.raises(TypeError, match="fn: expected a callable"):
-        CallableSegmenter("nope")
+        segment.CallableSegmenter("nope")
     with pytest.raises(TypeError, match="real logits"):
-        CallableSegmenter(lambda v, p: torch.zeros((1, 32, 32), dtype=torch.bool))(tiny_view(), ["x"])
+        boolean = segment.CallableSegmenter(lambda v, p: torch.zeros((1, 32, 32), dtype=torch.bool))
+        boolean(segment.tiny_view(), ["x"])
 
 
 class Rated:
@@ -101,15 +95,15 @@ class Rated:
 
 
 def test_segment_with_confidence_for_any_segmenter():
-    logits, confidence = segment_with_confidence(zeros, tiny_view(), ["liver", "heart"])
+    logits, confidence = segment.segment_with_confidence(zeros, segment.tiny_view(), ["liver", "heart"])
     assert logits.shape == (2, 32, 32) and confidence is None
-    assert not isinstance(CallableSegmenter(zeros), ConfidentSegmenter)
+    assert not isinstance(segment.CallableSegmenter(zeros), segment.ConfidentSegmenter)
     rated = Rated(torch.tensor([0.25, 1.0], dtype=torch.float64))
-    assert isinstance(rated, ConfidentSegmenter)
-    logits, confidence = segment_with_confidence(rated, tiny_view(), ["liver", "heart"])
+    assert isinstance(rated, segment.ConfidentSegmenter)
+    logits, confidence = segment.segment_with_confidence(rated, segment.tiny_view(), ["liver", "heart"])
     assert confidence.dtype == torch.float32 and confidence.tolist() == [0.25, 1.0]
-    assert segment_with_confidence(Rated(None), tiny_view(), ["liver"])[1] is None
-    assert check_segmenter(rated, prompts=["liver", "heart"]).shape == (2, 32, 32)
+    assert segment.segment_with_confidence(Rated(None), segment.tiny_view(), ["liver"])[1] is None
+    assert segment.check_segmenter(rated, prompts=["liver", "heart"]).shape == (2, 32, 32)
 
 
 @pytest.mark.parametrize(
@@ -124,9 +118,9 @@ def test_segment_with_confidence_for_any_segmenter():
 )
 def test_bad_confidence_is_refused_by_the_helper_and_the_checker(confidence, error, match):
     with pytest.raises(error, match=match):
-        segment_with_confidence(Rated(confidence), tiny_view(), ["liver", "heart"])
+        segment.segment_with_confidence(Rated(confidence), segment.tiny_view(), ["liver", "heart"])
     with pytest.raises(error, match=match):
-        check_segmenter(Rated(confidence), prompts=["liver", "heart"])
+        segment.check_segmenter(Rated(confidence), prompts=["liver", "heart"])
 
 
 def test_segment_with_confidence_checks_its_arguments_and_the_pair():
@@ -135,8 +129,8 @@ def test_segment_with_confidence_checks_its_arguments_and_the_pair():
             return zeros(view, prompts)
 
     with pytest.raises(TypeError, match=r"a pair \(logits, confidence\)"):
-        segment_with_confidence(NotAPair(None), tiny_view(), ["liver"])
+        segment.segment_with_confidence(NotAPair(None), segment.tiny_view(), ["liver"])
     with pytest.raises(TypeError, match="view: expected a View"):
-        segment_with_confidence(zeros, "view", ["liver"])
+        segment.segment_with_confidence(zeros, "view", ["liver"])
     with pytest.raises(TypeError, match="segmenter: expected a callable"):
-        segment_with_confidence(42, tiny_view(), ["liver"])
+        segment.segment_with_confidence(42, segment.tiny_view(), ["liver"])
