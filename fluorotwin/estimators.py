@@ -458,10 +458,17 @@ def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: to
     else:  # no wide view, or wide views that disagree on the depth
         middle = float((centroid.to(torch.float64) - source) @ axis)
         lo, hi = middle - config.window_mm, middle + config.window_mm
-    rows, cols = torch.nonzero(ev.logits[0].detach().cpu() > 0, as_tuple=True)
-    if rows.numel() == 0:
+    positive = ev.logits[0].detach().cpu() > 0
+    if not bool(positive.any()):
         return voxels
-    uv = torch.stack([cols, rows], -1).to(torch.float64) + 0.5
+    # The box of the unprojected pixels is that of their convex hull's, and every hull vertex is the first
+    # or last positive pixel of its row: unproject those 2 per row instead of every positive pixel.
+    rows = torch.nonzero(positive.any(1)).squeeze(1)
+    width = positive.shape[1]
+    index = torch.arange(width)
+    first = torch.where(positive[rows], index, width).min(1).values
+    last = torch.where(positive[rows], index, -1).max(1).values
+    uv = torch.stack([torch.cat([first, last]), torch.cat([rows, rows])], -1).to(torch.float64) + 0.5
     # Camera depth is along the principal axis, so the segments' ends are unprojections at lo and hi.
     depths = torch.full((uv.shape[0],), 1.0, dtype=torch.float64)
     ends = torch.cat([ev.current.unproject(uv, depths * lo), ev.current.unproject(uv, depths * hi)])
