@@ -117,7 +117,8 @@ def test_the_check_sees_relative_and_lazy_imports():
 def test_import_fluorotwin_is_light():
     # (multiprocessing is not in the list: `import torch` loads it.)
     heavy = ["fluorotwin.evaluate", "fluorotwin.phantom", "fluorotwin.io", "fluorotwin.metrics",
-             "fluorotwin.viz", "fluorotwin.command", "scipy.ndimage", "scipy.stats", "matplotlib",
+             "fluorotwin.viz", "fluorotwin.command", "fluorotwin.segment.oracle",
+             "fluorotwin.segment.fluorosam", "scipy.ndimage", "scipy.stats", "matplotlib",
              "numba"]
     code = f"import sys, fluorotwin; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
