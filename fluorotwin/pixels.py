@@ -87,31 +87,53 @@ def project_index(
     return u, v, seen
 
 
+def bilinear_taps(
+    u: torch.Tensor, v: torch.Tensor, seen: torch.Tensor, size: tuple[int, int]
+) -> tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """The four taps and weights of bilinear sampling at pixels (u, v), the kernels' float32 arithmetic.
+
+    Parameters
+    ----------
+    u, v : (N,) float32 pixels; seen : (N,) bool (unseen samples read pixel (0, 0)); size : (H, W).
+
+    Returns
+    -------
+    taps : four (N,) int64 flat pixel indices r * W + c, in the order (r0, c0), (r0, c1), (r1, c0), (r1, c1);
+    wx, wy : (N,) float32 weights. x = min(max(u - 1/2, 0), W - 1), x0 = floor(x), wx = x - x0,
+    c0 = x0, c1 = min(c0 + 1, W - 1) (rows alike).
+    """
+    hh, ww = size
+    x = (torch.where(seen, u, 0.0) - 0.5).clamp(0, ww - 1)
+    y = (torch.where(seen, v, 0.0) - 0.5).clamp(0, hh - 1)
+    x0, y0 = torch.floor(x), torch.floor(y)
+    c0, r0 = x0.long(), y0.long()
+    c1 = torch.clamp(c0 + 1, max=ww - 1)
+    r1 = torch.clamp(r0 + 1, max=hh - 1)
+    return (r0 * ww + c0, r0 * ww + c1, r1 * ww + c0, r1 * ww + c1), x - x0, y - y0
+
+
+def bilinear_mix(t00: torch.Tensor, t01: torch.Tensor, t10: torch.Tensor, t11: torch.Tensor,
+                 wx: torch.Tensor, wy: torch.Tensor) -> torch.Tensor:
+    """(1 - wy) ((1 - wx) t00 + wx t01) + wy ((1 - wx) t10 + wx t11), in this order of float32 operations."""
+    omx, omy = 1.0 - wx, 1.0 - wy
+    return omy * (omx * t00 + wx * t01) + wy * (omx * t10 + wx * t11)
+
+
 def bilinear_sample(maps: torch.Tensor, u: torch.Tensor, v: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of (C, H, W) float32 maps at pixels (u, v), the kernels' float32 arithmetic.
+    """Bilinear samples of (C, H, W) float32 maps at pixels (u, v) (`bilinear_taps`, `bilinear_mix`).
 
     Parameters
     ----------
     maps : (C, H, W) float32.
-    u, v : (N,) float32 pixels; seen : (N,) bool (unseen samples read pixel (0, 0) and are returned 0).
+    u, v : (N,) float32 pixels; seen : (N,) bool.
 
     Returns
     -------
-    (C, N) float32: x = min(max(u - 1/2, 0), W - 1), x0 = floor(x), wx = x - x0 (rows alike), then
-    (1 - wy) ((1 - wx) L[r0, c0] + wx L[r0, c1]) + wy ((1 - wx) L[r1, c0] + wx L[r1, c1]).
+    (C, N) float32, 0 where unseen.
     """
-    _, hh, ww = maps.shape
-    x = (torch.where(seen, u, 0.0) - 0.5).clamp(0, ww - 1)
-    y = (torch.where(seen, v, 0.0) - 0.5).clamp(0, hh - 1)
-    x0, y0 = torch.floor(x), torch.floor(y)
-    wx, wy = x - x0, y - y0
-    c0, r0 = x0.long(), y0.long()
-    c1 = torch.clamp(c0 + 1, max=ww - 1)
-    r1 = torch.clamp(r0 + 1, max=hh - 1)
+    taps, wx, wy = bilinear_taps(u, v, seen, tuple(maps.shape[-2:]))
     flat = maps.reshape(maps.shape[0], -1)
-    t00, t01, t10, t11 = (flat[:, r * ww + c] for r, c in ((r0, c0), (r0, c1), (r1, c0), (r1, c1)))
-    omx, omy = 1.0 - wx, 1.0 - wy
-    s = omy * (omx * t00 + wx * t01) + wy * (omx * t10 + wx * t11)
+    s = bilinear_mix(*(flat[:, t] for t in taps), wx, wy)
     return torch.where(seen, s, torch.zeros_like(s))
 
 
@@ -139,4 +161,12 @@ def sample_voxels(
     return (values[0] if squeeze else values), seen
 
 
-__all__ = ["bilinear_sample", "pixel_centroid", "pixel_from_index", "project_index", "sample_voxels"]
+__all__ = [
+    "bilinear_mix",
+    "bilinear_sample",
+    "bilinear_taps",
+    "pixel_centroid",
+    "pixel_from_index",
+    "project_index",
+    "sample_voxels",
+]

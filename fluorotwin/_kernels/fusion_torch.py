@@ -16,6 +16,7 @@ import math
 
 import torch
 
+from ..pixels import bilinear_mix, bilinear_taps
 from .problem import (
     ACCEPT,
     BOUNDARY,
@@ -190,22 +191,10 @@ def evaluate(
             # View 0 is skipped only in cells accepted for every active prompt, which it sees entirely.
             cand = vis | skip[:, 0]
         seen += vis
-        x = (torch.where(vis, u, 0.0) - 0.5).clamp(0, ww - 1)
-        y = (torch.where(vis, w_, 0.0) - 0.5).clamp(0, hh - 1)
-        x0, y0 = torch.floor(x), torch.floor(y)
-        wx, wy = (x - x0).unsqueeze(1), (y - y0).unsqueeze(1)
-        c0, r0 = x0.long(), y0.long()
-        c1 = torch.clamp(c0 + 1, max=ww - 1)
-        r1 = torch.clamp(r0 + 1, max=hh - 1)
+        # The one bilinear sampler of the package (fluorotwin.pixels), on channels-last rows of C prompts.
+        taps, wx, wy = bilinear_taps(u, w_, vis, (hh, ww))
         table = problem.logits[v]
-        t00, t01, t10, t11 = (
-            table[r0 * ww + c0],
-            table[r0 * ww + c1],
-            table[r1 * ww + c0],
-            table[r1 * ww + c1],
-        )
-        omx, omy = 1.0 - wx, 1.0 - wy
-        s = omy * (omx * t00 + wx * t01) + wy * (omx * t10 + wx * t11)
+        s = bilinear_mix(*(table[t] for t in taps), wx.unsqueeze(1), wy.unsqueeze(1))
         q = half_tanh(s)
         counted = vis.unsqueeze(1) & active
         pos = counted & (s > 0)
