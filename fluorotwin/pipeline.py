@@ -74,14 +74,17 @@ class FilesResult:
         for prompt, loc in self.localizations.items():
             c = [math.nan] * 3 if loc.centroid is None else [float(x) for x in loc.centroid]
             size = [math.nan] * 3 if loc.bbox is None else [float(x) for x in loc.bbox.hi - loc.bbox.lo]
+            worst = math.nan if loc.uncertainty is None else float(loc.uncertainty.radii(0.9).max())
             out.append({"prompt": prompt, "mode": loc.mode, "views": len(loc.views),
-                        "x": c[0], "y": c[1], "z": c[2], "sx": size[0], "sy": size[1], "sz": size[2]})
+                        "x": c[0], "y": c[1], "z": c[2], "sx": size[0], "sy": size[1], "sz": size[2],
+                        "r90": worst})
         return out
 
 
 TABLE_COLUMNS = (("prompt", "prompt", "{}"), ("mode", "mode", "{}"), ("views", "views", "{}"),
                  ("x", "x (mm)", "{:.1f}"), ("y", "y (mm)", "{:.1f}"), ("z", "z (mm)", "{:.1f}"),
-                 ("sx", "box x", "{:.0f}"), ("sy", "box y", "{:.0f}"), ("sz", "box z", "{:.0f}"))
+                 ("sx", "box x", "{:.0f}"), ("sy", "box y", "{:.0f}"), ("sz", "box z", "{:.0f}"),
+                 ("r90", "90% ± (mm)", "{:.0f}"))
 
 
 def _slug(text: str) -> str:
@@ -107,6 +110,12 @@ def _localization_record(loc: Localization, views: Sequence[View]) -> dict:
         "box_mm": None if loc.bbox is None else {"lo": [float(x) for x in loc.bbox.lo],
                                                    "hi": [float(x) for x in loc.bbox.hi]},
         "voxels": None if loc.reconstruction is None else loc.reconstruction.count,
+        # The centroid's Gaussian: principal axes and sigmas (null sigma = unknown, the 2D depth), the
+        # semi-axes of its 90% region, and the probability that the centroid lies in the box.
+        "uncertainty": None if loc.uncertainty is None else {
+            **loc.uncertainty.to_dict(),
+            "radii90_mm": [r if math.isfinite(r) else None for r in loc.uncertainty.radii(0.9).tolist()]},
+        "box_confidence": None if math.isnan(loc.box_confidence) else loc.box_confidence,
         "rects_px": rects,
     }
 

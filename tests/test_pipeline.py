@@ -60,6 +60,10 @@ def test_localize_files_from_a_loopx_series(series, tmp_path):
     record = document["localizations"][0]
     assert record["prompt"] == "L4" and record["mode"] == "3d" and len(record["rects_px"]) == 3
     assert np.allclose(record["centroid_mm"], result.localizations["L4"].centroid.numpy())
+    radii = record["uncertainty"]["radii90_mm"]
+    assert len(radii) == 3 and all(r is not None and r > 0 for r in radii)
+    assert np.allclose(record["uncertainty"]["mean_mm"], record["centroid_mm"])
+    assert 0.0 <= record["box_confidence"] <= 1.0
     names = {p.name for p in result.files}
     assert {"results.json", "L4.nii.gz", "L4.ply", "liver.nii.gz", "liver.ply"} <= names
     assert sum(name.startswith("overlay_") and name.endswith(".png") for name in names) == 3
