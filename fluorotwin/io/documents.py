@@ -21,6 +21,7 @@ dtype, and every failure is a `DocumentError` (a `ValueError`) naming the JSON f
 
 from __future__ import annotations
 
+import math
 import os
 import stat
 import tempfile
@@ -52,6 +53,7 @@ from .schemas import (
     ReconstructionModel,
     RectModel,
     SessionModel,
+    UncertaintyModel,
     ViewModel,
 )
 
@@ -178,7 +180,9 @@ def _localization_model(loc: Any) -> LocalizationModel:
         reconstruction=_reconstruction_model(loc.reconstruction) if loc.reconstruction is not None else None,
         centroid=_vector(loc.centroid) if loc.centroid is not None else None,
         bbox=(_vector(loc.bbox.lo), _vector(loc.bbox.hi)) if loc.bbox is not None else None,
-        rect=_rect_model(loc.rect), fallback=fallback, timings=dict(loc.timings), reason=loc.reason)
+        rect=_rect_model(loc.rect), fallback=fallback, timings=dict(loc.timings), reason=loc.reason,
+        uncertainty=None if loc.uncertainty is None else UncertaintyModel(**loc.uncertainty.to_dict()),
+        box_confidence=None if math.isnan(loc.box_confidence) else loc.box_confidence)
 
 
 def _session_model(twin: Any, images: _Images | None) -> SessionModel:
@@ -200,6 +204,7 @@ def _localization_from_model(m: LocalizationModel, device: torch.device | str | 
     from ..estimators import FusionConfig
     from ..reconstruction import Box3D, Fallback2D, Rect
     from ..twin import Localization
+    from ..uncertainty import Uncertainty
 
     rect = Rect(m.rect.u0, m.rect.v0, m.rect.u1, m.rect.v1)
     fallback = None
@@ -210,8 +215,16 @@ def _localization_from_model(m: LocalizationModel, device: torch.device | str | 
                               f.camera.to_camera(device), _tensor(f.isocenter, device))
     bbox = None if m.bbox is None else Box3D(_tensor(m.bbox[0], device), _tensor(m.bbox[1], device))
     reconstruction = m.reconstruction and _reconstruction_from_model(m.reconstruction, device)
+    uncertainty = None
+    if m.uncertainty is not None:
+        u = m.uncertainty
+        uncertainty = Uncertainty(torch.tensor(u.mean_mm, dtype=torch.float64),
+                                  torch.tensor(u.axes, dtype=torch.float64).T,
+                                  torch.tensor([math.inf if x is None else x for x in u.sigmas_mm],
+                                               dtype=torch.float64))
     return Localization(m.prompt, m.mode, tuple(m.view_ids), FusionConfig(**m.config), reconstruction,
-                        _tensor(m.centroid, device), bbox, rect, fallback, dict(m.timings), m.reason)
+                        _tensor(m.centroid, device), bbox, rect, fallback, dict(m.timings), m.reason,
+                        uncertainty, math.nan if m.box_confidence is None else m.box_confidence)
 
 
 # ---------------------------------------------------------------------------------------------- loading

@@ -163,6 +163,15 @@ class FallbackModel(_Model):
     isocenter: Row3
 
 
+class UncertaintyModel(_Model):
+    """JSON form of a centroid's `Uncertainty`: mean (mm), principal axes (rows), sigmas (mm, null =
+    unknown: the 2D fallback's depth)."""
+
+    mean_mm: Row3
+    axes: tuple[Row3, Row3, Row3]
+    sigmas_mm: tuple[float | None, float | None, float | None]
+
+
 class LocalizationModel(_Model):
     """JSON form of a twin `Localization`: mode, views used, fusion config, reconstruction and summaries."""
 
@@ -178,6 +187,8 @@ class LocalizationModel(_Model):
     fallback: FallbackModel | None = None
     timings: dict[str, float] = {}
     reason: str = ""
+    uncertainty: UncertaintyModel | None = None
+    box_confidence: float | None = None
 
 
 class SessionModel(_Model):
@@ -226,5 +237,6 @@ __all__ = [
     "ReconstructionModel",
     "RectModel",
     "SessionModel",
+    "UncertaintyModel",
     "ViewModel",
 ]

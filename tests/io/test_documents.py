@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -180,6 +181,10 @@ def test_session_reloads_to_identical_localizations(tmp_path):
     assert torch.equal(loaded.centroid, before.centroid.to(torch.float64))
     assert torch.equal(loaded.reconstruction.values, before.reconstruction.values)
     assert loaded.config == before.config
+    # ...and so does its uncertainty (JSON floats are float64: exact).
+    assert torch.equal(loaded.uncertainty.sigmas, before.uncertainty.sigmas)
+    assert torch.equal(loaded.uncertainty.axes, before.uncertainty.axes)
+    assert loaded.box_confidence == before.box_confidence
     with pytest.raises(ValueError, match="session document"):
         io.load_session(io.save_json(before, tmp_path / "loc.json"), _sphere_segmenter)
 
@@ -197,5 +202,8 @@ def test_a_2d_fallback_result_round_trips_bit_for_bit():
     assert after.reconstruction is None and after.fallback.count == before.fallback.count
     for name in ("centroid_uv", "point", "isocenter"):
         assert torch.equal(getattr(after.fallback, name), getattr(before.fallback, name).to(torch.float64))
+    # The unknown depth survives the round trip as an infinite sigma (null in the file).
+    assert torch.equal(after.uncertainty.sigmas, before.uncertainty.sigmas)
+    assert math.isinf(float(after.uncertainty.sigmas[2])) and '"sigmas_mm"' in io.to_json(before)
     assert torch.equal(after.fallback.camera.projection_matrix, before.fallback.camera.projection_matrix)
     assert torch.equal(after.centroid, before.centroid.to(torch.float64))
