@@ -241,10 +241,13 @@ def demo_figure(phantom: Any, twin: Any, views: Sequence[Any], localizations: Se
     truth = {p: phantom.project_mask(p, novel) for p in prompts}
     rects = {loc.prompt: twin.collimation(loc.prompt, novel) for loc in localizations if loc.found}
     boxes = {loc.prompt: loc.bbox for loc in localizations if loc.bbox is not None}
-    viz.overlay(phantom.drr(novel), truth, camera=novel, rect=rects, box=boxes, colors=colors,
-                ax=fig.add_subplot(grid[1, 0]),
-                title=f"{name}, never acquired: twin's collimation\n"
-                      "(dashed) and 3D boxes over the true masks")
+    novel_ax = fig.add_subplot(grid[1, 0])
+    viz.overlay(phantom.drr(novel), truth, camera=novel, rect=rects, box=boxes, colors=colors, ax=novel_ax,
+                title=f"{name}, never acquired: collimation (dashed),\n"
+                      "3D boxes, 90% centroid regions (dotted), true masks")
+    for loc in localizations:
+        if loc.uncertainty is not None:
+            viz.uncertainty_ellipse(novel_ax, loc.uncertainty, novel, color=colors[loc.prompt])
     found = [loc for loc in localizations if loc.reconstruction is not None]
     points = {loc.prompt: loc.reconstruction.points for loc in found}
     truth_sets = {p: Reconstruction.from_mask(phantom.grid, t) for p, t in truths.items() if bool(t.any())}

@@ -533,6 +533,36 @@ def view_png(view: View, *, max_size: int = 512) -> bytes:
     return _png(fig, max_size)
 
 
+def uncertainty_ellipse(ax: Any, uncertainty: Any, camera: Camera, *, level: float = 0.9, color: Any = "w",
+                        label: str | None = None) -> Any:
+    """Draw a centroid's `level` region projected into `camera`'s image (an ellipse, pixels).
+
+    The 3D Gaussian (`fluorotwin.uncertainty.Uncertainty`) is carried through the projection's Jacobian at
+    its mean; an unknown direction (the 2D fallback's depth) is left out, so a 2D answer draws its lateral
+    error only. Returns the matplotlib patch, or None when the mean is behind the source.
+    """
+    mpl = _mpl()
+    mean = uncertainty.mean.to(torch.float64)
+    cam = camera.to(dtype=torch.float64, device="cpu")
+    uv0, depth = cam.project(mean)
+    if not float(depth) > 0:
+        return None
+    step = 1e-3  # mm: the projection is smooth; a central difference is exact to ~1e-9 px here
+    jacobian = torch.stack([(cam.project(mean + step * e)[0] - cam.project(mean - step * e)[0]) / (2 * step)
+                            for e in torch.eye(3, dtype=torch.float64)], -1)
+    finite = torch.isfinite(uncertainty.sigmas)
+    axes, sigmas = uncertainty.axes[:, finite], uncertainty.sigmas[finite]
+    covariance = jacobian @ (axes * sigmas**2) @ axes.T @ jacobian.T
+    values, vectors = torch.linalg.eigh(covariance)
+    scale = math.sqrt(-2.0 * math.log(1.0 - level))  # chi-square quantile, 2 degrees of freedom
+    width, height = (2 * scale * values.clamp(min=0).sqrt()).tolist()[::-1]
+    angle = math.degrees(math.atan2(float(vectors[1, 1]), float(vectors[0, 1])))
+    patch = mpl.patches.Ellipse(tuple(uv0.tolist()), width, height, angle=angle, fill=False, ls=":", lw=1.5,
+                                color=color, label=label)
+    ax.add_patch(patch)
+    return patch
+
+
 def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int = 512) -> bytes:
     """A localization drawn on a view as a PNG: the collimation rectangle, the projected box and centroid.
 
@@ -578,8 +608,13 @@ def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int 
             u, v = _numpy(uv, "uv")
             (marker,) = ax.plot([u], [v], marker="+", ms=14, mew=2.0, color=PALETTE[0], ls="",
                                 label="centroid")
+            handles = [marker]
+            if getattr(loc, "uncertainty", None) is not None:
+                region = uncertainty_ellipse(ax, loc.uncertainty, view.camera, color=PALETTE[0],
+                                             label="90% region")
+                handles += [region] if region is not None else []
             legend = ax.get_legend()
-            _image_legend(ax, [*(legend.legend_handles if legend is not None else []), marker])
+            _image_legend(ax, [*(legend.legend_handles if legend is not None else []), *handles])
     return _png(fig, max_size)
 
 
@@ -654,5 +689,16 @@ def scene_html(
             "</iframe></div>")
 
 
-__all__ = ["PALETTE", "PAPER_TABLES", "box_corners", "localization_png", "overlay", "paper_table",
-           "plot_per_prompt", "plot_scene", "scene_html", "view_png"]
+__all__ = [
+    "PALETTE",
+    "PAPER_TABLES",
+    "box_corners",
+    "localization_png",
+    "overlay",
+    "paper_table",
+    "plot_per_prompt",
+    "plot_scene",
+    "scene_html",
+    "uncertainty_ellipse",
+    "view_png",
+]

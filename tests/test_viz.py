@@ -245,3 +245,25 @@ def test_scene_html_embeds_the_frusta_box_and_points():
         assert {tuple(c) for c in np.round(uv).astype(int)} == {(0, 0), (w, 0), (w, h), (0, h)}
     with pytest.raises(TypeError, match="mesh"):
         viz.scene_html(cameras, mesh="not a mesh")
+
+
+def test_uncertainty_ellipse_holds_the_projected_probability():
+    # Sample the 3D Gaussian, project the samples, and count those inside the drawn 90% ellipse: about 90%.
+    from fluorotwin.uncertainty import Uncertainty
+    from fluorotwin.viz import uncertainty_ellipse
+
+    camera = MOBILE_CARM.replace(pixels=(200, 200), alpha=25.0, beta=-10.0).camera(dtype=torch.float64)
+    axes = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(0),
+                                       dtype=torch.float64))[0]
+    unc = Uncertainty(torch.tensor([10.0, -5.0, 20.0], dtype=torch.float64), axes,
+                      torch.tensor([3.0, 6.0, 15.0], dtype=torch.float64))
+    ax = Figure().add_subplot()
+    patch = uncertainty_ellipse(ax, unc, camera, level=0.9)
+    rng = np.random.default_rng(1)
+    samples = unc.mean.numpy() + (rng.standard_normal((4000, 3)) * unc.sigmas.numpy()) @ axes.numpy().T
+    uv, _ = camera.project(torch.from_numpy(samples))
+    inside = patch.contains_points(ax.transData.transform(uv.numpy()))
+    assert 0.87 < inside.mean() < 0.93
+    # An unknown depth is left out: a 2D answer's region is its lateral error only, and still drawn.
+    lateral = Uncertainty(unc.mean, axes, torch.tensor([3.0, 6.0, math.inf], dtype=torch.float64))
+    assert uncertainty_ellipse(ax, lateral, camera) is not None
