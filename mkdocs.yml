@@ -39,6 +39,7 @@ nav:
   - Architecture: architecture.md
   - Method: method.md
   - Safety: safety.md
+  - Speech: speech.md
   - Benchmarks: benchmarks.md
   - Evaluation: evaluation.md
   - API reference:

@@ -135,8 +135,8 @@ def clip_text(text: str, limit: int = 200) -> str:
     """`text` cut to about `limit` characters with its full length noted, for echoing input in messages.
 
     A message must stay readable (and a log line bounded) whatever a caller or a file sends: a 300 KB
-    prompt is shown as its first `limit` characters and "... (300000 characters)".
+    prompt is shown as its first `limit` characters and "… (300000 characters)".
     """
     if len(text) <= limit:
         return text
-    return f"{text[:limit]}... ({len(text)} characters)"
+    return f"{text[:limit]}… ({len(text)} characters)"

@@ -22,6 +22,7 @@ import re
 import unicodedata
 
 from .. import anatomy
+from .._checks import clip_text
 
 #: How many characters of user input an error message quotes.
 ECHO_LIMIT = 200
@@ -37,16 +38,20 @@ def echo(text: object, limit: int = ECHO_LIMIT, *, quote: bool = True) -> str:
     limit : int
         Characters kept.
     quote : bool
-        True: the `repr` of the kept part (for a value); False: the text as is (for a sentence).
+        True: the `repr` of the kept part (for a value); False: the text as is (for a sentence), which is
+        the package's `clip_text`.
 
+    Examples
+    --------
     >>> echo("x" * 300_000)[-21:]
     '… (300000 characters)'
     """
     value = text if isinstance(text, str) else repr(text)
+    if not quote:
+        return clip_text(value, limit)
     if len(value) <= limit:
-        return repr(value) if quote else value
-    kept = repr(value[:limit]) if quote else value[:limit]
-    return f"{kept}… ({len(value)} characters)"
+        return repr(value)
+    return f"{value[:limit]!r}… ({len(value)} characters)"
 
 
 def fold(text: str) -> str:
