@@ -20,9 +20,8 @@ from . import anatomy, segment
 from .backproject import backproject
 from .boxes import Box3D, Rect
 from .fallback import Fallback2D, localize_2d
-from .geometry import carm, interop
+from .geometry import interop
 from .geometry.camera import Camera, angle_between
-from .geometry.carm import CArmPose
 from .grid import VoxelGrid
 from .reconstruction import EmptyReconstructionError, Reconstruction
 from .twin import DigitalTwin, FusionConfig, Localization
@@ -33,6 +32,8 @@ __version__ = "0.1.0"
 # Loaded on first attribute access (PEP 562): they pull scipy.ndimage, multiprocessing, matplotlib or the
 # command layer, which a user who only fuses views should not pay for at import.
 _LAZY_SUBMODULES = ("evaluate", "io", "metrics", "phantom", "viz", "command")
+# The C-arm poses too: `CArmPose` is a pydantic model whose schema takes most of the import time.
+_LAZY_NAMES = {"carm": "fluorotwin.geometry.carm", "CArmPose": "fluorotwin.geometry.carm"}
 
 __all__ = [
     "Box3D",
@@ -70,4 +71,9 @@ def __getattr__(name: str) -> Any:
         module = importlib.import_module(f".{name}", __name__)
         globals()[name] = module
         return module
+    if name in _LAZY_NAMES:
+        module = importlib.import_module(_LAZY_NAMES[name])
+        value = module if name == "carm" else getattr(module, name)
+        globals()[name] = value
+        return value
     raise AttributeError(f"module 'fluorotwin' has no attribute {name!r}")

@@ -18,7 +18,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -33,13 +33,15 @@ from .estimators import (
 )
 from .fallback import Fallback2D, localize_2d
 from .geometry.camera import Camera, angle_between
-from .geometry.carm import LOOP_X, CArmPose
 from .grid import VoxelGrid
 from .reconstruction import EmptyReconstructionError, Reconstruction
 from .segment._cache import camera_key
 from .segment.protocol import check_prompts, logits_camera, segment_with_confidence
 from .uncertainty import Uncertainty, ray_information, ray_sigma
 from .views import View, check_selection, select_views
+
+if TYPE_CHECKING:  # only for annotations: the C-arm module (pydantic) loads on first use
+    from .geometry.carm import CArmPose
 
 Orientation = Literal["ap", "lateral", "current"]
 
@@ -527,6 +529,8 @@ class DigitalTwin:
         if not (isinstance(step_deg, int | float) and not isinstance(step_deg, bool) and step_deg > 0):
             raise ValueError(f"step_deg: expected a positive angle in degrees, got {step_deg!r}")
         primary, secondary = _angle_ranges(limits)
+        from .geometry.carm import LOOP_X, CArmPose
+
         with self._lock:
             loc = self.localize(prompt)
             if loc.uncertainty is None:
@@ -591,6 +595,8 @@ class DigitalTwin:
         EmptyReconstructionError
             When the structure is not found in any view.
         """
+        from .geometry.carm import LOOP_X, CArmPose
+
         if orientation not in ("ap", "lateral", "current"):
             raise ValueError(f"orientation: expected 'ap', 'lateral' or 'current', got {orientation!r}")
         current = self.current

@@ -6,12 +6,21 @@ import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from .geometry.camera import Camera, Direction
-from .geometry.carm import CArmPose
+
+if TYPE_CHECKING:  # only for annotations: the C-arm module (pydantic) loads on first use
+    from .geometry.carm import CArmPose
+
+
+def _is_pose(value: object) -> bool:
+    # Imported here: the C-arm module (pydantic) loads only once a pose is in play.
+    from .geometry.carm import CArmPose
+
+    return isinstance(value, CArmPose)
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +86,7 @@ class View:
             raise ValueError(
                 f"timestamp: expected a finite number of seconds or None, got {self.timestamp!r}"
             )
-        if self.pose is not None and not isinstance(self.pose, CArmPose):
+        if self.pose is not None and not _is_pose(self.pose):
             raise TypeError(f"pose: expected a CArmPose or None, got {type(self.pose).__name__}")
 
     @property

@@ -118,10 +118,12 @@ def test_import_fluorotwin_is_light():
     # (multiprocessing is not in the list: `import torch` loads it.)
     heavy = ["fluorotwin.evaluate", "fluorotwin.phantom", "fluorotwin.io", "fluorotwin.metrics",
              "fluorotwin.viz", "fluorotwin.command", "fluorotwin.segment.oracle",
-             "fluorotwin.segment.fluorosam", "scipy.ndimage", "scipy.stats", "matplotlib",
+             "fluorotwin.segment.fluorosam", "fluorotwin.geometry.carm", "pydantic", "scipy.ndimage",
+             "scipy.stats", "matplotlib",
              "numba"]
     code = f"import sys, fluorotwin; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
     # ...and the lazy names still resolve.
     assert fluorotwin.phantom.torso is not None and fluorotwin.io.to_json is not None
+    assert fluorotwin.CArmPose is fluorotwin.carm.CArmPose is fluorotwin.geometry.CArmPose

@@ -2,7 +2,18 @@
 
 from . import interop
 from .camera import Camera, angle_between, intrinsic_matrix, rq
-from .carm import LOOP_X, MOBILE_CARM, CArmPose, angles_from_direction, detector_direction
+
+# `carm` (CArmPose is a pydantic model, and building its schema is most of `import fluorotwin`) loads on
+# first use (PEP 562).
+_CARM_NAMES = ("LOOP_X", "MOBILE_CARM", "CArmPose", "angles_from_direction", "detector_direction")
+
+
+def __getattr__(name: str) -> object:
+    if name == "carm" or name in _CARM_NAMES:
+        from . import carm
+
+        return carm if name == "carm" else getattr(carm, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
     "LOOP_X",

@@ -33,7 +33,6 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from ..geometry.camera import Camera
-from ..geometry.carm import CArmPose
 from ..views import View
 
 #: Prompts `check_segmenter` uses when none are given: one plain organ and one group, both in every
@@ -218,6 +217,8 @@ def tiny_view(size: int = 32, *, image: bool = True, seed: int = 0) -> View:
 
     The image, when asked for, is seeded noise in [0, 1] so that models that read pixels have input.
     """
+    from ..geometry.carm import CArmPose
+
     pose = CArmPose(sid=530.0, sdd=1020.0, detector_size=(298.0, 298.0), pixels=(size, size))
     pixels = None
     if image:
