@@ -40,9 +40,9 @@ import torch
 
 from .boxes import Box3D
 from .geometry.camera import Camera, angle_between
-from .pixels import pixel_centroid, sample_voxels
+from .pixels import sample_voxels
 from .reconstruction import Reconstruction
-from .uncertainty import Uncertainty, ray_chi2, ray_information, ray_sigma
+from .uncertainty import Uncertainty, image_ray, ray_chi2, ray_information, ray_sigma
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
@@ -307,22 +307,12 @@ class _Evidence:
         `fluorotwin.uncertainty.ray_sigma` of the structure's spread seen along it (mm) and of the
         segmenter's confidence in that view.
         """
-        lg = self.logits[0].detach().cpu().to(torch.float64)
-        uv = pixel_centroid(lg)
-        if bool(uv.isnan().any()):
-            return None
         current = self.current
-        axis, source = current.principal_axis, current.center
-        depth = max(float(((self.points - source) @ axis).mean()), 1.0)
-        # Pixels -> mm at the structure's depth (the focal length in pixels, geometric mean of both axes).
-        focal = math.sqrt(abs(float(torch.linalg.det(current.intrinsic[:2, :2]))))
-        rows, cols = torch.nonzero(lg > 0, as_tuple=True)
-        weight = torch.sigmoid(lg[rows, cols])
-        offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
-        spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
-        origin, direction = current.rays(uv)
-        origins, directions = [origin.numpy()], [direction.numpy()]
-        sigmas = [ray_sigma(spread_px * depth / focal, _confidence(self, 0))]
+        depth = float(((self.points - current.center) @ current.principal_axis).mean())
+        own = image_ray(self.logits[0], current, depth, _confidence(self, 0))
+        if own is None:
+            return None
+        origins, directions, sigmas = [own[0]], [own[1]], [own[2]]
         for j, pair in enumerate(self.pairs, start=1):
             if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
                 continue

@@ -37,7 +37,7 @@ from .grid import VoxelGrid
 from .reconstruction import EmptyReconstructionError, Reconstruction
 from .segment._cache import camera_key
 from .segment.protocol import check_prompts, logits_camera, segment_with_confidence
-from .uncertainty import Uncertainty, ray_information, ray_sigma
+from .uncertainty import Uncertainty, image_ray, ray_information
 from .views import View, check_selection, select_views
 
 if TYPE_CHECKING:  # only for annotations: the C-arm module (pydantic) loads on first use
@@ -440,7 +440,8 @@ class DigitalTwin:
         return Localization(prompt, "2d", (view.view_id,), self.config, None, centroid, None, rect, fb,
                             timings={"segment": t1 - t0, "fuse": 0.0, "postprocess": t2 - t1,
                                      "total": t2 - t0},
-                            reason=reason, uncertainty=_lateral_uncertainty(fb, centroid), current=view)
+                            reason=reason, uncertainty=_lateral_uncertainty(logits, camera, centroid),
+                            current=view)
 
     # ------------------------------------------------------------------ actions
     def collimation(self, prompt: str, camera: Camera | None = None, *, margin_mm: float = 0.0) -> Rect:
@@ -659,18 +660,19 @@ def _angle_ranges(limits: object) -> tuple[tuple[float, float], tuple[float, flo
     return out[0], out[1]
 
 
-def _lateral_uncertainty(fb: Fallback2D, centroid: torch.Tensor | None) -> Uncertainty | None:
-    """The 2D fallback's Gaussian: the 2D centroid's error across the ray, nothing known along it."""
+def _lateral_uncertainty(
+    logits: torch.Tensor, camera: Camera, centroid: torch.Tensor | None
+) -> Uncertainty | None:
+    """The 2D fallback's Gaussian: the current ray's error across it (the same model as in 3D mode,
+    `fluorotwin.uncertainty.image_ray`), nothing known along it."""
     if centroid is None:
         return None
-    cam = fb.camera.to(dtype=torch.float64, device="cpu")
-    _, direction = cam.rays(fb.centroid_uv)
+    cam = camera.to(dtype=torch.float64, device="cpu")
     depth = float((centroid - cam.center) @ cam.principal_axis)
-    focal = math.sqrt(abs(float(torch.linalg.det(cam.intrinsic[:2, :2]))))
-    spread_px = 0.5 * math.hypot(fb.rect.u1 - fb.rect.u0, fb.rect.v1 - fb.rect.v0) / 2.0
-    sigma = ray_sigma(spread_px * depth / focal)
-    information = ray_information(direction.numpy()[None], np.array([sigma]))
-    return Uncertainty.from_information(centroid, information)
+    own = image_ray(logits, camera, depth)
+    if own is None:
+        return None
+    return Uncertainty.from_information(centroid, ray_information(own[1][None], np.array([own[2]])))
 
 
 def _rescale(rect: Rect, src: Camera, dst: Camera) -> Rect:

@@ -32,6 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .geometry.camera import Camera
+from .pixels import pixel_centroid
+
 #: Calibrated ray error model (docs/evaluation.md, "Uncertainty"): floor (mm) and fraction of the spread.
 SCALE_MM = 1.7
 EXTENT_FRACTION = 0.30
@@ -133,6 +136,38 @@ def ray_chi2(point: np.ndarray, origins: np.ndarray, directions: np.ndarray, sig
     return float(((across**2).sum(1) / np.asarray(sigmas, dtype=np.float64) ** 2).sum())
 
 
+def image_ray(
+    logits: torch.Tensor, camera: Camera, depth_mm: float, confidence: float | None = None
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """A view's own ray: through its 2D centroid (`pixel_centroid`), with its error across it.
+
+    Parameters
+    ----------
+    logits : (h, w) float, at `camera`'s image size.
+    camera : Camera, unbatched.
+    depth_mm : float, the structure's camera depth (mm), where the pixel spread is carried to mm.
+    confidence : the segmenter's confidence in [0, 1] for this view, or None.
+
+    Returns
+    -------
+    origin (3,) and unit direction (3,) (mm, world), and sigma (mm, `ray_sigma` of the positive pixels'
+    probability-weighted RMS spread at `depth_mm`); None when no pixel is positive.
+    """
+    lg = logits.detach().cpu().to(torch.float64)
+    uv = pixel_centroid(lg)
+    if bool(uv.isnan().any()):
+        return None
+    cam = camera.to(dtype=torch.float64, device="cpu")
+    # Pixels -> mm at the structure's depth (the focal length in pixels, geometric mean of both axes).
+    focal = math.sqrt(abs(float(torch.linalg.det(cam.intrinsic[:2, :2]))))
+    rows, cols = torch.nonzero(lg > 0, as_tuple=True)
+    weight = torch.sigmoid(lg[rows, cols])
+    offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
+    spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
+    origin, direction = cam.rays(uv)
+    return origin.numpy(), direction.numpy(), ray_sigma(spread_px * max(depth_mm, 1.0) / focal, confidence)
+
+
 def ray_sigma(spread_mm: float, confidence: float | None = None) -> float:
     """The across-ray error (mm) of a view's ray for a structure of the given spread (RMS, mm)."""
     sigma = SCALE_MM + EXTENT_FRACTION * spread_mm
@@ -141,4 +176,12 @@ def ray_sigma(spread_mm: float, confidence: float | None = None) -> float:
     return sigma
 
 
-__all__ = ["EXTENT_FRACTION", "SCALE_MM", "Uncertainty", "ray_chi2", "ray_information", "ray_sigma"]
+__all__ = [
+    "EXTENT_FRACTION",
+    "SCALE_MM",
+    "Uncertainty",
+    "image_ray",
+    "ray_chi2",
+    "ray_information",
+    "ray_sigma",
+]
