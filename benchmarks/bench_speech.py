@@ -1,12 +1,13 @@
 """Spoken commands end to end, offline: espeak-ng speech (+ sox noise) -> PocketSphinx -> rules -> C-arm.
 
 Every phrase of the typed corpus (tests/data/command_corpus.jsonl) is split once: every 4th phrase
-(index % 4 == 3) is held out, the others build the recognizer's grammar (`command_grammar(phrases=...)`)
-and are the only ones looked at while tuning. Each phrase is said by espeak-ng in several voices and
-rates (its written form read as a speaker says it, `spoken_words`: "AP" as "a p", "20" as "twenty"),
-with and without pink noise made by sox and mixed in at a fixed SNR, then
+(index % 4 == 3) is held out, the others build the recognizer's language model
+(`command_language_model(phrases=...)`) and are the only ones looked at while tuning. Each phrase is said
+by espeak-ng in several voices and rates (its written form read as a speaker says it, `spoken_words`:
+"AP" as "a p", "20" as "twenty"), with and without pink noise made by sox and mixed in at a fixed SNR,
+then
 
-    audio -> PocketSphinxTranscriber.hypotheses (grammar + stop keyword spotting, n-best)
+    audio -> PocketSphinxTranscriber.hypotheses (trigram language model [+ grammar], n-best)
           -> choose_transcript (the first hypothesis the RuleInterpreter reads as a command)
           -> RuleInterpreter (with the phrase's context) -> actions.
 
@@ -16,9 +17,11 @@ collimate, views of anatomy, stop, none) are the expected ones, prompts compared
 they name. A wrong direction is a spoken move whose sign or axis came out reversed (an axis moved the
 opposite way, or the expected amount on another axis); each is listed.
 
-Run: ``.venv/bin/python benchmarks/bench_speech.py`` (about 15 minutes on 2 cores; `--quick`, 4 minutes,
-one clean and one noisy condition; `--split train` the grammar's own phrases). Needs espeak-ng and sox
-(``apt-get install -y espeak-ng sox``) and the ``speech`` extra. WAVs are cached in `--cache`.
+Run: ``nice -n 10 .venv/bin/python benchmarks/bench_speech.py`` (8 conditions, 520 utterances: about
+10 minutes on 2 busy cores; `--quick`: one voice, clean and noisy; `--split train`: the model's own
+phrases; `--grammar`: search the JSGF grammar too; `--no-phrases`: the vocabulary-only model that
+`PocketSphinxTranscriber()` builds by default). Needs espeak-ng and sox (``apt-get install -y espeak-ng
+sox``) and the ``speech`` extra. WAVs are cached in `--cache`.
 """
 
 from __future__ import annotations
@@ -27,12 +30,12 @@ import argparse
 import hashlib
 import json
 import math
-import multiprocessing
 import platform
 import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -116,22 +119,24 @@ def noisy(clean: np.ndarray, noise: np.ndarray, snr_db: float, offset: int) -> n
 
 
 # ------------------------------------------------------------------------------------------ decoding
-_WORKER: dict = {}
+class _Decoders:
+    """One transcriber per thread (a PocketSphinx decoder is not thread-safe)."""
 
+    def __init__(self, options: dict, noise: np.ndarray) -> None:
+        self.options, self.noise, self.local = options, noise, threading.local()
 
-def _init(phrases: list[str] | None, noise_path: str) -> None:
-    _WORKER["transcriber"] = PocketSphinxTranscriber(phrases=phrases)
-    _WORKER["noise"] = read_wav(noise_path)
-
-
-def _decode(job: tuple[str, float | None, int]) -> tuple[list[str], float]:
-    path, snr, offset = job
-    audio = read_wav(path)
-    if snr is not None:
-        audio = noisy(audio, _WORKER["noise"], snr, offset)
-    start = time.perf_counter()
-    found = _WORKER["transcriber"].hypotheses(audio)
-    return found, time.perf_counter() - start
+    def __call__(self, jobs: list[tuple[str, float | None, int]]) -> list[tuple[list[str], float]]:
+        if not hasattr(self.local, "transcriber"):
+            self.local.transcriber = PocketSphinxTranscriber(**self.options)
+        out = []
+        for path, snr, offset in jobs:
+            audio = read_wav(path)
+            if snr is not None:
+                audio = noisy(audio, self.noise, snr, offset)
+            start = time.thread_time()  # CPU time of this thread: the machine is shared
+            found = self.local.transcriber.hypotheses(audio)
+            out.append((found, time.thread_time() - start))
+        return out
 
 
 # ------------------------------------------------------------------------------------------ scoring
@@ -196,9 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--split", choices=("held-out", "train"), default="held-out")
     parser.add_argument("--quick", action="store_true", help="one voice, clean and 10 dB SNR")
+    parser.add_argument("--grammar", action="store_true", help="search the JSGF grammar too")
     parser.add_argument("--templates", action="store_true",
-                        help="add the train phrases' templates to the grammar (measured: ~20x slower)")
-    parser.add_argument("--workers", type=int, default=multiprocessing.cpu_count())
+                        help="with --grammar: add the train phrases' templates to it (measured: ~20x slower)")
+    parser.add_argument("--no-phrases", action="store_true",
+                        help="the vocabulary-only language model (no training phrases)")
+    parser.add_argument("--workers", type=int, default=2, help="threads, one condition each (at most 2)")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "fluorotwin-speech-cache")
     parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "bench_speech.json")
     args = parser.parse_args(argv)
@@ -207,28 +215,29 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{tool} is not installed (Debian: apt-get install -y espeak-ng sox)")
     args.cache.mkdir(parents=True, exist_ok=True)
     records = load()
-    phrases = [r["text"] for r in records if not r["held_out"]] if args.templates else None
+    phrases = None if args.no_phrases else [r["text"] for r in records if not r["held_out"]]
+    options = {"phrases": phrases, "grammar": args.grammar, "grammar_templates": args.templates}
+    workers = max(1, min(2, args.workers))
     chosen = [r for r in records if r["held_out"] == (args.split == "held-out")]
     voices = VOICES[:1] if args.quick else VOICES
     noise_levels = (None, 10.0) if args.quick else NOISE
 
     started = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=max(2, args.workers)) as pool:
+    with ThreadPoolExecutor(max_workers=workers) as pool:
         clean = {(r["index"], v, s): pool.submit(synthesize, r["text"], v, s, args.cache)
                  for r in chosen for v, s in voices}
         clean = {k: f.result() for k, f in clean.items()}
     noise_path = pink_noise(args.cache)
     synthesis_s = time.perf_counter() - started
 
-    jobs, keys = [], []
-    for r in chosen:
-        for v, s in voices:
-            for snr in noise_levels:
-                jobs.append((str(clean[(r["index"], v, s)]), snr, 7919 * r["index"]))
-                keys.append((r, v, s, snr))
+    conditions = [(v, s, snr) for v, s in voices for snr in noise_levels]
+    jobs = [[(str(clean[(r["index"], v, s)]), snr, 7919 * r["index"]) for r in chosen]
+            for v, s, snr in conditions]
+    keys = [(r, v, s, snr) for v, s, snr in conditions for r in chosen]
     started = time.perf_counter()
-    with multiprocessing.get_context("fork").Pool(args.workers, _init, (phrases, str(noise_path))) as pool:
-        decoded = pool.map(_decode, jobs, chunksize=4)
+    decode = _Decoders(options, read_wav(noise_path))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        decoded = [result for results in pool.map(decode, jobs) for result in results]
     decode_wall_s = time.perf_counter() - started
 
     from fluorotwin.command.device import LOOP_X_LIMITS, SimulatedCArm
@@ -259,12 +268,12 @@ def main(argv: list[str] | None = None) -> int:
             wrong_directions.append({**case, "wrong": wrong})
     total = sum(row["ok"] for row in table.values()) / sum(row["n"] for row in table.values())
     print(f"{args.split}: {len(chosen)} phrases x {len(voices)} voices x {len(noise_levels)} noise levels; "
-          f"synthesis {synthesis_s:.0f} s, decoding {decode_wall_s:.0f} s on {args.workers} workers")
-    print(f"{'condition':<36} {'rate':>7} {'n':>4} {'decode':>8}")
+          f"synthesis {synthesis_s:.0f} s, decoding {decode_wall_s:.0f} s on {workers} threads")
+    print(f"{'condition':<36} {'rate':>7} {'n':>4} {'CPU/utt':>8}")
     for name, row in table.items():
         row["rate"] = row["ok"] / row["n"]
-        row["mean_decode_s"] = row.pop("decode_s") / row["n"]
-        print(f"{name:<36} {row['rate']:>7.1%} {row['n']:>4} {row['mean_decode_s']:>7.2f}s")
+        row["mean_decode_cpu_s"] = row.pop("decode_s") / row["n"]
+        print(f"{name:<36} {row['rate']:>7.1%} {row['n']:>4} {row['mean_decode_cpu_s']:>7.2f}s")
     for snr in noise_levels:
         rows = [row for row in table.values() if row["snr_db"] == snr]
         rate_all = sum(row["ok"] for row in rows) / sum(row["n"] for row in rows)
@@ -274,11 +283,12 @@ def main(argv: list[str] | None = None) -> int:
     for case in wrong_directions:
         print(f"  [{case['condition']}] {case['text']!r} heard {case['heard']!r}: {case['wrong']}")
     if args.output:
-        report = {"split": args.split, "templates": args.templates,
+        report = {"split": args.split, "phrases_in_model": phrases is not None, "grammar": args.grammar,
+                  "templates": args.templates,
                   "held_out": f"index % {HELD_OUT_EVERY} == {HELD_OUT_EVERY - 1}",
                   "phrases": len(chosen), "rate": total, "conditions": table,
                   "wrong_directions": wrong_directions, "failures": [c for c in cases if not c["ok"]],
-                  "python": platform.python_version(), "workers": args.workers,
+                  "python": platform.python_version(), "workers": workers,
                   "synthesis_s": synthesis_s, "decode_wall_s": decode_wall_s}
         args.output.write_text(json.dumps(report, indent=1) + "\n")
     return 0

@@ -3,7 +3,10 @@
 `PocketSphinxTranscriber` runs CMU PocketSphinx 5 with the US-English acoustic model and dictionary
 that its PyPI package ships (nothing is downloaded at run time). Out of the box its general language
 model is poor on command speech (synthesized "take a shot" came out as "do us all"), so by default it
-decodes against a JSGF grammar (`command_grammar`) built from:
+decodes with a trigram language model of commands (`command_language_model`, from the class-based
+sentences of `language_model_sentences`: example phrases, every number 0..360 in words, anatomy after
+every intent cue, directions, signs and units), and optionally against a JSGF grammar
+(`command_grammar`) built from:
 
 * the command vocabulary — the verbs and cues of `RuleInterpreter`, numbers, directions, and the
   anatomy prompts of `SPEECH_PROMPTS` (digits spelled, "l4 vertebra" spoken "l four vertebra");
@@ -41,7 +44,7 @@ import re
 import sys
 import tempfile
 import wave
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Protocol, TextIO, runtime_checkable
 
@@ -343,6 +346,126 @@ def command_grammar(prompts: Sequence[str] | None = None, known_words: Iterable[
     return "\n".join(lines) + "\n"
 
 
+# --------------------------------------------------------------------------- language model
+# Words and phrases the generated sentences of the language model combine (`language_model_sentences`).
+_ROTATE_VERBS = ("roll over", "roll", "rotate", "swing", "turn", "go", "angle", "tilt")
+_TRANSLATE_VERBS = ("move", "shift", "slide", "pan", "bring", "translate")
+_ANGLE_DIRECTIONS = ("l a o", "r a o", "left anterior oblique", "right anterior oblique", "cranial",
+                     "caudal", "cranially", "caudally", "toward the head", "toward the feet", "to the left",
+                     "to the right", "left", "right")
+_LINEAR_DIRECTIONS = ("to the left", "to the right", "to the patient's left", "to the patient's right",
+                      "left", "right", "up", "down", "toward the head", "toward the feet", "up the table",
+                      "down the table", "superiorly", "inferiorly")
+_ANGLE_UNITS = ("degrees", "degree")
+_LINEAR_UNITS = ("millimeters", "centimeters", "mil", "millimetres", "centimetres")
+_SIGNS = ("minus", "negative", "plus")
+# Move forms; {v} verb, {n} number, {u} unit, {d} direction, {s} sign.
+_MOVE_FORMS = ("{v} {n} {u}", "{v} {n} {u} {d}", "{v} {d} {n} {u}", "{v} {d} by {n} {u}", "{d} {n}",
+               "{n} {u} {d}", "{n} {d}", "{v} to {n} {u} {d}", "{v} to {d} {n}", "{v} {s} {n} {u}",
+               "{d} {s} {n}", "{v} {n}", "{n} more {u}", "another {n} {u}", "back {n}", "{v} back {n} {u}",
+               "give me {n} {u} {d}", "{v} {d} a little", "{v} {d}")
+# Anatomy forms; {c} a cue of `_PHRASES` (highlight, collimate, view), {a} an anatomy prompt.
+_ANATOMY_FORMS = ("{c} the {a}", "{c} {a}", "{c} the {a} please", "now {c} the {a}")
+_FRACTIONS = ("point five", "and a half")
+_TEMPLATE_FILLS = 20
+_FORMS_PER_NUMBER = 4
+
+
+def _numbers_said(stop: int = 361) -> list[str]:
+    """Every integer 0..`stop`-1 as `spoken_words` says it, then a few halves ("two and a half")."""
+    said = [" ".join(_say_integer(n)) for n in range(stop)]
+    return said + [f"{_ONES[n]} {fraction}" for n in range(1, 10) for fraction in _FRACTIONS]
+
+
+def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequence[str] | None = None,
+                             known_words: Iterable[str] | None = None) -> list[str]:
+    """The sentences the command language model is estimated from (`command_language_model`).
+
+    Class-based, so that a phrasing not among the examples, but made of their words, has its n-grams:
+
+    * every example phrase's spoken words (`spoken_words`), and its template (`phrase_templates`) filled
+      in with other anatomy, numbers and directions, round robin;
+    * every anatomy prompt after every intent cue of the grammar ("show me the <anatomy>"), round robin;
+    * moves: every number 0..360 in words (and halves) in the forms clinicians say them ("roll over
+      thirty degrees", "r a o thirty", "thirty degrees caudal", "minus thirty", "back thirty"), with
+      every verb, direction, sign and unit;
+    * the simple commands (acquire, reset, open, stop words of `STOP_WORDS`).
+
+    Parameters
+    ----------
+    phrases : iterable of str, optional
+        Example commands, written as typed. Default: none (the vocabulary's sentences only).
+    prompts : sequence of str, optional
+        Anatomy prompts; default every prompt of `fluorotwin.anatomy.known_prompts()` and `SPEECH_PROMPTS`.
+    known_words : iterable of str, optional
+        Words the recognizer can pronounce; sentences with other words are left out. Default: no filter.
+
+    Returns
+    -------
+    list of str
+        Lower-case sentences of space-separated words, in a fixed order (the same inputs give the same
+        list).
+    """
+    examples = [] if phrases is None else list(phrases)
+    if not all(isinstance(p, str) for p in examples):
+        raise TypeError(f"phrases: expected an iterable of str, got {echo(examples)}")
+    chosen = SPEECH_PROMPTS if prompts is None else list(prompts)
+    templates, wordings = phrase_templates(examples)
+    spoken = list(dict.fromkeys([*(_spoken(p) for p in chosen), *wordings]))
+    numbers = _numbers_said()
+    sentences = [" ".join(spoken_words(p)) for p in examples]
+    # Each template filled in _TEMPLATE_FILLS times (the fillers' own sentences below cover every filler).
+    fillers = {"<anatomy>": spoken, "<number>": numbers, "<side>": list(_TEMPLATE_DIRECTIONS)}
+    for template in templates:
+        slots = [w for w in template.split() if w in fillers]
+        for k in range(_TEMPLATE_FILLS if slots else 1):
+            sentences.append(" ".join(fillers[w][(k + 7 * j) % len(fillers[w])] if w in fillers else w
+                                      for j, w in enumerate(template.split())))
+    cues = [c for group in ("highlight", "collimate", "view") for c in _PHRASES[group]]
+    for i, prompt in enumerate(spoken):
+        for j, form in enumerate(_ANATOMY_FORMS):
+            sentences.append(form.format(c=cues[(i + 11 * j) % len(cues)], a=prompt))
+    kinds = ((_ROTATE_VERBS, _ANGLE_DIRECTIONS, _ANGLE_UNITS), (_TRANSLATE_VERBS, _LINEAR_DIRECTIONS,
+                                                                  _LINEAR_UNITS))
+    # Each number in _FORMS_PER_NUMBER forms, round robin: moves as many sentences as anatomy requests.
+    for i, number in enumerate(numbers):
+        for j in range(_FORMS_PER_NUMBER):
+            form = _MOVE_FORMS[(_FORMS_PER_NUMBER * i + j) % len(_MOVE_FORMS)]
+            verbs, directions, units = kinds[(i + j) % 2]
+            sentences.append(form.format(v=verbs[(i + j) % len(verbs)], n=number,
+                                         u=units[(i + 3 * j) % len(units)],
+                                         d=directions[(i + 5 * j) % len(directions)], s=_SIGNS[(i + j) % 3]))
+    # The simple commands as often as a single move form, so their first words are not unlikely.
+    simple = [*_PHRASES["simple"], *_PHRASES["acquire"], *STOP_WORDS]
+    sentences += simple * max(1, len(numbers) // len(simple))
+    if known_words is not None:
+        known = set(known_words)
+        sentences = [s for s in sentences if set(s.split()) <= known]
+    return [s for s in sentences if s]
+
+
+def command_language_model(phrases: Iterable[str] | None = None, prompts: Sequence[str] | None = None,
+                           known_words: Iterable[str] | None = None) -> str:
+    """A trigram language model of spoken commands, in ARPA format (PocketSphinx's `pocketsphinx.lm`).
+
+    Estimated with fixed-discount back-off from `language_model_sentences` (same parameters), sentence
+    ends ``<s>`` and ``</s>`` added: a phrasing the JSGF grammar cannot hold ("display the lungs",
+    "lower it one centimeter") is still a path of the search when its words are in the model.
+    """
+    try:
+        from pocketsphinx.lm import ArpaBoLM
+    except ImportError:
+        raise ImportError("command_language_model needs pocketsphinx: "
+                          "pip install fluorotwin[speech]") from None
+    import io
+
+    model = ArpaBoLM(text="\n".join(language_model_sentences(phrases, prompts, known_words)), add_start=True)
+    model.compute()
+    out = io.StringIO()
+    model.write(out)
+    return out.getvalue()
+
+
 # ------------------------------------------------------------------------------- re-scoring
 def choose_transcript(hypotheses: Sequence[str], interpreter: Interpreter,
                       context: Context | None = None) -> str:
@@ -432,67 +555,111 @@ def listen(sources: Sequence[str | os.PathLike] | None, interpreter: Interpreter
 class PocketSphinxTranscriber:
     """Offline speech recognition with PocketSphinx 5 (optional extra ``speech``).
 
+    Each utterance is searched with a trigram language model of commands (`command_language_model`)
+    and, optionally, with the JSGF grammar of commands; the n-best lists are joined, the language
+    model's first (see `hypotheses`).
+
     Parameters
     ----------
     grammar : bool or str
-        True (default): decode against `command_grammar(prompts, phrases=phrases)`; a str: that JSGF
-        grammar; False: the shipped general US-English language model.
+        True: search the grammar `command_grammar(prompts, phrases=phrases)` too; a str: that JSGF
+        grammar; False (default): no grammar search. Measured on the training split (docs/speech.md),
+        the grammar after the language model lost more utterances (commands forced onto talk it cannot
+        hold) than it won, and quadrupled the decoding time.
     prompts : sequence of str, optional
-        Anatomy prompts of the default grammar.
+        Anatomy prompts of the default grammar and language model.
+    language_model : bool or str
+        True (default): search `command_language_model(phrases, prompts)` too; a str: that ARPA model;
+        False: none. With neither a grammar nor a language model, the shipped general US-English model
+        is searched.
     phrases : iterable of str, optional
-        Example commands whose templates the default grammar adds (`command_grammar`).
+        Example commands, written as typed: their sentences and templates go into the default language
+        model; their templates into the default grammar only with ``grammar_templates=True`` (measured:
+        a grammar with templates is about 20 times slower to search).
+    grammar_templates : bool
+        Add the templates of `phrases` to the default grammar.
     spot_stop : bool
         True: also spot the stop words in a keyword search of every utterance. Off by default: at
-        `stop_threshold` 1e-20 it heard "freeze"/"halt" in 3 of the 6 committed command WAVs (the
-        grammar itself holds the stop words).
+        `stop_threshold` 1e-20 it heard "freeze"/"halt" in 3 of the 6 committed command WAVs, and the
+        threshold is not tuned yet (the language model and the grammar hold the stop words).
     stop_threshold : float
         Keyword-spotting threshold of the stop words (smaller: more detections, more false stops).
     n_best : int >= 1
-        Most distinct hypotheses `hypotheses` returns.
+        Most distinct hypotheses of each search.
+    noise_floor : float >= 0
+        Standard deviation (int16 units; 100 is -50 dBFS) of the Gaussian noise added to the audio before
+        decoding, with a fixed seed. PocketSphinx's noise and energy estimates break on digital
+        silence (exact zeros, as synthesized speech and some sound cards give): measured on the
+        training split, a floor of std 30 to 150 lifted espeak-ng's formant voices from 14-15% to 48-63%
+        of commands (docs/speech.md). 0: the samples as they are.
+    options : mapping, optional
+        Further PocketSphinx decoder options (``{"lw": 10.0}``), passed to `pocketsphinx.Decoder`.
 
     Calls are independent utterances (one `start_utt`/`end_utt` per search).
     """
 
-    def __init__(self, grammar: bool | str = True, prompts: Sequence[str] | None = None, *,
-                 phrases: Iterable[str] | None = None, spot_stop: bool = False, stop_threshold: float = 1e-20,
-                 n_best: int = 10) -> None:
+    def __init__(self, grammar: bool | str = False, prompts: Sequence[str] | None = None, *,
+                 language_model: bool | str = True, phrases: Iterable[str] | None = None,
+                 grammar_templates: bool = False, spot_stop: bool = False, stop_threshold: float = 1e-20,
+                 n_best: int = 10, noise_floor: float = 100.0, options: Mapping[str, object] | None = None
+                 ) -> None:
         try:
             from pocketsphinx import Decoder
         except ImportError:
             raise ImportError("PocketSphinxTranscriber needs pocketsphinx: "
                               "pip install fluorotwin[speech]") from None
-        if not isinstance(grammar, bool | str):
-            raise TypeError(f"grammar: expected a bool or a JSGF string, got {type(grammar).__name__}")
+        for name, value, kind in (("grammar", grammar, "a JSGF string"), ("language_model", language_model,
+                                                                          "an ARPA string")):
+            if not isinstance(value, bool | str):
+                raise TypeError(f"{name}: expected a bool or {kind}, got {type(value).__name__}")
         if not (isinstance(stop_threshold, float) and 0 < stop_threshold < 1):
             raise ValueError(f"stop_threshold: expected a float in (0, 1), got {stop_threshold!r}")
         if not isinstance(n_best, int) or isinstance(n_best, bool) or n_best < 1:
             raise ValueError(f"n_best: expected an int >= 1, got {n_best!r}")
-        self._decoder = Decoder(samprate=SAMPLE_RATE, loglevel="ERROR")
+        if not (isinstance(noise_floor, int | float) and math.isfinite(noise_floor) and noise_floor >= 0):
+            raise ValueError(f"noise_floor: expected a finite number >= 0, got {noise_floor!r}")
+        examples = None if phrases is None else list(phrases)
+        self.noise_floor = float(noise_floor)
+        self._decoder = Decoder(**{"samprate": SAMPLE_RATE, "loglevel": "ERROR", **dict(options or {})})
         self.n_best = n_best
         self.grammar: str | None = None
+        self.language_model: str | None = None
         self.spot_stop = bool(spot_stop)
-        if grammar is not False or self.spot_stop:
+        known = _dictionary() | set(_EXTRA_WORDS)
+        if grammar is not False or language_model is not False or self.spot_stop:
+            # Before the searches are built: a search knows the words of the dictionary it was built with.
             dictionary = _dictionary()
             for word, phones in _EXTRA_WORDS.items():
                 if word not in dictionary:
                     self._decoder.add_word(word, phones, False)
-        if grammar is not False:
-            known = _dictionary() | set(_EXTRA_WORDS)
-            text = grammar if isinstance(grammar, str) else command_grammar(prompts, known, phrases)
-            self._decoder.add_jsgf_string("commands", text)
-            self.grammar = text
-        self._main = "commands" if grammar is not False else self._decoder.current_search()
-        if self.spot_stop:
-            # One keyword a line with its threshold; the file is read at once, so it need not outlive this.
-            with tempfile.TemporaryDirectory() as tmp:
+        self._searches: list[str] = []
+        # Files are read at once, so the temporary directory need not outlive the constructor.
+        with tempfile.TemporaryDirectory() as tmp:
+            if language_model is not False:
+                text = (language_model if isinstance(language_model, str)
+                        else command_language_model(examples, prompts, known))
+                path = Path(tmp) / "commands.arpa"
+                path.write_text(text)
+                self._decoder.add_lm_file("lm", str(path))
+                self.language_model = text
+                self._searches.append("lm")
+            if grammar is not False:
+                text = grammar if isinstance(grammar, str) else command_grammar(
+                    prompts, known, examples if grammar_templates else None)
+                self._decoder.add_jsgf_string("commands", text)
+                self.grammar = text
+                self._searches.append("commands")
+            if not self._searches:
+                self._searches.append(self._decoder.current_search())
+            if self.spot_stop:
                 path = Path(tmp) / "stop.kws"
                 path.write_text("".join(f"{word} /{stop_threshold:g}/\n" for word in STOP_WORDS))
                 self._decoder.add_kws("stop", str(path))
-        self._decoder.activate_search(self._main)
+        self._decoder.activate_search(self._searches[0])
 
     def __repr__(self) -> str:
-        return (f"PocketSphinxTranscriber(grammar={'custom' if self.grammar else None!r}, "
-                f"spot_stop={self.spot_stop})")
+        return (f"PocketSphinxTranscriber(searches={self._searches!r}, spot_stop={self.spot_stop}, "
+                f"n_best={self.n_best}, noise_floor={self.noise_floor:g})")
 
     def _samples(self, audio: np.ndarray, sample_rate: int) -> bytes:
         samples = np.asarray(audio)
@@ -506,6 +673,10 @@ class PocketSphinxTranscriber:
                 raise ValueError("audio: expected int16 PCM or finite floats in [-1, 1], "
                                  f"got {samples.dtype}")
             samples = np.clip(np.round(samples * 32767.0), -32768, 32767).astype(np.int16)
+        if self.noise_floor > 0:
+            # Seeded: the same audio always gives the same transcript.
+            floor = np.random.default_rng(0).normal(0.0, self.noise_floor, samples.size)
+            samples = np.clip(np.round(samples + floor), -32768, 32767).astype(np.int16)
         return samples.tobytes()
 
     def _decode(self, search: str, raw: bytes) -> None:
@@ -514,37 +685,53 @@ class PocketSphinxTranscriber:
         self._decoder.process_raw(raw, full_utt=True)
         self._decoder.end_utt()
 
-    def _spotted_stop(self, raw: bytes) -> str | None:
-        self._decode("stop", raw)
-        hypothesis = self._decoder.hyp()
-        self._decoder.activate_search(self._main)
-        text = hypothesis.hypstr.lower().strip() if hypothesis is not None else ""
-        return text.split()[0] if text else None
-
-    def hypotheses(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> list[str]:
-        """Distinct transcripts of one utterance, best-scored first (at most `n_best`).
-
-        A spotted stop word comes first (alone) when the grammar's best path has none. Empty when
-        nothing was recognized.
-        """
-        raw = self._samples(audio, sample_rate)
-        self._decode(self._main, raw)
+    def _search(self, search: str, raw: bytes) -> list[str]:
+        """Distinct transcripts of one search, best-scored first (at most `n_best`)."""
+        self._decode(search, raw)
         best = self._decoder.hyp()
         found: list[str] = []
-        if best is not None and best.hypstr.strip():
-            found.append(best.hypstr.lower())
-            # The lattice repeats a word string once per segmentation: read past the repeats.
-            for entry in itertools.islice(self._decoder.nbest(), 30 * self.n_best):
-                text = " ".join(entry.hypstr.lower().split())
-                if text and text not in found:
-                    found.append(text)
-                if len(found) >= self.n_best:
-                    break
-        if self.spot_stop and not (found and says_stop(found[0])):
-            stop = self._spotted_stop(raw)
-            if stop is not None:
-                found.insert(0, stop)
-        return found[:self.n_best]
+        if best is None or not best.hypstr.strip():
+            return found
+        found.append(" ".join(best.hypstr.lower().split()))
+        # The lattice repeats a word string once per segmentation: read past the repeats.
+        for entry in itertools.islice(self._decoder.nbest(), 30 * self.n_best):
+            if len(found) >= self.n_best:
+                break
+            if entry is None:  # the n-best search of a lattice yields None past its last path
+                break
+            text = " ".join(entry.hypstr.lower().split())
+            if text and text not in found:
+                found.append(text)
+        return found
+
+    def search_hypotheses(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> dict[str, list[str]]:
+        """The n-best list of each search of one utterance: ``{"lm": [...], "commands": [...]}`` (the
+        searches built, in `hypotheses`' order; ``"stop"`` too with ``spot_stop``: the spotted stop word)."""
+        raw = self._samples(audio, sample_rate)
+        found = {search: self._search(search, raw) for search in self._searches}
+        if self.spot_stop:
+            self._decode("stop", raw)
+            hypothesis = self._decoder.hyp()
+            text = hypothesis.hypstr.lower().split() if hypothesis is not None else []
+            found["stop"] = text[:1]
+        return found
+
+    def hypotheses(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> list[str]:
+        """Distinct transcripts of one utterance, best first: a spotted stop word, then the language
+        model's n-best list, then the grammar's (each at most `n_best`). Empty when nothing was
+        recognized.
+
+        The language model's come first because it also hears phrasings outside the grammar, where the
+        grammar forces them into another command (measured on the training split, docs/speech.md).
+        """
+        found: list[str] = []
+        for texts in self.search_hypotheses(audio, sample_rate).values():
+            found += [t for t in texts if t not in found]
+        stop = next((t for t in found if says_stop(t)), None)
+        if stop is not None and self.spot_stop:
+            found.remove(stop)
+            found.insert(0, stop)
+        return found
 
     def __call__(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> str:
         """Transcribe one utterance: (N,) int16 PCM or float in [-1, 1], at `sample_rate` Hz."""
@@ -557,5 +744,5 @@ class PocketSphinxTranscriber:
 
 
 __all__ = ["SAMPLE_RATE", "SPEECH_PROMPTS", "PocketSphinxTranscriber", "Transcriber", "check_microphone",
-           "choose_transcript", "command_grammar", "listen", "phrase_templates", "read_wav",
-           "record_microphone", "spoken_words", "write_wav"]
+           "choose_transcript", "command_grammar", "command_language_model", "language_model_sentences",
+           "listen", "phrase_templates", "read_wav", "record_microphone", "spoken_words", "write_wav"]

@@ -1,0 +1,138 @@
+"""Speech: the command language model (sentences, ARPA text) and the transcriber's options, no audio."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fluorotwin.command.speech import SPEECH_PROMPTS, language_model_sentences, spoken_words
+
+CORPUS = Path(__file__).parents[1] / "data" / "command_corpus.jsonl"
+
+
+def _split() -> tuple[list[str], list[str]]:
+    """(training, held-out) phrases of the typed corpus, split as benchmarks/bench_speech.py splits them."""
+    texts = [json.loads(line)["text"] for line in CORPUS.read_text().splitlines() if line.strip()]
+    return [t for i, t in enumerate(texts) if i % 4 != 3], [t for i, t in enumerate(texts) if i % 4 == 3]
+
+
+def _said(n: int) -> str:
+    return " ".join(spoken_words(str(n)))
+
+
+@pytest.fixture(scope="module")
+def sentences() -> list[str]:
+    return language_model_sentences(_split()[0])
+
+
+def test_sentences_hold_every_training_phrase_and_class_member(sentences):
+    said = set(sentences)
+    assert {" ".join(spoken_words(p)) for p in _split()[0]} <= said
+    text = "\n".join(f" {s} " for s in sentences)
+    # Every number 0..360, as spoken_words says it, stands whole in a sentence.
+    for n in range(361):
+        assert f" {_said(n)} " in text, n
+    for prompt in SPEECH_PROMPTS:
+        assert f" the {' '.join(spoken_words(prompt))} \n" in text, prompt
+    for direction in ("l a o", "r a o", "cranial", "caudal", "left", "right", "up", "down"):
+        assert f" {direction} " in text, direction
+
+
+def test_held_out_words_said_by_the_vocabulary_are_in_the_sentences(sentences):
+    # A held-out phrasing made of vocabulary words has them all in the model, whatever their order:
+    # "thirty degrees r a o" reuses a number, a unit and an oblique. (Not yet: the interpreter's cue words
+    # that no training phrase and no grammar cue uses, "display" and "identify": docs/speech.md.)
+    words = {w for s in sentences for w in s.split()}
+    for text in ("thirty degrees RAO", "Show the lungs", "Lower it 1 cm", "Find the T12 vertebra",
+                 "Go 20 RAO", "tilt negative ten degrees", "LAO minus 30", "back 30", "Rotate 345 degrees"):
+        assert set(spoken_words(text)) <= words, text
+
+
+def test_sentences_filter_unknown_words_and_are_reproducible():
+    known = {"take", "a", "shot", "stop", "show", "me", "the", "liver"}
+    kept = language_model_sentences(["take a shot", "zap the liver"], prompts=["liver"], known_words=known)
+    assert "take a shot" in kept and "stop" in kept
+    assert all(set(s.split()) <= known for s in kept) and not any("zap" in s for s in kept)
+    phrase = ["Roll 30 degrees RAO"]
+    assert language_model_sentences(phrase) == language_model_sentences(phrase)
+    with pytest.raises(TypeError, match="phrases: expected an iterable of str"):
+        language_model_sentences([b"take a shot"])
+
+
+def _arpa_sections(text: str) -> dict[int, list[list[str]]]:
+    """{order: rows of words} of an ARPA model, read independently of PocketSphinx."""
+    sections: dict[int, list[list[str]]] = {}
+    order = None
+    for line in text.splitlines():
+        header = re.fullmatch(r"\\(\d)-grams:", line.strip())
+        if header:
+            order = int(header.group(1))
+            sections[order] = []
+        elif line.strip() in ("\\end\\", "\\data\\"):
+            order = None
+        elif order is not None and line.strip():
+            fields = line.split()
+            sections[order].append(fields[1:1 + order])
+    return sections
+
+
+@pytest.fixture(scope="module")
+def arpa() -> str:
+    pytest.importorskip("pocketsphinx")
+    from fluorotwin.command.speech import _EXTRA_WORDS, _dictionary, command_language_model
+
+    return command_language_model(_split()[0], known_words=_dictionary() | set(_EXTRA_WORDS))
+
+
+def test_language_model_is_a_trigram_arpa_model_over_the_training_words(arpa):
+    from fluorotwin.command.speech import _EXTRA_WORDS, _dictionary
+
+    sections = _arpa_sections(arpa)
+    counts = {int(n): int(c) for n, c in re.findall(r"^ngram (\d)=(\d+)$", arpa, re.M)}
+    assert sorted(sections) == [1, 2, 3] and counts == {n: len(rows) for n, rows in sections.items()}
+    unigrams = {row[0] for row in sections[1]}
+    assert {"<s>", "</s>"} <= unigrams
+    known = _dictionary() | set(_EXTRA_WORDS)
+    for phrase in _split()[0]:
+        words = spoken_words(phrase)
+        if set(words) <= known:
+            assert set(words) <= unigrams, phrase
+    bigrams = {tuple(row) for row in sections[2]}
+    # A held-out order of training words: its number-unit-direction bigrams were generated.
+    assert {("thirty", "degrees"), ("degrees", "caudal"), ("a", "o"), ("o", "thirty")} <= bigrams
+
+
+def test_pocketsphinx_reads_the_model(arpa, tmp_path):
+    from pocketsphinx import Config, LogMath, NGramModel
+
+    path = tmp_path / "commands.arpa"
+    path.write_text(arpa)
+    model = NGramModel(Config(), LogMath(), str(path))
+    # A word of the model scores above one that is not in it (the unknown word's floor).
+    assert model.prob(["caudal"]) > model.prob(["zygomatic"])
+
+
+def test_transcriber_checks_its_options():
+    pytest.importorskip("pocketsphinx")
+    from fluorotwin.command.speech import PocketSphinxTranscriber
+
+    with pytest.raises(ValueError, match="noise_floor: expected a finite number >= 0"):
+        PocketSphinxTranscriber(language_model=False, noise_floor=float("nan"))
+    with pytest.raises(TypeError, match="language_model: expected a bool or an ARPA string"):
+        PocketSphinxTranscriber(language_model=3)
+
+
+def test_noise_floor_is_seeded_and_leaves_the_input_alone():
+    pytest.importorskip("pocketsphinx")
+    from fluorotwin.command.speech import PocketSphinxTranscriber
+
+    transcriber = PocketSphinxTranscriber(language_model=False, noise_floor=100.0)
+    silence = np.zeros(1600, np.int16)
+    first, second = transcriber._samples(silence, 16000), transcriber._samples(silence, 16000)
+    samples = np.frombuffer(first, np.int16)
+    assert first == second and not silence.any()
+    assert 80.0 < samples.std() < 120.0  # the floor's standard deviation, within sampling error of 1600
