@@ -13,6 +13,7 @@ Usage::
     python benchmarks/bench_backproject.py            # full (about 2-3 minutes on 2 cores)
     python benchmarks/bench_backproject.py --smoke    # small grids, one fresh process each (< 20 s)
     python benchmarks/bench_backproject.py --json out.json
+    python benchmarks/bench_backproject.py --many-prompts   # 35 prompts / 1 prompt only, best of 7 (~1 min)
 
 Reported: median ms (blocked_autorange), voxel-view updates per second (I*J*K*n / time, the dense-
 equivalent rate: the kernels touch only voxels inside view 0's frustum), peak extra memory (the RSS
@@ -28,6 +29,7 @@ import json
 import math
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +126,33 @@ def child_ratio(args) -> dict:
     return out
 
 
+def many_prompts(repeats: int) -> dict:
+    """Best-of-`repeats` ms of one `backproject` call (auto backend) with 1 and with 35 prompts at 3 mm
+    n = 3, without and with every value materialized, the four cases interleaved in each repeat (so a
+    load change on a shared machine hits them alike); the single prompt is the 35-prompt scene's first."""
+    compile_numba(wait=True)
+    lg35, cams, g = workload(3.0, 3, 35)
+    cases = {"1p": [t[0] for t in lg35], "35p": lg35}
+    best: dict[str, float] = {}
+    for _ in range(repeats):
+        for name, lg in cases.items():
+            for values in (False, True):
+                key = f"{name}_values" if values else name
+
+                def call(lg=lg, values=values):
+                    recs = _as_list(backproject(lg, cams, g))
+                    if values:
+                        for r in recs:
+                            r.values  # noqa: B018 - materializes the deferred values
+                call()
+                start = time.perf_counter()
+                call()
+                best[key] = min(best.get(key, math.inf), (time.perf_counter() - start) * 1e3)
+    best["ratio"] = best["35p"] / best["1p"]
+    best["ratio_values"] = best["35p_values"] / best["1p_values"]
+    return best
+
+
 def _as_list(result) -> list:
     return result if isinstance(result, list) else [result]
 
@@ -150,6 +179,10 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="small grids, few processes (CI)")
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--processes", type=int, default=None, help="fresh processes per ratio (default 5)")
+    parser.add_argument(
+        "--many-prompts", action="store_true", help="only 35 prompts / 1 prompt (best of --repeats)"
+    )
+    parser.add_argument("--repeats", type=int, default=7, help="repeats of --many-prompts (default 7)")
     parser.add_argument("--child", choices=["ratio", "memory"], help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--scale", type=float, default=1.0, help=argparse.SUPPRESS)
@@ -164,6 +197,15 @@ def main() -> None:
         return
     if args.child == "memory":
         print(json.dumps(child_memory(args)))
+        return
+    if args.many_prompts:
+        best = many_prompts(args.repeats)
+        print(
+            f"3 mm n=3, best of {args.repeats}: 1 prompt {best['1p']:.2f} ms call, "
+            f"{best['1p_values']:.2f} ms with values; 35 prompts {best['35p']:.2f} ms call, "
+            f"{best['35p_values']:.2f} ms with values; "
+            f"35 / 1: {best['ratio']:.1f}x call, {best['ratio_values']:.1f}x with values (target <= 8x)"
+        )
         return
 
     torch.manual_seed(0)

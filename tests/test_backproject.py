@@ -310,6 +310,34 @@ def test_multi_prompt_equals_per_prompt_loop(backend):
             assert torch.equal(fused[c].values, single.values)
 
 
+@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    rule=st.sampled_from(RULES),
+    n_prompts=st.integers(4, 6),
+    radii=st.sampled_from([(6, 25), (25, 45)]),
+)
+def test_many_prompts_in_one_pass_equal_one_pass_per_prompt(seed, rule, n_prompts, radii):
+    """Random scenes with many prompts, overlapping or not, small or large (cells of one prompt accepted
+    while another is unsettled): each prompt's voxels and values equal its own single-prompt call, bit
+    for bit, on every backend."""
+    logits, cams, grid = scene(seed, n_views=3, n_prompts=n_prompts, radii=radii, oblique=seed % 2 == 0)
+    singles = {
+        backend: [backproject([t[c] for t in logits], cams, grid, rule=rule, backend=backend)
+                  for c in range(n_prompts)]
+        for backend in BACKENDS
+    }
+    kept = 0
+    for backend in BACKENDS:
+        fused = backproject(logits, cams, grid, rule=rule, backend=backend)
+        for c, (a, b) in enumerate(zip(fused, singles["torch"])):
+            assert torch.equal(a.voxels, b.voxels), f"{backend} prompt {c}: kept voxels differ"
+            assert torch.equal(a.values, b.values), f"{backend} prompt {c}: values differ"
+            assert torch.equal(singles[backend][c].values, b.values), f"{backend} prompt {c} alone"
+            kept += a.count
+    assert kept > 0
+
+
 def test_paper_rule_is_the_count_rule():
     """The paper's mean-over-positive-views clause never binds: "paper" equals a vote with a tiny quorum."""
     logits, cams, grid = scene(31, n_views=5)

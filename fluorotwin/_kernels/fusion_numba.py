@@ -4,12 +4,15 @@ The same two stages as `fusion_torch`, as scalar loops. `_classify` bounds block
 first (view 0 first, so a block outside its frustum costs one test), then sub-blocks of 2^3 cells of
 the blocks that are not settled for every prompt, then only the cells of unsettled sub-blocks,
 re-bounding only their unsettled prompts, with summed-area tables cropped to each prompt's box of
-positive pixels. `_fuse_voxels` walks the grid in C order, one slab (cell layer along i) per task, row
-by row, visiting only the active cells of each row: accepted prompts' voxels are listed, unsettled
-prompts' voxels tested, so the kept voxels come out sorted, straight into the slab's region of the
-output buffers: nothing of grid size is ever allocated. Their values are left to `_values`, called on
-first use (docs/method.md, "Deferred values"). Every float32 operation of the per-voxel test is
-the one `problem.py` specifies (numba, like LLVM without fast-math, neither reorders nor fuses them).
+positive pixels. `_fuse_voxels` runs one slab (cell layer along i) per task: each cell with unsettled
+prompts is projected once for all its prompts (`_project_cell`), each of those prompts tested on its
+voxels (`_test_cell`), and the kept voxels' values computed there, as are the values of the cell's
+accepted prompts (the projections exist); then the slab is walked in C order, row by row, visiting only
+its active cells, so the kept voxels come out sorted, straight into the slab's region of the output
+buffers: nothing of grid size is ever allocated. Only the values of cells accepted for every prompt
+that is not rejected there (no projection was made) are left to `_values`, called on first use
+(docs/method.md, "Deferred values"). Every float32 operation of the per-voxel test is the one
+`problem.py` specifies (numba, like LLVM without fast-math, neither reorders nor fuses them).
 """
 
 from __future__ import annotations
@@ -374,143 +377,252 @@ def _taps_of(u, y_, hh, ww, h_int, w_int):  # pragma: no cover - compiled
     return wx, wy, _ONE - wx, _ONE - wy, c0, min(c0 + 1, w_int - 1), r0, min(r0 + 1, h_int - 1)
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch):  # pragma: no cover - compiled
+    """Project the voxels of one cell (corner `lo`, sides `dims`, C order within the cell) into every
+    view that `skip_cell` does not skip: visibility `ok` (n, V) and bilinear taps and weights, with the
+    float32 operations of problem.py. Loops run along the cell's voxels, so that LLVM vectorizes them;
+    an unseen voxel gets pixel (0, 0) (its samples are read, then ignored) rather than a branch."""
+    fi, fj, fk, seen, ok, t00, t01, t10, t11, wxs, wys, omxs, omys = cell_scratch[:13]
+    nv = dims[0] * dims[1] * dims[2]
+    t = 0
+    for i in range(lo[0], lo[0] + dims[0]):
+        for j in range(lo[1], lo[1] + dims[1]):
+            for k in range(lo[2], lo[2] + dims[2]):
+                fi[t] = _F(i)
+                fj[t] = _F(j)
+                fk[t] = _F(k)
+                seen[t] = 0
+                t += 1
+    for v in range(m.shape[0]):
+        if skip_cell[v]:
+            continue
+        m00, m01, m02, m03 = m[v, 0, 0], m[v, 0, 1], m[v, 0, 2], m[v, 0, 3]
+        m10, m11, m12, m13 = m[v, 1, 0], m[v, 1, 1], m[v, 1, 2], m[v, 1, 3]
+        m20, m21, m22, m23 = m[v, 2, 0], m[v, 2, 1], m[v, 2, 2], m[v, 2, 3]
+        hh, ww, w_int, h_int = hf[v], wf[v], ws[v], hs[v]
+        xmax, ymax = ww - _ONE, hh - _ONE
+        okv, a00, a01, a10, a11 = ok[v], t00[v], t01[v], t10[v], t11[v]
+        wxv, wyv, omxv, omyv = wxs[v], wys[v], omxs[v], omys[v]
+        for t in range(nv):
+            h0 = ((fi[t] * m00 + m03) + fj[t] * m01) + fk[t] * m02
+            h1 = ((fi[t] * m10 + m13) + fj[t] * m11) + fk[t] * m12
+            h2 = ((fi[t] * m20 + m23) + fj[t] * m21) + fk[t] * m22
+            u = h0 / h2
+            y_ = h1 / h2
+            vis = (h2 > _ZERO) & (u >= _ZERO) & (u < ww) & (y_ >= _ZERO) & (y_ < hh)
+            u = u if vis else _ZERO
+            y_ = y_ if vis else _ZERO
+            x = min(max(u - _HALF, _ZERO), xmax)
+            y = min(max(y_ - _HALF, _ZERO), ymax)
+            x0 = np.floor(x)
+            y0 = np.floor(y)
+            wx = x - x0
+            wy = y - y0
+            c0 = np.int32(x0)
+            r0 = np.int32(y0)
+            c1 = min(c0 + np.int32(1), np.int32(w_int - 1))
+            r1 = min(r0 + np.int32(1), np.int32(h_int - 1))
+            okv[t] = vis
+            seen[t] += vis
+            a00[t] = r0 * np.int32(w_int) + c0
+            a01[t] = r0 * np.int32(w_int) + c1
+            a10[t] = r1 * np.int32(w_int) + c0
+            a11[t] = r1 * np.int32(w_int) + c1
+            wxv[t] = wx
+            wyv[t] = wy
+            omxv[t] = _ONE - wx
+            omyv[t] = _ONE - wy
+    return nv
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _test_cell(  # pragma: no cover - compiled
+    c, nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, accepted, cell_scratch, keep, vals
+):
+    """Decide prompt c for the nv voxels `_project_cell` projected (keep[t], uint8; every voxel where
+    the cell is `accepted` for c) and give each kept voxel its value (vals[t]): the mean over its
+    positive views of 1/2 + q, summed in view order, with the float32 operations of `_values`."""
+    seen, ok, t00, t01, t10, t11, wxs, wys, omxs, omys, kc, qs, ss = cell_scratch[3:]
+    n = skip_cell.shape[0]
+    for t in range(nv):
+        kc[t] = _ZERO
+        qs[t] = _ZERO
+    for v in range(n):
+        if skip_cell[v]:
+            continue
+        plane = logits[l_off[v] + c * hs[v] * ws[v] : l_off[v] + (c + 1) * hs[v] * ws[v]]
+        okv, a00, a01, a10, a11 = ok[v], t00[v], t01[v], t10[v], t11[v]
+        wxv, wyv, omxv, omyv, sv = wxs[v], wys[v], omxs[v], omys[v], ss[v]
+        for t in range(nv):
+            wx, omx = wxv[t], omxv[t]
+            s = omyv[t] * (omx * plane[a00[t]] + wx * plane[a01[t]]) + wyv[t] * (
+                omx * plane[a10[t]] + wx * plane[a11[t]]
+            )
+            sv[t] = s
+            kc[t] += _ONE if okv[t] and s > _ZERO else _ZERO
+        if rule == _MEAN and not accepted:
+            for t in range(nv):
+                qs[t] += _half_tanh(sv[t]) if okv[t] else _ZERO
+    ok0 = ok[0]
+    fmin = _F(min_views)
+    for t in range(nv):
+        kt = ok0[t] and kc[t] >= fmin
+        if accepted:
+            kt = True
+        elif rule == _VOTE:
+            kt = kt and kc[t] >= _F(need[seen[t]])
+        elif rule == _MEAN:
+            kt = kt and qs[t] >= _ZERO
+        keep[t] = kt
+        if kt:
+            psum = _ZERO
+            for v in range(n):
+                if not skip_cell[v] and ok[v, t] and ss[v, t] > _ZERO:
+                    psum += _HALF + _half_tanh(ss[v, t])
+            vals[t] = psum / kc[t]
+
+
 @nb.njit(cache=True, nogil=True)
 def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
-    """The voxel stage of slab `ci` (one cell layer along i): lists accepted cells' voxels and tests the
-    unsettled prompts' voxels of boundary cells, into the slab's regions of the output buffers.
+    """The voxel stage of slab `ci` (one cell layer along i), in two passes over its active cells.
 
-    voxel_scene = (float32 matrices, planar logits, their per-view offsets, heights, widths, positive
-    boxes, C, rule, min_views, need); cells = (status, skip, col_ptr, active_ck) from `_classify`;
-    out = (out_idx, out_off, counts).
+    1. Each cell with unsettled prompts is projected once (`_project_cell`, shared by its prompts) and
+       each unsettled prompt decided voxel by voxel (`_test_cell`), into per-slab keep flags.
+    2. The slab is walked in C order, row by row, visiting only the active cells of each row: accepted
+       prompts' voxels are listed, unsettled prompts' kept voxels copied from the flags, so the kept
+       voxels come out sorted, into the slab's regions of the output buffers.
+
+    voxel_scene = (float32 matrices, planar logits, their per-view offsets, heights, widths, C, rule,
+    min_views, need); cells = (status, skip, col_ptr, active_ck) from `_classify`; out = (out_idx,
+    out_off, counts).
     """
-    m, logits, l_off, hs, ws, pbox, n_prompts, rule, min_views, need = voxel_scene
+    m, logits, l_off, hs, ws, n_prompts, rule, min_views, need = voxel_scene
     status, skip, col_ptr, active_ck = cells
-    out_idx, out_off, counts = out
+    out_idx, out_val, out_off, counts = out
     ni, nj, nk = shape[0], shape[1], shape[2]
     n = m.shape[0]
     ncj, nck = (nj + cell - 1) // cell, (nk + cell - 1) // cell
-    a = np.empty((n, 3), np.float32)
-    b = np.empty((n, 3), np.float32)
-    kc = np.zeros(n_prompts, np.int64)
-    sv = np.zeros((n, n_prompts), np.float32)  # this voxel's samples, per view and active prompt
-    act = np.zeros(n_prompts, np.int64)
-    acc = np.zeros(n_prompts, np.int64)
-    vis = np.zeros(n, np.bool_)
+    i0 = ci * cell
+    i1 = min(i0 + cell, ni)
+    p_lo, p_hi = col_ptr[ci * ncj], col_ptr[(ci + 1) * ncj]
+    if p_lo == p_hi:
+        return
+    # Per active cell q of the slab, its accepted prompts acc_prompt[acc_first[q]:acc_first[q + 1]] and
+    # its unsettled ones pair_prompt[first[q]:first[q + 1]] (one "pair" each, with its keep flags).
+    n_cells = p_hi - p_lo
+    acc_first = np.empty(n_cells + 1, np.int64)
+    first = np.empty(n_cells + 1, np.int64)
+    n_acc = 0
+    n_pairs = 0
+    for cj in range(ncj):
+        col = ci * ncj + cj
+        for p in range(col_ptr[col], col_ptr[col + 1]):
+            sbase = (col * nck + active_ck[p]) * n_prompts
+            acc_first[p - p_lo] = n_acc
+            first[p - p_lo] = n_pairs
+            for c in range(n_prompts):
+                st = status[sbase + c]
+                n_acc += st == _ACCEPT
+                n_pairs += st == _BOUNDARY
+    acc_first[n_cells] = n_acc
+    first[n_cells] = n_pairs
+    acc_prompt = np.empty(n_acc, np.int64)
+    pair_prompt = np.empty(n_pairs, np.int64)
+    nvc = cell * cell * cell
+    keep = np.empty(n_pairs * nvc, np.uint8)
+    vals = np.empty(n_pairs * nvc, np.float32)
+    # Values of accepted prompts in cells that are projected anyway (NaN elsewhere: left to `_values`).
+    acc_vals = np.empty(n_acc * nvc, np.float32)
+    acc_keep = np.empty(nvc, np.uint8)
     hf = np.empty(n, np.float32)
     wf = np.empty(n, np.float32)
     for v in range(n):
         hf[v] = _F(hs[v])
         wf[v] = _F(ws[v])
-    for i in range(ci * cell, min(ci * cell + cell, ni)):
-        fi = _F(i)
-        for v in range(n):
-            for r in range(3):
-                a[v, r] = fi * m[v, r, 0] + m[v, r, 3]
+    f32 = np.empty((3, nvc), np.float32)
+    vf32 = np.empty((4, n, nvc), np.float32)
+    taps = np.empty((4, n, nvc), np.int32)
+    counts_f = np.empty((2, nvc), np.float32)
+    samples = np.empty((n, nvc), np.float32)
+    cell_scratch = (
+        f32[0], f32[1], f32[2], np.empty(nvc, np.int32), np.empty((n, nvc), np.bool_),
+        taps[0], taps[1], taps[2], taps[3], vf32[0], vf32[1], vf32[2], vf32[3], counts_f[0], counts_f[1],
+        samples,
+    )
+    lo = np.empty(3, np.int64)
+    dims = np.empty(3, np.int64)
+    lo[0] = i0
+    dims[0] = i1 - i0
+    for cj in range(ncj):
+        col = ci * ncj + cj
+        lo[1] = cj * cell
+        dims[1] = min(lo[1] + cell, nj) - lo[1]
+        for p in range(col_ptr[col], col_ptr[col + 1]):
+            q = p - p_lo
+            ck = active_ck[p]
+            c_id = col * nck + ck
+            sbase = c_id * n_prompts
+            a = acc_first[q]
+            b = first[q]
+            for c in range(n_prompts):
+                st = status[sbase + c]
+                if st == _ACCEPT:
+                    acc_prompt[a] = c
+                    a += 1
+                elif st == _BOUNDARY:
+                    pair_prompt[b] = c
+                    b += 1
+            if b == first[q]:
+                for e in range(acc_first[q], a):
+                    acc_vals[e * nvc] = np.nan
+                continue
+            lo[2] = ck * cell
+            dims[2] = min(lo[2] + cell, nk) - lo[2]
+            skip_cell = skip[c_id * n : c_id * n + n]
+            nv = _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch)
+            for pair in range(first[q], b):
+                _test_cell(
+                    pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, False,
+                    cell_scratch, keep[pair * nvc : pair * nvc + nv], vals[pair * nvc : pair * nvc + nv],
+                )
+            for e in range(acc_first[q], a):
+                _test_cell(
+                    acc_prompt[e], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, True,
+                    cell_scratch, acc_keep, acc_vals[e * nvc : e * nvc + nv],
+                )
+    # Pass 2: the kept voxels in C order.
+    for i in range(i0, i1):
         for cj in range(ncj):
             col = ci * ncj + cj
-            p0, p1 = col_ptr[col], col_ptr[col + 1]
-            if p0 == p1:
-                continue
-            for j in range(cj * cell, min(cj * cell + cell, nj)):
-                fj = _F(j)
-                for v in range(n):
-                    for r in range(3):
-                        b[v, r] = a[v, r] + fj * m[v, r, 1]
-                for p in range(p0, p1):
-                    ck = active_ck[p]
-                    c_id = col * nck + ck
-                    sbase = c_id * n_prompts
-                    vbase = c_id * n
-                    # The cell's unsettled prompts are tested voxel by voxel, its accepted ones kept whole:
-                    # with many prompts, most are rejected in most cells.
-                    n_act = 0
-                    n_acc = 0
-                    for c in range(n_prompts):
-                        st = status[sbase + c]
-                        if st == _BOUNDARY:
-                            act[n_act] = c
-                            n_act += 1
-                        elif st == _ACCEPT:
-                            acc[n_acc] = c
-                            n_acc += 1
-                    for k in range(ck * cell, min(ck * cell + cell, nk)):
-                        flat = (i * nj + j) * nk + k
-                        # An accepted prompt implies that view 0 sees the whole cell (the accept tests
-                        # require it), so every voxel is a candidate and is kept for it.
-                        for ia in range(n_acc):
-                            slot = ci * n_prompts + acc[ia]
-                            out_idx[out_off[slot] + counts[slot]] = flat
-                            counts[slot] += 1
-                        if n_act == 0:
-                            continue
-                        fk = _F(k)
-                        seen = 0
-                        cand = True
-                        for ia in range(n_act):
-                            kc[ia] = 0
-                        # Pass 1: project, test, sample the unsettled prompts; count positives.
-                        for v in range(n):
-                            vis[v] = False
-                            if skip[vbase + v]:
-                                continue
-                            h2 = b[v, 2] + fk * m[v, 2, 2]
-                            if not h2 > _ZERO:
-                                if v == 0:
-                                    cand = False
-                                    break
-                                continue
-                            u = (b[v, 0] + fk * m[v, 0, 2]) / h2
-                            y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
-                            if not (u >= _ZERO and u < wf[v] and y_ >= _ZERO and y_ < hf[v]):
-                                if v == 0:
-                                    cand = False
-                                    break
-                                continue
-                            vis[v] = True
-                            seen += 1
-                            w_int = ws[v]
-                            wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u, y_, hf[v], wf[v], hs[v], w_int)
-                            base = l_off[v]
-                            plane = hs[v] * w_int
-                            t00 = base + r0 * w_int + c0
-                            t01 = base + r0 * w_int + c1
-                            t10 = base + r1 * w_int + c0
-                            t11 = base + r1 * w_int + c1
-                            for ia in range(n_act):
-                                c = act[ia]
-                                # Taps outside the prompt's box of positive pixels are all <= 0, so s <= 0:
-                                # only the mean rule needs such a sample's value.
-                                outside = r1 < pbox[v, c, 0] or r0 > pbox[v, c, 1]
-                                outside = outside or c1 < pbox[v, c, 2] or c0 > pbox[v, c, 3]
-                                if outside and rule != _MEAN:
-                                    sv[v, ia] = _ZERO
-                                    continue
-                                at = c * plane
-                                s = omy * (omx * logits[t00 + at] + wx * logits[t01 + at]) + wy * (
-                                    omx * logits[t10 + at] + wx * logits[t11 + at]
-                                )
-                                sv[v, ia] = s
-                                kc[ia] += s > _ZERO
-                        if not cand:
-                            continue
-                        # Pass 2: decide (the values are computed later, by `_values`, for kept voxels only).
-                        for ia in range(n_act):
-                            if kc[ia] < min_views:
-                                continue
-                            if rule == _PAPER:
-                                keep = True
-                            elif rule == _VOTE:
-                                keep = kc[ia] >= need[seen]
-                            else:
-                                qsum = _ZERO
-                                for v in range(n):
-                                    if vis[v]:
-                                        qsum += _half_tanh(sv[v, ia])
-                                keep = qsum >= _ZERO
-                            if keep:
-                                slot = ci * n_prompts + act[ia]
-                                out_idx[out_off[slot] + counts[slot]] = flat
-                                counts[slot] += 1
+            j0 = cj * cell
+            dj = min(j0 + cell, nj) - j0
+            for j in range(j0, j0 + dj):
+                row = (i * nj + j) * nk
+                for p in range(col_ptr[col], col_ptr[col + 1]):
+                    q = p - p_lo
+                    k0 = active_ck[p] * cell
+                    dk = min(k0 + cell, nk) - k0
+                    # An accepted prompt implies that view 0 sees the whole cell (the accept tests
+                    # require it), so every voxel is a candidate and is kept for it.
+                    t0 = ((i - i0) * dj + (j - j0)) * dk
+                    for e in range(acc_first[q], acc_first[q + 1]):
+                        slot = ci * n_prompts + acc_prompt[e]
+                        at = out_off[slot] + counts[slot]
+                        known = not np.isnan(acc_vals[e * nvc])
+                        for k in range(dk):
+                            out_idx[at + k] = row + k0 + k
+                            out_val[at + k] = acc_vals[e * nvc + t0 + k] if known else np.nan
+                        counts[slot] += dk
+                    for pair in range(first[q], first[q + 1]):
+                        slot = ci * n_prompts + pair_prompt[pair]
+                        at = out_off[slot] + counts[slot]
+                        flags = pair * nvc + t0
+                        for k in range(dk):
+                            out_idx[at] = row + k0 + k
+                            out_val[at] = vals[flags + k]
+                            at += keep[flags + k]
+                        counts[slot] = at - out_off[slot]
 
 
 def _fuse_voxels(shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
@@ -603,10 +715,11 @@ def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # 
 
 
 @nb.njit(cache=True, nogil=True)
-def _values(voxels, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: no cover - compiled
-    """Values of kept voxels (flat indices) for prompt c: the mean over the views where the voxel is
-    positive of 1/2 + q, with exactly the float32 operations of `_fuse_slab` (h as ((M3 + M0 i) + M1 j)
-    + M2 k, the same test, sample and q), so the value is the one the per-voxel stage would give.
+def _values(voxels, known, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: no cover - compiled
+    """Values of kept voxels (flat indices) for prompt c: `known` where it is not NaN (the voxel stage
+    gave the voxels it tested their value), else the mean over the views where the voxel is positive of
+    1/2 + q, with exactly the float32 operations of `_project_cell` and `_test_cell` (h as ((M3 + M0 i)
+    + M1 j) + M2 k, the same test, sample and q), so the value is the one the voxel stage would give.
 
     Every view is evaluated: the ones `_classify` lets the voxel stage skip see nothing of the cell or
     are non-positive over it, so they add neither a count nor a term.
@@ -615,10 +728,13 @@ def _values(voxels, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: n
     n = m.shape[0]
     out = np.empty(voxels.shape[0], np.float32)
     # The voxels are sorted: runs share their row (i, j), whose partial sums ((M3 + M0 i) + M1 j) are
-    # computed once per run, as `_fuse_slab` does.
+    # computed once per run.
     b = np.empty((n, 3), np.float32)
     row = -1
     for t in range(voxels.shape[0]):
+        if not np.isnan(known[t]):
+            out[t] = known[t]
+            continue
         flat = voxels[t]
         ij = flat // nk
         fk = _F(flat - ij * nk)
@@ -720,8 +836,9 @@ def fuse(
     problem: FusionProblem, hierarchical: bool, cell: int = CELL, parallel: bool | None = None
 ) -> list[tuple[torch.Tensor, Callable[[], torch.Tensor]]]:
     """Per prompt: (voxels (N,) int64 sorted flat indices, a function computing their values (N,)
-    float32), CPU tensors. The values are left to the caller to compute when needed (`_values`): the
-    voxel stage then only tests the unsettled cells' voxels and lists the accepted cells' voxels.
+    float32), CPU tensors. The voxel stage gives the values of the voxels of every cell it projects
+    (cells with an unsettled prompt); those of cells it only lists (accepted for every prompt active
+    there) are left to the function (`_values`), for callers that need them.
 
     `cell` is the side of the cells of the per-voxel stage; the dense method culls cells of 2 * `cell`.
     `parallel`: run the voxel stage on numba's thread pool; by default, when it has at least
@@ -796,23 +913,27 @@ def fuse(
     total = int(cap.sum())
     problem.require_bytes(12 * total, f"the result (up to {total} voxel-prompt pairs, 12 bytes each)")
     out_idx = np.empty(total, dtype=np.int64)
+    out_val = np.empty(total, dtype=np.float32)
     counts = np.zeros(nci * c_count, dtype=np.int64)
     m32 = problem.pixel_from_index32.numpy()
-    voxel_scene = (m32, logits, l_off, hs, ws, pbox, c_count, problem.rule, problem.min_views, need)
+    voxel_scene = (m32, logits, l_off, hs, ws, c_count, problem.rule, problem.min_views, need)
     # Slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
     if parallel is None:
         parallel = total >= PARALLEL_MIN_VOXELS and (not _warming or _ready_parallel.is_set())
     kernel = _fuse_voxels_parallel if parallel else _fuse_voxels_serial
     with nb.parallel_chunksize(1):
-        kernel(shape, cell, voxel_scene, (status, skip, col_ptr, active_ck), (out_idx, out_off, counts))
+        cells = (status, skip, col_ptr, active_ck)
+        kernel(shape, cell, voxel_scene, cells, (out_idx, out_val, out_off, counts))
     out = []
     for c in range(c_count):
         slots = [ci * c_count + c for ci in range(nci) if counts[ci * c_count + c]]
         idx = [out_idx[out_off[q] : out_off[q] + counts[q]] for q in slots]
         voxels = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+        val = [out_val[out_off[q] : out_off[q] + counts[q]] for q in slots]
+        known = np.concatenate(val) if val else np.zeros(0, np.float32)
 
-        def values(voxels=voxels, c=c) -> torch.Tensor:
-            return torch.from_numpy(_values(voxels, shape, m32, logits, l_off, hs, ws, c_count, c))
+        def values(voxels=voxels, known=known, c=c) -> torch.Tensor:
+            return torch.from_numpy(_values(voxels, known, shape, m32, logits, l_off, hs, ws, c_count, c))
 
         out.append((torch.from_numpy(voxels), values))
     return out
