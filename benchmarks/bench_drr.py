@@ -14,11 +14,15 @@ Usage::
     python benchmarks/bench_drr.py --json out.json --device cpu --threads 2 --sizes 256
     python benchmarks/bench_drr.py --march              # also the 3D ray marcher (slow: ~10 s a call)
 
-Timing: torch.utils.benchmark.Timer.blocked_autorange (warm-up, CUDA synchronization, median and IQR).
-The first call of each numba kernel in the process (compilation, or loading numba's cache) is reported
-apart. The CT is seeded smooth random blobs inside an elliptic body, in 1/mm; the camera is the
-Cios-like MOBILE_CARM preset at AP with its 1536^2 detector read out at the image size; the mask is
-the CT's "bone" (mu > 0.04 /mm).
+Timing: torch.utils.benchmark.Timer.blocked_autorange (warm-up, CUDA synchronization, median and IQR),
+then ``--repeats`` single calls, of which the best wall clock and the best CPU time of the process (all
+threads) are reported too: on a machine that other processes load, the best of a few calls is the
+closest to the quiet figure, and CPU time does not count the waits for a core. The first call of each
+numba kernel in the process (compilation, or loading numba's cache) is reported apart.
+
+The CT is seeded smooth random blobs inside an elliptic body, in 1/mm, exactly 0 in the air around it
+(about half the volume, which the numba kernels skip); the camera is the Cios-like MOBILE_CARM preset at
+AP with its 1536^2 detector read out at the image size; the mask is the CT's "bone" (mu > 0.04 /mm).
 """
 
 from __future__ import annotations
@@ -76,10 +80,19 @@ def commit() -> str:
         return "unknown"
 
 
-def timed(fn, min_run: float) -> dict:
+def timed(fn, min_run: float, repeats: int, cuda: bool) -> dict:
     timer = Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
     m = timer.blocked_autorange(min_run_time=min_run)
-    return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times)}
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        fn()
+        if cuda:
+            torch.cuda.synchronize()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return {"median_s": m.median, "iqr_s": m.iqr, "runs": len(m.times),
+            "best_wall_s": min(walls), "best_cpu_s": min(cpus), "repeats": repeats}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-run-time", type=float, default=1.0, help="seconds per measurement")
     parser.add_argument("--threads", type=int,
                         help="torch CPU threads, also the numba kernels' (default: torch's)")
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="single calls after the timer, for the best wall clock and CPU time")
     parser.add_argument("--march", action="store_true", help="also time the 3D ray marcher (first size only)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
@@ -129,10 +144,12 @@ def main(argv: list[str] | None = None) -> int:
                 if backend == "numba" and name not in first_calls:
                     first_calls[name] = time.perf_counter() - start
                 row = {"device": device, "case": name, "backend": backend, "image": size,
-                       **timed(fn, min_run)}
+                       **timed(fn, min_run, 1 if args.smoke else args.repeats, device == "cuda")}
                 rows.append(row)
                 print(f"{device:5s} {name:13s} {backend:6s} {size:5d}^2  "
-                      f"median {row['median_s'] * 1e3:9.1f} ms  IQR {row['iqr_s'] * 1e3:7.1f} ms")
+                      f"median {row['median_s'] * 1e3:9.1f} ms  IQR {row['iqr_s'] * 1e3:7.1f} ms  "
+                      f"best of {row['repeats']}: wall {row['best_wall_s'] * 1e3:7.1f} ms, "
+                      f"CPU {row['best_cpu_s'] * 1e3:7.1f} ms")
     for row in rows:
         if row["backend"] == "numba":
             ref = [r for r in rows if r["backend"] == "torch" and r["case"] == row["case"]

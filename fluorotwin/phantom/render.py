@@ -40,10 +40,14 @@ whose peak is 0 for rays that meet no mask voxel and above 3/4 only for rays thr
 the projected bounding box of the mask are traced, through the mask's bounding box only.
 
 Backends: on CPU, when numba is installed (extra ``fast``), "slices" and `project_mask` run as fused
-scalar loops (`fluorotwin.phantom._render_numba`: one thread per image row, float64 positions and sums
-over float32 voxels, the exact test for every ray of the pixel window without the first pass); else,
-and on CUDA, as batched torch kernels (``grid_sample`` in float32, ray set-up in float64). The two give
-the same integrals to float32 rounding and the same masks (``backend=`` picks one; docs/benchmarks.md).
+scalar loops (`fluorotwin.phantom._render_numba`: 16 x 16 pixel tiles shared out to torch's threads,
+float32 interpolation summed in float64, the exact test for every ray of the pixel window without the
+first pass). They skip empty space: runs of 8 planes at the ends of a tile's rays whose 8^3 blocks of
+voxels are all exactly zero (nothing changes in the sums; a CT converted by `hu_to_mu` has zeros only
+where its air is at or below -1000 HU, so noisy air is not skipped), and for masks every run of 8 slabs
+whose blocks hold no mask voxel. Else, and on CUDA, they run as batched torch kernels (``grid_sample``
+in float32, ray set-up in float64). The two give the same integrals to float32 rounding and the same
+masks (``backend=`` picks one; docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -278,11 +282,13 @@ def _flat(volume: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.array(volume.stride(), dtype=np.int64))
 
 
-def _threaded(kernel, out: np.ndarray, *args) -> None:
-    """Run a tiled numba kernel (`_render_numba`) on torch's number of threads, each on every n-th tile."""
-    from . import _render_numba
+def _workers(tasks: int) -> int:
+    """Threads for a numba kernel with `tasks` independent parts: torch's thread count, at most `tasks`."""
+    return max(1, min(torch.get_num_threads(), tasks))
 
-    workers = max(1, min(torch.get_num_threads(), _render_numba.n_tiles(out)))
+
+def _threaded(kernel, workers: int, *args) -> None:
+    """Run a numba kernel (`_render_numba`) on `workers` threads, call n taking parts n, n + workers, ..."""
     if workers == 1:
         kernel(*args, 0, 1)
         return
@@ -380,8 +386,9 @@ def drr(
 
         source, index_from_pixel, world_from_pixel = _pixel_matrices(camera, grid)
         out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=np.float32)
-        _threaded(_render_numba.drr_slices, out, *_flat(vol), source, index_from_pixel, world_from_pixel,
-                  rows.start, cols.start, out, supersample)
+        occupancy = np.zeros(_render_numba.n_blocks(vol.shape), dtype=np.uint8)
+        _threaded(_render_numba.drr_slices, _workers(_render_numba.n_tiles(out)), *_flat(vol), occupancy,
+                  source, index_from_pixel, world_from_pixel, rows.start, cols.start, out, supersample)
         image[rows, cols] = torch.from_numpy(out)
         return _check_finite_result(image)
     for block in _row_blocks(rows, (cols.stop - cols.start) * supersample**2):
@@ -528,14 +535,14 @@ def project_mask(
     use = _backend(backend, dev)
     h, w = camera.image_size
     result = torch.zeros(h, w, dtype=torch.bool, device=dev)
+    if use == "numba":
+        return _project_mask_numba(mask.cpu(), grid, camera, result)
     occupied = [torch.nonzero(mask.any(dim=tuple(d for d in range(3) if d != axis))).squeeze(1)
                 for axis in range(3)]
     if any(o.numel() == 0 for o in occupied):
         return result
     lo = [int(o[0]) for o in occupied]
     hi = [int(o[-1]) for o in occupied]
-    if use == "numba":
-        return _project_mask_numba(mask.cpu(), grid, camera, lo, hi, result)
     crop = mask[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1].to(device=dev, dtype=torch.float32)
     offset = torch.eye(4, dtype=torch.float64)
     offset[:3, 3] = torch.tensor(lo, dtype=torch.float64)
@@ -550,20 +557,30 @@ def project_mask(
     return result
 
 
-def _project_mask_numba(mask, grid, camera, lo, hi, result):
-    from . import _render_numba
+def _project_mask_numba(mask, grid, camera, result):
+    from . import _render_numba as kernels
 
-    box_lo = torch.tensor(lo, dtype=torch.float64) - 0.5
-    box_hi = torch.tensor(hi, dtype=torch.float64) + 0.5
+    flat, shape, strides = _flat(mask.view(torch.uint8))
+    # One pass over the mask (uint8, a quarter of a float volume's bytes): its 8^3 blocks' occupancy,
+    # which the rays step over where empty, and the index planes holding set voxels, which bound them.
+    occupancy = np.zeros(tuple(-(-int(n) // kernels.BLOCK) for n in shape), dtype=np.uint8)
+    workers = _workers(occupancy.shape[0])
+    planes = [np.zeros((workers, int(n)), dtype=np.uint8) for n in shape]
+    _threaded(kernels.mask_summary, workers, flat, shape, occupancy, *planes)
+    occupied = [np.flatnonzero(p.any(axis=0)) for p in planes]
+    if any(o.size == 0 for o in occupied):
+        return result
+    lo = np.array([o[0] for o in occupied], dtype=np.int64)
+    hi = np.array([o[-1] for o in occupied], dtype=np.int64)
+    box_lo = torch.from_numpy(lo).to(torch.float64) - 0.5
+    box_hi = torch.from_numpy(hi).to(torch.float64) + 0.5
     rows, cols = _pixel_window(grid, camera, box_lo, box_hi)
     if rows.stop <= rows.start or cols.stop <= cols.start:
         return result
     source, index_from_pixel, world_from_pixel = _pixel_matrices(camera, grid)
     out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=np.bool_)
-    flat, _, strides = _flat(mask.view(torch.uint8))
-    bounds = np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64)
-    _threaded(_render_numba.mask_rays, out, flat, strides, *bounds, source, index_from_pixel,
-              world_from_pixel, rows.start, cols.start, out)
+    _threaded(kernels.mask_rays, _workers(kernels.n_tiles(out)), flat, strides, occupancy, lo, hi, source,
+              index_from_pixel, world_from_pixel, rows.start, cols.start, out)
     result[rows, cols] = torch.from_numpy(out)
     return result
 

@@ -194,6 +194,71 @@ def test_numba_and_torch_backends_agree():
                            project_mask(mask, grid, camera, backend="torch"))
 
 
+def sparse_volume(shape, seed) -> torch.Tensor:
+    """Attenuation that is exactly zero in most 8^3 blocks: a few cubes in air, some straddling block
+    boundaries, one touching the volume's faces, two along a common line of sight with air between."""
+    gen = torch.Generator().manual_seed(seed)
+    vol = torch.zeros(shape)
+    for lo in ((3, 5, 7), (7, 15, 9), (20, 15, 9), (shape[0] - 4, 0, shape[2] - 3), (15, 26, 2)):
+        sl = tuple(slice(s, min(n, s + 4)) for s, n in zip(lo, shape))
+        vol[sl] = 0.01 + 0.02 * torch.rand(vol[sl].shape, generator=gen)
+    return vol
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="needs numba")
+@pytest.mark.parametrize("alpha, beta", [(0, 0), (90, 0), (48, 0), (-35, 25)])
+def test_empty_space_skipping_changes_no_ray(alpha, beta):
+    # The numba kernels skip blocks of planes whose voxels are all zero (numba) and step over blocks
+    # holding no mask voxel; torch samples every plane and slab. At 48 degrees the dominant axis changes
+    # inside tiles, where the DRR's per-tile skipping is off.
+    shape = (30, 34, 28)
+    grid = oblique_grid(shape, np.array([2.0, 1.5, 2.5]), (0.0, 0.0, 0.0), rotation((1, 2, -1), 10))
+    vol = sparse_volume(shape, seed=11)
+    camera = POSE.replace(alpha=alpha, beta=beta, pixels=(56, 64),
+                          detector_size=(56 * 2.0, 64 * 2.0)).camera()
+    got = drr(vol, grid, camera, backend="numba")
+    expected = drr(vol, grid, camera, backend="torch")
+    assert (expected > 0).sum() > 200 and (expected == 0).sum() > 200
+    # A skipped block that held attenuation would cost a ray a voxel's worth or more; the cubes' sharp
+    # edges leave the torch path's float32 sample positions (~1e-6 voxel) a few 1e-5 of relative error.
+    assert torch.allclose(got, expected, rtol=1e-4, atol=1e-7)
+    assert torch.equal(got == 0, expected == 0)  # rays through air only stay exactly 0
+    mask = vol > 0.02
+    assert np.array_equal(project_mask(mask, grid, camera, backend="numba").numpy(),
+                          brute_force_mask(mask.numpy(), grid, camera))
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="needs numba")
+def test_empty_space_skipping_still_sees_a_lone_nan():
+    shape = (30, 34, 28)
+    grid = oblique_grid(shape, np.array([2.0, 1.5, 2.5]), (0.0, 0.0, 0.0), np.eye(3))
+    vol = sparse_volume(shape, seed=3)
+    vol[26, 30, 20] = float("nan")  # in a block that holds nothing else
+    with pytest.raises(ValueError, match="attenuation: expected finite"):
+        drr(vol, grid, POSE.camera(), backend="numba")
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="needs numba")
+def test_numba_results_do_not_depend_on_the_thread_count():
+    shape = (30, 34, 28)
+    grid = oblique_grid(shape, np.array([2.0, 1.5, 2.5]), (0.0, 0.0, 0.0), rotation((1, 2, -1), 10))
+    vol = sparse_volume(shape, seed=5)
+    camera = POSE.replace(alpha=30, beta=-10, pixels=(70, 50), detector_size=(70 * 2.0, 50 * 2.0)).camera()
+    before = torch.get_num_threads()
+    images, masks = [], []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            images.append([drr(vol, grid, camera, backend="numba", supersample=s) for s in (1, 2)])
+            masks.append(project_mask(vol > 0.015, grid, camera, backend="numba"))
+    finally:
+        torch.set_num_threads(before)
+    for other in images[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(images[0], other))
+    assert all(torch.equal(masks[0], m) for m in masks[1:])
+    assert masks[0].any() and (images[0][0] > 0).any()
+
+
 @pytest.mark.parametrize("oblique", [False, True])
 def test_bead_appears_where_camera_projects_it(oblique):
     spacing = np.array([2.0, 2.0, 2.5])
