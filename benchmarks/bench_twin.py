@@ -117,7 +117,13 @@ def _score(loc, truth_mask, truth_centre, grid):
     if loc.centroid is None:
         rec.update(error=math.nan, precision=math.nan, recall=0.0, coverage=[False] * len(LEVELS))
         return rec
-    rec["error"] = float(torch.linalg.norm(loc.centroid - truth_centre))
+    offset = loc.centroid.to(torch.float64) - truth_centre.to(torch.float64)
+    rec["error"] = float(torch.linalg.norm(offset))
+    # Split along the current view's principal axis (depth) and across it (what its own image fixes).
+    axis = loc.current.camera.to(dtype=torch.float64, device="cpu").principal_axis
+    depth = float(offset @ axis)
+    rec["depth_error"] = abs(depth)
+    rec["lateral_error"] = float(torch.linalg.norm(offset - depth * axis))
     pr = bbox_precision_recall(loc.bbox, truth_mask, grid) if loc.bbox is not None else None
     rec["precision"] = math.nan if pr is None else float(pr.precision)
     rec["recall"] = 0.0 if pr is None else float(pr.recall)
@@ -258,6 +264,12 @@ def summarize(records, configs):
             "precision": float(np.nanmean(arr[:, 1])),
             "recall": float(np.nanmean(arr[:, 2])),
             "pooled_error": float(np.nanmean([r["error"] for r in rs])),
+            # Pooled over 3D answers, per number of fused views: |depth| and across-ray error (mm).
+            "error_parts": {
+                str(n): [float(np.mean([r[k] for r in sel])) for k in ("depth_error", "lateral_error")]
+                for n in (2, 3, 4, 5, "all")
+                if (sel := [r for r in rs if "depth_error" in r and (n == "all" or r["n"] == n)])
+            },
             "modes": dict(modes),
             "coverage": coverage,
         }
@@ -322,6 +334,8 @@ def main(argv=None):
                 print(
                     f"{'':>12}coverage n={n}: " + "  ".join(f"{q:.0%}->{c:.2f}" for q, c in zip(LEVELS, cov))
                 )
+            for n, (depth, lateral) in row["error_parts"].items():
+                print(f"{'':>12}n={n}: |depth| {depth:.1f} mm, across the current view {lateral:.1f} mm")
     if "advice" in summary:
         print("advice:", json.dumps(summary["advice"]))
     commit = subprocess.run(

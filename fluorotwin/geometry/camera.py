@@ -343,11 +343,17 @@ class Camera:
         return f"Camera(image_size={self.image_size}{batch}, dtype={self.dtype}, device={self.device})"
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Camera:
-        """The same camera on another device and/or floating dtype (float64 by default for geometry)."""
+        """The same camera on another device and/or floating dtype (float64 by default for geometry).
+
+        Like `torch.Tensor.to`, returns this camera itself when it is already there (cameras are
+        immutable, so sharing is safe): hot paths convert the same camera once per prompt.
+        """
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point
                                       and not dtype.is_complex):
             # An integer dtype would round K and R, and Camera would silently promote them back to float64.
             raise TypeError(f"dtype: expected a real floating torch dtype, got {dtype!r}")
+        if (dtype is None or dtype == self.dtype) and (device is None or torch.device(device) == self.device):
+            return self
         return Camera(
             self.intrinsic.to(device=device, dtype=dtype),
             self.camera_from_world.to(device=device, dtype=dtype),

@@ -227,6 +227,15 @@ def test_to_changes_dtype_and_keeps_geometry() -> None:
         cam.to(dtype=torch.int64)  # would round K and R, then come back as float64
 
 
+def test_to_returns_the_camera_itself_when_nothing_changes() -> None:
+    # Like torch.Tensor.to: hot paths call .to(float64, "cpu") per prompt on cameras already there.
+    cam = POSE.camera()
+    assert cam.to(dtype=cam.dtype, device="cpu") is cam and cam.to() is cam
+    low = cam.to(dtype=torch.float32)
+    assert low is not cam and low.to(dtype=torch.float32) is low
+    assert low.to(dtype=F64) is not low and low.to(dtype=F64).dtype == F64
+
+
 def test_integer_and_numpy_inputs_become_float64() -> None:
     cam = Camera(np.array([[100, 0, 4], [0, 100, 4], [0, 0, 1]]), torch.eye(4, dtype=torch.int64), [8, 8])
     assert cam.dtype == F64 and cam.image_size == (8, 8)
