@@ -66,16 +66,22 @@ def main() -> None:
         args.seeds, args.subsets, args.views = [0], 24, 8
     configs = CONFIGS if args.configs == "all" else (PAPER, BEST)
     torch.manual_seed(0)
+    cpu0 = time.process_time()
     t0 = time.perf_counter()
     phantoms = [torso(seed, 3.0) for seed in args.seeds]
     t_phantoms = time.perf_counter() - t0
     result = paper_protocol(phantoms, n_views=args.views, total_subsets=args.subsets, configs=configs,
                             max_workers=args.workers, progress=True)
     wall = time.perf_counter() - t0
+    # CPU time of this process and of the tasks, wherever they ran: on a shared machine the wall time
+    # depends on the other load, the CPU time much less.
+    cpu_main = time.process_time() - cpu0
+    cpu_workers = result.timings["evaluation_cpu"]
     names = [c.name for c in configs]
     print(f"\n{len(phantoms)} phantom(s), {result.n_subsets} subsets, {len(result.prompts)} prompts, "
           f"{len(configs)} configs, {args.workers} workers: protocol {result.wall_time_s:.1f} s "
-          f"(+ {t_phantoms:.1f} s building phantoms), load average {os.getloadavg()[0]:.1f}")
+          f"(+ {t_phantoms:.1f} s building phantoms), CPU {cpu_main:.0f} s here + {cpu_workers:.0f} s in "
+          f"workers, load average {os.getloadavg()[0]:.1f}")
     columns = ("P box", "R box", "P vox", "R vox", "empty")
     header = f"{'config':40s} {'centroid mm':>12s} " + " ".join(f"{c:>6s}" for c in columns)
     print(header)
@@ -86,6 +92,9 @@ def main() -> None:
         print(f"{name:40s} {s['centroid_error'][0]:12.1f} {s['precision_box'][0]:6.3f} "
               f"{s['recall_box'][0]:6.3f} {s['precision_voxel'][0]:6.3f} {s['recall_voxel'][0]:6.3f} "
               f"{s['empty']:6.3f}")
+    for name in names:
+        print(f"modes, {name}: " + "; ".join(f"{m}{' (' + r + ')' if r else ''} {k}"
+                                              for m, r, k in result.mode_counts(name)))
     report = {
         "benchmark": "bench_eval",
         "commit": _commit(),
@@ -102,6 +111,8 @@ def main() -> None:
         "wall_time_s": wall,
         "protocol_time_s": result.wall_time_s,
         "phantom_build_s": t_phantoms,
+        "cpu_main_s": cpu_main,
+        "cpu_workers_s": cpu_workers,
         "per_phantom": {str(seed): _per_phantom(result, i, names) for i, seed in enumerate(args.seeds)},
         **result.to_dict(),
     }

@@ -152,6 +152,9 @@ def markdown(data: dict, best: str) -> str:
                        f"{100 * (b['precision_box'][0] / a['precision_box'][0] - 1):+.1f}% | "
                        f"{a['recall_box'][0]:.3f} | {b['recall_box'][0]:.3f} |")
         out.append("")
+    if "mode_counts" in data:  # runs before the twin-based runner have none
+        out.append(mode_table(data))
+        out.append("")
     out.append("| prompt | err published | err paper rule | err best | P published | P paper | P best | "
                "R published | R paper | R best | n |")
     out.append("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -178,6 +181,18 @@ def markdown(data: dict, best: str) -> str:
         else:
             d_mean, d_std, e_mean = ours[0], ours[1], ours[2]
             out.append(f"| {prompt} | {dice:.2f} | {d_mean:.2f} ± {d_std:.2f} | {err:.1f} | {e_mean:.1f} |")
+    return "\n".join(out)
+
+
+def mode_table(data: dict) -> str:
+    """Markdown: per configuration, how often each mode occurred and why (bench_eval's "mode_counts")."""
+    out = ["| configuration | mode | reason | evaluations | share |", "|---|---|---|---|---|"]
+    for name, rows in data["mode_counts"].items():
+        total = sum(r["evaluations"] for r in rows)
+        for r in rows:
+            reason = r["reason"] or "–"
+            out.append(f"| {name} | {r['mode']} | {reason} | {r['evaluations']} | "
+                       f"{100 * r['evaluations'] / total:.1f}% |")
     return "\n".join(out)
 
 

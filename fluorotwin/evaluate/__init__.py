@@ -6,10 +6,10 @@ its Table 1. The package is split by concern:
 
 * `tables`: the paper's published numbers, read from the CSVs of `fluorotwin/data/` (`paper_table`,
   `PAPER_TABLE1`, `PAPER_TABLE2`, `PAPER_AVERAGE`); standard library only.
-* `scene`: a phantom's session segmented once (`Scene`, `build_scene`) and the view subsets
-  (`draw_subsets`).
-* `scoring`: per primary view, the twin's estimates scored as `fluorotwin.metrics` defines the metrics
-  (`evaluate_primary`, `single_image_stats`).
+* `scene`: a phantom's session segmented once (`Scene`, `build_scene`), the segmenter that answers a
+  twin from it (`SceneSegmenter`) and the view subsets of images with common structures (`draw_subsets`).
+* `scoring`: per primary view, what `DigitalTwin.localize_many` answers, scored as `fluorotwin.metrics`
+  defines the metrics, with its mode (`evaluate_primary`, `MODES`, `single_image_stats`).
 * `runner`: calibration, executors and progress (`paper_protocol`, `ProtocolResult`).
 
 Importing the package loads numpy, torch and the twin's fusion; the segmenters (and scipy with the
@@ -17,8 +17,8 @@ oracle) load when a scene is built. `tables` alone needs the standard library on
 """
 
 from .runner import ProtocolResult, paper_protocol
-from .scene import Scene, build_scene, draw_subsets
-from .scoring import METRIC_NAMES, evaluate_primary, single_image_stats
+from .scene import Scene, SceneSegmenter, build_scene, draw_subsets
+from .scoring import METRIC_NAMES, MODES, evaluate_primary, single_image_stats
 from .tables import (
     AVERAGE_ROW,
     METRIC_COLUMNS,
@@ -33,12 +33,14 @@ __all__ = [
     "AVERAGE_ROW",
     "METRIC_COLUMNS",
     "METRIC_NAMES",
+    "MODES",
     "PAPER_AVERAGE",
     "PAPER_TABLE1",
     "PAPER_TABLE2",
     "PAPER_TABLES",
     "ProtocolResult",
     "Scene",
+    "SceneSegmenter",
     "build_scene",
     "draw_subsets",
     "evaluate_primary",

@@ -2,33 +2,38 @@
 
 `paper_protocol(phantoms, prompts)` reproduces the digital-twin experiment of Killeen et al. on phantoms:
 per phantom, a session of unique views (46 in the paper); each view in turn is the primary ("current")
-view, with randomly drawn additional views for n = 2..5 views in all (1990 subsets in the paper); the
-oracle segmenter, calibrated to the paper's per-prompt FluoroSAM DICE (Table 1), segments every view;
-prompts whose oracle DICE exceeds 0.3 are evaluated wherever the current image shows them. Per prompt and
-fusion configuration it reports the 3D centroid error and the 3D box precision and recall (Table 2), both
-box-to-box and voxel-wise, with the ground truth restricted to the voxels the current image sees; and the
-single-image DICE and 2D centroid error (Table 1). The scores are `fluorotwin.evaluate.scoring`'s.
+view, with randomly drawn additional views for n = 2..5 views in all (1990 subsets in the paper), drawn
+among "images with common structures": some prompt is shown by every image of a subset. The oracle
+segmenter, calibrated to the paper's per-prompt FluoroSAM DICE (Table 1), segments every view; prompts
+whose oracle DICE exceeds 0.3 are evaluated on a subset when every image of it shows them. Each
+evaluation is what the twin users call answers: per subset and fusion configuration, a
+`DigitalTwin(grid=the phantom's grid, rule=config)` is given the subset's views and asked
+`localize_many` (its own view selection, >= 30° apart, and its 2D fallback). Per prompt and
+configuration the result reports the 3D centroid error and the 3D box precision and recall (Table 2),
+both box-to-box and voxel-wise, with the ground truth restricted to the voxels the current image sees;
+how often each mode (3D, 2D fallback, nothing found) occurs and why; and the single-image DICE and 2D
+centroid error (Table 1). The scores are `fluorotwin.evaluate.scoring`'s.
 
 Speed
 -----
-Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 128² by default), and the
-evaluation measures the twin itself: per subset, one `backproject` call per distinct voxel rule (rule,
-quorum, min_views) among the configs fuses all the prompts evaluated on that primary view (the compiled
-numba backend when installed settles whole cells of the grid at once and defers the voxel values until a
-config reads them), and `estimators.postprocess` (run by `DigitalTwin` too) makes each config's centroid and
-box. Per primary view, the ground truth is restricted to the primary view once per prompt, voxel-wise box
-counts read a summed-volume table of those voxels (8 look-ups per box), and each view's float16 logits
-become float32 tensors once. Workers run torch and numba single-threaded, one process per core. On the
-2-core development machine the full protocol for a 3 mm torso phantom (46 views, 2000 subsets, 31 prompts,
-`PAPER` and `BEST`, 2 workers) takes 7.9 min, calibration included (`benchmarks/bench_eval.py --configs
-paper+best`; docs/evaluation.md).
+Every (view, prompt) is segmented once at a reduced resolution (`logits_size`, 128² by default) and
+stored with the segmenter's confidence; the twins read them back through `SceneSegmenter` (a
+`ConfidentSegmenter` that returns the stored float32 logits: the twin computes bit for bit what it
+computes with the oracle itself, `tests/evaluate/test_runner.py`). Per primary view, the ground truth is
+restricted to the primary view once per prompt and voxel-wise box counts read a summed-volume table of
+those voxels (8 look-ups per box). Workers run torch and numba single-threaded, one process per core; a
+task evaluates a run of consecutive primary views, so that a scene travels to a worker a few times, not
+once per view. Where the time goes (docs/evaluation.md, "Timing"): the twin's post-processing of the
+default configuration, then its fusion; scene building (the oracle's calibration and ground truth) runs
+in the calling process.
 
 Parallelism and determinism
 ---------------------------
-One task per (phantom, primary view) runs on any `concurrent.futures.Executor` (a process pool by
-default; `dask.distributed.Client(...).get_executor()`; Ray's executor). Subsets are drawn in the caller
-from `seed`, tasks are pure functions of their inputs and results are gathered by task index, so the
-result is the same for a seed whatever the executor or the number of workers.
+Tasks (a phantom and a run of its primary views) run on any `concurrent.futures.Executor` (a process pool
+by default; `dask.distributed.Client(...).get_executor()`; Ray's executor). Subsets are drawn in the
+caller from `seed`, tasks are pure functions of their inputs and results are gathered by task index, so
+the result is the same for a seed whatever the executor or the number of workers (pinned bit for bit for
+1 and 2 worker processes and an in-process executor).
 """
 
 from __future__ import annotations
@@ -49,8 +54,8 @@ import torch
 from ..backproject import numba_available
 from ..estimators import PAPER, FusionConfig
 from ..views import View
-from .scene import build_scene, draw_subsets
-from .scoring import METRIC_NAMES, evaluate_primary, single_image_stats
+from .scene import Scene, build_scene, draw_subsets
+from .scoring import METRIC_NAMES, MODES, evaluate_primary, single_image_stats
 from .tables import PAPER_TABLE1
 
 if TYPE_CHECKING:
@@ -59,20 +64,34 @@ if TYPE_CHECKING:
 
 @dataclass
 class ProtocolResult:
-    """Per-subset results of `paper_protocol`.
+    """Per-subset results of `paper_protocol`: what the twin answered, how, and its scores.
 
     Attributes
     ----------
     prompts : tuple of str
     configs : tuple of FusionConfig
     metrics : (S, P, C, 6) float64 — see `evaluate_primary`; S = all subsets of all phantoms.
-    empty : (S, P, C) bool
-    n_views : (S,) int
+    empty : (S, P, C) bool — evaluated, and the twin found nothing (mode "empty").
+    n_views : (S,) int — views in each subset.
     phantom : (S,) int — index of the phantom of each subset.
     single : dict prompt -> dict with "dice" and "centroid_error_2d" arrays (per view, all phantoms).
     calibration : list of Calibration (per phantom) or empty.
     wall_time_s : float
     workers : int
+    mode : (S, P, C) int8, optional
+        Index in `MODES` ("3d", "2d", "empty") of each answer, -1 where not evaluated. Default: derived
+        from `metrics` and `empty` (a finite centroid error is "3d").
+    reason : (S, P, C) int16, optional
+        Index in `reasons` of the twin's reason outside 3D mode, -1 otherwise (default all -1).
+    reasons : tuple of str
+    centroids : (S, P, C, 3) float64 mm, world, optional — the twin's centroids (NaN where none).
+    boxes : (S, P, C, 2, 3) float64 mm, world, optional — its boxes' lo and hi (NaN outside 3D mode).
+    views_used : (S, P, C) int8, optional — views each answer used (1 in 2D mode).
+    subsets : list of S tuples of view indices, optional — each subset, its primary view first.
+    timings : dict str -> float, seconds
+        Wall time of "scenes" (calibration, segmentation and ground truth of every view, in the calling
+        process) and "evaluation" (the tasks); CPU time of the same, "scenes_cpu" (the calling process)
+        and "evaluation_cpu" (summed over the tasks, wherever they ran).
     """
 
     prompts: tuple[str, ...]
@@ -85,6 +104,23 @@ class ProtocolResult:
     calibration: list[Calibration] = field(default_factory=list)
     wall_time_s: float = 0.0
     workers: int = 1
+    mode: np.ndarray | None = None
+    reason: np.ndarray | None = None
+    reasons: tuple[str, ...] = ()
+    centroids: np.ndarray | None = None
+    boxes: np.ndarray | None = None
+    views_used: np.ndarray | None = None
+    subsets: list[tuple[int, ...]] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode is None:
+            mode = np.full(self.empty.shape, -1, dtype=np.int8)
+            mode[np.isfinite(self.metrics[..., 0])] = MODES.index("3d")
+            mode[self.empty] = MODES.index("empty")
+            self.mode = mode
+        if self.reason is None:
+            self.reason = np.full(self.empty.shape, -1, dtype=np.int16)
 
     def _index(self, config: str | FusionConfig) -> int:
         name = config.name if isinstance(config, FusionConfig) else config
@@ -106,15 +142,26 @@ class ProtocolResult:
         if keep.dtype != bool or keep.shape != (self.n_subsets,):
             raise ValueError(f"keep: expected a ({self.n_subsets},) bool array, got {keep.dtype} "
                              f"{keep.shape}")
+
+        def part(a):
+            return None if a is None else a[keep]
+
+        subsets = None if self.subsets is None else [s for s, k in zip(self.subsets, keep) if k]
         return ProtocolResult(self.prompts, self.configs, self.metrics[keep], self.empty[keep],
                               self.n_views[keep], self.phantom[keep], self.single, self.calibration,
-                              self.wall_time_s, self.workers)
+                              self.wall_time_s, self.workers, part(self.mode), part(self.reason),
+                              self.reasons, part(self.centroids), part(self.boxes), part(self.views_used),
+                              subsets)
 
     def table(self, config: str | FusionConfig = "paper", *, common: Sequence[str] | None = None) -> dict:
-        """Per prompt: {metric: (mean, std), "n": evaluations, "empty": fraction} for one config.
+        """Per prompt: {metric: (mean, std), "n": answers scored, "empty": fraction, "2d": fraction,
+        "modes": {mode: count}} for one config.
 
-        `common`: names of configs whose reconstructions must all be non-empty for a subset to count
-        (compare methods on the same subsets); default: the config alone.
+        The centroid and depth errors average every answer with a centroid (3D, and the 2D fallback's
+        point at the isocentre's depth); the box metrics the 3D answers (a 2D answer has no 3D box).
+        "empty" and "2d" are fractions of the evaluations (nothing found; answered in 2D mode).
+        `common`: names of configs whose answers must all have a centroid for a subset to count (compare
+        methods on the same subsets); default: the config alone.
         """
         c = self._index(config)
         out = {}
@@ -124,28 +171,51 @@ class ProtocolResult:
             if common:
                 for other in common:
                     ok &= np.isfinite(self.metrics[:, p, self._index(other), 0])
-            tried = np.isfinite(m[:, 0]) | self.empty[:, p, c]
+            mode = self.mode[:, p, c]
+            tried = mode >= 0
             if not tried.any():
                 continue
             row = {name: _finite_stats(m[ok, i]) for i, name in enumerate(METRIC_NAMES)}
             row["n"] = int(ok.sum())
-            row["empty"] = float(self.empty[tried, p, c].mean())
+            row["empty"] = float((mode[tried] == MODES.index("empty")).mean())
+            row["2d"] = float((mode[tried] == MODES.index("2d")).mean())
+            row["modes"] = {name: int((mode == k).sum()) for k, name in enumerate(MODES)}
             out[prompt] = row
         return out
 
     def summary(self, config: str | FusionConfig = "paper", *, common: Sequence[str] | None = None) -> dict:
         """Average over prompts of the per-prompt means (as the paper's "Avg." row), and their std.
 
-        "empty" is likewise the mean over prompts of each prompt's empty fraction, not the fraction pooled
-        over evaluations: a prompt evaluated a dozen times weighs as much as one evaluated hundreds of times.
+        "empty" and "2d" are likewise means over prompts of each prompt's fraction, not fractions pooled
+        over evaluations: a prompt evaluated a dozen times weighs as much as one evaluated hundreds of
+        times. "modes" are the counts pooled over every evaluation (`mode_counts` splits them by reason).
         """
         rows = self.table(config, common=common)
         out = {}
         for name in METRIC_NAMES:
             means = np.array([r[name][0] for r in rows.values() if np.isfinite(r[name][0])])
             out[name] = (float(means.mean()), float(means.std())) if means.size else (np.nan, np.nan)
-        out["empty"] = float(np.mean([r["empty"] for r in rows.values()])) if rows else np.nan
+        for key in ("empty", "2d"):
+            out[key] = float(np.mean([r[key] for r in rows.values()])) if rows else np.nan
+        out["modes"] = {name: sum(r["modes"][name] for r in rows.values()) for name in MODES}
         out["prompts"] = len(rows)
+        return out
+
+    def mode_counts(self, config: str | FusionConfig = "paper") -> list[tuple[str, str, int]]:
+        """How often each mode occurs for one config, and why: (mode, reason, evaluations), most frequent
+        first within each mode ("3d" has the reason "")."""
+        c = self._index(config)
+        mode, reason = self.mode[..., c].ravel(), self.reason[..., c].ravel()
+        out = []
+        for k, name in enumerate(MODES):
+            here = reason[mode == k]
+            if name == "3d":
+                if here.size:
+                    out.append((name, "", int(here.size)))
+                continue
+            codes, counts = np.unique(here, return_counts=True)
+            for code, count in sorted(zip(codes, counts), key=lambda t: (-t[1], t[0])):
+                out.append((name, self.reasons[code] if code >= 0 else "", int(count)))
         return out
 
     def single_image(self) -> dict[str, tuple[float, float, float, float]]:
@@ -156,17 +226,21 @@ class ProtocolResult:
         return out
 
     def to_dict(self) -> dict:
-        """JSON-ready summary: per config the per-prompt table and the average row, and Table 1."""
+        """JSON-ready summary: per config the per-prompt table, the average row and the mode counts, and
+        Table 1."""
         names = [c.name for c in self.configs]
         return {
             "prompts": list(self.prompts),
             "configs": {c.name: {k: v for k, v in c.__dict__.items()} for c in self.configs},
             "subsets": self.n_subsets,
             "wall_time_s": self.wall_time_s,
+            "timings_s": self.timings,
             "workers": self.workers,
             "tables": {n: self.table(n) for n in names},
             "summary": {n: self.summary(n) for n in names},
             "summary_common": {n: self.summary(n, common=names) for n in names},
+            "mode_counts": {n: [{"mode": m, "reason": r, "evaluations": k} for m, r, k in self.mode_counts(n)]
+                            for n in names},
             "single_image": self.single_image(),
             "calibration": [{"severity": c.severity, "target": c.target, "achieved": c.achieved}
                             for c in self.calibration],
@@ -258,6 +332,8 @@ def paper_protocol(
     logits_size: int = 128,
     min_dice: float = 0.3,
     min_gt_voxels: int = 10,
+    min_pixels: int = 20,
+    twin_options: Mapping[str, Any] | None = None,
     calibration_views: int = 12,
     seed: int = 0,
     executor: Executor | None = None,
@@ -291,7 +367,14 @@ def paper_protocol(
     min_dice : float
         Prompts whose mean oracle DICE on a phantom is at most this are skipped there (0.3 in the paper).
     min_gt_voxels : int
-        A prompt is evaluated on a primary view when that many ground-truth voxels are in its view.
+        A prompt is evaluated on a subset when that many of its ground-truth voxels are in the primary
+        view...
+    min_pixels : int
+        ... and every view of the subset shows it: its projected ground truth has that many pixels at the
+        logits' resolution (20 of 128² = 0.12% of the image). Only subsets of images with a common
+        structure are drawn (`draw_subsets(shows=...)`), as in the paper.
+    twin_options : mapping, optional
+        More keyword arguments of every `DigitalTwin` (e.g. `min_separation`); default the twin's.
     calibration_views : int
         With severity "paper": per prompt, the first this many views of each session that show it
         calibrate the oracle.
@@ -308,7 +391,7 @@ def paper_protocol(
     """
     from ..segment.protocol import check_prompts
 
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     phantoms = list(phantoms)
     if not phantoms:
         raise ValueError("phantoms: expected at least one phantom, got none")
@@ -322,7 +405,7 @@ def paper_protocol(
                          f"got {len(views)}")
     candidates = check_prompts(prompts) if prompts is not None else tuple(PAPER_TABLE1)
 
-    scenes, sessions, calibrations, singles = [], [], [], []
+    scenes, calibrations, singles = [], [], []
     for index, phantom in enumerate(phantoms):
         session = list(views[index]) if views is not None else _default_views(phantom, n_views, seed + index)
         known = tuple(p for p in candidates if _knows(phantom, p))
@@ -335,51 +418,81 @@ def paper_protocol(
             kept = tuple(p for p in known if _oracle_dice(oracle, session, p) > min_dice)
         scene = build_scene(phantom, session, kept, oracle, name=f"phantom{index}")
         scenes.append(scene)
-        sessions.append(session)
-        pixel_mm = [_pixel_mm(v, logits_size) for v in session]
-        singles.append(single_image_stats(scene, oracle, session, pixel_mm))
+        singles.append(single_image_stats(scene, [_pixel_mm(v, logits_size) for v in session]))
 
+    t_scenes, cpu_scenes = time.perf_counter(), time.process_time() - cpu_start
     all_prompts = tuple(dict.fromkeys(p for s in scenes for p in s.prompts))
-    jobs = []
-    for index, session in enumerate(sessions):
-        for primary, subs in enumerate(draw_subsets(len(session), total_subsets, n_range, seed + index)):
-            if subs:
-                jobs.append((index, primary, subs))
-
     own = executor is None
     workers = max_workers or os.cpu_count() or 1
+    tasks = []
+    for index, scene in enumerate(scenes):
+        drawn = draw_subsets(len(scene.views), total_subsets, n_range, seed + index,
+                             shows=scene.shows(min_pixels))
+        items = [(primary, subs) for primary, subs in enumerate(drawn) if subs]
+        # A task evaluates a run of consecutive primary views: the scene (~100 MB) travels to a worker
+        # once per task, not once per view; 4 tasks per worker keep the workers evenly loaded.
+        for run in np.array_split(np.arange(len(items)), min(len(items), 4 * workers)):
+            tasks.append((index, [items[k] for k in run]))
+
     pool = _process_pool(workers) if own else executor
-    report = _progress(progress, len(jobs))
-    results: list[dict | None] = [None] * len(jobs)
+    report = _progress(progress, len(tasks))
+    results: list[tuple[list[dict], float] | None] = [None] * len(tasks)
     try:
-        futures = {pool.submit(evaluate_primary, scenes[i], primary, subs, configs,
-                               min_gt_voxels=min_gt_voxels): n for n, (i, primary, subs) in enumerate(jobs)}
+        options = {"min_gt_voxels": min_gt_voxels, "min_pixels": min_pixels, "twin_options": twin_options}
+        futures = {pool.submit(_evaluate_primaries, scenes[i], items, configs, options): n
+                   for n, (i, items) in enumerate(tasks)}
         for done, future in enumerate(as_completed(futures), 1):
             results[futures[future]] = future.result()
-            report(done, len(jobs))
+            report(done, len(tasks))
     finally:
         if own:
             pool.shutdown()
+    jobs = [(index, subs) for index, items in tasks for _, subs in items]
+    cpu_evaluation = sum(cpu for _, cpu in results)
+    results = [res for task, _ in results for res in task]
 
-    blocks_m, blocks_e, blocks_n, blocks_ph = [], [], [], []
-    for (index, _, _), res in zip(jobs, results):
+    reasons: dict[str, int] = {}
+    blocks: dict[str, list[np.ndarray]] = {k: [] for k in ("metrics", "mode", "reason", "centroid", "box",
+                                                            "views_used", "n_views", "phantom")}
+    subsets: list[tuple[int, ...]] = []
+    fill = {"metrics": np.nan, "mode": -1, "reason": -1, "centroid": np.nan, "box": np.nan, "views_used": 0}
+    for (index, subs), res in zip(jobs, results):
         cols = [all_prompts.index(p) for p in scenes[index].prompts]
         s = res["metrics"].shape[0]
-        m = np.full((s, len(all_prompts), len(configs), len(METRIC_NAMES)), np.nan)
-        e = np.zeros((s, len(all_prompts), len(configs)), dtype=bool)
-        m[:, cols] = res["metrics"]
-        e[:, cols] = res["empty"]
-        blocks_m.append(m)
-        blocks_e.append(e)
-        blocks_n.append(res["n_views"])
-        blocks_ph.append(np.full(s, index))
+        # The task's reason codes, renumbered into one list for all tasks (in task order: deterministic).
+        codes = np.array([reasons.setdefault(r, len(reasons)) for r in res["reasons"]] + [-1], dtype=np.int16)
+        res = {**res, "reason": codes[res["reason"]]}
+        for key, value in fill.items():
+            part = res[key]
+            block = np.full((s, len(all_prompts), *part.shape[2:]), value, dtype=part.dtype)
+            block[:, cols] = part
+            blocks[key].append(block)
+        blocks["n_views"].append(res["n_views"])
+        blocks["phantom"].append(np.full(s, index))
+        subsets.extend(subs)
     single = {}
     for p in all_prompts:
         parts = [s[p] for s in singles if p in s]
         single[p] = {k: np.concatenate([d[k] for d in parts]) for k in ("dice", "centroid_error_2d")}
-    return ProtocolResult(all_prompts, configs, np.concatenate(blocks_m), np.concatenate(blocks_e),
-                          np.concatenate(blocks_n), np.concatenate(blocks_ph), single, calibrations,
-                          time.perf_counter() - t_start, workers if own else -1)
+    out = {k: np.concatenate(v) for k, v in blocks.items()}
+    t_end = time.perf_counter()
+    return ProtocolResult(all_prompts, configs, out["metrics"], out["mode"] == MODES.index("empty"),
+                          out["n_views"], out["phantom"], single, calibrations, t_end - t_start,
+                          workers if own else -1, out["mode"], out["reason"], tuple(reasons), out["centroid"],
+                          out["box"], out["views_used"], subsets,
+                          {"scenes": t_scenes - t_start, "evaluation": t_end - t_scenes,
+                           "scenes_cpu": cpu_scenes, "evaluation_cpu": cpu_evaluation})
+
+
+def _evaluate_primaries(scene: Scene, items: Sequence[tuple[int, Sequence[tuple[int, ...]]]],
+                        configs: Sequence[FusionConfig],
+                        options: Mapping[str, Any]) -> tuple[list[dict[str, Any]], float]:
+    """One task: `evaluate_primary` on each (primary, subsets) of `items`, in order, and the CPU seconds
+    it took in the process that ran it (a worker's children are not the caller's: fork-server workers
+    escape `resource.getrusage(RUSAGE_CHILDREN)`)."""
+    start = time.process_time()
+    out = [evaluate_primary(scene, primary, subs, configs, **options) for primary, subs in items]
+    return out, time.process_time() - start
 
 
 def _finite_stats(x: np.ndarray) -> tuple[float, float]:

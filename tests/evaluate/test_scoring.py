@@ -1,17 +1,19 @@
-"""`evaluate_primary` and the single-image scores against plain references and `fluorotwin.metrics`."""
+"""`evaluate_primary` against `DigitalTwin.localize`, plain references and `fluorotwin.metrics`; the
+single-image scores."""
 
 import numpy as np
 import pytest
 import torch
 
 from fluorotwin import metrics
-from fluorotwin.backproject import backproject
 from fluorotwin.boxes import Box3D
-from fluorotwin.estimators import PAPER, Estimate, FusionConfig, postprocess
-from fluorotwin.evaluate import evaluate_primary, single_image_stats
+from fluorotwin.estimators import PAPER, Estimate, FusionConfig
+from fluorotwin.evaluate import MODES, draw_subsets, evaluate_primary, single_image_stats
 from fluorotwin.evaluate.scoring import _scores, _truth
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import Reconstruction
+from fluorotwin.twin import DigitalTwin
+from fluorotwin.views import select_views
 from tests.evaluate.conftest import CONFIGS, PROMPTS
 
 ALL_CONFIGS = (*CONFIGS, FusionConfig("largest", component="largest", weight="score"),
@@ -64,26 +66,41 @@ def reference_mask(scene, subset, p, rule, quorum=0.5):
 REFERENCE_SUBSETS = [(1, 4, 6), (1, 0, 2, 5, 7)]
 
 
+def twin_for(segmenter, scene, subset, config):
+    """A twin given a subset's views as the protocol gives them: the others in reverse, the primary last."""
+    twin = DigitalTwin(segmenter, grid=scene.grid, rule=config)
+    for j in (*subset[:0:-1], subset[0]):
+        twin.add(scene.views[j])
+    return twin
+
+
 @pytest.fixture(scope="module")
 def primary1(setup):
-    return evaluate_primary(setup[3], 1, REFERENCE_SUBSETS, CONFIGS, min_gt_voxels=1)
+    return evaluate_primary(setup[3], 1, REFERENCE_SUBSETS, CONFIGS, min_gt_voxels=1, min_pixels=1)
 
 
 @pytest.mark.parametrize(("c", "rule", "quorum"), [(0, "paper", 0.5), (1, "mean", 0.5), (2, "vote", 1.0)])
 def test_metrics_equal_those_of_a_plain_reference_fusion(setup, truths, primary1, c, rule, quorum):
-    # The plain rules' reconstructions, written out voxel by voxel, scored by `fluorotwin.metrics`.
+    # The plain rules' reconstructions of the views the twin selects (`select_views`, written out here:
+    # the paper's 30° rule), voxel by voxel, scored by `fluorotwin.metrics`.
     _, _, _, scene = setup
-    subsets = REFERENCE_SUBSETS
     out = primary1
     cam0 = scene.cameras[1]
     checked = 0
-    for s, subset in enumerate(subsets):
+    for s, subset in enumerate(REFERENCE_SUBSETS):
+        history = [scene.views[j] for j in (*subset[:0:-1], subset[0])]
+        chosen = select_views(history, scene.views[subset[0]])
+        selected = tuple(scene.view_ids.index(v.view_id) for v in chosen)
+        assert out["views_used"][s, out["mode"][s, :, c] == 0, c].tolist() == [len(selected)] * int(
+            (out["mode"][s, :, c] == 0).sum())
         for p, gt in enumerate(truths):
-            mask = reference_mask(scene, subset, p, rule, quorum)
             got = out["metrics"][s, p, c]
+            assert out["mode"][s, p, c] >= 0  # every prompt shows in every view here
+            mask = reference_mask(scene, selected, p, rule, quorum)
             if not mask.any():
-                assert out["empty"][s, p, c]
+                assert MODES[out["mode"][s, p, c]] == "2d" and np.isnan(got[1:5]).all()
                 continue
+            assert MODES[out["mode"][s, p, c]] == "3d"
             rec = Reconstruction.from_mask(scene.grid, mask)
             error = metrics.mask_centroid_error(mask, gt, scene.grid, camera=cam0)
             box = metrics.bbox_precision_recall(rec.bbox, gt, scene.grid, definition="box", camera=cam0)
@@ -93,59 +110,83 @@ def test_metrics_equal_those_of_a_plain_reference_fusion(setup, truths, primary1
             depth = abs(float(offset @ cam0.principal_axis))
             np.testing.assert_allclose(got, [error, *box, *vox, depth], rtol=1e-9, atol=1e-9)
             checked += 1
+    # The twin dropped views < 30° from the ones it kept in the second subset (it fuses 3 of 5).
+    assert out["views_used"][1, 0, c] == 3
     assert checked >= 4
 
 
-def test_metrics_equal_fluorotwin_metrics_of_the_twins_estimates(setup, truths):
-    # Every config, including component selection, consensus weights with a trimmed box and the pairwise
-    # centroid with its window box, through `backproject` + `postprocess`, scored by the independent
-    # implementations of `metrics`.
-    _, _, _, scene = setup
+def test_answers_are_the_twins_own_bit_for_bit_and_scored_as_metrics_does(setup, truths):
+    # Every config (component selection, consensus weights with a trimmed box, the pairwise centroid with
+    # its window box) on subsets drawn as the protocol draws them. `evaluate_primary` must record exactly
+    # what `DigitalTwin.localize` returns for one prompt with the scene's own segmenter (the oracle, not
+    # the stored logits) on the scene's grid (one prompt per subset and config, in turn), and score every
+    # answer as the independent `fluorotwin.metrics` does.
+    _, _, oracle, scene = setup
     primary = 2
-    subsets = [(2, 0, 5, 7), (2, 6)]
-    out = evaluate_primary(scene, primary, subsets, ALL_CONFIGS, min_gt_voxels=1)
-    assert out["evaluated"].all()
-    np.testing.assert_array_equal(out["n_views"], [4, 2])
+    drawn = draw_subsets(len(scene.views), 40, (2, 5), seed=11, shows=scene.shows(1))[primary][:2]
+    subsets = [(2, 0, 5, 7), *drawn]
+    out = evaluate_primary(scene, primary, subsets, ALL_CONFIGS, min_gt_voxels=1, min_pixels=1)
+    assert out["evaluated"].all() and (out["mode"] >= 0).all()
+    np.testing.assert_array_equal(out["n_views"], [len(s) for s in subsets])
+    modes = set()
+    for s, subset in enumerate(subsets):
+        for c, cfg in enumerate(ALL_CONFIGS):
+            p = (s + c) % len(PROMPTS)
+            loc = twin_for(oracle, scene, subset, cfg).localize(PROMPTS[p])
+            modes.add(loc.mode)
+            assert MODES[out["mode"][s, p, c]] == (loc.mode if loc.found else "empty")
+            assert out["views_used"][s, p, c] == len(loc.views)
+            if loc.mode != "3d":
+                assert out["reasons"][out["reason"][s, p, c]] == loc.reason
+            if loc.found:
+                assert np.array_equal(out["centroid"][s, p, c], loc.centroid.numpy())
+            if loc.bbox is not None:
+                lo_hi = np.stack([loc.bbox.lo.numpy(), loc.bbox.hi.numpy()])
+                assert np.array_equal(out["box"][s, p, c], lo_hi)
+    assert "3d" in modes
     cam0 = scene.cameras[primary]
     checked = 0
-    for s, subset in enumerate(subsets):
-        logits = [torch.from_numpy(scene.logits[j].astype(np.float32)) for j in subset]
-        cameras = [scene.cameras[j] for j in subset]
-        for c, cfg in enumerate(ALL_CONFIGS):
-            recs = backproject(logits, cameras, scene.grid, rule=cfg.rule, quorum=cfg.quorum,
-                               min_views=cfg.min_views)
-            for p, rec in enumerate(recs):
-                est = postprocess(rec, cfg, [lg[p] for lg in logits], cameras, scene.isocenter(primary))
-                if est.centroid is None:
-                    assert out["empty"][s, p, c] and np.isnan(out["metrics"][s, p, c]).all()
-                    continue
-                seen = metrics.restrict_to_view(truths[p], scene.grid, cam0)
-                truth = metrics.mask_centroid(seen, scene.grid)
-                error = metrics.centroid_error(est.centroid, truth)
-                box = metrics.bbox_precision_recall(est.bbox, truths[p], scene.grid, definition="box",
-                                                    camera=cam0)
-                vox = metrics.bbox_precision_recall(est.bbox, truths[p], scene.grid, definition="voxel",
-                                                    camera=cam0)
-                assert not out["empty"][s, p, c]
-                depth = abs(float((est.centroid - truth) @ cam0.principal_axis))
-                np.testing.assert_allclose(out["metrics"][s, p, c], [error, *box, *vox, depth], rtol=1e-9,
-                                           atol=1e-9)
-                checked += 1
-    assert checked >= 20
+    for s, p, c in zip(*np.nonzero(out["mode"] >= 0)):
+        got = out["metrics"][s, p, c]
+        if not np.isfinite(out["centroid"][s, p, c]).all():
+            assert out["empty"][s, p, c] and np.isnan(got).all()
+            continue
+        centroid = torch.from_numpy(out["centroid"][s, p, c])
+        seen = metrics.restrict_to_view(truths[p], scene.grid, cam0)
+        truth = metrics.mask_centroid(seen, scene.grid)
+        error = metrics.centroid_error(centroid, truth)
+        depth = abs(float((centroid - truth) @ cam0.principal_axis))
+        if np.isnan(out["box"][s, p, c]).all():
+            assert MODES[out["mode"][s, p, c]] == "2d" and np.isnan(got[1:5]).all()
+            np.testing.assert_allclose(got[[0, 5]], [error, depth], rtol=1e-9)
+            continue
+        box = Box3D(*torch.from_numpy(out["box"][s, p, c]))
+        pr_box = metrics.bbox_precision_recall(box, truths[p], scene.grid, definition="box", camera=cam0)
+        pr_vox = metrics.bbox_precision_recall(box, truths[p], scene.grid, definition="voxel", camera=cam0)
+        np.testing.assert_allclose(got, [error, *pr_box, *pr_vox, depth], rtol=1e-9, atol=1e-9)
+        checked += 1
+    assert checked >= 30
     # The configs must differ somewhere, or the comparison above could not tell them apart.
     finite = np.isfinite(out["metrics"][..., 0])
     assert len({out["metrics"][..., c, :][finite[..., c]].tobytes() for c in range(len(ALL_CONFIGS))}) > 3
 
 
-def test_fewer_views_than_min_views_is_empty_and_subsets_start_with_the_primary(setup):
+def test_without_a_second_view_30_degrees_away_the_twin_answers_in_2d(setup):
+    # Views 1 and 0 are 22° apart: the twin keeps the current view alone and answers from its image (a
+    # centroid at the isocentre's depth, no box), saying why. Views 1 and 3 (37°) are fused.
     _, _, _, scene = setup
-    three = FusionConfig("three", min_views=3)
-    out = evaluate_primary(scene, 1, [(1, 3), (1, 0, 2, 5, 7)], (PAPER, three), min_gt_voxels=1)
-    assert out["empty"][0, :, 1].all() and np.isnan(out["metrics"][0, :, 1]).all()
-    assert np.isfinite(out["metrics"][0, :, 0, 0]).any()
-    assert np.isfinite(out["metrics"][1, :, 1, 0]).any()
+    out = evaluate_primary(scene, 1, [(1, 0), (1, 3)], (PAPER,), min_gt_voxels=1, min_pixels=1)
+    assert (out["mode"][0, :, 0] == MODES.index("2d")).all()
+    reasons = {out["reasons"][k] for k in out["reason"][0, :, 0]}
+    assert reasons == {"no second view >= 30° from the current one"}
+    assert np.isfinite(out["metrics"][0, :, 0, [0, 5]]).all() and np.isnan(out["metrics"][0, :, 0, 1:5]).all()
+    assert np.isnan(out["box"][0, :, 0]).all() and (out["views_used"][0, :, 0] == 1).all()
+    assert (out["mode"][1, :, 0] == MODES.index("3d")).all() and (out["views_used"][1, :, 0] == 2).all()
+    assert (out["reason"][1] == -1).all() and np.isfinite(out["metrics"][1, :, 0]).all()
     with pytest.raises(ValueError, match="starting with primary = 1"):
         evaluate_primary(scene, 1, [(2, 1)], (PAPER,))
+    with pytest.raises(ValueError, match="twin_options: 'rule' is set by the protocol"):
+        evaluate_primary(scene, 1, [(1, 3)], (PAPER,), twin_options={"rule": "mean"})
 
 
 def test_evaluated_prompts_are_those_with_enough_truth_in_the_primary_view(setup, truths):
@@ -153,11 +194,26 @@ def test_evaluated_prompts_are_those_with_enough_truth_in_the_primary_view(setup
     cam = scene.cameras[1]
     counts = np.array([int(metrics.restrict_to_view(t, scene.grid, cam).sum()) for t in truths])
     threshold = int(np.sort(counts)[1])
-    out = evaluate_primary(scene, 1, [(1, 4)], CONFIGS, min_gt_voxels=threshold)
+    out = evaluate_primary(scene, 1, [(1, 4)], CONFIGS, min_gt_voxels=threshold, min_pixels=1)
     np.testing.assert_array_equal(out["evaluated"], counts >= threshold)
     assert not out["evaluated"].all()
     skipped = ~out["evaluated"]
     assert np.isnan(out["metrics"][:, skipped]).all() and not out["empty"][:, skipped].any()
+    assert (out["mode"][:, skipped] == -1).all() and (out["mode"][:, ~skipped] >= 0).all()
+
+
+def test_a_prompt_is_evaluated_on_a_subset_only_where_every_view_shows_it(setup):
+    # "Images with common structures": the projected ground truth, counted here from the oracle's own
+    # masks, must have >= min_pixels pixels in every view of the subset.
+    _, views, oracle, scene = setup
+    counts = np.array([[int(oracle.ground_truth(v, p, (32, 32)).sum()) for p in PROMPTS] for v in views])
+    np.testing.assert_array_equal(scene.truth_pixels, counts)
+    min_pixels = int(np.median(counts[counts > 0]))
+    subsets = [(1, 0, 3), (1, 4, 6), (1, 2, 5, 7), (1, 6)]
+    out = evaluate_primary(scene, 1, subsets, (PAPER,), min_gt_voxels=1, min_pixels=min_pixels)
+    expected = np.stack([(counts[list(s)] >= min_pixels).all(0) for s in subsets]) & out["evaluated"]
+    assert expected.any() and not expected.all()
+    np.testing.assert_array_equal(out["mode"][..., 0] >= 0, expected)
 
 
 def test_no_positive_voxel_gives_empty_results_for_every_config(setup):
@@ -165,9 +221,10 @@ def test_no_positive_voxel_gives_empty_results_for_every_config(setup):
 
     _, _, _, scene = setup
     negative = replace(scene, logits=np.full_like(scene.logits, -5.0))
-    out = evaluate_primary(negative, 1, [(1, 3), (1, 2, 4)], CONFIGS, min_gt_voxels=1)
-    assert out["empty"][:, out["evaluated"]].all()
-    assert np.isnan(out["metrics"]).all()
+    out = evaluate_primary(negative, 1, [(1, 3), (1, 2, 4)], CONFIGS, min_gt_voxels=1, min_pixels=1)
+    tried = out["mode"] >= 0
+    assert tried.sum() >= 6 and out["empty"][tried].all()
+    assert np.isnan(out["metrics"]).all() and np.isnan(out["centroid"]).all()
 
 
 def test_a_box_without_voxel_centres_has_no_voxel_precision():
@@ -180,7 +237,7 @@ def test_a_box_without_voxel_centres_has_no_voxel_precision():
     thin = Box3D(torch.tensor([4.0, 1.5, 1.5], dtype=torch.float64),
                  torch.tensor([5.0, 4.5, 4.5], dtype=torch.float64))
     est = Estimate(None, torch.tensor([4.5, 3.0, 3.0], dtype=torch.float64), thin)
-    got = _scores(est, truth, np.zeros(3), np.full(3, 3.0), grid.shape,
+    got = _scores(est.centroid, est.bbox, truth, np.zeros(3), np.full(3, 3.0), grid.shape,
                   torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
     np.testing.assert_allclose(got[[0, 1, 2, 4, 5]], [0.0, 1.0, 1.0 / 6.0, 0.0, 0.0])
     assert np.isnan(got[3])
@@ -229,7 +286,7 @@ def test_the_fast_scores_equal_fluorotwin_metrics_bit_for_bit():
         for lo, hi in boxes:
             box = Box3D(torch.from_numpy(lo), torch.from_numpy(np.maximum(lo, hi)))
             centroid = torch.from_numpy(origin + rng.uniform(0, 1, 3) * extent)
-            got = _scores(Estimate(None, centroid, box), truth, origin, spacing, shape, axis)
+            got = _scores(centroid, box, truth, origin, spacing, shape, axis)
             target = metrics.mask_centroid(mask, grid)
             expected = [metrics.centroid_error(centroid, target),
                         *metrics.bbox_precision_recall(box, mask, grid, definition="box"),
@@ -245,7 +302,7 @@ def test_single_image_scores_are_dice_and_weighted_centroid_distances(setup):
     # of the positive logits, the ground truth's the plain mean of its pixel centres (weights 1).
     _, views, oracle, scene = setup
     pixel_mm = [0.5 + 0.1 * v for v in range(len(views))]
-    got = single_image_stats(scene, oracle, views, pixel_mm)
+    got = single_image_stats(scene, pixel_mm)
     assert list(got) == PROMPTS
     size = tuple(scene.logits.shape[-2:])
     for p, prompt in enumerate(PROMPTS):
