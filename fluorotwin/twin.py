@@ -389,12 +389,16 @@ class DigitalTwin:
         segmented = [self._segment(v, prompts) for v in views]
         logits = [lg for lg, _ in segmented]
         t1 = time.perf_counter()
-        if len(views) < 2:
-            reason = f"no second view >= {self.min_separation:g}° from the current one"
+        cfg = self.config
+        if len(views) < max(2, cfg.min_views):
+            if len(views) < 2:
+                reason = f"no second view >= {self.min_separation:g}° from the current one"
+            else:
+                reason = (f"{len(views)} views >= {self.min_separation:g}° apart, the rule "
+                          f"{cfg.name!r} needs min_views = {cfg.min_views}")
             return [self._fallback(p, views[0], logits[0][i], t0, t1, reason) for i, p in enumerate(prompts)]
         cameras = [logits_camera(v, lg) for v, lg in zip(views, logits)]
         grid = self.grid if self.grid is not None else self.default_grid(views)
-        cfg = self.config
         recs = backproject(list(logits), cameras, grid, min_views=cfg.min_views, rule=cfg.rule,
                            quorum=cfg.quorum, device=self.device)
         t2 = time.perf_counter()

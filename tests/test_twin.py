@@ -66,6 +66,21 @@ def test_single_view_falls_back_to_2d(phantom, views):
     assert (pose.alpha, pose.beta) == (views[2].pose.alpha, views[2].pose.beta)
 
 
+def test_fewer_selected_views_than_the_rule_needs_fall_back_to_2d(phantom, views):
+    # A vote of >= 3 views cannot run on two: the answer is the current view's 2D one, with the reason,
+    # not an error from deep inside backproject.
+    oracle = OracleSegmenter(phantom)
+    twin = DigitalTwin(oracle, rule=FusionConfig("vote3", rule="vote", min_views=3))
+    twin.add(views[0])
+    twin.add(views[2])
+    loc = twin.localize("L4")
+    assert loc.mode == "2d" and "min_views = 3" in loc.reason and loc.views == ("v2",)
+    expected = localize_2d(oracle(views[2], ["L4"])[0], views[2].camera, twin.isocenter(views[2]))
+    assert torch.allclose(loc.centroid, expected.point)
+    twin.add(views[4])
+    assert twin.localize("L4").mode == "3d"
+
+
 @pytest.mark.parametrize("rule", ["paper", "best"])
 def test_exact_masks_localize_the_spheres(phantom, views, rule):
     twin = DigitalTwin(OracleSegmenter(phantom), grid=phantom.grid, rule=rule)
