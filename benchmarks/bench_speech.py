@@ -8,7 +8,8 @@ by espeak-ng in several voices and rates (its written form read as a speaker say
 then
 
     audio -> PocketSphinxTranscriber.hypotheses (trigram language model [+ grammar], n-best)
-          -> choose_transcript (the first hypothesis the RuleInterpreter reads as a command)
+          -> choose_transcript (a stop in the two best hypotheses, else the first of the two best that
+             the RuleInterpreter reads as a command)
           -> RuleInterpreter (with the phrase's context) -> actions.
 
 Success: the simulated C-arm (`SimulatedCArm`, from home) ends in the pose the expected actions give —
@@ -19,9 +20,15 @@ opposite way, or the expected amount on another axis); each is listed.
 
 Run: ``nice -n 10 .venv/bin/python benchmarks/bench_speech.py`` (8 conditions, 520 utterances: about
 10 minutes on 2 busy cores; `--quick`: one voice, clean and noisy; `--split train`: the model's own
-phrases; `--grammar`: search the JSGF grammar too; `--no-phrases`: the vocabulary-only model that
-`PocketSphinxTranscriber()` builds by default). Needs espeak-ng and sox (``apt-get install -y espeak-ng
-sox``) and the ``speech`` extra. WAVs are cached in `--cache`.
+phrases; `--split dev`: tuning without the held-out phrases, model from index % 4 in {0, 1}, scored on
+index % 4 == 2; `--grammar`: search the JSGF grammar too; `--no-phrases`: the vocabulary-only model).
+Needs espeak-ng and sox (``apt-get install -y espeak-ng sox``) and the ``speech`` extra. WAVs are cached
+in `--cache`.
+
+The training split is also the package's example commands (`fluorotwin.command.speech.command_examples`,
+the default recognizer's language model): ``python benchmarks/bench_speech.py --write-examples`` writes
+it to ``fluorotwin/command/command_examples.txt`` (tests/command/test_speech_examples.py pins that the
+file is the training split, so it can hold no held-out phrase).
 """
 
 from __future__ import annotations
@@ -68,12 +75,31 @@ PAD_S = 0.3
 HELD_OUT_EVERY = 4
 
 
+EXAMPLES = ROOT / "fluorotwin" / "command" / "command_examples.txt"
+
+
 def load() -> list[dict]:
     records = [json.loads(line) for line in CORPUS.read_text().splitlines() if line.strip()]
     for i, record in enumerate(records):
         record["index"] = i
         record["held_out"] = i % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
     return records
+
+
+def write_examples(path: Path = EXAMPLES) -> int:
+    """Write the training split's phrases, in corpus order, as the package's example commands.
+
+    Returns the number of phrases written. A phrase is one line; lines starting with ``#`` are comments.
+    """
+    phrases = [r["text"] for r in load() if not r["held_out"]]
+    bad = [p for p in phrases if "\n" in p or p.startswith("#") or p != p.strip()]
+    if bad:
+        raise ValueError(f"phrases that one line cannot hold: {bad!r}")
+    header = (f"# The training split of tests/data/command_corpus.jsonl (index % {HELD_OUT_EVERY} != "
+              f"{HELD_OUT_EVERY - 1}), one phrase a line.\n"
+              "# Written by `python benchmarks/bench_speech.py --write-examples`; do not edit by hand.\n")
+    path.write_text(header + "".join(f"{p}\n" for p in phrases), encoding="utf-8")
+    return len(phrases)
 
 
 # ------------------------------------------------------------------------------------------ audio
@@ -199,26 +225,43 @@ def judge(device, got, expected) -> tuple[bool, str | None]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--split", choices=("held-out", "train"), default="held-out")
+    parser.add_argument("--split", choices=("held-out", "train", "dev"), default="held-out")
+    parser.add_argument("--write-examples", action="store_true",
+                        help=f"write the training split to {EXAMPLES.relative_to(ROOT)} and exit")
     parser.add_argument("--quick", action="store_true", help="one voice, clean and 10 dB SNR")
     parser.add_argument("--grammar", action="store_true", help="search the JSGF grammar too")
     parser.add_argument("--templates", action="store_true",
                         help="with --grammar: add the train phrases' templates to it (measured: ~20x slower)")
     parser.add_argument("--no-phrases", action="store_true",
                         help="the vocabulary-only language model (no training phrases)")
+    parser.add_argument("--n-best", type=int, default=None,
+                        help="hypotheses per search (default: PocketSphinxTranscriber's)")
+    parser.add_argument("--reuse", action="store_true",
+                        help="reuse the n-best lists of an earlier run of the same model from --cache "
+                             "(re-scoring after an interpreter change; decoding times are the earlier run's)")
     parser.add_argument("--workers", type=int, default=2, help="threads, one condition each (at most 2)")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "fluorotwin-speech-cache")
     parser.add_argument("--output", type=Path, default=ROOT / "benchmarks" / "bench_speech.json")
     args = parser.parse_args(argv)
+    if args.write_examples:
+        print(f"{write_examples()} phrases written to {EXAMPLES.relative_to(ROOT)}")
+        return 0
     for tool in ("espeak-ng", "sox"):
         if shutil.which(tool) is None:
             parser.error(f"{tool} is not installed (Debian: apt-get install -y espeak-ng sox)")
     args.cache.mkdir(parents=True, exist_ok=True)
     records = load()
-    phrases = None if args.no_phrases else [r["text"] for r in records if not r["held_out"]]
+    if args.split == "dev":
+        in_model, chosen = ([r for r in records if r["index"] % HELD_OUT_EVERY in (0, 1)],
+                            [r for r in records if r["index"] % HELD_OUT_EVERY == 2])
+    else:
+        in_model = [r for r in records if not r["held_out"]]
+        chosen = [r for r in records if r["held_out"] == (args.split == "held-out")]
+    phrases = [] if args.no_phrases else [r["text"] for r in in_model]
     options = {"phrases": phrases, "grammar": args.grammar, "grammar_templates": args.templates}
+    if args.n_best is not None:
+        options["n_best"] = args.n_best
     workers = max(1, min(2, args.workers))
-    chosen = [r for r in records if r["held_out"] == (args.split == "held-out")]
     voices = VOICES[:1] if args.quick else VOICES
     noise_levels = (None, 10.0) if args.quick else NOISE
 
@@ -236,8 +279,21 @@ def main(argv: list[str] | None = None) -> int:
     keys = [(r, v, s, snr) for v, s, snr in conditions for r in chosen]
     started = time.perf_counter()
     decode = _Decoders(options, read_wav(noise_path))
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        decoded = [result for results in pool.map(decode, jobs) for result in results]
+    saved_path = None
+    if args.reuse:
+        # Keyed by everything that makes a transcript: the search texts, the n-best size, the noise floor.
+        probe = PocketSphinxTranscriber(**options)
+        model = _key(probe.language_model, probe.grammar, probe.n_best, probe.noise_floor)
+        saved_path = args.cache / f"hypotheses_{model}.json"
+    if saved_path is not None and saved_path.exists():
+        saved = json.loads(saved_path.read_text())
+        decoded = [tuple(saved[_key(*job)]) for results in jobs for job in results]
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            decoded = [result for results in pool.map(decode, jobs) for result in results]
+        if saved_path is not None:
+            flat = [job for results in jobs for job in results]
+            saved_path.write_text(json.dumps({_key(*job): list(r) for job, r in zip(flat, decoded)}))
     decode_wall_s = time.perf_counter() - started
 
     from fluorotwin.command.device import LOOP_X_LIMITS, SimulatedCArm
@@ -283,12 +339,12 @@ def main(argv: list[str] | None = None) -> int:
     for case in wrong_directions:
         print(f"  [{case['condition']}] {case['text']!r} heard {case['heard']!r}: {case['wrong']}")
     if args.output:
-        report = {"split": args.split, "phrases_in_model": phrases is not None, "grammar": args.grammar,
+        report = {"split": args.split, "phrases_in_model": len(phrases), "grammar": args.grammar,
                   "templates": args.templates,
                   "held_out": f"index % {HELD_OUT_EVERY} == {HELD_OUT_EVERY - 1}",
                   "phrases": len(chosen), "rate": total, "conditions": table,
                   "wrong_directions": wrong_directions, "failures": [c for c in cases if not c["ok"]],
-                  "python": platform.python_version(), "workers": workers,
+                  "python": platform.python_version(), "workers": workers, "reused_hypotheses": args.reuse,
                   "synthesis_s": synthesis_s, "decode_wall_s": decode_wall_s}
         args.output.write_text(json.dumps(report, indent=1) + "\n")
     return 0

@@ -25,15 +25,21 @@ How `RuleInterpreter` reads an utterance
 
    * axis: LAO/RAO, "roll (over)", "rotate" -> primary; cranial/caudal, "tilt" -> secondary (a
      cranial/caudal word names the secondary axis whatever the verb); "move/shift/slide" with
-     left/right -> lateral, with head/feet/superior/inferior -> longitudinal, up/down/raise/lower ->
-     vertical. Degrees for angles, mm for translations (cm converted);
+     left/right -> lateral, with head/feet/superior/inferior ("toward the head", "up the table") ->
+     longitudinal, up/down/raise/lower -> vertical. Degrees for angles, mm for translations (cm
+     converted). Directions after "then"/"and" with no verb of their own are a second move with the
+     first one's verb ("move left then up");
    * sign: the direction word's ("thirty RAO" = "RAO thirty" = -30; "roll over to the right" = RAO). A
      number's own sign composes with a positive direction ("LAO minus thirty" = RAO 30 = -30) and stands
-     alone without one ("roll over minus thirty" = -30). A number with no direction and no sign is the
-     positive amount ("roll over 30 degrees" = +30, the paper's example);
+     alone without one ("roll over minus thirty" = -30). A number with a rotation verb and no direction
+     and no sign is the positive amount ("roll over 30 degrees" = +30, the paper's example);
    * never a guess: opposite directions in one clause ("LAO ... RAO"), a minus with a negative direction
-     ("RAO minus thirty"), two angular axes at once ("LAO 30 cranial 20") and "back 30" with no earlier
-     move give ``[NoAction(question=...)]`` ("LAO or RAO?"): no motion, and no other action of the
+     ("RAO minus thirty"), two angular axes at once ("LAO 30 cranial 20"), two translation axes in one
+     clause ("lower right one centimeter"), an angle with neither a rotation verb nor a direction
+     ("thirty degrees", "table ten degrees gallbladder": recognizers drop or mis-hear the direction
+     word) or with only another axis's direction ("twenty degrees up"), anatomy in a move ("tilt ten
+     degrees gallbladder") and "back 30" with no earlier move give ``[NoAction(question=...)]`` ("LAO
+     or RAO?", "Which way: LAO, RAO, cranial or caudal?"): no motion, and no other action of the
      utterance;
    * "to <number>", "to RAO 30" or "set ... to" is absolute, anything else relative. No number:
      `default_angle` (5 degrees) or `default_translation` (10 mm); "straighten"/"level"/"zero" -> absolute
@@ -45,8 +51,9 @@ from __future__ import annotations
 
 import functools
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 
 from .. import anatomy
 from . import actions
@@ -136,22 +143,26 @@ def _is_suggest(t: list[str]) -> bool:
     return _has(t, *_SUGGEST_CUES)
 
 
+_OPEN_CUES = ("full field", "uncollimate", "remove collimation", "remove the collimation", "open up",
+              "open it up", "wide open", "no collimation", "open the field", "undo collimation",
+              "undo the collimation", "open the collimation", "open the collimator", "open the shutters")
+_RESET_CUES = ("reset", "home", "default position", "starting position", "start position",
+               "original position", "park", "start over")
+_COLLIMATE_CUES = ("collimate", "collimation", "collimator", "cone down", "cone in", "narrow", "tighten",
+                   "focus", "zoom in", "zoom on", "zoom to", "close in", "restrict", "crop")
+
+
 def _is_open(t: list[str]) -> bool:
     collimation = _has(t, "collimation", "collimator", "collimate", "shutters", "field")
-    return (_has(t, "open") and collimation) or _has(
-        t, "full field", "uncollimate", "remove collimation", "remove the collimation", "open up",
-        "open it up", "wide open", "no collimation", "open the field", "undo collimation",
-        "undo the collimation")
+    return (_has(t, "open") and collimation) or _has(t, *_OPEN_CUES)
 
 
 def _is_reset(t: list[str]) -> bool:
-    return _has(t, "reset", "home", "default position", "starting position", "start position",
-                "original position", "park", "start over")
+    return _has(t, *_RESET_CUES)
 
 
 def _is_collimate(t: list[str]) -> bool:
-    return _has(t, "collimate", "collimation", "collimator", "cone down", "cone in", "narrow", "tighten",
-                "focus", "zoom in", "zoom on", "zoom to", "close in", "restrict", "crop")
+    return _has(t, *_COLLIMATE_CUES)
 
 
 _VIEW_CUES = ("view", "lateral", "ap", "center on", "center over", "center", "line up", "look at",
@@ -169,15 +180,19 @@ def _view_name(t: list[str], context: Context | None) -> str:
     return "current"
 
 
+_HIGHLIGHT_CUES = ("show", "highlight", "where", "segment", "outline", "display", "mark", "point out", "find",
+                   "identify", "locate", "visualize", "overlay", "see")
+_ACQUIRE_CUES = ("shot", "shoot", "fluoro", "acquire", "xray", "exposure", "snap", "fire", "radiograph",
+                 "picture", "take an image", "take one", "take another", "another one", "grab an image",
+                 "get an image", "take the image", "image please", "expose")
+
+
 def _is_highlight(t: list[str]) -> bool:
-    return _has(t, "show", "highlight", "where", "segment", "outline", "display", "mark", "point out", "find",
-                "identify", "locate", "visualize", "overlay", "see")
+    return _has(t, *_HIGHLIGHT_CUES)
 
 
 def _is_acquire(t: list[str]) -> bool:
-    return _has(t, "shot", "shoot", "fluoro", "acquire", "xray", "exposure", "snap", "fire", "radiograph",
-                "picture", "take an image", "take one", "take another", "another one", "grab an image",
-                "get an image", "take the image", "image please", "expose")
+    return _has(t, *_ACQUIRE_CUES)
 
 
 _ROTATE = ("roll", "rotate", "swing", "spin", "turn")
@@ -232,6 +247,7 @@ def _is_move(t: list[str]) -> bool:
 # Direction words of each axis: (positive, negative) phrases and their names for a question back.
 _CRANIAL = ("cranial", "cephalad", "toward the head", "towards the head", "headward")
 _CAUDAL = ("caudal", "caudad", "toward the feet", "towards the feet", "footward")
+_CLINICAL_TILT_WORDS = ("cranial", "cephalad", "caudal", "caudad", "cranially", "caudally")
 _HEAD = ("head", "superior", "superiorly", "up the table")
 _FEET = ("feet", "foot", "inferior", "inferiorly", "down the table")
 _UP = ("up", "raise", "higher", "lift")
@@ -241,15 +257,49 @@ _NAMES = {"primary": ("LAO", "RAO"), "secondary": ("cranial", "caudal"),
           "vertical": ("up", "down")}
 
 
+#: The cue phrases of each intent, as `tokens` writes them ("xray", "ap", "lao"): what the rules look for,
+#: and what a speech recognizer's language model must be able to say (`fluorotwin.command.speech`).
+CUE_PHRASES: Mapping[str, tuple[str, ...]] = MappingProxyType({
+    "suggest": _SUGGEST_CUES, "open_collimation": _OPEN_CUES, "reset": _RESET_CUES,
+    "collimate": _COLLIMATE_CUES, "view": _VIEW_CUES, "highlight": _HIGHLIGHT_CUES, "acquire": _ACQUIRE_CUES,
+    "rotate": _ROTATE, "tilt": _TILT, "translate": _TRANSLATE,
+    "angle_direction": ("lao", "rao", "left", "right", *_CRANIAL, *_CAUDAL),
+    "linear_direction": ("left", "right", *_HEAD, *_FEET, *_UP, *_DOWN),
+})
+
+
 def _direction(t: list[str], positive: Sequence[str], negative: Sequence[str]) -> int | None:
     """+1 or -1 for the one direction said, 0 for both (ambiguous), None for neither."""
     pos, neg = _has(t, *positive), _has(t, *negative)
     return 0 if pos and neg else 1 if pos else -1 if neg else None
 
 
+# The translation axes a clause names, and their names in a question back ("One axis at a time: ...").
+_TRANSLATION_WORDS = {"lateral": (("left", "right"), "patient's left/right"),
+                      "longitudinal": ((*_CRANIAL, *_CAUDAL, *_HEAD, *_FEET), "head/feet"),
+                      "vertical": ((*_UP, *_DOWN), "up/down")}
+_WHICH_ANGLE = "Which way: LAO, RAO, cranial or caudal?"
+
+
+def _translation_axes(t: list[str]) -> list[str]:
+    """The translation axes whose direction words `t` says ("up the table" is longitudinal, not up)."""
+    joined = f" {' '.join(t)} "
+    for phrase in ("up the table", "down the table"):
+        joined = joined.replace(f" {phrase} ", " head " if phrase.startswith("up") else " feet ")
+    said = joined.split()
+    return [axis for axis, (words, _) in _TRANSLATION_WORDS.items() if _has(said, *words)]
+
+
 def _ask(axis: str) -> actions.NoAction:
     pos, neg = _NAMES[axis]
     return actions.NoAction(question=f"{pos[0].upper()}{pos[1:]} or {neg}?")
+
+
+def _back(last: actions.Move | None) -> tuple[str, int] | actions.NoAction:
+    """(axis, direction) of "back thirty": the last move reversed; a question when there was none."""
+    if last is None:
+        return actions.NoAction(question="Back along which axis, and which way?")
+    return last.axis, -1 if last.amount >= 0 else 1
 
 
 _CORRECTIONS = ("no", "sorry", "i mean", "actually", "rather", "correction", "not")
@@ -325,7 +375,13 @@ class RuleInterpreter:
             if not piece:
                 continue
             if clauses and not self._has_intent(piece):
-                clauses[-1] = [*clauses[-1], "and", *piece]  # "the liver and the spleen"
+                verb = next((w for w in clauses[-1] if w in _TRANSLATE), None)
+                if verb is not None and _is_move(clauses[-1]) and _translation_axes(piece):
+                    # "Move left then up": a second move with the first one's verb, not one clause
+                    # naming two axes (which asks back).
+                    clauses.append([verb, *piece])
+                else:
+                    clauses[-1] = [*clauses[-1], "and", *piece]  # "the liver and the spleen"
             else:
                 clauses.append(piece)
         return clauses
@@ -368,6 +424,10 @@ class RuleInterpreter:
             return [view, *acquire]
         if _is_highlight(t) and not (acquire and found is None):
             return [actions.Highlight(prompt=self._prompt(t, local))]
+        if _is_move(t) and found is not None:
+            # Anatomy where a move's direction or verb should be: "tilt ten degrees gallbladder" (caudal
+            # mis-heard), "lumbar right one centimeter" (lower mis-heard). Neither reading is safe.
+            return [actions.NoAction(question=f"Which way? (heard a move and the {found})")]
         if _is_move(t):
             move = self._move(t, local)
             return [move, *acquire] if move is not None else acquire
@@ -402,10 +462,32 @@ class RuleInterpreter:
             return actions.NoAction(question="One axis at a time: LAO/RAO or cranial/caudal?")
         if named_oblique:
             return "primary", _direction(t, ("lao",), ("rao",))
-        if unit == "deg" or _has(t, *_ROTATE, *_TILT) or ((cranial or caudal) and unit != "mm"):
+        angular_verb = _has(t, *_ROTATE, *_TILT)
+        if unit == "deg" and not directed and not angular_verb:
+            # "Thirty degrees" with no verb and no direction names no axis: a mis-heard "thirty degrees
+            # RAO" ("... on the") or "tilt ten degrees caudal" ("table ten degrees gallbladder") was
+            # run as LAO before. "Back thirty degrees" reverses the last move, as "back thirty" does.
+            if _has(t, "back"):
+                return _back(last)
+            return actions.NoAction(question=_WHICH_ANGLE)
+        # "Move toward the head" slides the table (it tilted cranial 5 degrees before); "cranial" itself,
+        # or any head/feet word with an angle's verb or unit, names the secondary axis.
+        slide = _has(t, *_TRANSLATE) and not _has(t, *_CLINICAL_TILT_WORDS)
+        if unit == "deg" or angular_verb or ((cranial or caudal) and unit != "mm" and not slide):
             if _has(t, *_TILT) or cranial or caudal:
-                return "secondary", _direction(t, (*_CRANIAL, "up", "head"), (*_CAUDAL, "down", "feet"))
-            return "primary", _direction(t, *left_right)
+                axis, way = "secondary", _direction(t, (*_CRANIAL, "up", "head"), (*_CAUDAL, "down", "feet"))
+            else:
+                axis, way = "primary", _direction(t, *left_right)
+            if way is None and directed:
+                # A direction of another axis ("twenty degrees up", "tilt ten degrees left"): which way
+                # was meant on this one? Taking the positive default would ignore what was said.
+                return actions.NoAction(question=_WHICH_ANGLE)
+            return axis, way
+        named = _translation_axes(t)
+        if len(named) > 1:
+            # "Lower right one centimeter": down or to the patient's right? Never one of the two.
+            return actions.NoAction(question="One axis at a time: "
+                                    + " or ".join(_TRANSLATION_WORDS[a][1] for a in named) + "?")
         if _has(t, "left", "right"):
             return "lateral", _direction(t, *left_right)
         if cranial or caudal or _has(t, *_HEAD, *_FEET):
@@ -413,9 +495,7 @@ class RuleInterpreter:
         if _has(t, *_UP, *_DOWN):
             return "vertical", _direction(t, _UP, _DOWN)
         if _has(t, "back"):
-            if last is None:
-                return actions.NoAction(question="Back along which axis, and which way?")
-            return last.axis, -1 if last.amount >= 0 else 1
+            return _back(last)
         if _amount(t) is not None and last is not None:
             return last.axis, 1 if last.amount >= 0 else -1
         return None
@@ -441,4 +521,4 @@ class RuleInterpreter:
         return actions.Move(axis=name, amount=sign * amount.magnitude, relative=not amount.absolute)
 
 
-__all__ = ["RuleInterpreter"]
+__all__ = ["CUE_PHRASES", "RuleInterpreter"]

@@ -18,11 +18,11 @@ every intent cue, directions, signs and units), and optionally against a JSGF gr
 Three things make a transcript more reliable than the grammar's best path alone:
 
 * optional keyword spotting of the stop words (`STOP_WORDS`, ``spot_stop=True``) in a second search: a
-  stop said inside talk the grammar cannot hold still comes out (its threshold is not tuned yet: see
-  `PocketSphinxTranscriber`);
+  stop said inside talk the grammar cannot hold still comes out (off by default: no threshold keeps its
+  false stops near zero, see `PocketSphinxTranscriber`);
 * the n-best list (`PocketSphinxTranscriber.hypotheses`), re-scored by an interpreter
-  (`choose_transcript`): the first hypothesis that reads as a command beats better-scored ones that
-  do not;
+  (`choose_transcript`): a stop in the first `STOP_DEPTH` hypotheses wins, then the first hypothesis
+  that reads as a command beats better-scored ones that do not;
 * numbers that recognition confuses ("fifteen"/"fifty") are restated before a move runs: the
   assistant's confirmation of a move warns about them (`fluorotwin.command.text.confusable_numbers`).
 
@@ -52,6 +52,7 @@ import numpy as np
 
 from .actions import NoAction
 from .interpreters import Context, Interpreter
+from .rules import CUE_PHRASES
 from .text import STOP_WORDS, anatomy_words, echo, fold, says_stop
 
 SAMPLE_RATE = 16000
@@ -67,6 +68,10 @@ _EXTRA_WORDS = {
     "medius": "M IY D IY AH S", "minimus": "M IH N IH M AH S", "humeri": "HH Y UW M ER AY",
     "atrial": "EY T R IY AH L", "autochthon": "AO T AA K TH AH N", "autochthons": "AO T AA K TH AH N Z",
     "brachiocephalic": "B R EY K IY OW S AH F AE L IH K", "uncollimate": "AH N K AA L AH M EY T",
+    "cranially": "K R EY N IY AH L IY", "caudally": "K AO D AH L IY", "caudad": "K AO D AE D",
+    "cephalad": "S EH F AH L AE D", "superiorly": "S UW P IH R IY ER L IY",
+    "inferiorly": "IH N F IH R IY ER L IY", "radiograph": "R EY D IY OW G R AE F",
+    "headward": "HH EH D W ER D", "footward": "F UH T W ER D",
 }
 
 _ONES = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten", "eleven",
@@ -369,12 +374,45 @@ _ANATOMY_FORMS = ("{c} the {a}", "{c} {a}", "{c} the {a} please", "now {c} the {
 _FRACTIONS = ("point five", "and a half")
 _TEMPLATE_FILLS = 20
 _FORMS_PER_NUMBER = 4
+_CUE_REPEATS = 3
+
+
+def _interpreter_cues(*groups: str) -> list[str]:
+    """The `RuleInterpreter`'s cue phrases of `groups` (`rules.CUE_PHRASES`), as a speaker says them
+    (a trailing "the" dropped: the sentence forms add their own)."""
+    said = (re.sub(r"\s+the$", "", " ".join(spoken_words(c))) for g in groups for c in CUE_PHRASES[g])
+    return list(dict.fromkeys(said))
+
+
+def _merged(own: Sequence[str], *groups: str) -> tuple[str, ...]:
+    return tuple(dict.fromkeys([*own, *_interpreter_cues(*groups)]))
 
 
 def _numbers_said(stop: int = 361) -> list[str]:
     """Every integer 0..`stop`-1 as `spoken_words` says it, then a few halves ("two and a half")."""
     said = [" ".join(_say_integer(n)) for n in range(stop)]
     return said + [f"{_ONES[n]} {fraction}" for n in range(1, 10) for fraction in _FRACTIONS]
+
+
+#: The package data file of example commands (`command_examples`).
+EXAMPLES_FILE = "command_examples.txt"
+
+
+@functools.lru_cache(maxsize=1)
+def command_examples() -> tuple[str, ...]:
+    """The example commands shipped with the package, as typed: the default language model's phrases.
+
+    Read from ``fluorotwin/command/command_examples.txt`` (one phrase a line, ``#`` lines are comments):
+    the training split of the typed corpus ``tests/data/command_corpus.jsonl`` (every phrase whose
+    index % 4 != 3; the others are held out to measure the spoken rate, docs/speech.md), written by
+    ``python benchmarks/bench_speech.py --write-examples``. Without them the default model would hold
+    the vocabulary's sentences only, and it heard "tilt ten degrees caudal" as "table ten degrees
+    gallbladder".
+    """
+    from importlib.resources import files
+
+    text = files(__package__).joinpath(EXAMPLES_FILE).read_text(encoding="utf-8")
+    return tuple(line for line in text.splitlines() if line.strip() and not line.startswith("#"))
 
 
 def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequence[str] | None = None,
@@ -394,7 +432,8 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
     Parameters
     ----------
     phrases : iterable of str, optional
-        Example commands, written as typed. Default: none (the vocabulary's sentences only).
+        Example commands, written as typed. Default: the shipped ones (`command_examples`); ``()``: none
+        (the vocabulary's sentences only).
     prompts : sequence of str, optional
         Anatomy prompts; default every prompt of `fluorotwin.anatomy.known_prompts()` and `SPEECH_PROMPTS`.
     known_words : iterable of str, optional
@@ -406,7 +445,7 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
         Lower-case sentences of space-separated words, in a fixed order (the same inputs give the same
         list).
     """
-    examples = [] if phrases is None else list(phrases)
+    examples = list(command_examples() if phrases is None else phrases)
     if not all(isinstance(p, str) for p in examples):
         raise TypeError(f"phrases: expected an iterable of str, got {echo(examples)}")
     chosen = SPEECH_PROMPTS if prompts is None else list(prompts)
@@ -421,12 +460,15 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
         for k in range(_TEMPLATE_FILLS if slots else 1):
             sentences.append(" ".join(fillers[w][(k + 7 * j) % len(fillers[w])] if w in fillers else w
                                       for j, w in enumerate(template.split())))
-    cues = [c for group in ("highlight", "collimate", "view") for c in _PHRASES[group]]
+    cues = list(dict.fromkeys([*(c for group in ("highlight", "collimate", "view") for c in _PHRASES[group]),
+                               *_interpreter_cues("highlight", "collimate", "view")]))
     for i, prompt in enumerate(spoken):
         for j, form in enumerate(_ANATOMY_FORMS):
             sentences.append(form.format(c=cues[(i + 11 * j) % len(cues)], a=prompt))
-    kinds = ((_ROTATE_VERBS, _ANGLE_DIRECTIONS, _ANGLE_UNITS), (_TRANSLATE_VERBS, _LINEAR_DIRECTIONS,
-                                                                  _LINEAR_UNITS))
+    rotate_verbs = _merged(_ROTATE_VERBS, "rotate", "tilt")
+    translate_verbs = _merged(_TRANSLATE_VERBS, "translate")
+    kinds = ((rotate_verbs, _ANGLE_DIRECTIONS, _ANGLE_UNITS),
+             (translate_verbs, _LINEAR_DIRECTIONS, _LINEAR_UNITS))
     # Each number in _FORMS_PER_NUMBER forms, round robin: moves as many sentences as anatomy requests.
     for i, number in enumerate(numbers):
         for j in range(_FORMS_PER_NUMBER):
@@ -435,9 +477,21 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
             sentences.append(form.format(v=verbs[(i + j) % len(verbs)], n=number,
                                          u=units[(i + 3 * j) % len(units)],
                                          d=directions[(i + 5 * j) % len(directions)], s=_SIGNS[(i + j) % 3]))
+    # Every verb and direction word the interpreter reads, once each, so that each can be heard. (Spread
+    # evenly over the number sentences above instead, they lost "show me the left lung" to "show me the
+    # left to the" on a committed WAV.)
+    sentences += [f"{v} twenty degrees" for v in rotate_verbs]
+    sentences += [f"{v} ten millimeters" for v in translate_verbs]
+    sentences += [f"rotate twenty degrees {d}" for d in _interpreter_cues("angle_direction")]
+    sentences += [f"move ten millimeters {d}" for d in _interpreter_cues("linear_direction")]
     # The simple commands as often as a single move form, so their first words are not unlikely.
     simple = [*_PHRASES["simple"], *_PHRASES["acquire"], *STOP_WORDS]
     sentences += simple * max(1, len(numbers) // len(simple))
+    # The interpreter's other cues a few times each: as often as the simple commands, they took so much
+    # weight from the stop words that a noisy "halt" fell out of the two best hypotheses (dev split).
+    cues_said = [c for c in _interpreter_cues("acquire", "reset", "open_collimation", "suggest")
+                 if c not in simple]
+    sentences += cues_said * _CUE_REPEATS
     if known_words is not None:
         known = set(known_words)
         sentences = [s for s in sentences if set(s.split()) <= known]
@@ -467,9 +521,16 @@ def command_language_model(phrases: Iterable[str] | None = None, prompts: Sequen
 
 
 # ------------------------------------------------------------------------------- re-scoring
+#: How many of the best hypotheses a stop word is looked for in, and a command (`choose_transcript`).
+STOP_DEPTH = 2
+COMMAND_DEPTH = 2
+
+
 def choose_transcript(hypotheses: Sequence[str], interpreter: Interpreter,
-                      context: Context | None = None) -> str:
-    """The hypothesis to act on: the first that `interpreter` reads as a command, else the first.
+                      context: Context | None = None, *, stop_depth: int | None = STOP_DEPTH,
+                      command_depth: int | None = COMMAND_DEPTH) -> str:
+    """The hypothesis to act on: a stop near the top, else the first that `interpreter` reads as a
+    command, else the first.
 
     Parameters
     ----------
@@ -477,21 +538,36 @@ def choose_transcript(hypotheses: Sequence[str], interpreter: Interpreter,
         Transcripts, best-scored first (`PocketSphinxTranscriber.hypotheses`).
     interpreter : Interpreter
     context : Context, optional
+    stop_depth : int >= 1 or None
+        A stop word (`says_stop`) in one of the first `stop_depth` hypotheses wins; None: anywhere in
+        the list. Measured on the dev split (docs/speech.md; 520 utterances, 16 of them stops; ten
+        hypotheses): anywhere caught 15 stops and made 43 false stops (a mis-heard "three" is
+        "freeze" deep in many lists); the first two caught the same 15 with 15 false stops; the first
+        alone 14 with 10.
+    command_depth : int >= 1 or None
+        How many of the best hypotheses are read for a command; None: all. Measured on the dev split,
+        a command found deeper is more often a wrong one than the right one: the first two hypotheses
+        gave 68.3% of the utterances right with 6 wrong directions, all ten 67.5% with 6, the first
+        alone 66.7% with 4.
 
     Returns
     -------
     str
-        A stop anywhere in the list wins (a false stop is cheap, a missed one is not); then the first
-        hypothesis whose actions are not a bare ``none`` (a question back counts as a command: it runs
-        nothing and asks); else the first hypothesis ("" for an empty list).
+        The stop, if any; then the first of the first `command_depth` hypotheses whose actions are not
+        a bare ``none`` and that says no stop (a question back counts as a command: it runs nothing and
+        asks); else the first hypothesis ("" for an empty list).
     """
     if isinstance(hypotheses, str) or not all(isinstance(h, str) for h in hypotheses):
         raise TypeError(f"hypotheses: expected a sequence of str, got {echo(hypotheses)}")
-    stop = next((h for h in hypotheses if says_stop(h)), None)
+    for name, depth in (("stop_depth", stop_depth), ("command_depth", command_depth)):
+        if depth is not None and (not isinstance(depth, int) or isinstance(depth, bool) or depth < 1):
+            raise ValueError(f"{name}: expected an int >= 1 or None, got {depth!r}")
+    stop = next((h for h in hypotheses[:stop_depth] if says_stop(h)), None)
     if stop is not None:
         return stop
-    for hypothesis in hypotheses:
-        if list(interpreter(hypothesis, context)) != [NoAction()]:
+    for hypothesis in hypotheses[:command_depth]:
+        # A stop below `stop_depth` is not taken as a stop, nor as the command around it.
+        if not says_stop(hypothesis) and list(interpreter(hypothesis, context)) != [NoAction()]:
             return hypothesis
     return hypotheses[0] if hypotheses else ""
 
@@ -575,13 +651,16 @@ class PocketSphinxTranscriber:
     phrases : iterable of str, optional
         Example commands, written as typed: their sentences and templates go into the default language
         model; their templates into the default grammar only with ``grammar_templates=True`` (measured:
-        a grammar with templates is about 20 times slower to search).
+        a grammar with templates is about 20 times slower to search). Default: the shipped examples
+        (`command_examples`); ``()`` gives the vocabulary-only model, which mishears commands the
+        examples hold (docs/speech.md).
     grammar_templates : bool
         Add the templates of `phrases` to the default grammar.
     spot_stop : bool
-        True: also spot the stop words in a keyword search of every utterance. Off by default: at
-        `stop_threshold` 1e-20 it heard "freeze"/"halt" in 3 of the 6 committed command WAVs, and the
-        threshold is not tuned yet (the language model and the grammar hold the stop words).
+        True: also spot the stop words in a keyword search of every utterance. Off by default:
+        swept on the training split (en-us+klatt, clean and 10 dB, 376 utterances without a stop),
+        thresholds 1e-40 to 1e-5 made 376 to 61 false stops while catching 14 to 12 of 14 stops; the
+        language model holds the stop words (its two best hypotheses caught 15 of 16 dev stops).
     stop_threshold : float
         Keyword-spotting threshold of the stop words (smaller: more detections, more false stops).
     n_best : int >= 1
@@ -618,7 +697,7 @@ class PocketSphinxTranscriber:
             raise ValueError(f"n_best: expected an int >= 1, got {n_best!r}")
         if not (isinstance(noise_floor, int | float) and math.isfinite(noise_floor) and noise_floor >= 0):
             raise ValueError(f"noise_floor: expected a finite number >= 0, got {noise_floor!r}")
-        examples = None if phrases is None else list(phrases)
+        examples = list(command_examples() if phrases is None else phrases)
         self.noise_floor = float(noise_floor)
         self._decoder = Decoder(**{"samprate": SAMPLE_RATE, "loglevel": "ERROR", **dict(options or {})})
         self.n_best = n_best
@@ -743,6 +822,7 @@ class PocketSphinxTranscriber:
         return self(read_wav(Path(path)))
 
 
-__all__ = ["SAMPLE_RATE", "SPEECH_PROMPTS", "PocketSphinxTranscriber", "Transcriber", "check_microphone",
-           "choose_transcript", "command_grammar", "command_language_model", "language_model_sentences",
+__all__ = ["COMMAND_DEPTH", "EXAMPLES_FILE", "SAMPLE_RATE", "SPEECH_PROMPTS", "STOP_DEPTH",
+           "PocketSphinxTranscriber", "Transcriber", "check_microphone", "choose_transcript",
+           "command_examples", "command_grammar", "command_language_model", "language_model_sentences",
            "listen", "phrase_templates", "read_wav", "record_microphone", "spoken_words", "write_wav"]

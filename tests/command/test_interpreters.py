@@ -24,8 +24,9 @@ from fluorotwin.command.protocol import format_actions, parse_actions
 from .corpus import load_corpus, score
 
 # Measured: 260/260 on the full corpus; 61/62 on its last 62 records when they were still held out
-# (written after the rules, scored once before any change). The threshold leaves room for edits.
-CORPUS_THRESHOLD = 0.95
+# (written after the rules, scored once before any change). Every phrase must stay right: an ask-back
+# rule that catches a legitimate corpus phrase fails here.
+CORPUS_THRESHOLD = 1.0
 
 
 def test_corpus_accuracy():

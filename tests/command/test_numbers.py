@@ -60,6 +60,34 @@ def spell(n: int, clinical: bool = False) -> str:
     ("LAO 30 cranial 20", "action;none;One axis at a time: LAO/RAO or cranial/caudal?"),
     ("back thirty", "action;none;Back along which axis, and which way?"),
     ("rotate thirty degrees LAO and take a shot, no, RAO", "action;none;LAO or RAO?"),
+    # An angle with no verb and no direction names no axis (mis-heard "thirty degrees RAO", "tilt ten
+    # degrees caudal"); two translation axes in one clause (mis-heard "lower it one centimeter").
+    ("thirty degrees on the", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("table ten degrees", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("table ten degrees gallbladder", "action;none;Which way? (heard a move and the gallbladder)"),
+    ("give me thirty degrees go", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("minus 30 degrees", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("back 30 degrees", "action;none;Back along which axis, and which way?"),
+    # A direction of another axis is no direction of this one (mis-heard "20 degrees of cranial tilt").
+    ("give me twenty degrees up three mil to", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("tilt ten degrees left", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("rotate 30 degrees up", "action;none;Which way: LAO, RAO, cranial or caudal?"),
+    ("lower right one centimeter", "action;none;One axis at a time: patient's left/right or up/down?"),
+    ("pan fifteen millimeters to the feet of the patient's right",
+     "action;none;One axis at a time: patient's left/right or head/feet?"),
+    ("move up toward the head 1 cm", "action;none;One axis at a time: head/feet or up/down?"),
+    # Anatomy inside a move is a mis-heard direction or verb (heard for "tilt 10 degrees caudal", "lower it").
+    ("roll thirty degrees r a o and tilt ten degrees gallbladder",
+     "action;none;Which way? (heard a move and the gallbladder)"),
+    ("lumber right one centimeters", "action;none;Which way? (heard a move and the lumbar vertebrae)"),
+    # ... but two axes in sequence are two moves, and "up the table" is the head, not up.
+    ("move left then up", "action;move;lateral;10\naction;move;vertical;10"),
+    ("shift 1 cm right and then down 5 mm", "action;move;lateral;-10\naction;move;vertical;-5"),
+    ("move up the table 3 cm", "action;move;longitudinal;30"),
+    ("move down the table 15 millimeters", "action;move;longitudinal;-15"),
+    # A translation verb with head/feet slides the table (it tilted cranial 5 degrees before).
+    ("move toward the head", "action;move;longitudinal;10"),
+    ("tilt toward the head", "action;move;secondary;5"),
 ])
 def test_clinical_numbers_and_signs(text, expected):
     assert format_actions(RuleInterpreter()(text)) == expected
@@ -68,6 +96,44 @@ def test_clinical_numbers_and_signs(text, expected):
 def test_back_reverses_the_last_move():
     context = Context([Move(axis="secondary", amount=-10)])
     assert RuleInterpreter()("back thirty", context) == [Move(axis="secondary", amount=30)]
+    # With the unit said too: it was read as LAO 30 (the unit picked the primary axis) before.
+    assert RuleInterpreter()("back thirty degrees", context) == [Move(axis="secondary", amount=30)]
+
+
+@given(st.integers(1, 179), st.sampled_from(["", "minus ", "negative "]),
+       st.sampled_from([" degrees", "°", " degree"]), st.sampled_from(["", "please ", "give me ", "go ",
+                                                                        "now ", "table "]),
+       st.sampled_from(["", " on the", " please", " the", " go"]), st.booleans())
+@settings(max_examples=80, deadline=None)
+def test_an_angle_without_verb_or_direction_asks_back(n, sign, unit, before, after, in_words):
+    # No rotation verb and no direction word: which axis, which way? Never the positive primary default.
+    text = f"{before}{sign}{spell(n) if in_words else n}{unit}{after}"
+    question = NoAction(question="Which way: LAO, RAO, cranial or caudal?")
+    for context in (None, Context([Move(axis="secondary", amount=-10)])):
+        assert RuleInterpreter()(text, context) == [question], text
+
+
+_TRANSLATION_DIRECTIONS = {  # independent of the interpreter's tables: (axis, question name, words)
+    "lateral": ("patient's left/right", ("left", "right", "to the left", "to the patient's right")),
+    "longitudinal": ("head/feet", ("toward the head", "toward the feet", "inferiorly", "superiorly")),
+    "vertical": ("up/down", ("up", "down")),
+}
+_ORDER = list(_TRANSLATION_DIRECTIONS)
+
+
+@given(st.permutations(_ORDER), st.data(), st.integers(1, 20),
+       st.sampled_from(["move", "shift", "slide", "pan"]))
+@settings(max_examples=80, deadline=None)
+def test_two_translation_axes_in_one_clause_ask_back_and_in_sequence_move(axes, data, n, verb):
+    first, second = axes[:2]
+    a = data.draw(st.sampled_from(_TRANSLATION_DIRECTIONS[first][1]))
+    b = data.draw(st.sampled_from(_TRANSLATION_DIRECTIONS[second][1]))
+    got = RuleInterpreter()(f"{verb} {a} {b} {n} mm")
+    names = [_TRANSLATION_DIRECTIONS[x][0] for x in _ORDER if x in (first, second)]
+    assert got == [NoAction(question=f"One axis at a time: {names[0]} or {names[1]}?")]
+    moves = RuleInterpreter()(f"{verb} {a} {n} mm then {b}")
+    assert [m.axis for m in moves] == [first, second] and moves[0].amount == pytest.approx(
+        n * (1 if a in ("left", "to the left", "toward the head", "superiorly", "up") else -1))
 
 
 # A small grammar of clinical move phrases: (axis, +1/-1 direction words, how the amount is said).

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 from pathlib import Path
@@ -39,16 +38,11 @@ def test_wav_round_trip_and_resampling(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def transcriber():
-    """The benchmark's recognizer: a language model of the training split of the typed corpus (three of
+def transcriber(default_transcriber):
+    """The default recognizer, whose language model is the training split of the typed corpus (three of
     the six commands below are held-out phrasings: "center on the heart", "tilt ten degrees caudal",
     "focus in on the lower lumbar vertebrae")."""
-    pytest.importorskip("pocketsphinx")
-    from fluorotwin.command.speech import PocketSphinxTranscriber
-
-    corpus = Path(__file__).parents[1] / "data" / "command_corpus.jsonl"
-    texts = [json.loads(line)["text"] for line in corpus.read_text().splitlines() if line.strip()]
-    return PocketSphinxTranscriber(phrases=[t for i, t in enumerate(texts) if i % 4 != 3])
+    return default_transcriber
 
 
 @pytest.fixture(scope="module")

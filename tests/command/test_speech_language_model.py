@@ -44,12 +44,26 @@ def test_sentences_hold_every_training_phrase_and_class_member(sentences):
 
 def test_held_out_words_said_by_the_vocabulary_are_in_the_sentences(sentences):
     # A held-out phrasing made of vocabulary words has them all in the model, whatever their order:
-    # "thirty degrees r a o" reuses a number, a unit and an oblique. (Not yet: the interpreter's cue words
-    # that no training phrase and no grammar cue uses, "display" and "identify": docs/speech.md.)
+    # "thirty degrees r a o" reuses a number, a unit and an oblique; "display" and "identify" are cues of
+    # the interpreter that no training phrase uses.
     words = {w for s in sentences for w in s.split()}
     for text in ("thirty degrees RAO", "Show the lungs", "Lower it 1 cm", "Find the T12 vertebra",
-                 "Go 20 RAO", "tilt negative ten degrees", "LAO minus 30", "back 30", "Rotate 345 degrees"):
+                 "Go 20 RAO", "tilt negative ten degrees", "LAO minus 30", "back 30", "Rotate 345 degrees",
+                 "Display the lungs", "Identify the T12 vertebra", "Park the C-arm", "Expose"):
         assert set(spoken_words(text)) <= words, text
+
+
+def test_every_cue_word_of_the_interpreter_can_be_heard():
+    # A word the rules read but the model cannot say is a command no speaker can give: every word of
+    # every cue phrase of RuleInterpreter (as said: "xray" is "x ray") is a word of the vocabulary-only
+    # sentences, verbs and directions included.
+    from fluorotwin.command.rules import CUE_PHRASES
+
+    words = {w for s in language_model_sentences(()) for w in s.split()}
+    said = {w for cues in CUE_PHRASES.values() for cue in cues for w in spoken_words(cue)}
+    assert said - words == set()
+    for word in ("display", "identify", "park", "expose", "orbit", "spin", "lift", "higher", "inferiorly"):
+        assert word in said, word  # the cue table holds what the rules read (not a vacuous check)
 
 
 def test_sentences_filter_unknown_words_and_are_reproducible():

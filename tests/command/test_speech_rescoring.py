@@ -59,8 +59,28 @@ def test_a_hypothesis_that_is_a_command_beats_a_better_scored_one_that_is_not():
     assert choose_transcript([], rules) == ""
 
 
-def test_a_stop_anywhere_in_the_list_wins():
-    assert choose_transcript(["rotate thirty degrees", "stop"], RuleInterpreter()) == "stop"
+def test_a_stop_near_the_top_wins_and_deeper_ones_are_no_command():
+    rules = RuleInterpreter()
+    assert choose_transcript(["rotate thirty degrees", "stop"], rules) == "stop"
+    assert choose_transcript(["the pass", "halt"], rules) == "halt"
+    # Deep in the list a stop word is mostly a mis-heard number ("move freeze centimeters"): it neither
+    # stops nor is taken as the command around it; the next command is.
+    hypotheses = ["move three centimeters toward the head", "move three centimeters", "move freeze"]
+    assert choose_transcript(hypotheses, rules) == hypotheses[0]
+    deep = ["the pass", "a pass", "move freeze", "take a shot"]
+    assert choose_transcript(deep, rules, command_depth=None) == "take a shot"
+    # stop_depth=None: a stop anywhere wins (the earlier default).
+    assert choose_transcript(deep, rules, stop_depth=None) == "move freeze"
+
+
+def test_commands_are_read_from_the_best_hypotheses_only():
+    rules = RuleInterpreter()
+    hypotheses = ["the pass me", "a pass me", "take a shot"]
+    assert choose_transcript(hypotheses, rules) == "the pass me"  # COMMAND_DEPTH = 2
+    assert choose_transcript(hypotheses, rules, command_depth=3) == "take a shot"
+    assert choose_transcript(hypotheses, rules, command_depth=None) == "take a shot"
+    assert choose_transcript(["rotate thirty degrees", "stop"], rules, stop_depth=1) == \
+        "rotate thirty degrees"
 
 
 def test_rescoring_reads_references_in_the_context():
@@ -75,3 +95,7 @@ def test_rescoring_reads_references_in_the_context():
 def test_rescoring_checks_its_input():
     with pytest.raises(TypeError, match="hypotheses: expected a sequence of str"):
         choose_transcript("take a shot", RuleInterpreter())
+    with pytest.raises(ValueError, match="stop_depth: expected an int >= 1 or None, got 0"):
+        choose_transcript(["take a shot"], RuleInterpreter(), stop_depth=0)
+    with pytest.raises(ValueError, match="command_depth: expected an int >= 1 or None, got True"):
+        choose_transcript(["take a shot"], RuleInterpreter(), command_depth=True)
