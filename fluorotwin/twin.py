@@ -127,7 +127,10 @@ class ViewSuggestion:
     current_error_mm : float
         The centroid's predicted RMS error now, sqrt(trace(covariance)); inf when its depth is unknown.
     predicted_error_mm : float
-        The same after adding this view (the information of one more ray through the centroid).
+        The same after adding this view: the information of one more ray through the centroid, added
+        as if independent of the current segmentation. `fluorotwin.uncertainty` averages the other
+        views' rays instead, so this is an optimistic bound: it ranks the poses, and the error the
+        twin reports after the shot is larger.
     separation_deg : float
         Acute angle between the suggested view and the nearest view of the history (>= the twin's
         `min_separation`, so that view selection will use it).

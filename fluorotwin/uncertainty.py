@@ -5,9 +5,12 @@ Model
 Every view that constrains the centroid contributes one ray, and the centroid lies near each ray with an
 isotropic error *across* the ray (nothing along it): the current view's ray through its 2D centroid, and
 for every other view the ray through the centroid of the voxels it agrees on with the current view.
-Ray r has a standard deviation s_r (mm, across the ray); the information of the rays adds up,
+Ray r has a standard deviation s_r (mm, across the ray) and information J_r = (I - d_r d_r^T) / s_r^2.
+Every other view's voxels are cut by the current view's mask, so the k other rays share the current
+segmentation's error: their information is averaged, not added, while the spread of their directions
+still pins the depth (`fluorotwin.estimators`),
 
-    A = sum_r (I - d_r d_r^T) / s_r^2  (+ a a^T / s_p^2 for a depth prior along the axis a),
+    A = J_0 + (1/k) sum_{r >= 1} J_r  (+ a a^T / s_p^2 for a depth prior along the axis a),
 
 and the centroid's covariance is A^-1. Two rays 20° apart pin the depth to about s / sin 20°, a lateral
 view to s: the e / sin(theta) growth of the depth error is in the model, not added to it.
