@@ -129,7 +129,7 @@ class ViewSuggestion:
     predicted_error_mm : float
         The same after adding this view: the information of one more ray through the centroid, added
         as if independent of the current segmentation. `fluorotwin.uncertainty` averages the other
-        views' rays instead, so this is an optimistic bound: it ranks the poses, and the error the
+        views' rays instead, so this is an optimistic bound, used to rank the poses; the error the
         twin reports after the shot is larger.
     separation_deg : float
         Acute angle between the suggested view and the nearest view of the history (>= the twin's
