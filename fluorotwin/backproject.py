@@ -31,6 +31,7 @@ from ._kernels import fusion_torch
 from ._kernels.problem import RULES, FusionProblem, error_bounds, need_table
 from .geometry.camera import Camera
 from .grid import VoxelGrid
+from .pixels import pixel_from_index, sample_voxels
 from .reconstruction import Reconstruction, _LazyValuesReconstruction
 
 Rule = Literal["paper", "mean", "vote"]
@@ -207,6 +208,77 @@ def backproject(
         for idx, val in results
     ]
     return recs if batched else recs[0]
+
+
+def sample_views(
+    logits: Sequence[torch.Tensor],
+    cameras: Sequence[Camera],
+    grid: VoxelGrid,
+    voxels: torch.Tensor,
+    *,
+    backend: Backend = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every view's logit at voxel centres, exactly as the fusion kernels read it.
+
+    What post-processing needs of each view at the kept voxels (`fluorotwin.estimators.view_statistics`):
+    the same float32 projection and bilinear sample as the kernels (`fluorotwin.pixels.sample_voxels`),
+    compiled where numba is ready, so that reading them again costs little next to the fusion.
+
+    Parameters
+    ----------
+    logits : sequence of V (H_v, W_v) float tensors, one prompt per view.
+    cameras : sequence of V unbatched Camera, `cameras[v].image_size == (H_v, W_v)`.
+    grid : VoxelGrid of the voxels.
+    voxels : (N,) int64 flat (C-order) indices into `grid.shape`, e.g. `Reconstruction.voxels`; sorted
+        indices are fastest.
+    backend : "auto" | "numba" | "torch", as in `backproject`; every backend gives the same bits.
+
+    Returns
+    -------
+    samples : (V, N) float32 on CPU, the bilinear logit, 0 where the view does not see the voxel;
+    seen : (V, N) bool on CPU, the voxel centre is in front of the source and inside the image.
+    """
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
+    sequences = isinstance(logits, Sequence) and isinstance(cameras, Sequence)
+    if isinstance(logits, torch.Tensor) or not sequences:
+        raise TypeError(f"logits, cameras: expected sequences of per-view tensors and cameras, got "
+                        f"{type(logits).__name__} and {type(cameras).__name__}")
+    if not logits or len(logits) != len(cameras):
+        raise ValueError(f"cameras: expected one camera per view of logits, got {len(logits)} logits and "
+                         f"{len(cameras)} cameras")
+    for i, (t, cam) in enumerate(zip(logits, cameras)):
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point() or t.ndim != 2:
+            raise ValueError(f"logits[{i}]: expected a floating-point (H, W) tensor, got "
+                             f"{type(t).__name__} {tuple(getattr(t, 'shape', ()))}")
+        if not isinstance(cam, Camera) or cam.batch_shape or cam.image_size != tuple(t.shape):
+            raise ValueError(f"cameras[{i}]: expected an unbatched Camera of image size {tuple(t.shape)}, "
+                             f"got {cam!r:.200}")
+    if not isinstance(voxels, torch.Tensor) or voxels.ndim != 1 or voxels.is_floating_point():
+        raise ValueError(f"voxels: expected a (N,) integer tensor of flat voxel indices, got "
+                         f"{type(voxels).__name__} {tuple(getattr(voxels, 'shape', ()))}")
+    flat = voxels.detach().cpu().to(torch.int64)
+    if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= grid.num_voxels):
+        raise ValueError(f"voxels: expected flat indices in [0, {grid.num_voxels}) of grid shape "
+                         f"{grid.shape}, got [{int(flat.min())}, {int(flat.max())}]")
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        backend = "numba" if numba_available() and compile_numba(wait=False) else "torch"
+    images = [t.detach().to(device="cpu", dtype=torch.float32) for t in logits]
+    if backend == "numba":
+        if not numba_available():
+            raise ImportError("backend 'numba' needs numba: pip install 'fluorotwin[fast]' (or use 'torch')")
+        from ._kernels import fusion_numba
+
+        m32 = torch.stack([pixel_from_index(cam, grid) for cam in cameras]).to(torch.float32)
+        out, seen = fusion_numba.sample_views(flat.numpy(), grid.shape, m32.numpy(),
+                                              [t.numpy() for t in images])
+        return torch.from_numpy(out), torch.from_numpy(seen)
+    _, nj, nk = grid.shape
+    ijk = torch.stack([flat // (nj * nk), (flat // nk) % nj, flat % nk], dim=-1)
+    sampled = [sample_voxels(t, cam, grid, ijk) for t, cam in zip(images, cameras)]
+    return torch.stack([v for v, _ in sampled]), torch.stack([s for _, s in sampled])
 
 
 def _prepare(

@@ -38,11 +38,13 @@ from typing import Literal
 import numpy as np
 import torch
 
+from ._checks import clip_text
+from .backproject import sample_views
 from .boxes import Box3D
 from .geometry.camera import Camera, angle_between
-from .pixels import sample_voxels
+from .grid import VoxelGrid
 from .reconstruction import Reconstruction
-from .uncertainty import Uncertainty, image_ray, ray_chi2, ray_information, ray_sigma
+from .uncertainty import Uncertainty, image_rays, ray_chi2, ray_information, ray_sigma, spread_mm
 
 Component = Literal["all", "largest", "consistent"]
 Weight = Literal["uniform", "score", "consensus"]
@@ -256,26 +258,100 @@ class Estimate:
     uncertainty: Uncertainty | None = None
 
 
+@dataclass(frozen=True)
+class _Views:
+    """What post-processing reads of the views and the grid, the same for every prompt of a call.
+
+    cameras : per view, float64 on CPU, current first; centers : (V, 3) float64 mm, world, their sources;
+    angles : per view, degrees between its viewing line and the current view's (`angle_between`);
+    bounds : the grid's world bounds (lo (3,), hi (3,)) float64 mm; half : (3,) half a voxel's extent
+    per world axis (mm).
+    """
+
+    cameras: tuple[Camera, ...]
+    centers: torch.Tensor
+    angles: tuple[float, ...]
+    bounds: tuple[torch.Tensor, torch.Tensor]
+    half: torch.Tensor
+
+    @classmethod
+    def of(cls, cameras: Sequence[Camera], grid: VoxelGrid) -> _Views:
+        cams = tuple(c.to(dtype=torch.float64, device="cpu") for c in cameras)
+        lo, hi = (b.to(torch.float64) for b in grid.bounds())
+        half = 0.5 * grid.world_from_index[:3, :3].abs().sum(1).to(torch.float64).cpu()
+        if not cams:
+            return cls((), torch.zeros(0, 3, dtype=torch.float64), (), (lo, hi), half)
+        return cls(cams, torch.stack([c.center for c in cams]),
+                   (0.0, *(float(angle_between(cams[0], c)) for c in cams[1:])),
+                   (lo, hi), half)
+
+
+@dataclass(frozen=True)
+class _Image:
+    """One prompt's current image, as post-processing reads it (`_images` builds all prompts' at once).
+
+    origin, direction : (3,) float64, mm, world: its own ray through the 2D centroid (`image_rays`);
+    spread_px : the positive pixels' RMS spread (pixels); reach : (least (3,), greatest (3,)) float64,
+    per world axis the extremes of X - source over the first and last positive pixel of every row, X the
+    pixel's point at camera depth 1 mm (points at depth z are source + z (X - source)).
+    All None when no pixel is positive.
+    """
+
+    origin: np.ndarray | None = None
+    direction: np.ndarray | None = None
+    spread_px: float | None = None
+    reach: tuple[torch.Tensor, torch.Tensor] | None = None
+
+
+def _images(logits: torch.Tensor, camera: Camera) -> list[_Image]:
+    """The `_Image` of each of C prompts from the current view's (C, h, w) logits and its camera."""
+    origins, directions, spread = image_rays(logits, camera)
+    positive = logits.detach().cpu() > 0
+    c, _, width = positive.shape
+    # The box of the unprojected pixels is that of their convex hull's, and every hull vertex is the first
+    # or last positive pixel of its row: unproject those 2 per row instead of every positive pixel.
+    prompt, rows = torch.nonzero(positive.any(2), as_tuple=True)
+    index = torch.arange(width)
+    first = torch.where(positive[prompt, rows], index, width).min(1).values
+    last = torch.where(positive[prompt, rows], index, -1).max(1).values
+    uv = torch.stack([torch.cat([first, last]), torch.cat([rows, rows])], -1).to(torch.float64) + 0.5
+    # Camera depth is along the principal axis: a pixel's point at depth z is source + z * (its point at
+    # depth 1 - source).
+    unit = camera.unproject(uv, torch.ones(uv.shape[0], dtype=torch.float64)) - camera.center
+    owner = torch.cat([prompt, prompt])[:, None].expand(-1, 3)
+    empty = torch.zeros(c, 3, dtype=torch.float64)
+    lo = empty.scatter_reduce(0, owner, unit, "amin", include_self=False)
+    hi = empty.scatter_reduce(0, owner, unit, "amax", include_self=False)
+    found = torch.zeros(c, dtype=torch.bool)
+    found[prompt] = True
+    return [_Image(origins[i], directions[i], float(spread[i]), (lo[i], hi[i])) if found[i] else _Image()
+            for i in range(c)]
+
+
 @dataclass
 class _Evidence:
     """What the post-processing options read: the kept voxels and, when a config needs them, the views.
 
-    points : (N, 3) float64 mm, world, CPU; half : (3,) half a voxel's extent per world axis (mm).
+    points : (N, 3) float64 mm, world, CPU.
     probabilities, seen : (V, N) per-view probability at each voxel (exactly as the kernels read it) and
         whether the view sees it; None unless `config.needs_view_statistics`.
-    logits, cameras : per view, current first; isocenter : (3,) float64 or None.
-    confidences : per view, the segmenter's confidence in [0, 1] for this prompt, or None.
+    views : the views' shared geometry, current first; image : the current image of this prompt;
+    isocenter : (3,) float64 or None; confidences : per view, the segmenter's confidence in [0, 1] for
+    this prompt, or None.
     """
 
     rec: Reconstruction
     points: torch.Tensor
-    half: torch.Tensor
     probabilities: torch.Tensor | None
     seen: torch.Tensor | None
-    logits: Sequence[torch.Tensor]
-    cameras: Sequence[Camera]
+    views: _Views
+    image: _Image
     isocenter: torch.Tensor | None
     confidences: Sequence[float | None] = ()
+
+    @property
+    def half(self) -> torch.Tensor:
+        return self.views.half
 
     def restricted(self, keep: Reconstruction) -> _Evidence:
         """The same evidence for a subset `keep` of the reconstruction's voxels."""
@@ -284,8 +360,8 @@ class _Evidence:
         rows = torch.searchsorted(self.rec.voxels.cpu(), keep.voxels.cpu())
         probabilities = None if self.probabilities is None else self.probabilities[:, rows]
         seen = None if self.seen is None else self.seen[:, rows]
-        return _Evidence(keep, keep.points.cpu().to(torch.float64), self.half, probabilities, seen,
-                         self.logits, self.cameras, self.isocenter, self.confidences)
+        return _Evidence(keep, keep.points.cpu().to(torch.float64), probabilities, seen, self.views,
+                         self.image, self.isocenter, self.confidences)
 
     @cached_property
     def pairs(self) -> list[torch.Tensor]:
@@ -293,9 +369,16 @@ class _Evidence:
         positive = (self.probabilities > 0.5) & self.seen
         return [positive[0] & positive[j] for j in range(1, positive.shape[0])]
 
-    @cached_property
+    @property
     def current(self) -> Camera:
-        return self.cameras[0].to(dtype=torch.float64, device="cpu")
+        return self.views.cameras[0]
+
+    def moments(self, keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean (3,) mm, world, and covariance (3, 3) mm^2 of the points where `keep` (N,) bool is True."""
+        pts = self.points[keep]
+        mean = pts.mean(0)
+        rel = pts - mean
+        return mean, rel.T @ rel / pts.shape[0]
 
     @cached_property
     def rays(self) -> _Rays | None:
@@ -307,24 +390,24 @@ class _Evidence:
         `fluorotwin.uncertainty.ray_sigma` of the structure's spread seen along it (mm) and of the
         segmenter's confidence in that view.
         """
-        current = self.current
-        depth = float(((self.points - current.center) @ current.principal_axis).mean())
-        own = image_ray(self.logits[0], current, depth, _confidence(self, 0))
-        if own is None:
+        current, image = self.current, self.image
+        if image.origin is None:
             return None
-        origins, directions, sigmas = [own[0]], [own[1]], [own[2]]
+        depth = float(((self.points - self.views.centers[0]) @ current.principal_axis).mean())
+        origins, directions = [image.origin], [image.direction]
+        sigmas = [ray_sigma(spread_mm(image.spread_px, current, depth), _confidence(self, 0))]
         for j, pair in enumerate(self.pairs, start=1):
             if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
                 continue
-            pts = self.points[pair]
-            src = self.cameras[j].center.to(dtype=torch.float64, device="cpu")
-            d = pts.mean(0) - src
+            mean, cov = self.moments(pair)
+            src = self.views.centers[j]
+            d = mean - src
             d = d / torch.linalg.norm(d)
-            rel = pts - pts.mean(0)
-            across = rel - (rel @ d)[:, None] * d
+            # The mean squared distance across the ray: the trace of the covariance less its part along d.
+            across = float(torch.trace(cov) - d @ cov @ d)
             origins.append(src.numpy())
             directions.append(d.numpy())
-            sigmas.append(ray_sigma(float(torch.sqrt((across**2).sum(-1).mean())), _confidence(self, j)))
+            sigmas.append(ray_sigma(math.sqrt(max(across, 0.0)), _confidence(self, j)))
         return _Rays(np.stack(origins), np.stack(directions), np.array(sigmas))
 
 
@@ -432,15 +515,14 @@ def _voxel_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: tor
 
 def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: torch.Tensor) -> Box3D:
     """The current view's positive pixels back-projected between two depths along its principal axis."""
-    axis, source = ev.current.principal_axis, ev.current.center
-    depth = (ev.points - source) @ axis
+    axis, source = ev.current.principal_axis, ev.views.centers[0]
+    depth = ((ev.points - source) @ axis).numpy()
     lows, highs = [], []
     for j, pair in enumerate(ev.pairs, start=1):
-        other = ev.cameras[j].to(dtype=torch.float64, device="cpu")
-        wide = float(angle_between(ev.current, other)) >= config.wide_deg
-        if wide and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
-            q = torch.quantile(depth[pair], torch.tensor([config.window_quantile, 1 - config.window_quantile],
-                                                         dtype=torch.float64))
+        if ev.views.angles[j] >= config.wide_deg and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
+            # numpy selects the two order statistics (linear interpolation, as torch.quantile) without
+            # sorting every depth.
+            q = np.quantile(depth[pair.numpy()], [config.window_quantile, 1 - config.window_quantile])
             lows.append(float(q[0]))
             highs.append(float(q[1]))
     if lows and max(lows) <= min(highs):
@@ -448,23 +530,14 @@ def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: to
     else:  # no wide view, or wide views that disagree on the depth
         middle = float((centroid.to(torch.float64) - source) @ axis)
         lo, hi = middle - config.window_mm, middle + config.window_mm
-    positive = ev.logits[0].detach().cpu() > 0
-    if not bool(positive.any()):
+    if ev.image.reach is None:
         return voxels
-    # The box of the unprojected pixels is that of their convex hull's, and every hull vertex is the first
-    # or last positive pixel of its row: unproject those 2 per row instead of every positive pixel.
-    rows = torch.nonzero(positive.any(1)).squeeze(1)
-    width = positive.shape[1]
-    index = torch.arange(width)
-    first = torch.where(positive[rows], index, width).min(1).values
-    last = torch.where(positive[rows], index, -1).max(1).values
-    uv = torch.stack([torch.cat([first, last]), torch.cat([rows, rows])], -1).to(torch.float64) + 0.5
-    # Camera depth is along the principal axis, so the segments' ends are unprojections at lo and hi.
-    depths = torch.full((uv.shape[0],), 1.0, dtype=torch.float64)
-    ends = torch.cat([ev.current.unproject(uv, depths * lo), ev.current.unproject(uv, depths * hi)])
-    bounds_lo, bounds_hi = ev.rec.grid.bounds()
-    box = Box3D(ends.min(0).values - ev.half, ends.max(0).values + ev.half).intersection(
-        Box3D(bounds_lo.to(torch.float64), bounds_hi.to(torch.float64)))
+    # The positive pixels' row ends at depths lo and hi: source + z * d for z in {lo, hi} and d between
+    # the reach's bounds, whose extremes per axis are among the four products.
+    least, greatest = ev.image.reach
+    products = torch.stack([lo * least, lo * greatest, hi * least, hi * greatest])
+    box = Box3D(source + products.min(0).values - ev.half, source + products.max(0).values + ev.half)
+    box = box.intersection(Box3D(*ev.views.bounds))
     return voxels if box.is_empty else box
 
 
@@ -516,9 +589,10 @@ def view_statistics(rec: Reconstruction, logits: Sequence[torch.Tensor],
     -------
     probabilities : (V, N) float32, sigmoid of the bilinear logit (0.5 where unseen); seen : (V, N) bool.
     """
-    ijk = rec.indices.cpu()
-    sampled = [sample_voxels(lg, cam, rec.grid, ijk) for lg, cam in zip(logits, cameras)]
-    return torch.stack([torch.sigmoid(v) for v, _ in sampled]), torch.stack([s for _, s in sampled])
+    samples, seen = sample_views(list(logits), list(cameras), rec.grid, rec.voxels)
+    # Row by row: torch's vectorized sigmoid and its scalar tail may differ in the last bit, and one (N,)
+    # row at a time is how the probabilities have always been computed.
+    return torch.stack([torch.sigmoid(row) for row in samples]), seen
 
 
 def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torch.Tensor] = (),
@@ -527,6 +601,7 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     """Apply a config's component choice, weights, centroid and box to a reconstruction.
 
     Each option of `FusionConfig` is one small function, selected from a table by the option's value.
+    For several prompts fused together, `postprocess_many` reads the views' geometry once for all.
 
     Parameters
     ----------
@@ -534,7 +609,7 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     config : FusionConfig
     logits, cameras : per-view (h, w) logits and their cameras, current view first
         Needed when `config.needs_view_statistics` (the views are sampled again at the kept voxels,
-        with the fusion kernels' own arithmetic: `fluorotwin.pixels.sample_voxels`).
+        with the fusion kernels' own arithmetic: `fluorotwin.backproject.sample_views`).
     isocenter : (3,) float, mm, world, optional
         A depth prior for `centroid="pairwise"`: the current view's isocentre, or any point the
         structure is expected near along the current principal axis (no prior when None).
@@ -546,24 +621,93 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
     Estimate: the selected voxels, their centroid (3,) mm and their box; None for both when nothing is
     left.
     """
-    if isocenter is not None:
-        isocenter = torch.as_tensor(isocenter, dtype=torch.float64).cpu()
-        if isocenter.shape != (3,) or not bool(torch.isfinite(isocenter).all()):
-            raise ValueError(f"isocenter: expected a finite (3,) world point in mm, got shape "
-                             f"{tuple(isocenter.shape)}")
-    if rec.is_empty:
-        return Estimate(rec, None, None)
-    probabilities = seen = None
+    if not isinstance(rec, Reconstruction):
+        raise TypeError(f"rec: expected a Reconstruction, got {type(rec).__name__}")
+    _check_views(config, logits, cameras)
+    for i, lg in enumerate(logits):
+        if not isinstance(lg, torch.Tensor) or lg.ndim != 2:
+            raise ValueError(f"logits[{i}]: expected an (h, w) tensor of one prompt, got "
+                             f"{type(lg).__name__} {tuple(getattr(lg, 'shape', ()))}")
+    iso = _check_isocenter(isocenter)
+    views = _Views.of(cameras, rec.grid)
+    image = _images(logits[0][None], views.cameras[0])[0] if logits else _Image()
+    return _postprocess(rec, config, list(logits), views, image, iso, tuple(confidences))
+
+
+def postprocess_many(recs: Sequence[Reconstruction], config: FusionConfig,
+                     logits: Sequence[torch.Tensor] = (), cameras: Sequence[Camera] = (),
+                     isocenter: torch.Tensor | None = None, *,
+                     confidences: Sequence[Sequence[float | None]] = ()) -> list[Estimate]:
+    """`postprocess` of C prompts fused together (`backproject` of (C, h, w) logits), in one call.
+
+    The same estimates as C calls of `postprocess`, bit for bit; what depends only on the views and
+    the grid (cameras in float64, the angles between the views, the grid's bounds) is computed once.
+
+    Parameters
+    ----------
+    recs : sequence of C Reconstructions on one grid, in prompt order.
+    config : FusionConfig
+    logits, cameras : per view (C, h, w) logits and its camera, current view first (as `backproject`).
+    isocenter : (3,) float, mm, world, optional (as `postprocess`).
+    confidences : per view, C confidences in [0, 1] or None (as `postprocess`), or empty.
+
+    Returns
+    -------
+    list of C Estimate, in prompt order.
+    """
+    recs = list(recs)
+    if not recs or not all(isinstance(r, Reconstruction) for r in recs):
+        raise TypeError(f"recs: expected a non-empty sequence of Reconstructions, got "
+                        f"{clip_text(repr(recs))}")
+    grid = recs[0].grid
+    if any(r.grid is not grid and not (r.grid.shape == grid.shape and torch.equal(
+            r.grid.world_from_index, grid.world_from_index)) for r in recs):
+        raise ValueError("recs: expected reconstructions on one grid (one fused pass), got several grids")
+    _check_views(config, logits, cameras)
+    c = len(recs)
+    for i, lg in enumerate(logits):
+        if not isinstance(lg, torch.Tensor) or lg.ndim != 3 or lg.shape[0] != c:
+            raise ValueError(f"logits[{i}]: expected ({c}, h, w) logits, one map per reconstruction, got "
+                             f"{type(lg).__name__} {tuple(getattr(lg, 'shape', ()))}")
+    if confidences and (len(confidences) != len(logits) or any(len(cf) != c for cf in confidences)):
+        raise ValueError(f"confidences: expected per view ({len(logits)}) a sequence of {c} confidences, "
+                         f"got {clip_text(repr(confidences))}")
+    iso = _check_isocenter(isocenter)
+    views = _Views.of(cameras, grid)
+    images = _images(logits[0], views.cameras[0]) if logits else [_Image()] * c
+    return [_postprocess(rec, config, [lg[i] for lg in logits], views, images[i], iso,
+                         tuple(cf[i] for cf in confidences)) for i, rec in enumerate(recs)]
+
+
+def _check_views(config: FusionConfig, logits: Sequence[torch.Tensor], cameras: Sequence[Camera]) -> None:
+    if not isinstance(config, FusionConfig):
+        raise TypeError(f"config: expected a FusionConfig, got {type(config).__name__}")
     if len(logits) != len(cameras) or (config.needs_view_statistics and not logits):
         raise ValueError(f"logits: config {config.name!r} needs the views' logits and cameras, "
                          f"got {len(logits)} logits and {len(cameras)} cameras")
+
+
+def _check_isocenter(isocenter: object) -> torch.Tensor | None:
+    if isocenter is None:
+        return None
+    iso = torch.as_tensor(isocenter, dtype=torch.float64).cpu()
+    if iso.shape != (3,) or not bool(torch.isfinite(iso).all()):
+        raise ValueError(f"isocenter: expected a finite (3,) world point in mm, got shape {tuple(iso.shape)}")
+    return iso
+
+
+def _postprocess(rec: Reconstruction, config: FusionConfig, logits: list[torch.Tensor], views: _Views,
+                 image: _Image, isocenter: torch.Tensor | None,
+                 confidences: tuple[float | None, ...]) -> Estimate:
+    if rec.is_empty:
+        return Estimate(rec, None, None)
+    probabilities = seen = None
     if logits:  # also for the uncertainty, whatever the config
-        probabilities, seen = view_statistics(rec, logits, cameras)
-    half = 0.5 * rec.grid.world_from_index[:3, :3].abs().sum(1).to(torch.float64).cpu()
-    ev = _Evidence(rec, rec.points.cpu().to(torch.float64), half, probabilities, seen, logits, cameras,
-                   isocenter, tuple(confidences))
+        probabilities, seen = view_statistics(rec, logits, views.cameras)
+    ev = _Evidence(rec, rec.points.cpu().to(torch.float64), probabilities, seen, views, image, isocenter,
+                   confidences)
     ev = ev.restricted(_COMPONENTS[config.component](ev))
-    points = ev.points
+    points, half = ev.points, views.half
     if config.weight == "uniform" and config.trim is None:
         # The common case, without a weighted copy of every voxel.
         weighted = points.mean(0)
@@ -592,6 +736,7 @@ __all__ = [
     "config_from",
     "consensus_weights",
     "postprocess",
+    "postprocess_many",
     "triangulate",
     "view_statistics",
     "weighted_box",

@@ -7,7 +7,7 @@ their logits on a voxel grid (`fluorotwin.backproject.backproject`) and post-pro
 named `FusionConfig`. Without a second suitable view it falls back to the current image alone, as the
 paper does ("2d" mode).
 
-The estimators (`FusionConfig`, `postprocess`) live in `fluorotwin.estimators`.
+The estimators (`FusionConfig`, `postprocess`, `postprocess_many`) live in `fluorotwin.estimators`.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from .boxes import Box3D, Rect
 from .estimators import (
     FusionConfig,
     config_from,
-    postprocess,
+    postprocess_many,
     triangulate,
 )
 from .fallback import Fallback2D, localize_2d
@@ -73,7 +73,8 @@ class Localization:
     fallback : Fallback2D or None
         2D mode: the current image's result.
     timings : dict str -> float, seconds
-        "segment", "fuse", "postprocess", "total".
+        "segment", "fuse", "postprocess", "total". `localize_many` segments, fuses and post-processes all
+        its prompts together: each of its localizations reports those shared times.
     reason : str
     uncertainty : Uncertainty or None
         The centroid's Gaussian (`fluorotwin.uncertainty`): principal axes and sigmas (mm), its 90%
@@ -407,11 +408,12 @@ class DigitalTwin:
         t2 = time.perf_counter()
         ids = tuple(v.view_id for v in views)
         iso = self.isocenter(views[0], views)
+        t3 = time.perf_counter()
+        estimates = postprocess_many(recs, cfg, logits, cameras, iso,
+                                     confidences=[conf for _, conf in segmented])
+        t4 = time.perf_counter()
         out = []
-        for i, (prompt, rec) in enumerate(zip(prompts, recs)):
-            t3 = time.perf_counter()
-            est = postprocess(rec, cfg, [lg[i] for lg in logits], cameras, iso,
-                              confidences=[conf[i] for _, conf in segmented])
+        for i, (prompt, est) in enumerate(zip(prompts, estimates)):
             if est.centroid is None:
                 out.append(self._fallback(prompt, views[0], logits[0][i], t0, t1,
                                           "the 3D reconstruction is empty"))
@@ -419,12 +421,12 @@ class DigitalTwin:
             confidence = math.nan
             if est.uncertainty is not None:
                 confidence = est.uncertainty.box_confidence(est.bbox.lo, est.bbox.hi)
-            t4 = time.perf_counter()
-            # Segmentation and fusion ran once for all prompts: each localization reports the shared time.
+            # Segmentation, fusion and post-processing ran once for all prompts: each localization reports
+            # the shared times.
             out.append(Localization(prompt, "3d", ids, cfg, est.reconstruction, est.centroid, est.bbox,
                                     est.bbox.project(views[0].camera),
                                     timings={"segment": t1 - t0, "fuse": t2 - t1, "postprocess": t4 - t3,
-                                             "total": (t2 - t0) + (t4 - t3)},
+                                             "total": t4 - t0},
                                     uncertainty=est.uncertainty, box_confidence=confidence, current=views[0]))
         return out
 

@@ -139,6 +139,38 @@ def ray_chi2(point: np.ndarray, origins: np.ndarray, directions: np.ndarray, sig
     return float(((across**2).sum(1) / np.asarray(sigmas, dtype=np.float64) ** 2).sum())
 
 
+def image_rays(logits: torch.Tensor, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each map's own ray through its 2D centroid (`pixel_centroid`), and its pixel spread, in one pass.
+
+    Parameters
+    ----------
+    logits : (C, h, w) float, at `camera`'s image size (C maps, e.g. the prompts of one image).
+    camera : Camera, unbatched.
+
+    Returns
+    -------
+    origins, directions : (C, 3) float64 (mm, world; unit directions), NaN for a map without a positive
+    pixel; spread_px : (C,) float64, the positive pixels' probability-weighted RMS distance from their
+    centroid (pixels), NaN likewise.
+    """
+    lg = logits.detach().cpu().to(torch.float64)
+    uv = pixel_centroid(lg)
+    weight = torch.where(lg > 0, torch.sigmoid(lg), torch.zeros_like(lg))
+    h, w = lg.shape[-2:]
+    cols = torch.arange(w, dtype=torch.float64) + 0.5
+    rows = torch.arange(h, dtype=torch.float64) + 0.5
+    du = (cols[None, None, :] - uv[:, 0, None, None]) ** 2
+    dv = (rows[None, :, None] - uv[:, 1, None, None]) ** 2
+    spread = torch.sqrt((weight * (du + dv)).sum((-2, -1)) / weight.sum((-2, -1)))
+    found = ~uv.isnan().any(-1)
+    origins = torch.full((lg.shape[0], 3), math.nan, dtype=torch.float64)
+    directions = origins.clone()
+    if bool(found.any()):
+        o, d = camera.to(dtype=torch.float64, device="cpu").rays(uv[found])
+        origins[found], directions[found] = o, d
+    return origins.numpy(), directions.numpy(), spread.numpy()
+
+
 def image_ray(
     logits: torch.Tensor, camera: Camera, depth_mm: float, confidence: float | None = None
 ) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -154,21 +186,19 @@ def image_ray(
     Returns
     -------
     origin (3,) and unit direction (3,) (mm, world), and sigma (mm, `ray_sigma` of the positive pixels'
-    probability-weighted RMS spread at `depth_mm`); None when no pixel is positive.
+    probability-weighted RMS spread at `depth_mm`, `image_rays`); None when no pixel is positive.
     """
-    lg = logits.detach().cpu().to(torch.float64)
-    uv = pixel_centroid(lg)
-    if bool(uv.isnan().any()):
+    origins, directions, spread = image_rays(logits[None], camera)
+    if not math.isfinite(spread[0]):
         return None
-    cam = camera.to(dtype=torch.float64, device="cpu")
-    # Pixels -> mm at the structure's depth (the focal length in pixels, geometric mean of both axes).
-    focal = math.sqrt(abs(float(torch.linalg.det(cam.intrinsic[:2, :2]))))
-    rows, cols = torch.nonzero(lg > 0, as_tuple=True)
-    weight = torch.sigmoid(lg[rows, cols])
-    offsets = torch.stack([cols + 0.5 - uv[0], rows + 0.5 - uv[1]], -1)
-    spread_px = float(torch.sqrt((weight * (offsets**2).sum(-1)).sum() / weight.sum()))
-    origin, direction = cam.rays(uv)
-    return origin.numpy(), direction.numpy(), ray_sigma(spread_px * max(depth_mm, 1.0) / focal, confidence)
+    return origins[0], directions[0], ray_sigma(spread_mm(float(spread[0]), camera, depth_mm), confidence)
+
+
+def spread_mm(spread_px: float, camera: Camera, depth_mm: float) -> float:
+    """A spread in pixels carried to mm at camera depth `depth_mm` (the focal length in pixels, geometric
+    mean of both axes; a depth under 1 mm counts as 1 mm)."""
+    focal = math.sqrt(abs(float(torch.linalg.det(camera.intrinsic[:2, :2].to(torch.float64).cpu()))))
+    return spread_px * max(depth_mm, 1.0) / focal
 
 
 def ray_sigma(spread_mm: float, confidence: float | None = None) -> float:
@@ -184,7 +214,9 @@ __all__ = [
     "SCALE_MM",
     "Uncertainty",
     "image_ray",
+    "image_rays",
     "ray_chi2",
     "ray_information",
     "ray_sigma",
+    "spread_mm",
 ]

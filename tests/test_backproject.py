@@ -21,7 +21,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fluorotwin.backproject import backproject, compile_numba, numba_available
+from fluorotwin.backproject import backproject, compile_numba, numba_available, sample_views
 from fluorotwin.geometry.camera import Camera
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import Reconstruction
@@ -231,6 +231,54 @@ def test_compiled_probability_matches_torch_bitwise():
     # q never has the wrong sign (the hierarchical accept tests rely on it); it is 0 only for |s| ~< 6e-8.
     assert bool((ours[s > 0] >= 0).all() and (ours[s <= 0] <= 0).all())
     assert bool((ours[s.abs() > 1e-7] != 0).all())
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), kind=st.sampled_from(["smooth", "quantized", "noise", "tiny"]),
+       ordered=st.booleans())
+def test_sample_views_reads_the_views_as_the_kernels_do(seed, kind, ordered):
+    """`sample_views` (what post-processing reads at kept voxels): every backend gives the same bits,
+    sorted or not, and the values are the float64 reference's where rounding cannot move a sample."""
+    logits, cams, grid = scene(seed, n_views=3, kind=kind)
+    rng = np.random.default_rng(seed)
+    flat = np.unique(rng.integers(0, grid.num_voxels, 300))
+    voxels = torch.from_numpy(flat if ordered else rng.permutation(flat))
+    got = {b: sample_views(logits, cams, grid, voxels, backend=b) for b in BACKENDS}
+    samples, seen = got["torch"]
+    for b, (s, v) in got.items():
+        assert torch.equal(s, samples) and torch.equal(v, seen), b
+    ref = reference_samples(logits, cams, grid)
+    idx = voxels.numpy()
+    ref_seen = ref.seen.reshape(len(cams), -1)[:, idx]
+    ref_logit = ref.logit.reshape(len(cams), -1)[:, idx]
+    # A projection within float32 rounding of the image edge may fall either side; nowhere else.
+    u = ref.u.reshape(len(cams), -1)[:, idx]
+    v = ref.v.reshape(len(cams), -1)[:, idx]
+    sizes = np.array(ref.sizes, dtype=float)
+    edge = np.minimum.reduce([np.abs(u), np.abs(v), np.abs(u - sizes[:, 1:2]), np.abs(v - sizes[:, :1])])
+    clear = ~(np.nan_to_num(edge, nan=np.inf) < 1e-3)
+    assert clear.mean() > 0.9
+    assert np.array_equal(seen.numpy()[clear], ref_seen[clear])
+    scale = max(float(np.abs(ref_logit).max()), 1e-300)
+    np.testing.assert_allclose(samples.numpy()[clear], ref_logit[clear], rtol=0, atol=1e-3 * scale)
+    assert not bool(samples[~seen].any())
+
+
+def test_sample_views_refuses_bad_input_naming_the_argument():
+    logits, cams, grid = scene(3, n_views=2)
+    voxels = torch.arange(5)
+    with pytest.raises(ValueError, match="voxels"):
+        sample_views(logits, cams, grid, torch.tensor([grid.num_voxels]))
+    with pytest.raises(ValueError, match="voxels"):
+        sample_views(logits, cams, grid, voxels.float())
+    with pytest.raises(ValueError, match="cameras"):
+        sample_views(logits, cams[:1], grid, voxels)
+    with pytest.raises(ValueError, match=r"cameras\[1\]"):
+        sample_views(logits, [cams[0], cams[0].resized((3, 4))], grid, voxels)
+    with pytest.raises(ValueError, match=r"logits\[0\]"):
+        sample_views([logits[0][None], logits[1]], cams, grid, voxels)
+    with pytest.raises(ValueError, match="backend"):
+        sample_views(logits, cams, grid, voxels, backend="cuda")
 
 
 # ======================================================================== properties of the fusion

@@ -12,6 +12,7 @@ from fluorotwin.estimators import (
     FusionConfig,
     config_from,
     postprocess,
+    postprocess_many,
     triangulate,
     weighted_box,
 )
@@ -290,6 +291,15 @@ def test_pairwise_centroid_and_window_box_on_a_sphere(phantom):
     assert bool((both.bbox.lo >= voxels.lo - 1e-9).all() and (both.bbox.hi <= voxels.hi + 1e-9).all())
     assert np.isclose(both.bbox.volume, est.bbox.intersection(voxels).volume)
     assert both.bbox.volume < min(est.bbox.volume, voxels.volume)
+    # Independent cross-section: every positive pixel's centre unprojected at both depths, plus half a voxel.
+    rows, cols = torch.nonzero(logits[0] > 0, as_tuple=True)
+    uv = torch.stack([cols, rows], -1).to(torch.float64) + 0.5
+    ones = torch.ones(uv.shape[0], dtype=torch.float64)
+    ends = torch.cat([cameras[0].unproject(uv, ones * lo), cameras[0].unproject(uv, ones * hi)])
+    bounds = grid.bounds()
+    want_lo = torch.maximum(ends.min(0).values - 1.0, bounds[0])
+    want_hi = torch.minimum(ends.max(0).values + 1.0, bounds[1])
+    assert torch.allclose(est.bbox.lo, want_lo, atol=1e-6) and torch.allclose(est.bbox.hi, want_hi, atol=1e-6)
     # Without a view >= wide_deg away, the window is the centroid's depth +- window_mm (clipped to the grid).
     oblique = views[1].pose.replace(alpha=40.0)
     cams2 = [cameras[0], oblique.camera()]
@@ -302,6 +312,48 @@ def test_pairwise_centroid_and_window_box_on_a_sphere(phantom):
     sign = np.sign(axis[along])
     want = sorted([source + sign * (middle - 10.0), source + sign * (middle + 10.0)])
     assert np.allclose(got, want, atol=1e-6)
+
+
+_EVERY_OPTION = FusionConfig("c", component="consistent", weight="consensus", trim=0.05, centroid="rays",
+                             box="intersection")
+
+
+@pytest.mark.parametrize("config", [BEST, PAPER, _EVERY_OPTION])
+def test_postprocess_many_is_postprocess_per_prompt_bit_for_bit(phantom, config):
+    """Post-processing C prompts fused together equals C calls of `postprocess` (geometry read once), an
+    empty reconstruction and a prompt the current view does not show included."""
+    from fluorotwin.backproject import backproject
+
+    views = _ap_and_lateral(64)
+    prompts = ["L4", "liver", "spleen", "left kidney"]
+    logits = [torch.stack(list(OracleSegmenter(phantom)(v, prompts))) for v in views]
+    logits[0][3] = -4.0  # the current view shows no left kidney
+    cameras = [v.camera for v in views]
+    recs = backproject(logits, cameras, VoxelGrid.around(L4, 150.0, 4.0), rule="mean")
+    recs[2] = recs[2].filter(torch.zeros(recs[2].count, dtype=torch.bool))
+    iso = torch.tensor(views[0].pose.isocenter, dtype=torch.float64)
+    confidences = [[0.9, 0.5, None, 0.7], [0.8, 0.6, 0.4, None]]
+    many = postprocess_many(recs, config, logits, cameras, iso, confidences=confidences)
+    assert len(many) == len(prompts)
+    for i, (rec, got) in enumerate(zip(recs, many)):
+        one = postprocess(rec, config, [lg[i] for lg in logits], cameras, iso,
+                          confidences=[c[i] for c in confidences])
+        assert torch.equal(got.reconstruction.voxels, one.reconstruction.voxels)
+        if one.centroid is None:
+            assert got.centroid is None and got.bbox is None
+            continue
+        assert torch.equal(got.centroid, one.centroid)
+        assert torch.equal(got.bbox.lo, one.bbox.lo) and torch.equal(got.bbox.hi, one.bbox.hi)
+        assert (got.uncertainty is None) == (one.uncertainty is None)
+        if one.uncertainty is not None:
+            assert torch.equal(got.uncertainty.sigmas, one.uncertainty.sigmas)
+    assert many[2].centroid is None and many[0].centroid is not None
+    with pytest.raises(ValueError, match=r"logits\[0\]"):
+        postprocess_many(recs[:2], config, logits, cameras, iso)
+    with pytest.raises(ValueError, match="confidences"):
+        postprocess_many(recs, config, logits, cameras, iso, confidences=[[0.5] * 4])
+    with pytest.raises(TypeError, match="recs"):
+        postprocess_many([], config, logits, cameras, iso)
 
 
 def test_pairwise_centroid_prior_and_fallback(phantom):
@@ -494,6 +546,35 @@ def _sphere_views(alphas, size=64):
     pose = MOBILE_CARM.replace(pixels=(size, size))
     return [View(None, p.camera(), view_id=f"a{a:g}", pose=p)
             for a, p in ((a, pose.replace(alpha=float(a))) for a in alphas)]
+
+
+def test_image_rays_of_a_stack_are_each_maps_own_ray_and_spread():
+    """`image_rays` of C maps at once: each map's ray runs from the source through its probability-weighted
+    2D centroid, and its spread is the weighted RMS distance of its positive pixels (written out here);
+    a map without a positive pixel gives NaN."""
+    from fluorotwin.geometry.carm import MOBILE_CARM
+    from fluorotwin.uncertainty import image_ray, image_rays
+
+    camera = MOBILE_CARM.replace(pixels=(40, 48)).camera()
+    gen = torch.Generator().manual_seed(3)
+    maps = torch.randn(3, 40, 48, generator=gen) * 3 - 2
+    maps[2] = -1.0
+    origins, directions, spread = image_rays(maps, camera)
+    for c in range(2):
+        rows, cols = torch.nonzero(maps[c] > 0, as_tuple=True)
+        w = torch.sigmoid(maps[c][rows, cols].double())
+        rows, cols = rows.double(), cols.double()
+        u = float((w * (cols + 0.5)).sum() / w.sum())
+        v = float((w * (rows + 0.5)).sum() / w.sum())
+        rms = math.sqrt(float((w * ((cols + 0.5 - u) ** 2 + (rows + 0.5 - v) ** 2)).sum() / w.sum()))
+        assert math.isclose(spread[c], rms, rel_tol=1e-12)
+        assert np.allclose(origins[c], camera.center.double().numpy())
+        uv, _ = camera.to(dtype=torch.float64).project(torch.from_numpy(origins[c] + 500.0 * directions[c]))
+        assert np.allclose(uv.numpy(), [u, v], atol=1e-9)
+        one = image_ray(maps[c], camera, 800.0)
+        assert np.array_equal(one[0], origins[c]) and np.array_equal(one[1], directions[c])
+    assert np.isnan(spread[2]) and np.isnan(directions[2]).all()
+    assert image_ray(maps[2], camera, 800.0) is None
 
 
 def test_uncertainty_grows_along_the_depth_of_narrow_views(phantom):

@@ -772,6 +772,68 @@ def _values(voxels, known, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pr
     return out
 
 
+@nb.njit(cache=True, nogil=True)
+def _samples(voxels, shape, m, logits, l_off, hs, ws, out, seen):  # pragma: no cover - compiled
+    """Every view's bilinear logit at voxels (flat indices; sorted runs share their row's partial sums):
+    out[v, t] (float32, 0 where unseen) and seen[v, t], with the float32 operations of `_values` and of
+    `fluorotwin.pixels.sample_voxels` (h as ((M3 + M0 i) + M1 j) + M2 k, the same test and taps).
+    `logits` holds one (H, W) image per view, back to back from l_off[v]."""
+    nj, nk = shape[1], shape[2]
+    n = m.shape[0]
+    b = np.empty((n, 3), np.float32)
+    row = -1
+    for t in range(voxels.shape[0]):
+        flat = voxels[t]
+        ij = flat // nk
+        fk = _F(flat - ij * nk)
+        if ij != row:
+            row = ij
+            i = ij // nj
+            fi = _F(i)
+            fj = _F(ij - i * nj)
+            for v in range(n):
+                for r in range(3):
+                    b[v, r] = (fi * m[v, r, 0] + m[v, r, 3]) + fj * m[v, r, 1]
+        for v in range(n):
+            out[v, t] = _ZERO
+            seen[v, t] = False
+            h2 = b[v, 2] + fk * m[v, 2, 2]
+            if not h2 > _ZERO:
+                continue
+            u = (b[v, 0] + fk * m[v, 0, 2]) / h2
+            y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
+            hh, ww = _F(hs[v]), _F(ws[v])
+            if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
+                continue
+            w_int = ws[v]
+            wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u, y_, hh, ww, hs[v], w_int)
+            base = l_off[v]
+            l00 = logits[base + r0 * w_int + c0]
+            l01 = logits[base + r0 * w_int + c1]
+            l10 = logits[base + r1 * w_int + c0]
+            l11 = logits[base + r1 * w_int + c1]
+            out[v, t] = omy * (omx * l00 + wx * l01) + wy * (omx * l10 + wx * l11)
+            seen[v, t] = True
+
+
+def sample_views(voxels: np.ndarray, shape: tuple[int, int, int], m32: np.ndarray,
+                 images: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled `fluorotwin.backproject.sample_views`: voxels (N,) int64 flat indices into `shape`,
+    m32 (V, 3, 4) float32 pixel-from-index matrices, images V (H_v, W_v) float32 -> (V, N) float32
+    samples (0 where unseen) and (V, N) bool seen."""
+    n = len(images)
+    flat = np.concatenate([np.ascontiguousarray(im, dtype=np.float32).reshape(-1) for im in images])
+    sizes = [im.shape[0] * im.shape[1] for im in images]
+    l_off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    hs = np.array([im.shape[0] for im in images], dtype=np.int64)
+    ws = np.array([im.shape[1] for im in images], dtype=np.int64)
+    out = np.empty((n, voxels.shape[0]), np.float32)
+    seen = np.empty((n, voxels.shape[0]), np.bool_)
+    _samples(np.ascontiguousarray(voxels, dtype=np.int64), np.array(shape, dtype=np.int64),
+             np.ascontiguousarray(m32, dtype=np.float32), flat, l_off, hs, ws, out, seen)
+    return out, seen
+
+
 def half_tanh(s: torch.Tensor) -> torch.Tensor:
     """The compiled q(s) of a 1-D float32 CPU tensor (bit-parity tests against `problem.half_tanh`)."""
     return torch.from_numpy(_half_tanh_array(s.contiguous().numpy()))
@@ -780,7 +842,7 @@ def half_tanh(s: torch.Tensor) -> torch.Tensor:
 # Compiling the kernels takes tens of seconds (numba's typing and LLVM, on 2 cores), loading them from
 # numba's on-disk cache a few: where the cache is cold, `fluorotwin.backproject.compile_numba` runs
 # `warm_up` on a background thread, and the "auto" backend uses torch until `ready` is set.
-ready = threading.Event()  # the kernels of `fuse` and `_values` (serial voxel stage) are usable
+ready = threading.Event()  # the kernels of `fuse`, `_values` and `_samples` (serial voxel stage) are usable
 _ready_parallel = threading.Event()  # and the parallel voxel stage
 _warming = False  # a warm-up has started: until it has compiled the parallel stage, `fuse` stays serial
 
@@ -789,7 +851,7 @@ def cached() -> bool:
     """Whether numba's on-disk cache holds current builds of the kernels a call needs: then their first
     call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
     through its private API, so any failure reads as "not cached" (the caller then compiles)."""
-    kernels = (_positive_boxes, _cropped_tables, _classify, _fuse_voxels_serial, _values)
+    kernels = (_positive_boxes, _cropped_tables, _classify, _fuse_voxels_serial, _values, _samples)
     try:
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
     except Exception:  # a private numba API: a change there must not break a call
@@ -822,8 +884,10 @@ def warm_up() -> None:
         err=torch.zeros(2, 3, dtype=torch.float64),
         max_bytes=2**30,
     )
-    for _, values in fuse(problem, True, parallel=False):
+    for voxels, values in fuse(problem, True, parallel=False):
         values()
+        sample_views(voxels.numpy(), problem.shape, problem.pixel_from_index32.numpy(),
+                     [flat[:64].reshape(8, 8), flat[64:].reshape(8, 8)])
     ready.set()
     # The parallel voxel stage, for the same argument types: compiled, not run on the tiny problem (numba
     # starts its thread pool as it compiles or loads a parallel kernel, as on a first large call).
