@@ -264,26 +264,26 @@ class _Views:
 
     cameras : per view, float64 on CPU, current first; centers : (V, 3) float64 mm, world, their sources;
     angles : per view, degrees between its viewing line and the current view's (`angle_between`);
-    bounds : the grid's world bounds (lo (3,), hi (3,)) float64 mm; half : (3,) half a voxel's extent
+    bounds : the box the grid's voxels cover (mm, world); half : (3,) half a voxel's extent
     per world axis (mm).
     """
 
     cameras: tuple[Camera, ...]
     centers: torch.Tensor
     angles: tuple[float, ...]
-    bounds: tuple[torch.Tensor, torch.Tensor]
+    bounds: Box3D
     half: torch.Tensor
 
     @classmethod
     def of(cls, cameras: Sequence[Camera], grid: VoxelGrid) -> _Views:
         cams = tuple(c.to(dtype=torch.float64, device="cpu") for c in cameras)
-        lo, hi = (b.to(torch.float64) for b in grid.bounds())
+        bounds = Box3D(*grid.bounds())
         half = 0.5 * grid.world_from_index[:3, :3].abs().sum(1).to(torch.float64).cpu()
         if not cams:
-            return cls((), torch.zeros(0, 3, dtype=torch.float64), (), (lo, hi), half)
+            return cls((), torch.zeros(0, 3, dtype=torch.float64), (), bounds, half)
         return cls(cams, torch.stack([c.center for c in cams]),
                    (0.0, *(float(angle_between(cams[0], c)) for c in cams[1:])),
-                   (lo, hi), half)
+                   bounds, half)
 
 
 @dataclass(frozen=True)
@@ -537,7 +537,7 @@ def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: to
     least, greatest = ev.image.reach
     products = torch.stack([lo * least, lo * greatest, hi * least, hi * greatest])
     box = Box3D(source + products.min(0).values - ev.half, source + products.max(0).values + ev.half)
-    box = box.intersection(Box3D(*ev.views.bounds))
+    box = box.intersection(ev.views.bounds)
     return voxels if box.is_empty else box
 
 

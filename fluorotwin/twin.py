@@ -400,7 +400,9 @@ class DigitalTwin:
             else:
                 reason = (f"{len(views)} views >= {self.min_separation:g}° apart, the rule "
                           f"{cfg.name!r} needs min_views = {cfg.min_views}")
-            return [self._fallback(p, views[0], logits[0][i], t0, t1, reason) for i, p in enumerate(prompts)]
+            camera, iso = logits_camera(views[0], logits[0]), self.isocenter(views[0])
+            return [self._fallback(p, views[0], logits[0][i], camera, iso, t0, t1, reason)
+                    for i, p in enumerate(prompts)]
         cameras = [logits_camera(v, lg) for v, lg in zip(views, logits)]
         grid = self.grid if self.grid is not None else self.default_grid(views)
         recs = backproject(list(logits), cameras, grid, min_views=cfg.min_views, rule=cfg.rule,
@@ -413,9 +415,11 @@ class DigitalTwin:
                                      confidences=[conf for _, conf in segmented])
         t4 = time.perf_counter()
         out = []
+        alone: list[torch.Tensor | None] = []  # the current view's own isocentre for 2D answers, found once
         for i, (prompt, est) in enumerate(zip(prompts, estimates)):
             if est.centroid is None:
-                out.append(self._fallback(prompt, views[0], logits[0][i], t0, t1,
+                alone = alone or [self.isocenter(views[0])]
+                out.append(self._fallback(prompt, views[0], logits[0][i], cameras[0], alone[0], t0, t1,
                                           "the 3D reconstruction is empty"))
                 continue
             confidence = math.nan
@@ -430,10 +434,10 @@ class DigitalTwin:
                                     uncertainty=est.uncertainty, box_confidence=confidence, current=views[0]))
         return out
 
-    def _fallback(self, prompt: str, view: View, logits: torch.Tensor, t0: float, t1: float,
-                  reason: str) -> Localization:
-        camera = logits_camera(view, logits)
-        iso = self.isocenter(view)
+    def _fallback(self, prompt: str, view: View, logits: torch.Tensor, camera: Camera,
+                  iso: torch.Tensor | None, t0: float, t1: float, reason: str) -> Localization:
+        """The 2D answer from `view`'s (h, w) `logits` alone; `camera` is `logits_camera(view, logits)`,
+        `iso` `self.isocenter(view)` (found once by the caller for all prompts)."""
         if iso is None:
             # One view without a pose: the depth is unknown. The rectangle and the 2D centroid still stand
             # (any plane in front of the source gives them); the 3D point would be a guess: None.

@@ -29,6 +29,7 @@ view's principal axis, and `covariance` is None.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -103,8 +104,7 @@ class Uncertainty:
         """Probability that the point lies in the box [lo, hi] (mm, world), by seeded sampling; NaN in 2D."""
         if not self.depth_known:
             return math.nan
-        rng = np.random.default_rng(0)
-        z = rng.standard_normal((samples, 3)) * self.sigmas.numpy()
+        z = _standard_normal(samples) * self.sigmas.numpy()
         x = z @ self.axes.numpy().T + self.mean.numpy()
         inside = np.all((x >= lo.cpu().numpy()) & (x <= hi.cpu().numpy()), axis=1)
         return float(inside.mean())
@@ -114,6 +114,15 @@ class Uncertainty:
         return {"mean_mm": [float(x) for x in self.mean],
                 "axes": [[float(x) for x in self.axes[:, i]] for i in range(3)],
                 "sigmas_mm": [float(s) if math.isfinite(s) else None for s in self.sigmas.tolist()]}
+
+
+@functools.lru_cache(maxsize=4)
+def _standard_normal(samples: int) -> np.ndarray:
+    # The same seeded draws for every box (what a fresh default_rng(0) gives), drawn once: the draws cost
+    # more than the test of the box. Read-only, since every call shares them.
+    z = np.random.default_rng(0).standard_normal((samples, 3))
+    z.flags.writeable = False
+    return z
 
 
 def _chi2_quantile(level: float, dof: int) -> float:
