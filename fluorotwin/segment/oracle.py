@@ -359,9 +359,10 @@ class OracleSegmenter:
     def ground_truth(self, view: View, target: str, size: tuple[int, int] | None = None) -> np.ndarray:
         """(h, w) bool: the phantom's projected mask of a prompt or structure name (cached per camera)."""
         size = size or self.output_size or view.camera.image_size
-        camera: Camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
 
         def project() -> np.ndarray:
+            # Resized only on a cache miss: building a Camera (validated) costs more than a cache hit.
+            camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
             if self.ground_truth_mode == "sampled":
                 mask = self._sampled_mask(target, camera)
             else:
