@@ -641,7 +641,8 @@ def postprocess_many(recs: Sequence[Reconstruction], config: FusionConfig,
     """`postprocess` of C prompts fused together (`backproject` of (C, h, w) logits), in one call.
 
     The same estimates as C calls of `postprocess`, bit for bit; what depends only on the views and
-    the grid (cameras in float64, the angles between the views, the grid's bounds) is computed once.
+    the grid (cameras in float64, the angles between the views, the grid's bounds) is computed once, and
+    the current image's rays and positive rows (`uncertainty.image_rays`) in one pass over its C maps.
 
     Parameters
     ----------

@@ -162,6 +162,13 @@ def image_rays(logits: torch.Tensor, camera: Camera) -> tuple[np.ndarray, np.nda
     pixel; spread_px : (C,) float64, the positive pixels' probability-weighted RMS distance from their
     centroid (pixels), NaN likewise.
     """
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise TypeError(f"camera: expected an unbatched Camera, got {type(camera).__name__}")
+    if not isinstance(logits, torch.Tensor) or not logits.is_floating_point() or logits.ndim != 3 \
+            or tuple(logits.shape[-2:]) != camera.image_size:
+        raise ValueError(f"logits: expected (C, h, w) float maps with (h, w) = camera.image_size "
+                         f"{camera.image_size}, got {type(logits).__name__} "
+                         f"{tuple(getattr(logits, 'shape', ()))}")
     lg = logits.detach().cpu().to(torch.float64)
     uv = pixel_centroid(lg)
     weight = torch.where(lg > 0, torch.sigmoid(lg), torch.zeros_like(lg))

@@ -575,6 +575,10 @@ def test_image_rays_of_a_stack_are_each_maps_own_ray_and_spread():
         assert np.array_equal(one[0], origins[c]) and np.array_equal(one[1], directions[c])
     assert np.isnan(spread[2]) and np.isnan(directions[2]).all()
     assert image_ray(maps[2], camera, 800.0) is None
+    with pytest.raises(ValueError, match="logits"):
+        image_rays(maps[0], camera)
+    with pytest.raises(ValueError, match="logits"):
+        image_rays(maps[:, :20], camera)
 
 
 def test_uncertainty_grows_along_the_depth_of_narrow_views(phantom):
