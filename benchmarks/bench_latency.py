@@ -3,7 +3,8 @@
 The torso phantom (3 mm), three Loop-X views of 128² (AP, oblique, lateral) around the lumbar spine, the
 oracle at Table 1 severity 1.0; segmentations are cached by the twin after the first call, so the times
 are fusion + post-processing (+ the uncertainty), what a user waits for on each question.
-Targets on a quiet 2-core machine: <= 40 ms for one prompt, <= 100 ms for eight.
+Targets on a quiet 2-core machine: <= 40 ms for one prompt, <= 100 ms for eight (medians; the fastest
+block is printed too).
 
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--json out.json]``.
 """
@@ -50,8 +51,13 @@ def main(argv=None) -> None:
         for label, call in (("1 prompt", lambda t=twin: t.localize(PROMPTS[0])),
                             ("8 prompts", lambda t=twin: t.localize_many(PROMPTS))):
             ms = Timer("call()", globals={"call": call}).blocked_autorange(min_run_time=args.min_run_time)
-            rows.append({"config": name, "case": label, "median_ms": ms.median * 1e3, "iqr_ms": ms.iqr * 1e3})
-            print(f"{name:>9} {label:>9}: {ms.median * 1e3:7.1f} ms (IQR {ms.iqr * 1e3:.1f})")
+            # The fastest block too: on a shared or virtual machine whose speed drifts, the median moves
+            # with the other load while the fastest block stays near the quiet machine's time.
+            best = min(ms.times)
+            rows.append({"config": name, "case": label, "median_ms": ms.median * 1e3, "iqr_ms": ms.iqr * 1e3,
+                         "best_ms": best * 1e3})
+            print(f"{name:>9} {label:>9}: {ms.median * 1e3:7.1f} ms (IQR {ms.iqr * 1e3:.1f}, "
+                  f"fastest block {best * 1e3:.1f})")
     if args.json:
         args.json.write_text(json.dumps({"meta": metadata(device="cpu"), "rows": rows}, indent=1))
 
