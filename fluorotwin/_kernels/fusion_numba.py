@@ -715,69 +715,11 @@ def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # 
 
 
 @nb.njit(cache=True, nogil=True)
-def _values(voxels, known, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: no cover - compiled
-    """Values of kept voxels (flat indices) for prompt c: `known` where it is not NaN (the voxel stage
-    gave the voxels it tested their value), else the mean over the views where the voxel is positive of
-    1/2 + q, with exactly the float32 operations of `_project_cell` and `_test_cell` (h as ((M3 + M0 i)
-    + M1 j) + M2 k, the same test, sample and q), so the value is the one the voxel stage would give.
-
-    Every view is evaluated: the ones `_classify` lets the voxel stage skip see nothing of the cell or
-    are non-positive over it, so they add neither a count nor a term.
-    """
-    nj, nk = shape[1], shape[2]
-    n = m.shape[0]
-    out = np.empty(voxels.shape[0], np.float32)
-    # The voxels are sorted: runs share their row (i, j), whose partial sums ((M3 + M0 i) + M1 j) are
-    # computed once per run.
-    b = np.empty((n, 3), np.float32)
-    row = -1
-    for t in range(voxels.shape[0]):
-        if not np.isnan(known[t]):
-            out[t] = known[t]
-            continue
-        flat = voxels[t]
-        ij = flat // nk
-        fk = _F(flat - ij * nk)
-        if ij != row:
-            row = ij
-            i = ij // nj
-            fi = _F(i)
-            fj = _F(ij - i * nj)
-            for v in range(n):
-                for r in range(3):
-                    b[v, r] = (fi * m[v, r, 0] + m[v, r, 3]) + fj * m[v, r, 1]
-        psum = _ZERO
-        kc = 0
-        for v in range(n):
-            h2 = b[v, 2] + fk * m[v, 2, 2]
-            if not h2 > _ZERO:
-                continue
-            u = (b[v, 0] + fk * m[v, 0, 2]) / h2
-            y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
-            hh, ww = _F(hs[v]), _F(ws[v])
-            if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
-                continue
-            w_int = ws[v]
-            wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u, y_, hh, ww, hs[v], w_int)
-            base = l_off[v] + c * hs[v] * w_int
-            l00 = logits[base + r0 * w_int + c0]
-            l01 = logits[base + r0 * w_int + c1]
-            l10 = logits[base + r1 * w_int + c0]
-            l11 = logits[base + r1 * w_int + c1]
-            s = omy * (omx * l00 + wx * l01) + wy * (omx * l10 + wx * l11)
-            if s > _ZERO:
-                psum += _HALF + _half_tanh(s)
-                kc += 1
-        out[t] = psum / _F(kc)
-    return out
-
-
-@nb.njit(cache=True, nogil=True)
 def _samples(voxels, shape, m, logits, l_off, hs, ws, out, seen):  # pragma: no cover - compiled
     """Every view's bilinear logit at voxels (flat indices; sorted runs share their row's partial sums):
-    out[v, t] (float32, 0 where unseen) and seen[v, t], with the float32 operations of `_values` and of
-    `fluorotwin.pixels.sample_voxels` (h as ((M3 + M0 i) + M1 j) + M2 k, the same test and taps).
-    `logits` holds one (H, W) image per view, back to back from l_off[v]."""
+    out[v, t] (float32, 0 where unseen) and seen[v, t], with the float32 operations of `_project_cell`
+    and `_test_cell` (h as ((M3 + M0 i) + M1 j) + M2 k, the same test and taps), which
+    `fluorotwin.pixels.sample_voxels` repeats in torch. View v's (H, W) image starts at logits[l_off[v]]."""
     nj, nk = shape[1], shape[2]
     n = m.shape[0]
     b = np.empty((n, 3), np.float32)
@@ -814,6 +756,34 @@ def _samples(voxels, shape, m, logits, l_off, hs, ws, out, seen):  # pragma: no 
             l11 = logits[base + r1 * w_int + c1]
             out[v, t] = omy * (omx * l00 + wx * l01) + wy * (omx * l10 + wx * l11)
             seen[v, t] = True
+
+
+@nb.njit(cache=True, nogil=True)
+def _values(voxels, known, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: no cover - compiled
+    """Values of kept voxels (flat indices) for prompt c: `known` where it is not NaN (the voxel stage
+    gave the voxels it tested their value), else the mean over the views where the voxel is positive of
+    1/2 + q, with exactly the float32 operations of `_project_cell` and `_test_cell` (h as ((M3 + M0 i)
+    + M1 j) + M2 k, the same test, sample and q), so the value is the one the voxel stage would give.
+
+    Every view is evaluated (`_samples`, summed in view order): the ones `_classify` lets the voxel stage
+    skip see nothing of the cell or are non-positive over it, so they add neither a count nor a term.
+    """
+    n = m.shape[0]
+    unknown = np.flatnonzero(np.isnan(known))
+    s = np.empty((n, unknown.size), np.float32)
+    seen = np.empty((n, unknown.size), np.bool_)
+    # Prompt c's image of view v starts c planes after the view's first.
+    _samples(voxels[unknown], shape, m, logits, l_off + c * hs * ws, hs, ws, s, seen)
+    out = known.copy()
+    for q in range(unknown.size):
+        psum = _ZERO
+        kc = 0
+        for v in range(n):
+            if seen[v, q] and s[v, q] > _ZERO:
+                psum += _HALF + _half_tanh(s[v, q])
+                kc += 1
+        out[unknown[q]] = psum / _F(kc)
+    return out
 
 
 def sample_views(voxels: np.ndarray, shape: tuple[int, int, int], m32: np.ndarray,
