@@ -235,6 +235,9 @@ class DigitalTwin:
         self.device = device
         self.history: list[View] = []
         self._cache: OrderedDict[tuple, tuple[View | None, torch.Tensor]] = OrderedDict()
+        # The last default grid, with the views (held, so compared by identity) and settings it was built
+        # from: every question between two shots fuses the same views on the same grid.
+        self._last_grid: tuple[tuple[View, ...], tuple, VoxelGrid] | None = None
         self._lock = threading.RLock()
 
     def __repr__(self) -> str:
@@ -359,6 +362,16 @@ class DigitalTwin:
                 lo, hi = lo2, hi2
         return VoxelGrid.covering(lo, hi, self.spacing_mm)
 
+    def _default_grid_of(self, views: Sequence[View]) -> VoxelGrid:
+        settings = (self.spacing_mm, self.depth_mm, self.sid)
+        last = self._last_grid
+        if (last is not None and last[1] == settings and len(last[0]) == len(views)
+                and all(a is b for a, b in zip(last[0], views))):
+            return last[2]
+        grid = self.default_grid(views)
+        self._last_grid = (tuple(views), settings, grid)
+        return grid
+
     # ------------------------------------------------------------------ localization
     def _selected(self, current: View | None) -> list[View]:
         cur = self.current if current is None else current
@@ -404,7 +417,7 @@ class DigitalTwin:
             return [self._fallback(p, views[0], logits[0][i], camera, iso, t0, t1, reason)
                     for i, p in enumerate(prompts)]
         cameras = [logits_camera(v, lg) for v, lg in zip(views, logits)]
-        grid = self.grid if self.grid is not None else self.default_grid(views)
+        grid = self.grid if self.grid is not None else self._default_grid_of(views)
         recs = backproject(list(logits), cameras, grid, min_views=cfg.min_views, rule=cfg.rule,
                            quorum=cfg.quorum, device=self.device)
         t2 = time.perf_counter()

@@ -548,6 +548,25 @@ def _sphere_views(alphas, size=64):
             for a, p in ((a, pose.replace(alpha=float(a))) for a in alphas)]
 
 
+def test_the_default_grid_is_rebuilt_only_when_the_views_or_settings_change(phantom):
+    """Questions between two shots reuse the default grid; a new shot or a new spacing rebuilds it, and
+    the reused grid is the one `default_grid` gives."""
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    views = _sphere_views([0, 60, 100])
+    for v in views[:2]:
+        twin.add(v)
+    first = twin.localize("L4").reconstruction.grid
+    assert twin.localize("liver").reconstruction.grid is first
+    fresh = twin.default_grid(twin._selected(None))
+    assert fresh.shape == first.shape and torch.equal(fresh.world_from_index, first.world_from_index)
+    twin.add(views[2])
+    third = twin.localize("L4").reconstruction.grid
+    assert third is not first
+    twin.spacing_mm = 6.0
+    coarse = twin.localize("L4").reconstruction.grid
+    assert coarse is not third and float(coarse.world_from_index[0, :3].norm()) == pytest.approx(6.0)
+
+
 def test_image_rays_of_a_stack_are_each_maps_own_ray_and_spread():
     """`image_rays` of C maps at once: each map's ray runs from the source through its probability-weighted
     2D centroid, and its spread is the weighted RMS distance of its positive pixels (written out here);
