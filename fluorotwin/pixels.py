@@ -36,6 +36,21 @@ def pixel_centroid(scores: torch.Tensor) -> torch.Tensor:
     (..., 2) float64 tensor, pixels (u, v) = (column, row), on `scores`' device; NaN where a map has no
     positive pixel.
     """
+    return pixel_moments(scores)[0]
+
+
+def pixel_moments(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`pixel_centroid` and the positive pixels' spread around it, from the maps' row and column sums.
+
+    Parameters
+    ----------
+    scores : (..., H, W) bool mask or float logits, weighted as in `pixel_centroid`.
+
+    Returns
+    -------
+    uv : (..., 2) float64, pixels, the centroid; spread : (...) float64, pixels, the weighted RMS
+    distance of the pixel centres from it. Both NaN where a map has no positive pixel.
+    """
     if scores.ndim < 2:
         raise ValueError(f"scores: expected shape (..., H, W), got {tuple(scores.shape)}")
     if scores.dtype == torch.bool:
@@ -46,12 +61,18 @@ def pixel_centroid(scores: torch.Tensor) -> torch.Tensor:
     h, w = scores.shape[-2:]
     cols = torch.arange(w, dtype=torch.float64, device=weight.device) + 0.5
     rows = torch.arange(h, dtype=torch.float64, device=weight.device) + 0.5
-    total = weight.sum((-2, -1))
-    u = (weight * cols).sum((-2, -1)) / total
-    v = (weight * rows[:, None]).sum((-2, -1)) / total
+    # Every moment is separable: a map's column and row sums carry all of them.
+    per_col, per_row = weight.sum(-2), weight.sum(-1)
+    total = per_col.sum(-1)
+    u = (per_col * cols).sum(-1) / total
+    v = (per_row * rows).sum(-1) / total
+    second = ((per_col * cols**2).sum(-1) + (per_row * rows**2).sum(-1)) / total
+    spread = torch.sqrt(torch.clamp(second - u**2 - v**2, min=0.0))
     # 0 / 0 is already NaN; written out so that a total of exactly 0 never yields inf.
     nan = torch.full_like(total, float("nan"))
-    return torch.stack([torch.where(total > 0, u, nan), torch.where(total > 0, v, nan)], -1)
+    found = total > 0
+    uv = torch.stack([torch.where(found, u, nan), torch.where(found, v, nan)], -1)
+    return uv, torch.where(found, spread, nan)
 
 
 def pixel_from_index(camera: Camera, grid: VoxelGrid) -> torch.Tensor:
@@ -167,6 +188,7 @@ __all__ = [
     "bilinear_taps",
     "pixel_centroid",
     "pixel_from_index",
+    "pixel_moments",
     "project_index",
     "sample_voxels",
 ]

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from .geometry.camera import Camera
-from .pixels import pixel_centroid
+from .pixels import pixel_moments
 
 #: Calibrated ray error model (docs/evaluation.md, "Uncertainty"): floor (mm) and fraction of the spread.
 SCALE_MM = 1.7
@@ -149,7 +149,7 @@ def ray_chi2(point: np.ndarray, origins: np.ndarray, directions: np.ndarray, sig
 
 
 def image_rays(logits: torch.Tensor, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each map's own ray through its 2D centroid (`pixel_centroid`), and its pixel spread, in one pass.
+    """Each map's own ray through its 2D centroid and its pixel spread (`pixels.pixel_moments`), in one pass.
 
     Parameters
     ----------
@@ -169,17 +169,9 @@ def image_rays(logits: torch.Tensor, camera: Camera) -> tuple[np.ndarray, np.nda
         raise ValueError(f"logits: expected (C, h, w) float maps with (h, w) = camera.image_size "
                          f"{camera.image_size}, got {type(logits).__name__} "
                          f"{tuple(getattr(logits, 'shape', ()))}")
-    lg = logits.detach().cpu().to(torch.float64)
-    uv = pixel_centroid(lg)
-    weight = torch.where(lg > 0, torch.sigmoid(lg), torch.zeros_like(lg))
-    h, w = lg.shape[-2:]
-    cols = torch.arange(w, dtype=torch.float64) + 0.5
-    rows = torch.arange(h, dtype=torch.float64) + 0.5
-    du = (cols[None, None, :] - uv[:, 0, None, None]) ** 2
-    dv = (rows[None, :, None] - uv[:, 1, None, None]) ** 2
-    spread = torch.sqrt((weight * (du + dv)).sum((-2, -1)) / weight.sum((-2, -1)))
+    uv, spread = pixel_moments(logits.detach().cpu())
     found = ~uv.isnan().any(-1)
-    origins = torch.full((lg.shape[0], 3), math.nan, dtype=torch.float64)
+    origins = torch.full((logits.shape[0], 3), math.nan, dtype=torch.float64)
     directions = origins.clone()
     if bool(found.any()):
         o, d = camera.to(dtype=torch.float64, device="cpu").rays(uv[found])

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from fluorotwin.backproject import backproject
 from fluorotwin.geometry.carm import MOBILE_CARM
 from fluorotwin.grid import VoxelGrid
-from fluorotwin.pixels import bilinear_sample, pixel_centroid, sample_voxels
+from fluorotwin.pixels import bilinear_sample, pixel_centroid, pixel_moments, sample_voxels
 
 
 def test_pixel_centroid_of_a_mask_is_the_mean_pixel_centre_and_of_logits_the_weighted_one():
@@ -26,6 +26,24 @@ def test_pixel_centroid_of_a_mask_is_the_mean_pixel_centre_and_of_logits_the_wei
     assert pixel_centroid(logits).tolist() == pytest.approx(expected, abs=1e-12)
     with pytest.raises(ValueError, match=r"scores: expected shape \(\.\.\., H, W\)"):
         pixel_centroid(torch.zeros(5))
+
+
+def test_pixel_moments_spread_is_the_weighted_rms_distance_of_the_positive_pixel_centres():
+    mask = torch.zeros(2, 8, 10, dtype=torch.bool)
+    mask[0, 2:4, 5] = True
+    mask[0, 6, 1] = True
+    uv, spread = pixel_moments(mask)
+    centres = torch.tensor([[5.5, 2.5], [5.5, 3.5], [1.5, 6.5]], dtype=torch.float64)
+    assert torch.allclose(uv[0], centres.mean(0), atol=1e-12)
+    rms = math.sqrt(float(((centres - centres.mean(0)) ** 2).sum(-1).mean()))
+    assert float(spread[0]) == pytest.approx(rms, rel=1e-12)
+    assert math.isnan(float(spread[1])) and torch.equal(uv[0], pixel_centroid(mask)[0])
+    logits = torch.full((8, 10), -4.0)
+    logits[1, 1], logits[6, 8] = 3.0, 1.0
+    a, b = 1 / (1 + math.exp(-3.0)), 1 / (1 + math.exp(-1.0))
+    # Two points: each lies its partner's weight share of the distance d from the weighted centroid.
+    d = math.hypot(7.0, 5.0)
+    assert float(pixel_moments(logits)[1]) == pytest.approx(d * math.sqrt(a * b) / (a + b), rel=1e-12)
 
 
 def test_bilinear_sample_is_grid_sample_with_border_padding():
