@@ -354,6 +354,14 @@ def test_postprocess_many_is_postprocess_per_prompt_bit_for_bit(phantom, config)
         postprocess_many(recs, config, logits, cameras, iso, confidences=[[0.5] * 4])
     with pytest.raises(TypeError, match="recs"):
         postprocess_many([], config, logits, cameras, iso)
+    other = backproject([lg[:1] for lg in logits], cameras, VoxelGrid.around(L4, 150.0, 5.0), rule="mean")
+    with pytest.raises(ValueError, match="one grid"):
+        postprocess_many([recs[0], other[0]], config, [lg[:2] for lg in logits], cameras, iso)
+    # Without the views (the paper rule needs none): the plain voxel centroids and boxes, as one at a time.
+    for got, rec in zip(postprocess_many(recs, PAPER), recs):
+        one = postprocess(rec, PAPER)
+        assert (got.centroid is None and one.centroid is None) or torch.equal(got.centroid, one.centroid)
+        assert got.uncertainty is None
 
 
 def test_pairwise_centroid_prior_and_fallback(phantom):
