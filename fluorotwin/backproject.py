@@ -275,8 +275,7 @@ def sample_views(
         out, seen = fusion_numba.sample_views(flat.numpy(), grid.shape, m32.numpy(),
                                               [t.numpy() for t in images])
         return torch.from_numpy(out), torch.from_numpy(seen)
-    _, nj, nk = grid.shape
-    ijk = torch.stack([flat // (nj * nk), (flat // nk) % nj, flat % nk], dim=-1)
+    ijk = grid.unravel(flat)
     sampled = [sample_voxels(t, cam, grid, ijk) for t, cam in zip(images, cameras)]
     return torch.stack([v for v, _ in sampled]), torch.stack([s for _, s in sampled])
 

@@ -186,6 +186,12 @@ class VoxelGrid:
         c = self.corners()
         return c.min(0).values, c.max(0).values
 
+    def unravel(self, flat: torch.Tensor) -> torch.Tensor:
+        """(N, 3) int64 voxel indices (i, j, k) of (N,) integer flat indices, C order over `shape`, on
+        `flat`'s device (no range check: the callers hold indices of this grid)."""
+        _, nj, nk = self.shape
+        return torch.stack([flat // (nj * nk), (flat // nk) % nj, flat % nk], dim=-1)
+
     def index_to_world(self, index: object) -> torch.Tensor:
         """(..., 3) world mm of continuous indices (..., 3)."""
         idx = as_tensor(index, "index")

@@ -162,9 +162,7 @@ class Reconstruction:
     @cached_property
     def indices(self) -> torch.Tensor:
         """(N, 3) int64: voxel indices (i, j, k) of the kept voxels, in the order of `voxels` (cached)."""
-        _, nj, nk = self.grid.shape
-        v = self.voxels
-        return torch.stack([v // (nj * nk), (v // nk) % nj, v % nk], dim=-1)
+        return self.grid.unravel(self.voxels)
 
     @cached_property
     def mask(self) -> torch.Tensor:

@@ -184,3 +184,11 @@ def test_shape_bounds_are_enforced_and_overridable(monkeypatch) -> None:
     with pytest.raises(ValueError, match="MAX_VOXELS = 1000 voxels in all"):
         VoxelGrid.around((0, 0, 0), 33.0, 3.0)  # 11^3 = 1331 voxels
     assert VoxelGrid.around((0, 0, 0), 30.0, 3.0).num_voxels == 1000
+
+
+def test_unravel_is_numpys_c_order_unravel_index():
+    grid = VoxelGrid.around((0.0, 0.0, 0.0), (21.0, 15.0, 33.0), 3.0)
+    flat = torch.tensor([0, 1, 5, 17, grid.num_voxels - 1, 1234 % grid.num_voxels])
+    want = np.stack(np.unravel_index(flat.numpy(), grid.shape), -1)
+    got = grid.unravel(flat)
+    assert got.dtype == torch.int64 and np.array_equal(got.numpy(), want)

@@ -278,8 +278,9 @@ def visible_rect_lp(box: Box3D, camera: Camera, min_depth: float = 1e-3) -> Rect
 
 
 def ray_hits(box: Box3D, camera: Camera, uv: np.ndarray) -> np.ndarray:
-    """(n,) bool: the ray from the source through each pixel position meets the box in front of the source
-    (slab method, in numpy from K and camera_from_world alone)."""
+    """(n,) bool: the ray from the source through each pixel position meets the box at a depth of at least
+    1 µm, the rule `Box3D.project` documents (slab method, in numpy from K and camera_from_world alone; the
+    directions have camera depth 1 per unit of t, so t is the depth)."""
     k = camera.intrinsic.to(F64).numpy()
     e = camera.camera_from_world.to(F64).numpy()
     rotation, translation = e[:3, :3], e[:3, 3]
@@ -293,7 +294,8 @@ def ray_hits(box: Box3D, camera: Camera, uv: np.ndarray) -> np.ndarray:
     t_min = np.where(directions == 0, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
     t_max = np.where(directions == 0, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
     near, far = t_min.max(1), t_max.min(1)
-    return (far >= np.maximum(near, 0.0)) & (far > 0)
+    # A source on the box's surface touches it at depth 0 along every ray: only depths >= 1 µm count.
+    return far >= np.maximum(near, 1e-3)
 
 
 @st.composite

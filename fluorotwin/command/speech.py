@@ -435,7 +435,7 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
         Example commands, written as typed. Default: the shipped ones (`command_examples`); ``()``: none
         (the vocabulary's sentences only).
     prompts : sequence of str, optional
-        Anatomy prompts; default every prompt of `fluorotwin.anatomy.known_prompts()` and `SPEECH_PROMPTS`.
+        Anatomy prompts; default `SPEECH_PROMPTS`.
     known_words : iterable of str, optional
         Words the recognizer can pronounce; sentences with other words are left out. Default: no filter.
 
@@ -697,6 +697,12 @@ class PocketSphinxTranscriber:
             raise ValueError(f"n_best: expected an int >= 1, got {n_best!r}")
         if not (isinstance(noise_floor, int | float) and math.isfinite(noise_floor) and noise_floor >= 0):
             raise ValueError(f"noise_floor: expected a finite number >= 0, got {noise_floor!r}")
+        if options is not None and not isinstance(options, Mapping):
+            raise TypeError(f"options: expected a mapping of PocketSphinx options or None, got "
+                            f"{type(options).__name__}")
+        if options is not None and "samprate" in options:
+            raise ValueError(f"options: 'samprate' is fixed at {SAMPLE_RATE} Hz (audio is resampled to it), "
+                             f"got {options['samprate']!r}")
         examples = list(command_examples() if phrases is None else phrases)
         self.noise_floor = float(noise_floor)
         self._decoder = Decoder(**{"samprate": SAMPLE_RATE, "loglevel": "ERROR", **dict(options or {})})
@@ -803,13 +809,12 @@ class PocketSphinxTranscriber:
         The language model's come first because it also hears phrasings outside the grammar, where the
         grammar forces them into another command (measured on the training split, docs/speech.md).
         """
-        found: list[str] = []
-        for texts in self.search_hypotheses(audio, sample_rate).values():
+        per_search = self.search_hypotheses(audio, sample_rate)
+        # The keyword search's own word, not any n-best entry that happens to say a stop word (a mis-heard
+        # "three" is "freeze" deep in many lists: `choose_transcript`'s stop_depth ignores those).
+        found: list[str] = [t for t in per_search.pop("stop", []) if says_stop(t)]
+        for texts in per_search.values():
             found += [t for t in texts if t not in found]
-        stop = next((t for t in found if says_stop(t)), None)
-        if stop is not None and self.spot_stop:
-            found.remove(stop)
-            found.insert(0, stop)
         return found
 
     def __call__(self, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> str:

@@ -136,7 +136,7 @@ class ProtocolResult:
     def select(self, keep: np.ndarray) -> ProtocolResult:
         """The results of the subsets where `keep` ((S,) bool) is True, e.g. one phantom's or one size's.
 
-        `single` (per view, not per subset) and `calibration` are kept whole.
+        `single` (per view, not per subset), `calibration` and `timings` (of the whole run) are kept whole.
         """
         keep = np.asarray(keep)
         if keep.dtype != bool or keep.shape != (self.n_subsets,):
@@ -151,7 +151,7 @@ class ProtocolResult:
                               self.n_views[keep], self.phantom[keep], self.single, self.calibration,
                               self.wall_time_s, self.workers, part(self.mode), part(self.reason),
                               self.reasons, part(self.centroids), part(self.boxes), part(self.views_used),
-                              subsets)
+                              subsets, self.timings)
 
     def table(self, config: str | FusionConfig = "paper", *, common: Sequence[str] | None = None) -> dict:
         """Per prompt: {metric: (mean, std), "n": answers scored, "empty": fraction, "2d": fraction,

@@ -24,7 +24,7 @@ from ..geometry.camera import Camera
 from ..grid import VoxelGrid
 from ..pixels import pixel_centroid
 from ..segment._cache import camera_key
-from ..segment.protocol import check_prompts, check_view_and_prompts, segment_with_confidence
+from ..segment.protocol import check_prompts, check_view_and_prompts, logits_camera, segment_with_confidence
 from ..views import View
 
 if TYPE_CHECKING:
@@ -197,7 +197,7 @@ def _segment_views(phantom: Any, views: Sequence[View], prompts: Sequence[str], 
         confidences.append(np.full(len(prompts), np.nan, np.float32) if conf is None
                            else conf.detach().cpu().numpy().astype(np.float32))
         size = tuple(lg.shape[-2:])
-        camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
+        camera = logits_camera(view, lg)
         cameras.append(camera.to(dtype=torch.float64, device="cpu"))
         truths = []
         for prompt in prompts:

@@ -138,6 +138,10 @@ def test_transcriber_checks_its_options():
         PocketSphinxTranscriber(language_model=False, noise_floor=float("nan"))
     with pytest.raises(TypeError, match="language_model: expected a bool or an ARPA string"):
         PocketSphinxTranscriber(language_model=3)
+    with pytest.raises(TypeError, match="options: expected a mapping"):
+        PocketSphinxTranscriber(language_model=False, options=[("beam", 1e-40)])
+    with pytest.raises(ValueError, match="options: 'samprate' is fixed at 16000 Hz"):
+        PocketSphinxTranscriber(language_model=False, options={"samprate": 8000})
 
 
 def test_noise_floor_is_seeded_and_leaves_the_input_alone():
