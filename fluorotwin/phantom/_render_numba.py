@@ -1,7 +1,8 @@
 """Fused CPU ray casters of `fluorotwin.phantom.render`, compiled with numba (optional extra `fast`).
 
-Rays are set up, clipped and traced in scalar loops, tile by tile (16 x 16 pixels, `TILE`), so nothing
-of ray-set or sample-set size is allocated. The kernels release the GIL: the caller runs one per
+Rays are set up, clipped and traced in scalar loops, tile by tile (`TILE` x `TILE` pixels for masks;
+for DRRs `TILE_PIXELS` pixels shaped per view by `tile_shape`), so nothing of ray-set or sample-set
+size is allocated. The kernels release the GIL: the caller runs one per
 thread, each on every n-th tile (`render` uses torch's thread count). A pixel's value depends only on
 its own rays, not on the tile or thread that traced them, so images are bit-identical for any thread
 count. Python threads rather than numba's ``parallel=True`` halve the first compilation, which a
@@ -33,13 +34,18 @@ import math
 import numba as nb
 import numpy as np
 
-#: Pixels per side of the image tiles that threads share out. Neighbouring rays read nearly the same
-#: voxels: a 16 x 16 tile of a 256^2 view of a 512 x 512 x 133 CT reads about 1 MB, so a tile's rays
-#: share the core's cache where image rows (7 MB) would go to memory each time.
+#: Pixels per side of the mask kernel's tiles, which threads share out. Neighbouring rays read nearly
+#: the same voxels: a 16 x 16 tile of a 256^2 view of a 512 x 512 x 133 CT reads about 1 MB, so a
+#: tile's rays share the core's cache where image rows (7 MB) would go to memory each time.
 TILE = 16
+#: Pixels of a DRR tile, shaped per view (`tile_shape`) so that its rays share cache lines: 256 x 4
+#: pixels of an AP view of that CT read about a quarter of the lines per ray that 16 x 16 do, and the
+#: DRR takes about 30% less time (docs/benchmarks.md).
+TILE_PIXELS = 1024
 #: Planes a tile's rays are traced through before the next planes: each ray runs a tight loop over
-#: them while the cache lines they read (about 16 KB for the tile above) stay in L1 for its neighbours.
-PLANES = 16
+#: them while the lines they read stay in cache for its neighbours, and a ray's set-up per run
+#: (fixed-point start and steps) is paid once per 64 samples.
+PLANES = 64
 #: Edge (voxels) of the occupancy blocks that empty-space skipping tests: 8^3 float32 voxels are 2 KB,
 #: cheap to scan once per call, and a ray through air steps 8 planes per test.
 BLOCK = 8
@@ -309,10 +315,53 @@ def _trace(flat, shape, strides, ipar, par, m, k0, k1, total):  # pragma: no cov
     return total
 
 
-def n_tiles(out: np.ndarray) -> int:
-    """The number of `TILE` x `TILE` tiles of an image (row-major: tile t is at row t // tiles per row)."""
+def n_tiles(out: np.ndarray, tile: tuple[int, int] = (TILE, TILE)) -> int:
+    """The number of (rows, cols) tiles of an image (row-major: tile t is at row t // tiles per row)."""
     rows, cols = out.shape
-    return ((rows + TILE - 1) // TILE) * ((cols + TILE - 1) // TILE)
+    return ((rows + tile[0] - 1) // tile[0]) * ((cols + tile[1] - 1) // tile[1])
+
+
+def tile_shape(shape: np.ndarray, strides: np.ndarray, source: np.ndarray, ip: np.ndarray,
+               rows: slice, cols: slice) -> tuple[int, int]:
+    """The (rows, cols) of `TILE_PIXELS`-pixel DRR tiles whose rays read the fewest cache lines per ray.
+
+    At the window's centre pixel, per pixel step along u and v, how far the ray's crossing of the middle
+    plane of its dominant axis moves along the two in-plane index axes (``ip``, ``source`` as in
+    `drr_slices`). A tile of R x C pixels then spans e = |x_u| C + |x_v| R voxels along an in-plane
+    axis; its rays read about (e / 16 + 1) lines per plane along an axis of unit stride (16 float32 per
+    64-byte line) and (e + 1) along another, the product of the two in all. A tile longer along the
+    volume's contiguous axis shares lines between more rays (C-arm image rows usually run along a CT's
+    slices). The choice changes where tiles fall, not a pixel's value.
+
+    Parameters
+    ----------
+    shape, strides : (3,) int64, the volume's (`render._flat`); source : (3,) float64 index position;
+    ip : (3, 3) float64 index velocity of pixel points; rows, cols : the image window (pixel slices).
+    """
+    n_rows, n_cols = rows.stop - rows.start, cols.stop - cols.start
+    u = cols.start + 0.5 * n_cols
+    v = rows.start + 0.5 * n_rows
+    points = np.array([[u, v, 1.0], [u + 1.0, v, 1.0], [u, v + 1.0, 1.0]])
+    vel = points @ ip.T
+    d = int(np.argmax(np.abs(vel[0])))
+    side = math.isqrt(TILE_PIXELS)
+    if not np.all(vel[:, d] != 0):
+        return side, side
+    plane = 0.5 * (shape[d] - 1)
+    crossing = source + (plane - source[d]) * vel / vel[:, d : d + 1]
+    steps = np.abs(crossing[1:] - crossing[0])  # (du, dv) x index axes
+    best, best_cost = (side, side), math.inf
+    for k in range(int(math.log2(TILE_PIXELS)) + 1):
+        tile_r, tile_c = min(2**k, n_rows), min(TILE_PIXELS // 2**k, n_cols)
+        lines = 1.0
+        for axis in range(3):
+            if axis != d:
+                extent = steps[0, axis] * tile_c + steps[1, axis] * tile_r
+                lines *= (extent / 16.0 if strides[axis] == 1 else extent) + 1.0
+        cost = lines / (tile_r * tile_c)
+        if cost < best_cost - 1e-12:
+            best, best_cost = (2**k, TILE_PIXELS // 2**k), cost
+    return best
 
 
 def n_blocks(shape) -> int:
@@ -321,11 +370,12 @@ def n_blocks(shape) -> int:
 
 
 @nb.njit(cache=True, nogil=True)
-def drr_slices(flat, shape, strides, occ, source, ip, wp, r0, c0, out, supersample, first,
-               every):  # pragma: no cover - compiled
+def drr_slices(flat, shape, strides, occ, source, ip, wp, r0, c0, out, supersample, tile_rows, tile_cols,
+               first, every):  # pragma: no cover - compiled
     """Fill ``out[r, c]`` with the mean line integral of the s x s rays of pixel (r0 + r, c0 + c).
 
-    Only the tiles ``first, first + every, ...`` (of `n_tiles`) are computed: one call per thread.
+    The image is cut in tiles of ``tile_rows`` x ``tile_cols`` pixels (`tile_shape`); only the tiles
+    ``first, first + every, ...`` (of `n_tiles`) are computed: one call per thread.
     ``occ``: (`n_blocks`,) uint8 zeros, shared by the calls: the blocks' occupancy, filled as tiles
     first test them. Two threads reaching a block at once may both scan it; they store the same value,
     and a pixel's value does not depend on which blocks were known when its tile was traced.
@@ -344,16 +394,16 @@ def drr_slices(flat, shape, strides, occ, source, ip, wp, r0, c0, out, supersamp
         hi[d] = shape[d]
     blocks_j, blocks_k = (shape[1] + BLOCK - 1) // BLOCK, (shape[2] + BLOCK - 1) // BLOCK
     ost = np.array([blocks_j * blocks_k, blocks_k, 1], dtype=np.int64)
-    tiles_c = (cols + TILE - 1) // TILE
+    tiles_c = (cols + tile_cols - 1) // tile_cols
     vel = np.empty(3)
-    rays = TILE * TILE * ss
+    rays = tile_rows * tile_cols * ss
     par = np.empty((rays, 5))
     ipar = np.empty((rays, 5), dtype=np.int64)
     acc = np.empty(rays)
     corners = np.empty(4, dtype=np.int64)
-    for tile in range(first, ((rows + TILE - 1) // TILE) * tiles_c, every):
-        tr, tc = (tile // tiles_c) * TILE, (tile % tiles_c) * TILE
-        n_r, n_c = min(rows, tr + TILE) - tr, min(cols, tc + TILE) - tc
+    for tile in range(first, ((rows + tile_rows - 1) // tile_rows) * tiles_c, every):
+        tr, tc = (tile // tiles_c) * tile_rows, (tile % tiles_c) * tile_cols
+        n_r, n_c = min(rows, tr + tile_rows) - tr, min(cols, tc + tile_cols) - tc
         n = 0
         for r in range(tr, tr + n_r):
             for c in range(tc, tc + n_c):

@@ -40,7 +40,8 @@ whose peak is 0 for rays that meet no mask voxel and above 3/4 only for rays thr
 the projected bounding box of the mask are traced, through the mask's bounding box only.
 
 Backends: on CPU, when numba is installed (extra ``fast``), "slices" and `project_mask` run as fused
-scalar loops (`fluorotwin.phantom._render_numba`: 16 x 16 pixel tiles shared out to torch's threads,
+scalar loops (`fluorotwin.phantom._render_numba`: pixel tiles shared out to torch's threads, shaped per
+view so that their rays share cache lines,
 float32 interpolation summed in float64, the exact test for every ray of the pixel window without the
 first pass). They skip empty space: runs of 8 planes at the ends of a tile's rays whose 8^3 blocks of
 voxels are all exactly zero (nothing changes in the sums; a CT converted by `hu_to_mu` has zeros only
@@ -387,8 +388,11 @@ def drr(
         source, index_from_pixel, world_from_pixel = _pixel_matrices(camera, grid)
         out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=np.float32)
         occupancy = np.zeros(_render_numba.n_blocks(vol.shape), dtype=np.uint8)
-        _threaded(_render_numba.drr_slices, _workers(_render_numba.n_tiles(out)), *_flat(vol), occupancy,
-                  source, index_from_pixel, world_from_pixel, rows.start, cols.start, out, supersample)
+        flat, shape, strides = _flat(vol)
+        tile = _render_numba.tile_shape(shape, strides, source, index_from_pixel, rows, cols)
+        _threaded(_render_numba.drr_slices, _workers(_render_numba.n_tiles(out, tile)), flat, shape, strides,
+                  occupancy, source, index_from_pixel, world_from_pixel, rows.start, cols.start, out,
+                  supersample, *tile)
         image[rows, cols] = torch.from_numpy(out)
         return _check_finite_result(image)
     for block in _row_blocks(rows, (cols.stop - cols.start) * supersample**2):

@@ -259,6 +259,88 @@ def test_numba_results_do_not_depend_on_the_thread_count():
     assert masks[0].any() and (images[0][0] > 0).any()
 
 
+def _drr_kernel_inputs(vol, grid, camera):
+    """What `drr` hands the numba kernel: the flat volume, the camera's index-space matrices, the window."""
+    from fluorotwin.phantom import render
+
+    shape = torch.tensor(grid.shape, dtype=torch.float64)
+    rows, cols = render._pixel_window(grid, camera, torch.full((3,), -1.0, dtype=torch.float64), shape)
+    return render._flat(vol), render._pixel_matrices(camera, grid), rows, cols
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="needs numba")
+@pytest.mark.parametrize("supersample", [1, 2])
+def test_numba_drr_does_not_depend_on_the_tile_shape(supersample):
+    from fluorotwin.phantom import _render_numba as kernels
+
+    shape = (30, 34, 28)
+    grid = oblique_grid(shape, np.array([2.0, 1.5, 2.5]), (0.0, 0.0, 0.0), rotation((1, 2, -1), 10))
+    vol = sparse_volume(shape, seed=7) + 0.001 * (torch.arange(math.prod(shape)).reshape(shape) % 5)
+    camera = POSE.replace(alpha=-35, beta=25, pixels=(56, 64), detector_size=(56 * 2.0, 64 * 2.0)).camera()
+    (flat, shp, strides), (source, ip, wp), rows, cols = _drr_kernel_inputs(vol, grid, camera)
+    images = []
+    for tile in ((16, 16), (256, 4), (4, 256), (1, 1024), (7, 3)):
+        out = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=np.float32)
+        occupancy = np.zeros(kernels.n_blocks(shp), dtype=np.uint8)
+        for first in range(2):  # two calls, as two threads make them
+            kernels.drr_slices(flat, shp, strides, occupancy, source, ip, wp, rows.start, cols.start, out,
+                               supersample, *tile, first, 2)
+        images.append(out)
+    assert (images[0] > 0).mean() > 0.5
+    assert all(np.array_equal(images[0], other) for other in images[1:])
+    # And `drr` (its own tile shape) gives the same pixels.
+    full = drr(vol, grid, camera, backend="numba", supersample=supersample).numpy()
+    assert np.array_equal(full[rows, cols], images[0])
+
+
+def _lines_per_ray(tile, flat_strides, shape, source, ip, rows, cols) -> float:
+    """Distinct 64-byte lines of float32 voxels that the bilinear taps of a tile's rays read on the middle
+    plane of their dominant axis, per ray: the tile of this shape at the centre of the window."""
+    r0 = rows.start + (rows.stop - rows.start - min(tile[0], rows.stop - rows.start)) // 2
+    c0 = cols.start + (cols.stop - cols.start - min(tile[1], cols.stop - cols.start)) // 2
+    r = np.arange(r0, min(r0 + tile[0], rows.stop)) + 0.5
+    c = np.arange(c0, min(c0 + tile[1], cols.stop)) + 0.5
+    uv1 = np.stack([*np.meshgrid(c, r), np.ones((len(r), len(c)))], -1).reshape(-1, 3)
+    vel = uv1 @ ip.T
+    d = int(np.argmax(np.abs(vel).mean(0)))
+    crossing = source + (0.5 * (shape[d] - 1) - source[d]) * vel / vel[:, d : d + 1]
+    base = np.floor(crossing).astype(np.int64)
+    lines = set()
+    for step in np.ndindex(2, 2, 2):
+        offset = np.array(step) * (np.arange(3) != d)
+        lines.update(((base + offset) @ flat_strides * 4 // 64).tolist())
+    return len(lines) / len(uv1)
+
+
+@pytest.mark.skipif(not HAS_NUMBA, reason="needs numba")
+@pytest.mark.parametrize("alpha, beta, order, tall", [(0, 0, (0, 1, 2), True), (90, 0, (0, 1, 2), True),
+                                                      (0, 0, (2, 1, 0), False), (30, 20, (0, 1, 2), None)])
+def test_drr_tiles_are_shaped_to_share_cache_lines(alpha, beta, order, tall):
+    # A CT of 2.5 mm slices along the patient's z (world axis 2), stored with its slice axis last (the
+    # usual order: memory runs along the image's columns of an AP view, head to feet) or first (memory
+    # runs along the world x axis, the image's rows); an oblique view has no expected orientation.
+    from fluorotwin.phantom import _render_numba as kernels
+
+    world_shape = np.array([160, 150, 133])
+    shape = tuple(int(n) for n in world_shape[list(order)])
+    # Index axis n runs along world axis order[n], voxel centres centred on the isocentre.
+    world_from_index = np.eye(4)
+    world_from_index[:3, :3] = np.eye(3)[:, list(order)] * np.array([0.7, 0.7, 2.5])[list(order)]
+    world_from_index[:3, 3] = -world_from_index[:3, :3] @ ((np.array(shape) - 1) / 2)
+    grid = VoxelGrid(shape, torch.tensor(world_from_index))
+    camera = MOBILE_CARM.replace(alpha=alpha, beta=beta, pixels=(256, 256)).camera()
+    (_, shp, strides), (source, ip, _), rows, cols = _drr_kernel_inputs(torch.zeros(shape), grid, camera)
+    chosen = kernels.tile_shape(shp, strides, source, ip, rows, cols)
+    assert chosen[0] * chosen[1] == kernels.TILE_PIXELS
+    if tall is not None:
+        assert (chosen[0] > chosen[1]) == tall
+    candidates = [(2**k, kernels.TILE_PIXELS // 2**k) for k in range(11)]
+    counted = {t: _lines_per_ray(t, strides, shp, source, ip, rows, cols) for t in candidates}
+    assert counted[chosen] <= 1.25 * min(counted.values())
+    # Against the square tiles of before: well under the lines per ray.
+    assert counted[chosen] < 0.6 * _lines_per_ray((16, 16), strides, shp, source, ip, rows, cols)
+
+
 @pytest.mark.parametrize("oblique", [False, True])
 def test_bead_appears_where_camera_projects_it(oblique):
     spacing = np.array([2.0, 2.0, 2.5])
