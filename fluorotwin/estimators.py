@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from ._checks import clip_text
-from .backproject import sample_views
+from .backproject import compile_numba, numba_available, sample_views
 from .boxes import Box3D
 from .geometry.camera import Camera, angle_between
 from .grid import VoxelGrid
@@ -360,25 +360,41 @@ class _Evidence:
         rows = torch.searchsorted(self.rec.voxels.cpu(), keep.voxels.cpu())
         probabilities = None if self.probabilities is None else self.probabilities[:, rows]
         seen = None if self.seen is None else self.seen[:, rows]
-        return _Evidence(keep, keep.points.cpu().to(torch.float64), probabilities, seen, self.views,
-                         self.image, self.isocenter, self.confidences)
+        return _Evidence(keep, _points(keep), probabilities, seen, self.views, self.image, self.isocenter,
+                         self.confidences)
 
     @cached_property
-    def pairs(self) -> list[torch.Tensor]:
-        """Per other view j: (N,) bool, the kept voxels positive in both the current view and view j."""
+    def pairs(self) -> torch.Tensor:
+        """(V - 1, N) bool: per other view j (row j - 1), the kept voxels positive in both the current view
+        and view j."""
         positive = (self.probabilities > 0.5) & self.seen
-        return [positive[0] & positive[j] for j in range(1, positive.shape[0])]
+        return positive[:1] & positive[1:]
 
     @property
     def current(self) -> Camera:
         return self.views.cameras[0]
 
-    def moments(self, keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean (3,) mm, world, and covariance (3, 3) mm^2 of the points where `keep` (N,) bool is True."""
-        pts = self.points[keep]
-        mean = pts.mean(0)
-        rel = pts - mean
-        return mean, rel.T @ rel / pts.shape[0]
+    @cached_property
+    def pair_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per other view j (row j - 1): how many voxels `pairs` holds (int64), their mean (3,) mm, world,
+        and covariance (3, 3) mm^2 (float64; zeros where it holds none)."""
+        kernels = _compiled()
+        if kernels is not None:
+            return kernels.masked_moments(self.points.numpy(), self.pairs.numpy())
+        counts, means, covariances = [], [], []
+        for pair in self.pairs:
+            pts = self.points[pair]
+            counts.append(pts.shape[0])
+            if not pts.shape[0]:
+                means.append(np.zeros(3))
+                covariances.append(np.zeros((3, 3)))
+                continue
+            mean = pts.mean(0)
+            rel = pts - mean
+            means.append(mean.numpy())
+            covariances.append((rel.T @ rel / pts.shape[0]).numpy())
+        return (np.array(counts, dtype=np.int64), np.array(means).reshape(-1, 3),
+                np.array(covariances).reshape(-1, 3, 3))
 
     @cached_property
     def rays(self) -> _Rays | None:
@@ -396,17 +412,18 @@ class _Evidence:
         depth = float(((self.points - self.views.centers[0]) @ current.principal_axis).mean())
         origins, directions = [image.origin], [image.direction]
         sigmas = [ray_sigma(spread_mm(image.spread_px, current, depth), _confidence(self, 0))]
-        for j, pair in enumerate(self.pairs, start=1):
-            if int(pair.sum()) < _MIN_PAIRWISE_VOXELS:
+        counts, means, covariances = self.pair_moments
+        for j in range(1, len(counts) + 1):
+            if counts[j - 1] < _MIN_PAIRWISE_VOXELS:
                 continue
-            mean, cov = self.moments(pair)
-            src = self.views.centers[j]
-            d = mean - src
-            d = d / torch.linalg.norm(d)
+            src = self.views.centers[j].numpy()
+            d = means[j - 1] - src
+            d = d / np.linalg.norm(d)
+            cov = covariances[j - 1]
             # The mean squared distance across the ray: the trace of the covariance less its part along d.
-            across = float(torch.trace(cov) - d @ cov @ d)
-            origins.append(src.numpy())
-            directions.append(d.numpy())
+            across = float(np.trace(cov) - d @ cov @ d)
+            origins.append(src)
+            directions.append(d)
             sigmas.append(ray_sigma(math.sqrt(max(across, 0.0)), _confidence(self, j)))
         return _Rays(np.stack(origins), np.stack(directions), np.array(sigmas))
 
@@ -418,6 +435,25 @@ class _Rays:
     origins: np.ndarray
     directions: np.ndarray
     sigmas: np.ndarray
+
+
+def _compiled():
+    """The compiled kernels (`fluorotwin._kernels.fusion_numba`) where numba has them ready, else None:
+    post-processing then computes the same statistics in torch (to float64 rounding)."""
+    if numba_available() and compile_numba(wait=False):
+        from ._kernels import fusion_numba
+
+        return fusion_numba
+    return None
+
+
+def _points(rec: Reconstruction) -> torch.Tensor:
+    """(N, 3) float64 CPU: `rec.points`, the kept voxels' centres (mm, world), compiled where ready."""
+    kernels = _compiled()
+    if kernels is None:
+        return rec.points.cpu().to(torch.float64)
+    affine = rec.grid.world_from_index.to(device="cpu", dtype=torch.float64).numpy()
+    return torch.from_numpy(kernels.voxel_points(rec.voxels.cpu().numpy(), rec.grid.shape, affine))
 
 
 def _confidence(ev: _Evidence, view: int) -> float | None:
@@ -518,8 +554,9 @@ def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: to
     axis, source = ev.current.principal_axis, ev.views.centers[0]
     depth = ((ev.points - source) @ axis).numpy()
     lows, highs = [], []
+    counts = ev.pair_moments[0]
     for j, pair in enumerate(ev.pairs, start=1):
-        if ev.views.angles[j] >= config.wide_deg and int(pair.sum()) >= _MIN_PAIRWISE_VOXELS:
+        if ev.views.angles[j] >= config.wide_deg and counts[j - 1] >= _MIN_PAIRWISE_VOXELS:
             # numpy selects the two order statistics (linear interpolation, as torch.quantile) without
             # sorting every depth.
             q = np.quantile(depth[pair.numpy()], [config.window_quantile, 1 - config.window_quantile])
@@ -705,8 +742,7 @@ def _postprocess(rec: Reconstruction, config: FusionConfig, logits: list[torch.T
     probabilities = seen = None
     if logits:  # also for the uncertainty, whatever the config
         probabilities, seen = view_statistics(rec, logits, views.cameras)
-    ev = _Evidence(rec, rec.points.cpu().to(torch.float64), probabilities, seen, views, image, isocenter,
-                   confidences)
+    ev = _Evidence(rec, _points(rec), probabilities, seen, views, image, isocenter, confidences)
     ev = ev.restricted(_COMPONENTS[config.component](ev))
     points, half = ev.points, views.half
     if config.weight == "uniform" and config.trim is None:

@@ -20,6 +20,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 from fluorotwin.backproject import backproject, compile_numba, numba_available, sample_views
 from fluorotwin.geometry.camera import Camera
@@ -279,6 +280,34 @@ def test_sample_views_refuses_bad_input_naming_the_argument():
         sample_views([logits[0][None], logits[1]], cams, grid, voxels)
     with pytest.raises(ValueError, match="backend"):
         sample_views(logits, cams, grid, voxels, backend="cuda")
+
+
+@pytest.mark.skipif(not numba_available(), reason="needs numba")
+def test_compiled_voxel_points_and_masked_moments_match_numpy():
+    """The compiled statistics post-processing reads (world points of kept voxels, per pair of views the
+    count, mean and covariance of the voxels both agree on) against numpy written out."""
+    from fluorotwin._kernels import fusion_numba
+
+    compile_numba(wait=True)
+    rng = np.random.default_rng(4)
+    affine = np.eye(4)
+    affine[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix() * np.array([2.0, 2.5, 3.0])
+    affine[:3, 3] = [-100.0, 40.0, 250.0]
+    grid = VoxelGrid((17, 23, 19), torch.tensor(affine))
+    voxels = np.sort(rng.choice(grid.num_voxels, 900, replace=False))
+    points = fusion_numba.voxel_points(voxels, grid.shape, affine)
+    ijk = np.stack(np.unravel_index(voxels, grid.shape), -1)
+    np.testing.assert_allclose(points, ijk @ affine[:3, :3].T + affine[:3, 3], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(points, grid.index_to_world(torch.from_numpy(ijk).double()).numpy(), rtol=0,
+                               atol=1e-12)
+    masks = rng.random((4, voxels.size)) < np.array([[0.5], [0.05], [1.0], [0.0]])
+    counts, means, covariances = fusion_numba.masked_moments(points, masks)
+    assert counts.tolist() == masks.sum(1).tolist()
+    for q in range(3):
+        chosen = points[masks[q]]
+        np.testing.assert_allclose(means[q], chosen.mean(0), rtol=1e-12)
+        np.testing.assert_allclose(covariances[q], np.cov(chosen.T, bias=True), rtol=1e-10, atol=1e-9)
+    assert not means[3].any() and not covariances[3].any()  # an empty mask: zeros, not NaN
 
 
 # ======================================================================== properties of the fusion

@@ -318,6 +318,33 @@ _EVERY_OPTION = FusionConfig("c", component="consistent", weight="consensus", tr
                              box="intersection")
 
 
+@pytest.mark.parametrize("config", [BEST, _EVERY_OPTION])
+def test_postprocess_is_the_same_with_and_without_the_compiled_statistics(phantom, config, monkeypatch):
+    """Where numba is not ready, post-processing computes the voxels' points and the pairs' moments in
+    torch: the same estimates to float64 rounding."""
+    import fluorotwin.estimators as estimators
+    from fluorotwin.backproject import backproject, numba_available
+
+    if not numba_available():
+        pytest.skip("needs numba")
+    views = _ap_and_lateral(64)
+    prompts = ["L4", "liver"]
+    logits = [torch.stack(list(OracleSegmenter(phantom)(v, prompts))) for v in views]
+    cameras = [v.camera for v in views]
+    recs = backproject(logits, cameras, VoxelGrid.around(L4, 150.0, 4.0), rule="mean")
+    iso = torch.tensor(views[0].pose.isocenter, dtype=torch.float64)
+    compiled = postprocess_many(recs, config, logits, cameras, iso)
+    assert estimators._compiled() is not None
+    monkeypatch.setattr(estimators, "_compiled", lambda: None)
+    plain = postprocess_many(recs, config, logits, cameras, iso)
+    for a, b in zip(compiled, plain):
+        assert torch.equal(a.reconstruction.voxels, b.reconstruction.voxels)
+        torch.testing.assert_close(a.centroid, b.centroid, rtol=0, atol=1e-9)
+        torch.testing.assert_close(a.bbox.lo, b.bbox.lo, rtol=0, atol=1e-9)
+        torch.testing.assert_close(a.bbox.hi, b.bbox.hi, rtol=0, atol=1e-9)
+        torch.testing.assert_close(a.uncertainty.sigmas, b.uncertainty.sigmas, rtol=1e-9, atol=1e-9)
+
+
 @pytest.mark.parametrize("config", [BEST, PAPER, _EVERY_OPTION])
 def test_postprocess_many_is_postprocess_per_prompt_bit_for_bit(phantom, config):
     """Post-processing C prompts fused together equals C calls of `postprocess` (geometry read once), an

@@ -13,6 +13,9 @@ buffers: nothing of grid size is ever allocated. Only the values of cells accept
 that is not rejected there (no projection was made) are left to `_values`, called on first use
 (docs/method.md, "Deferred values"). Every float32 operation of the per-voxel test is the one
 `problem.py` specifies (numba, like LLVM without fast-math, neither reorders nor fuses them).
+Post-processing (`fluorotwin.estimators`) reads the kept voxels through the same module: the views'
+samples at them (`sample_views`), their world points (`voxel_points`) and the moments of the subsets
+each pair of views agrees on (`masked_moments`).
 """
 
 from __future__ import annotations
@@ -804,6 +807,78 @@ def sample_views(voxels: np.ndarray, shape: tuple[int, int, int], m32: np.ndarra
     return out, seen
 
 
+@nb.njit(cache=True, nogil=True)
+def _voxel_points(voxels, shape, a, out):  # pragma: no cover - compiled
+    """World points (float64) of flat voxel indices: out[t, r] = ((a[r, 0] i + a[r, 1] j) + a[r, 2] k)
+    + a[r, 3]."""
+    nj, nk = shape[1], shape[2]
+    for t in range(voxels.shape[0]):
+        ij = voxels[t] // nk
+        k = voxels[t] - ij * nk
+        i = ij // nj
+        j = ij - i * nj
+        for r in range(3):
+            out[t, r] = ((a[r, 0] * i + a[r, 1] * j) + a[r, 2] * k) + a[r, 3]
+
+
+@nb.njit(cache=True, nogil=True)
+def _masked_moments(points, masks, counts, means, covariances):  # pragma: no cover - compiled
+    """Per row q of masks (Q, N): the count, mean and covariance (centred products over the count) of the
+    points where it is True, in two passes (the mean, then the products about it); zeros for none."""
+    for q in range(masks.shape[0]):
+        n = 0
+        s0 = s1 = s2 = 0.0
+        for t in range(points.shape[0]):
+            if masks[q, t]:
+                n += 1
+                s0 += points[t, 0]
+                s1 += points[t, 1]
+                s2 += points[t, 2]
+        counts[q] = n
+        means[q] = 0.0
+        covariances[q] = 0.0
+        if n == 0:
+            continue
+        m0, m1, m2 = s0 / n, s1 / n, s2 / n
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for t in range(points.shape[0]):
+            if masks[q, t]:
+                r0, r1, r2 = points[t, 0] - m0, points[t, 1] - m1, points[t, 2] - m2
+                c00 += r0 * r0
+                c01 += r0 * r1
+                c02 += r0 * r2
+                c11 += r1 * r1
+                c12 += r1 * r2
+                c22 += r2 * r2
+        means[q, 0], means[q, 1], means[q, 2] = m0, m1, m2
+        cov = covariances[q]
+        cov[0, 0], cov[1, 1], cov[2, 2] = c00 / n, c11 / n, c22 / n
+        cov[0, 1] = cov[1, 0] = c01 / n
+        cov[0, 2] = cov[2, 0] = c02 / n
+        cov[1, 2] = cov[2, 1] = c12 / n
+
+
+def voxel_points(voxels: np.ndarray, shape: tuple[int, int, int], world_from_index: np.ndarray) -> np.ndarray:
+    """The compiled `Reconstruction.points`: (N,) int64 flat indices into `shape` and a (4, 4) float64
+    affine -> (N, 3) float64 world points (mm)."""
+    out = np.empty((voxels.shape[0], 3), np.float64)
+    _voxel_points(np.ascontiguousarray(voxels, dtype=np.int64), np.array(shape, dtype=np.int64),
+                  np.ascontiguousarray(world_from_index, dtype=np.float64), out)
+    return out
+
+
+def masked_moments(points: np.ndarray, masks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float64 points and (Q, N) bool masks -> per mask the count (Q,) int64, mean (Q, 3) and
+    covariance (Q, 3, 3) float64 of its points (normalized by the count; zeros where it holds none)."""
+    q = masks.shape[0]
+    counts = np.empty(q, np.int64)
+    means = np.empty((q, 3), np.float64)
+    covariances = np.empty((q, 3, 3), np.float64)
+    _masked_moments(np.ascontiguousarray(points, dtype=np.float64),
+                    np.ascontiguousarray(masks, dtype=np.bool_), counts, means, covariances)
+    return counts, means, covariances
+
+
 def half_tanh(s: torch.Tensor) -> torch.Tensor:
     """The compiled q(s) of a 1-D float32 CPU tensor (bit-parity tests against `problem.half_tanh`)."""
     return torch.from_numpy(_half_tanh_array(s.contiguous().numpy()))
@@ -812,7 +887,7 @@ def half_tanh(s: torch.Tensor) -> torch.Tensor:
 # Compiling the kernels takes tens of seconds (numba's typing and LLVM, on 2 cores), loading them from
 # numba's on-disk cache a few: where the cache is cold, `fluorotwin.backproject.compile_numba` runs
 # `warm_up` on a background thread, and the "auto" backend uses torch until `ready` is set.
-ready = threading.Event()  # the kernels of `fuse`, `_values` and `_samples` (serial voxel stage) are usable
+ready = threading.Event()  # the kernels of `fuse` (serial voxel stage) and of post-processing are usable
 _ready_parallel = threading.Event()  # and the parallel voxel stage
 _warming = False  # a warm-up has started: until it has compiled the parallel stage, `fuse` stays serial
 
@@ -821,7 +896,8 @@ def cached() -> bool:
     """Whether numba's on-disk cache holds current builds of the kernels a call needs: then their first
     call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
     through its private API, so any failure reads as "not cached" (the caller then compiles)."""
-    kernels = (_positive_boxes, _cropped_tables, _classify, _fuse_voxels_serial, _values, _samples)
+    kernels = (_positive_boxes, _cropped_tables, _classify, _fuse_voxels_serial, _values, _samples,
+               _voxel_points, _masked_moments)
     try:
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
     except Exception:  # a private numba API: a change there must not break a call
@@ -858,6 +934,8 @@ def warm_up() -> None:
         values()
         sample_views(voxels.numpy(), problem.shape, problem.pixel_from_index32.numpy(),
                      [flat[:64].reshape(8, 8), flat[64:].reshape(8, 8)])
+        points = voxel_points(voxels.numpy(), problem.shape, np.eye(4))
+        masked_moments(points, np.ones((2, points.shape[0]), dtype=np.bool_))
     ready.set()
     # The parallel voxel stage, for the same argument types: compiled, not run on the tiny problem (numba
     # starts its thread pool as it compiles or loads a parallel kernel, as on a first large call).
