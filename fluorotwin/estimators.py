@@ -375,6 +375,12 @@ class _Evidence:
         return self.views.cameras[0]
 
     @cached_property
+    def depths(self) -> np.ndarray:
+        """(N,) float64 mm: each kept voxel's depth along the current view's principal axis, from its
+        source (read by the current ray's spread and by the depth window)."""
+        return ((self.points - self.views.centers[0]) @ self.current.principal_axis).numpy()
+
+    @cached_property
     def pair_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per other view j (row j - 1): how many voxels `pairs` holds (int64), their mean (3,) mm, world,
         and covariance (3, 3) mm^2 (float64; zeros where it holds none)."""
@@ -409,7 +415,7 @@ class _Evidence:
         current, image = self.current, self.image
         if image.origin is None:
             return None
-        depth = float(((self.points - self.views.centers[0]) @ current.principal_axis).mean())
+        depth = float(self.depths.mean())
         origins, directions = [image.origin], [image.direction]
         sigmas = [ray_sigma(spread_mm(image.spread_px, current, depth), _confidence(self, 0))]
         counts, means, covariances = self.pair_moments
@@ -552,7 +558,7 @@ def _voxel_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: tor
 def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: torch.Tensor) -> Box3D:
     """The current view's positive pixels back-projected between two depths along its principal axis."""
     axis, source = ev.current.principal_axis, ev.views.centers[0]
-    depth = ((ev.points - source) @ axis).numpy()
+    depth = ev.depths
     lows, highs = [], []
     counts = ev.pair_moments[0]
     for j, pair in enumerate(ev.pairs, start=1):

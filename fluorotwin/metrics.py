@@ -20,7 +20,7 @@ from typing import Literal, NamedTuple
 
 import torch
 
-from ._checks import as_tensor, check_finite
+from ._checks import as_tensor, check_finite, describe
 from .boxes import Box3D
 from .geometry.camera import Camera
 from .grid import VoxelGrid
@@ -170,17 +170,34 @@ def restrict_to_view(target: torch.Tensor, grid: VoxelGrid, camera: Camera) -> t
     (I, J, K) bool, a new tensor (the input is not modified). Only the True voxels are projected.
     """
     t = _check_volume(target, grid)
+    ijk = torch.nonzero(t)
+    kept = ijk[voxels_in_view(ijk, grid, camera).to(t.device)]
+    out = torch.zeros_like(t)
+    out[kept[:, 0], kept[:, 1], kept[:, 2]] = True
+    return out
+
+
+def voxels_in_view(ijk: torch.Tensor, grid: VoxelGrid, camera: Camera) -> torch.Tensor:
+    """Whether each voxel's centre projects inside `camera`'s image area, in front of the source.
+
+    Parameters
+    ----------
+    ijk : (M, 3) integer voxel indices (i, j, k) of `grid`
+    grid : VoxelGrid
+    camera : Camera, unbatched
+
+    Returns
+    -------
+    (M,) bool on the camera's device: the test `restrict_to_view` applies to every True voxel.
+    """
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a Camera, got {type(camera).__name__}")
     if camera.batch_shape:
         raise ValueError(f"camera: expected an unbatched Camera, got batch shape {tuple(camera.batch_shape)}")
-    ijk = torch.nonzero(t)
+    if not isinstance(ijk, torch.Tensor) or ijk.ndim != 2 or ijk.shape[1] != 3 or ijk.is_floating_point():
+        raise ValueError(f"ijk: expected (M, 3) integer voxel indices, got {describe(ijk)}")
     uv, _ = camera.project(grid.index_to_world(ijk.to(torch.float64)))
-    inside = camera.contains(uv).to(t.device)  # NaN (behind the source) is outside
-    out = torch.zeros_like(t)
-    kept = ijk[inside]
-    out[kept[:, 0], kept[:, 1], kept[:, 2]] = True
-    return out
+    return camera.contains(uv)  # NaN (behind the source) is outside
 
 
 def bbox_precision_recall(

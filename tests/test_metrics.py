@@ -21,6 +21,7 @@ from fluorotwin.metrics import (
     mask_centroid,
     mask_centroid_error,
     restrict_to_view,
+    voxels_in_view,
 )
 from fluorotwin.reconstruction import EmptyReconstructionError
 
@@ -229,6 +230,25 @@ def test_restrict_to_view_keeps_only_what_the_image_shows():
     assert torch.equal(target, before)  # input untouched
     assert int(seen.sum()) == 8
     assert mask_centroid(seen, grid).tolist() == pytest.approx([0.0, 0.0, 0.0])
+
+
+def test_voxels_in_view_is_the_test_restrict_to_view_applies():
+    grid, target, camera = fov_scene()
+    ijk = torch.cartesian_prod(*[torch.arange(n) for n in grid.shape])
+    inside = voxels_in_view(ijk, grid, camera)
+    # Written out: project every centre, keep those in [0, W) x [0, H) in front of the source.
+    uv, depth = camera.project(grid.index_to_world(ijk.to(F64)))
+    h, w = camera.image_size
+    expected = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    assert torch.equal(inside, expected) and 0 < int(inside.sum()) < ijk.shape[0]
+    seen = restrict_to_view(target, grid, camera)
+    assert torch.equal(seen.reshape(-1), target.reshape(-1) & inside)
+    with pytest.raises(ValueError, match="ijk"):
+        voxels_in_view(ijk.to(F64), grid, camera)
+    with pytest.raises(ValueError, match="ijk"):
+        voxels_in_view(ijk[:, :2], grid, camera)
+    with pytest.raises(TypeError, match="camera"):
+        voxels_in_view(ijk, grid, "AP")
 
 
 def test_metrics_relative_to_the_current_image():

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -85,6 +85,8 @@ class Scene:
     dice: np.ndarray
     centroids_2d: np.ndarray
     isocenters: np.ndarray
+    # gt_voxels' results, found once per process (a scene travels to each worker pickled).
+    _gt_voxels: dict[int, torch.Tensor] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def isocenter(self, view: int) -> torch.Tensor | None:
         """(3,) float64 mm of view `view`'s isocentre, or None when it has no pose."""
@@ -95,6 +97,13 @@ class Scene:
         """(I, J, K) bool: the ground truth of prompt p on `grid`."""
         flat = np.unpackbits(self.gt[p], count=self.grid.num_voxels).astype(bool)
         return torch.from_numpy(flat.reshape(self.grid.shape))
+
+    def gt_voxels(self, p: int) -> torch.Tensor:
+        """(M,) int64: the flat indices of prompt p's ground-truth voxels on `grid`, increasing (cached)."""
+        if p not in self._gt_voxels:
+            flat = np.unpackbits(self.gt[p], count=self.grid.num_voxels)
+            self._gt_voxels[p] = torch.from_numpy(np.flatnonzero(flat))
+        return self._gt_voxels[p]
 
     def shows(self, min_pixels: int = 1) -> np.ndarray:
         """(V, P) bool: view v shows prompt p (its projected ground truth has >= `min_pixels` pixels)."""

@@ -60,24 +60,23 @@ class _Truth:
     table: np.ndarray  # zero-padded 3D cumulative counts of its voxels (`_summed_volume`)
 
 
-def _truth(seen: torch.Tensor, grid: VoxelGrid, ijk: torch.Tensor | None = None) -> _Truth:
-    """The `_Truth` of a non-empty (I, J, K) bool ground truth on `grid`, already restricted to a view
-    (`ijk`: its True voxels' indices (M, 3), when the caller has them)."""
-    ijk = torch.nonzero(seen) if ijk is None else ijk
-    origin, table = _summed_volume(ijk.numpy())
-    return _Truth(metrics.mask_centroid(seen, grid), Reconstruction.from_mask(grid, seen).bbox,
-                  int(ijk.shape[0]), origin, table)
+def _truth(voxels: torch.Tensor, grid: VoxelGrid) -> _Truth:
+    """The `_Truth` of a non-empty ground truth already restricted to a view: (M,) int64 increasing flat
+    voxel indices on `grid`."""
+    rec = Reconstruction(grid, voxels, torch.ones(voxels.shape, dtype=torch.float32))
+    origin, table = _summed_volume(rec.indices.numpy())
+    return _Truth(rec.centroid, rec.bbox, rec.count, origin, table)
 
 
 def _truths(scene: Scene, primary: int, min_voxels: int) -> list[_Truth | None]:
     """Per prompt, its ground truth seen by the primary view (`metrics.restrict_to_view`); None when that
     has fewer than `min_voxels` (and at least 1) voxels: the prompt is not evaluated there."""
-    camera = scene.cameras[primary]
+    camera, grid = scene.cameras[primary], scene.grid
     out: list[_Truth | None] = []
     for p in range(len(scene.prompts)):
-        seen = metrics.restrict_to_view(scene.gt_mask(p), scene.grid, camera)
-        ijk = torch.nonzero(seen)
-        out.append(_truth(seen, scene.grid, ijk) if ijk.shape[0] >= max(1, min_voxels) else None)
+        voxels = scene.gt_voxels(p)
+        seen = voxels[metrics.voxels_in_view(grid.unravel(voxels), grid, camera)]
+        out.append(_truth(seen, grid) if seen.shape[0] >= max(1, min_voxels) else None)
     return out
 
 

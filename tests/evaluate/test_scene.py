@@ -59,3 +59,13 @@ def test_scene_segmenter_returns_the_segmenters_own_answer_and_refuses_strangers
         lookup(views[0], ["heart"])
     with pytest.raises(TypeError, match="prompts"):
         lookup(views[0], "liver")
+
+
+def test_ground_truth_voxels_are_the_masks_true_voxels(setup):
+    scene = setup[-1]
+    for p in range(len(scene.prompts)):
+        mask = scene.gt_mask(p)
+        voxels = scene.gt_voxels(p)
+        assert voxels.dtype == torch.int64 and mask.any()
+        assert torch.equal(voxels, torch.nonzero(mask.reshape(-1)).flatten())
+        assert scene.gt_voxels(p) is voxels  # found once

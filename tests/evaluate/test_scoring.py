@@ -233,7 +233,7 @@ def test_a_box_without_voxel_centres_has_no_voxel_precision():
     grid = VoxelGrid((4, 4, 4), torch.diag(torch.tensor([3.0, 3.0, 3.0, 1.0], dtype=torch.float64)))
     mask = torch.zeros(grid.shape, dtype=torch.bool)
     mask[1:3, 1, 1] = True  # voxel faces: [1.5, 7.5] x [1.5, 4.5] x [1.5, 4.5]
-    truth = _truth(mask, grid)
+    truth = _truth(torch.nonzero(mask.reshape(-1)).flatten(), grid)
     thin = Box3D(torch.tensor([4.0, 1.5, 1.5], dtype=torch.float64),
                  torch.tensor([5.0, 4.5, 4.5], dtype=torch.float64))
     est = Estimate(None, torch.tensor([4.5, 3.0, 3.0], dtype=torch.float64), thin)
@@ -270,7 +270,7 @@ def test_the_fast_scores_equal_fluorotwin_metrics_bit_for_bit():
         world_from_index[:3, 3] = torch.from_numpy(origin)
         grid = VoxelGrid(shape, world_from_index)
         mask = _random_blob(rng, shape)
-        truth = _truth(mask, grid)
+        truth = _truth(torch.nonzero(mask.reshape(-1)).flatten(), grid)
         axis = torch.from_numpy(rng.normal(size=3))
         axis = axis / torch.linalg.norm(axis)
         extent = np.array(shape) * spacing
