@@ -18,10 +18,11 @@ collimate, views of anatomy, stop, none) are the expected ones, prompts compared
 they name. A wrong direction is a spoken move whose sign or axis came out reversed (an axis moved the
 opposite way, or the expected amount on another axis); each is listed.
 
-Run: ``nice -n 10 .venv/bin/python benchmarks/bench_speech.py`` (8 conditions, 520 utterances: about
+Run: ``nice -n 19 .venv/bin/python benchmarks/bench_speech.py`` (8 conditions, 520 utterances: about
 10 minutes on 2 busy cores; `--quick`: one voice, clean and noisy; `--split train`: the model's own
 phrases; `--split dev`: tuning without the held-out phrases, model from index % 4 in {0, 1}, scored on
-index % 4 == 2; `--grammar`: search the JSGF grammar too; `--no-phrases`: the vocabulary-only model).
+index % 4 == 2; `--grammar`: search the JSGF grammar too; `--no-phrases`: the vocabulary-only model;
+`--option topn=4`: a PocketSphinx decoder option over the transcriber's `DECODER_OPTIONS`).
 Needs espeak-ng and sox (``apt-get install -y espeak-ng sox``) and the ``speech`` extra. WAVs are cached
 in `--cache`.
 
@@ -223,6 +224,17 @@ def judge(device, got, expected) -> tuple[bool, str | None]:
     return same_pose and same_rest, wrong
 
 
+def _decoder_option(text: str, parser: argparse.ArgumentParser) -> tuple[str, object]:
+    """("topn", 8) of "topn=8": the value as JSON when it reads as JSON (numbers, true/false), else text."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        parser.error(f"--option: expected NAME=VALUE, got {text!r}")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--split", choices=("held-out", "train", "dev"), default="held-out")
@@ -236,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="the vocabulary-only language model (no training phrases)")
     parser.add_argument("--n-best", type=int, default=None,
                         help="hypotheses per search (default: PocketSphinxTranscriber's)")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="a PocketSphinx decoder option over the transcriber's (repeatable; "
+                             "--option topn=4 --option wip=0.2)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse the n-best lists of an earlier run of the same model from --cache "
                              "(re-scoring after an interpreter change; decoding times are the earlier run's)")
@@ -261,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     options = {"phrases": phrases, "grammar": args.grammar, "grammar_templates": args.templates}
     if args.n_best is not None:
         options["n_best"] = args.n_best
+    if args.option:
+        options["options"] = dict(_decoder_option(text, parser) for text in args.option)
     workers = max(1, min(2, args.workers))
     voices = VOICES[:1] if args.quick else VOICES
     noise_levels = (None, 10.0) if args.quick else NOISE
@@ -279,11 +296,13 @@ def main(argv: list[str] | None = None) -> int:
     keys = [(r, v, s, snr) for v, s, snr in conditions for r in chosen]
     started = time.perf_counter()
     decode = _Decoders(options, read_wav(noise_path))
+    probe = PocketSphinxTranscriber(**options)
     saved_path = None
     if args.reuse:
-        # Keyed by everything that makes a transcript: the search texts, the n-best size, the noise floor.
-        probe = PocketSphinxTranscriber(**options)
-        model = _key(probe.language_model, probe.grammar, probe.n_best, probe.noise_floor)
+        # Keyed by everything that makes a transcript: the search texts, the n-best size, the noise floor,
+        # the decoder options.
+        model = _key(probe.language_model, probe.grammar, probe.n_best, probe.noise_floor,
+                     sorted(probe.options.items()))
         saved_path = args.cache / f"hypotheses_{model}.json"
     if saved_path is not None and saved_path.exists():
         saved = json.loads(saved_path.read_text())
@@ -340,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  [{case['condition']}] {case['text']!r} heard {case['heard']!r}: {case['wrong']}")
     if args.output:
         report = {"split": args.split, "phrases_in_model": len(phrases), "grammar": args.grammar,
+                  "decoder_options": probe.options,
                   "templates": args.templates,
                   "held_out": f"index % {HELD_OUT_EVERY} == {HELD_OUT_EVERY - 1}",
                   "phrases": len(chosen), "rate": total, "conditions": table,

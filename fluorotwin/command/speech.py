@@ -5,7 +5,8 @@ that its PyPI package ships (nothing is downloaded at run time). Out of the box 
 model is poor on command speech (synthesized "take a shot" came out as "do us all"), so by default it
 decodes with a trigram language model of commands (`command_language_model`, from the class-based
 sentences of `language_model_sentences`: example phrases, every number 0..360 in words, anatomy after
-every intent cue, directions, signs and units), and optionally against a JSGF grammar
+every intent cue, directions, signs and units; decoder options `DECODER_OPTIONS`), and optionally
+against a JSGF grammar
 (`command_grammar`) built from:
 
 * the command vocabulary — the verbs and cues of `RuleInterpreter`, numbers, directions, and the
@@ -46,6 +47,7 @@ import tempfile
 import wave
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import Protocol, TextIO, runtime_checkable
 
 import numpy as np
@@ -371,6 +373,12 @@ _MOVE_FORMS = ("{v} {n} {u}", "{v} {n} {u} {d}", "{v} {d} {n} {u}", "{v} {d} by 
                "give me {n} {u} {d}", "{v} {d} a little", "{v} {d}")
 # Anatomy forms; {c} a cue of `_PHRASES` (highlight, collimate, view), {a} an anatomy prompt.
 _ANATOMY_FORMS = ("{c} the {a}", "{c} {a}", "{c} the {a} please", "now {c} the {a}")
+# Moves that name the axis or the device ({n} number, {d} direction), and levelling commands.
+_AXIS_FORMS = ("set the primary angle to {n} degrees", "set the secondary angle to {n} degrees",
+               "primary angle {n} degrees", "secondary angle {n} degrees", "set the tilt to {n} degrees",
+               "rotate the c arm {n} degrees {d}", "move the c arm {d}")
+_LEVEL_SENTENCES = ("level the tilt", "straighten the tilt", "zero the tilt", "level the c arm",
+                    "straighten the c arm", "back to neutral", "reset the c arm", "bring the c arm home")
 _FRACTIONS = ("point five", "and a half")
 _TEMPLATE_FILLS = 20
 _FORMS_PER_NUMBER = 4
@@ -427,7 +435,11 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
     * moves: every number 0..360 in words (and halves) in the forms clinicians say them ("roll over
       thirty degrees", "r a o thirty", "thirty degrees caudal", "minus thirty", "back thirty"), with
       every verb, direction, sign and unit;
-    * the simple commands (acquire, reset, open, stop words of `STOP_WORDS`).
+    * the words the interpreter reads outside its cues: axes by name ("set the primary angle to twenty
+      degrees"), levelling ("level the tilt"), the device ("reset the c arm"); every direction and unit
+      once; two structures in one request ("show me the liver and the spleen");
+    * the simple commands (acquire, reset, open, stop words of `STOP_WORDS`), also with "please" and
+      after "now".
 
     Parameters
     ----------
@@ -453,8 +465,10 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
     spoken = list(dict.fromkeys([*(_spoken(p) for p in chosen), *wordings]))
     numbers = _numbers_said()
     sentences = [" ".join(spoken_words(p)) for p in examples]
-    # Each template filled in _TEMPLATE_FILLS times (the fillers' own sentences below cover every filler).
-    fillers = {"<anatomy>": spoken, "<number>": numbers, "<side>": list(_TEMPLATE_DIRECTIONS)}
+    # Each template filled in _TEMPLATE_FILLS times (the fillers' own sentences below cover every filler),
+    # its numbers from the amounts commonly said: filled from 0, 1, 2, ... instead, the templates made
+    # "rotate fourteen degrees" far likelier than "rotate forty degrees" (dev split: 67.5% -> 69.0%).
+    fillers = {"<anatomy>": spoken, "<number>": list(_NUMBERS), "<side>": list(_TEMPLATE_DIRECTIONS)}
     for template in templates:
         slots = [w for w in template.split() if w in fillers]
         for k in range(_TEMPLATE_FILLS if slots else 1):
@@ -465,6 +479,9 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
     for i, prompt in enumerate(spoken):
         for j, form in enumerate(_ANATOMY_FORMS):
             sentences.append(form.format(c=cues[(i + 11 * j) % len(cues)], a=prompt))
+        # Two structures in one request ("show me the liver and the spleen": heard "... liver of the
+        # spleen" without this form).
+        sentences.append(f"{cues[i % len(cues)]} the {prompt} and the {spoken[(7 * i + 1) % len(spoken)]}")
     rotate_verbs = _merged(_ROTATE_VERBS, "rotate", "tilt")
     translate_verbs = _merged(_TRANSLATE_VERBS, "translate")
     kinds = ((rotate_verbs, _ANGLE_DIRECTIONS, _ANGLE_UNITS),
@@ -482,11 +499,26 @@ def language_model_sentences(phrases: Iterable[str] | None = None, prompts: Sequ
     # left to the" on a committed WAV.)
     sentences += [f"{v} twenty degrees" for v in rotate_verbs]
     sentences += [f"{v} ten millimeters" for v in translate_verbs]
-    sentences += [f"rotate twenty degrees {d}" for d in _interpreter_cues("angle_direction")]
-    sentences += [f"move ten millimeters {d}" for d in _interpreter_cues("linear_direction")]
+    # Every direction and unit too: the round robin above skips some ("caudally" was in no sentence, and
+    # "tilt five degrees caudally" was heard "tilt five degrees go oblique", caudal read cranial).
+    sentences += [f"rotate twenty degrees {d}" for d in _merged(_ANGLE_DIRECTIONS, "angle_direction")]
+    sentences += [f"move ten millimeters {d}" for d in _merged(_LINEAR_DIRECTIONS, "linear_direction")]
+    sentences += [f"rotate one {u}" for u in _ANGLE_UNITS] + [f"move ten {u}" for u in _LINEAR_UNITS]
+    # The words the interpreter reads outside its cue phrases: the axes by name, absolute and levelling
+    # moves, and the device itself.
+    for k, form in enumerate(_AXIS_FORMS):
+        sentences += [form.format(n=_NUMBERS[(k + 5 * m) % len(_NUMBERS)],
+                                  d=_ANGLE_DIRECTIONS[(k + m) % len(_ANGLE_DIRECTIONS)])
+                      for m in range(_FORMS_PER_NUMBER)]
+    sentences += list(_LEVEL_SENTENCES)
+    # An oblique before its angle ("RAO 30"), the way clinicians say it, with each common amount.
+    sentences += [f"{o} {n}" for o in ("l a o", "r a o") for n in _NUMBERS]
     # The simple commands as often as a single move form, so their first words are not unlikely.
     simple = [*_PHRASES["simple"], *_PHRASES["acquire"], *STOP_WORDS]
     sentences += simple * max(1, len(numbers) // len(simple))
+    # ... and said politely or as the next step ("x ray please" was heard "back three please").
+    polite = list(dict.fromkeys([*_PHRASES["simple"], *_PHRASES["acquire"], *_interpreter_cues("acquire")]))
+    sentences += [f"{c} please" for c in polite] + [f"now {c}" for c in polite]
     # The interpreter's other cues a few times each: as often as the simple commands, they took so much
     # weight from the stop words that a noisy "halt" fell out of the two best hypotheses (dev split).
     cues_said = [c for c in _interpreter_cues("acquire", "reset", "open_collimation", "suggest")
@@ -628,6 +660,13 @@ def listen(sources: Sequence[str | os.PathLike] | None, interpreter: Interpreter
             yield heard
 
 
+#: PocketSphinx decoder options of `PocketSphinxTranscriber` that differ from PocketSphinx's own.
+#: ``topn``: Gaussians of each codebook scored per frame (PocketSphinx: 4). Measured on the dev split
+#: (docs/speech.md), 8 lifted the spoken rate most at 10 dB SNR, where the 4 best-scoring Gaussians of
+#: noisy frames are often not the speech's.
+DECODER_OPTIONS: Mapping[str, object] = MappingProxyType({"topn": 8})
+
+
 class PocketSphinxTranscriber:
     """Offline speech recognition with PocketSphinx 5 (optional extra ``speech``).
 
@@ -672,9 +711,14 @@ class PocketSphinxTranscriber:
         training split, a floor of std 30 to 150 lifted espeak-ng's formant voices from 14-15% to 48-63%
         of commands (docs/speech.md). 0: the samples as they are.
     options : mapping, optional
-        Further PocketSphinx decoder options (``{"lw": 10.0}``), passed to `pocketsphinx.Decoder`.
+        PocketSphinx decoder options (``{"lw": 10.0}``) over `DECODER_OPTIONS`, passed to
+        `pocketsphinx.Decoder`; the merged mapping is the attribute ``options``.
 
-    Calls are independent utterances (one `start_utt`/`end_utt` per search).
+    Calls are independent utterances: the same audio gives the same transcript whatever was decoded
+    before (the feature extraction is reset, then each search passes the utterance twice, the first
+    pass estimating its noise; measured on the dev split, docs/speech.md, this kept the rate that
+    noise estimates carried over from the previous utterance had given: 76.3% against 76.0%, and 73.3%
+    with the reset alone).
     """
 
     def __init__(self, grammar: bool | str = False, prompts: Sequence[str] | None = None, *,
@@ -705,7 +749,8 @@ class PocketSphinxTranscriber:
                              f"got {options['samprate']!r}")
         examples = list(command_examples() if phrases is None else phrases)
         self.noise_floor = float(noise_floor)
-        self._decoder = Decoder(**{"samprate": SAMPLE_RATE, "loglevel": "ERROR", **dict(options or {})})
+        self.options = {**DECODER_OPTIONS, **dict(options or {})}
+        self._decoder = Decoder(**{"samprate": SAMPLE_RATE, "loglevel": "ERROR", **self.options})
         self.n_best = n_best
         self.grammar: str | None = None
         self.language_model: str | None = None
@@ -744,7 +789,7 @@ class PocketSphinxTranscriber:
 
     def __repr__(self) -> str:
         return (f"PocketSphinxTranscriber(searches={self._searches!r}, spot_stop={self.spot_stop}, "
-                f"n_best={self.n_best}, noise_floor={self.noise_floor:g})")
+                f"n_best={self.n_best}, noise_floor={self.noise_floor:g}, options={self.options!r})")
 
     def _samples(self, audio: np.ndarray, sample_rate: int) -> bytes:
         samples = np.asarray(audio)
@@ -766,9 +811,16 @@ class PocketSphinxTranscriber:
 
     def _decode(self, search: str, raw: bytes) -> None:
         self._decoder.activate_search(search)
-        self._decoder.start_utt()
-        self._decoder.process_raw(raw, full_utt=True)
-        self._decoder.end_utt()
+        # The feature extraction keeps its noise estimate from one utterance to the next: without a reset,
+        # the same audio gave another transcript after another utterance (24 of 36 n-best lists of a
+        # dev-split sample changed with the utterance decoded before). Reset, it starts each utterance
+        # with no estimate, so the utterance is passed twice: the first pass, discarded, estimates the
+        # noise of this utterance alone.
+        self._decoder.reinit_feat()
+        for _ in range(2):
+            self._decoder.start_utt()
+            self._decoder.process_raw(raw, full_utt=True)
+            self._decoder.end_utt()
 
     def _search(self, search: str, raw: bytes) -> list[str]:
         """Distinct transcripts of one search, best-scored first (at most `n_best`)."""
@@ -827,7 +879,7 @@ class PocketSphinxTranscriber:
         return self(read_wav(Path(path)))
 
 
-__all__ = ["COMMAND_DEPTH", "EXAMPLES_FILE", "SAMPLE_RATE", "SPEECH_PROMPTS", "STOP_DEPTH",
+__all__ = ["COMMAND_DEPTH", "DECODER_OPTIONS", "EXAMPLES_FILE", "SAMPLE_RATE", "SPEECH_PROMPTS", "STOP_DEPTH",
            "PocketSphinxTranscriber", "Transcriber", "check_microphone", "choose_transcript",
            "command_examples", "command_grammar", "command_language_model", "language_model_sentences",
            "listen", "phrase_templates", "read_wav", "record_microphone", "spoken_words", "write_wav"]

@@ -66,6 +66,48 @@ def test_every_cue_word_of_the_interpreter_can_be_heard():
         assert word in said, word  # the cue table holds what the rules read (not a vacuous check)
 
 
+def test_every_direction_and_unit_of_the_move_forms_stands_in_a_sentence():
+    # The round robin over the move forms skipped some: "caudally" was in no sentence, and a spoken
+    # "tilt five degrees caudally" came out "tilt five degrees go oblique" (caudal done cranial).
+    text = "\n".join(f" {s} " for s in language_model_sentences(()))
+    for phrase in ("caudally", "cranially", "right anterior oblique", "left anterior oblique",
+                   "to the patient's left", "to the patient's right", "superiorly", "inferiorly",
+                   "degree", "degrees", "millimetres", "centimetres", "mil"):
+        assert f" {phrase} " in text, phrase
+
+
+def test_templates_are_filled_with_the_amounts_commonly_said():
+    # Filled from 0, 1, 2, ... the templates of one example made "rotate fourteen degrees" likelier than
+    # "rotate forty degrees": spoken "rotate forty degrees l a o" was heard "fourteen" in all 8 conditions
+    # of the dev split.
+    sentences = language_model_sentences(["Rotate 30 degrees LAO"])
+    count = {n: sum(s.startswith(f"rotate {n} degrees ") for s in sentences) for n in ("forty", "fourteen")}
+    assert count["forty"] > count["fourteen"]
+
+
+def test_the_words_the_rules_read_outside_their_cues_can_be_heard():
+    # Axis names, absolute and levelling moves, and the device ("set the primary angle to 20 degrees",
+    # "level the tilt", "reset the C-arm") are read by RuleInterpreter but are no cue phrase of it.
+    from fluorotwin.command.rules import RuleInterpreter
+
+    sentences = set(language_model_sentences(()))
+    words = {w for s in sentences for w in s.split()}
+    for text in ("Set the primary angle to 20 degrees", "set the secondary angle to 10 degrees",
+                 "Level the tilt", "straighten the tilt", "Reset the C-arm"):
+        assert set(spoken_words(text)) <= words, text
+        assert RuleInterpreter()(text) != RuleInterpreter()("what time is it"), text  # a command
+
+
+def test_two_structures_and_polite_commands_have_sentences():
+    sentences = language_model_sentences(())
+    spoken = [" ".join(spoken_words(p)) for p in SPEECH_PROMPTS]
+    # Every prompt is the first of two structures in one request once ("show me the liver and the spleen").
+    for prompt in spoken:
+        assert any(f" the {prompt} and the " in f" {s} " for s in sentences), prompt
+    for text in ("x ray please", "take a shot please", "now take a shot", "reset please", "now go home"):
+        assert text in sentences, text
+
+
 def test_sentences_filter_unknown_words_and_are_reproducible():
     known = {"take", "a", "shot", "stop", "show", "me", "the", "liver"}
     kept = language_model_sentences(["take a shot", "zap the liver"], prompts=["liver"], known_words=known)
@@ -142,6 +184,22 @@ def test_transcriber_checks_its_options():
         PocketSphinxTranscriber(language_model=False, options=[("beam", 1e-40)])
     with pytest.raises(ValueError, match="options: 'samprate' is fixed at 16000 Hz"):
         PocketSphinxTranscriber(language_model=False, options={"samprate": 8000})
+
+
+def test_decoder_options_are_the_defaults_under_the_callers():
+    pytest.importorskip("pocketsphinx")
+    from fluorotwin.command.speech import DECODER_OPTIONS, PocketSphinxTranscriber
+
+    default = PocketSphinxTranscriber(language_model=False)
+    assert default.options == dict(DECODER_OPTIONS) and default._decoder.config["topn"] == 8
+    # PocketSphinx's own default is 4 Gaussians per codebook: the transcriber's differs on purpose.
+    from pocketsphinx import Config
+
+    assert Config()["topn"] == 4
+    tuned = PocketSphinxTranscriber(language_model=False, options={"topn": 4, "wip": 0.2})
+    assert tuned.options == {"topn": 4, "wip": 0.2}
+    assert tuned._decoder.config["topn"] == 4 and tuned._decoder.config["wip"] == pytest.approx(0.2)
+    assert dict(DECODER_OPTIONS) == {"topn": 8}  # the caller's mapping did not change the defaults
 
 
 def test_noise_floor_is_seeded_and_leaves_the_input_alone():
