@@ -177,19 +177,27 @@ def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fracti
     out = np.zeros((h * w, 2), dtype=np.uint64)
     hit = np.flatnonzero(far > near)
     flat = labels.reshape(-1)
-    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    strides = (shape[1] * shape[2], shape[2], 1)
+    # Per label value, its bit in word 0 (ids 1..63) and in word 1 (64..127); 0 (outside) and values
+    # outside 1..127 set none. Looked up per sample, they replace a shift and a select per word.
+    ids = np.arange(128, dtype=np.uint64)
+    words = [np.where((ids >> np.uint64(6)) == word, np.uint64(1) << (ids & np.uint64(63)), np.uint64(0))
+             for word in (0, 1)]
+    words[0][0] = 0
     for start in range(0, hit.size, chunk):
         r = hit[start:start + chunk]
         n = int(np.ceil(((far[r] - near[r]) / step[r]).max())) + 1
         t = near[r, None] + step[r, None] * np.arange(n)[None]
         valid = t <= far[r, None]
-        pts = np.rint(o[r, None, :] + t[..., None] * d[r, None, :]).astype(np.int64)
-        np.clip(pts, 0, shape - 1, out=pts)
-        lab = np.where(valid, flat[pts @ strides], 0).astype(np.int64)
-        bit = np.left_shift(np.uint64(1), (lab & 63).astype(np.uint64))
-        bit[lab == 0] = 0
+        index = np.zeros(t.shape, dtype=np.int64)
+        for axis in range(3):  # per axis, so that no (rays, samples, 3) array is built
+            at = np.rint(o[r, axis, None] + t * d[r, axis, None]).astype(np.int64)
+            np.clip(at, 0, shape[axis] - 1, out=at)
+            index += at * strides[axis]
+        lab = flat[index]
+        lab = np.where(valid & (lab > 0) & (lab < 128), lab, 0)
         for word in (0, 1):
-            out[r, word] = np.bitwise_or.reduce(np.where((lab >> 6) == word, bit, np.uint64(0)), axis=1)
+            out[r, word] = np.bitwise_or.reduce(words[word][lab], axis=1)
     return out.reshape(h, w, 2)
 
 

@@ -123,6 +123,45 @@ def test_calibrate_reaches_the_target(phantom):
         calibrate(phantom, ["liver"], views, 1.5)
 
 
+def test_ray_label_bits_are_the_labels_each_rays_samples_meet(views):
+    # Written out ray by ray: the samples every half voxel (nearest voxel) inside the grid, and the bit of
+    # every label id in 1..127 among them; 0, negative and larger values set no bit.
+    from fluorotwin.grid import VoxelGrid
+    from fluorotwin.segment.oracle import ray_label_bits
+
+    rng = np.random.default_rng(2)
+    labels = np.zeros((18, 15, 21), dtype=np.int16)
+    for value in (3, 63, 64, 100, 127, 130, -4):
+        lo = rng.integers(0, 10, 3)
+        labels[lo[0] : lo[0] + 6, lo[1] : lo[1] + 5, lo[2] : lo[2] + 7] = value
+    affine = np.diag([6.0, 7.0, 5.0, 1.0])
+    affine[:3, 3] = [-51.0, -49.0, -50.0]
+    grid = VoxelGrid(labels.shape, torch.tensor(affine))
+    camera = views[0].camera.resized((12, 10))
+    got = ray_label_bits(labels, grid, camera)
+    origins, dirs = camera.to(dtype=torch.float64).rays(
+        torch.tensor([[c + 0.5, r + 0.5] for r in range(12) for c in range(10)], dtype=torch.float64))
+    inv = np.linalg.inv(affine)
+    shape = np.array(labels.shape)
+    for ray, (origin, direction) in enumerate(zip(origins.numpy(), dirs.numpy())):
+        o, d = inv[:3, :3] @ origin + inv[:3, 3], inv[:3, :3] @ direction
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (-0.5 - o) / d, (shape - 0.5 - o) / d
+        near, far = max(np.nanmax(np.minimum(t0, t1)), 0.0), np.nanmin(np.maximum(t0, t1))
+        step = 0.5 / np.abs(d).max()
+        seen = set()
+        t = near
+        while far > near and t <= far:
+            seen.add(int(labels[tuple(np.clip(np.rint(o + t * d).astype(int), 0, shape - 1))]))
+            t = near + step * (round((t - near) / step) + 1)
+        expected = np.zeros(2, dtype=np.uint64)
+        for value in seen:
+            if 0 < value < 128:
+                expected[value >> 6] |= np.uint64(1) << np.uint64(value & 63)
+        assert np.array_equal(got.reshape(-1, 2)[ray], expected), ray
+    assert got.any() and (got[..., 1] != 0).any()
+
+
 def test_sampled_ground_truth_agrees_with_the_exact_projection(views):
     from fluorotwin.phantom import Phantom
 
