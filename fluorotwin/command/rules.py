@@ -428,6 +428,10 @@ class RuleInterpreter:
             # Anatomy where a move's direction or verb should be: "tilt ten degrees gallbladder" (caudal
             # mis-heard), "lumbar right one centimeter" (lower mis-heard). Neither reading is safe.
             return [actions.NoAction(question=f"Which way? (heard a move and the {found})")]
+        if _is_move(t) and "o" in t and not _has(t, "lao", "rao"):
+            # The letters of an oblique that did not join into one ("tilt ten degrees the o", heard for "go
+            # 10 degrees LAO", tilted instead): its side is lost, and so is the axis.
+            return [actions.NoAction(question="Which oblique: LAO or RAO?")]
         if _is_move(t):
             move = self._move(t, local)
             return [move, *acquire] if move is not None else acquire

@@ -80,6 +80,11 @@ def spell(n: int, clinical: bool = False) -> str:
     ("roll thirty degrees r a o and tilt ten degrees gallbladder",
      "action;none;Which way? (heard a move and the gallbladder)"),
     ("lumber right one centimeters", "action;none;Which way? (heard a move and the lumbar vertebrae)"),
+    # The letters of an oblique that do not form one (mis-heard "go 10 degrees LAO"): no side, no axis.
+    ("tilt ten degrees the o", "action;none;Which oblique: LAO or RAO?"),
+    ("rotate a o twenty degrees", "action;none;Which oblique: LAO or RAO?"),
+    ("rotate ten degrees l a o", "action;move;primary;10"),
+    ("go ten degrees r a o", "action;move;primary;-10"),
     # ... but two axes in sequence are two moves, and "up the table" is the head, not up.
     ("move left then up", "action;move;lateral;10\naction;move;vertical;10"),
     ("shift 1 cm right and then down 5 mm", "action;move;lateral;-10\naction;move;vertical;-5"),
