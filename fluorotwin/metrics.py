@@ -190,6 +190,8 @@ def voxels_in_view(ijk: torch.Tensor, grid: VoxelGrid, camera: Camera) -> torch.
     -------
     (M,) bool on the camera's device: the test `restrict_to_view` applies to every True voxel.
     """
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a Camera, got {type(camera).__name__}")
     if camera.batch_shape:

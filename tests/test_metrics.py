@@ -249,6 +249,8 @@ def test_voxels_in_view_is_the_test_restrict_to_view_applies():
         voxels_in_view(ijk[:, :2], grid, camera)
     with pytest.raises(TypeError, match="camera"):
         voxels_in_view(ijk, grid, "AP")
+    with pytest.raises(TypeError, match="grid"):
+        voxels_in_view(ijk, grid.shape, camera)
 
 
 def test_metrics_relative_to_the_current_image():
