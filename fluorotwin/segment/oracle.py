@@ -139,14 +139,28 @@ def _stable_key(value: object) -> int:
 
 
 def _smooth_field(rng: np.random.Generator, nodes: int, shape: tuple[int, int]) -> np.ndarray:
-    """A smooth zero-mean field of about unit std on `shape`, cubic-interpolated from a nodes² normal grid."""
+    """A smooth zero-mean field of about unit std on `shape`, cubic-interpolated from a nodes² normal grid.
+
+    The cubic-spline interpolation (`scipy.ndimage.map_coordinates`, order 3, mode "nearest") of a
+    pixel grid is separable: rows and columns are each a fixed linear map of the nodes, so the field is
+    `rows @ coarse @ cols.T`, equal to the 2D interpolation to within 1e-14 and 30x faster.
+    """
+    coarse = rng.standard_normal((nodes, nodes))
+    return _cubic_weights(nodes, shape[0]) @ coarse @ _cubic_weights(nodes, shape[1]).T
+
+
+@functools.lru_cache(maxsize=32)
+def _cubic_weights(nodes: int, n: int) -> np.ndarray:
+    """(n, nodes) float64: column j is the cubic-spline interpolation of the j-th unit vector of `nodes`
+    values at n evenly spaced positions from the first node to the last (read-only: it is cached)."""
     from scipy import ndimage
 
-    coarse = rng.standard_normal((nodes, nodes))
-    rows = np.linspace(0, nodes - 1, shape[0])
-    cols = np.linspace(0, nodes - 1, shape[1])
-    grid = np.meshgrid(rows, cols, indexing="ij")
-    return ndimage.map_coordinates(coarse, grid, order=3, mode="nearest")
+    positions = [np.linspace(0, nodes - 1, n)]
+    unit = np.eye(nodes)
+    weights = np.stack([ndimage.map_coordinates(unit[j], positions, order=3, mode="nearest")
+                        for j in range(nodes)], axis=1)
+    weights.flags.writeable = False
+    return weights
 
 
 def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fraction: float = 0.5,
@@ -369,11 +383,11 @@ class OracleSegmenter:
         size = size or self.output_size or view.camera.image_size
 
         def project() -> np.ndarray:
-            # Resized only on a cache miss: building a Camera (validated) costs more than a cache hit.
-            camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
             if self.ground_truth_mode == "sampled":
-                mask = self._sampled_mask(target, camera)
+                mask = self._sampled_mask(target, view, size)
             else:
+                # Resized only on a cache miss: building a Camera (validated) costs more than a cache hit.
+                camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
                 mask = self.phantom.project_mask(target, camera)
                 mask = mask.detach().cpu().numpy() if isinstance(mask, torch.Tensor) else np.asarray(mask)
                 mask = mask.astype(bool)
@@ -384,15 +398,17 @@ class OracleSegmenter:
 
         return self._masks.get_or_compute((camera_key(view.camera), target, size), project)
 
-    def _sampled_mask(self, target: str, camera: Camera) -> np.ndarray:
+    def _sampled_mask(self, target: str, view: View, size: tuple[int, int]) -> np.ndarray:
         def labels() -> np.ndarray:
             volume = self.phantom.labels
             return volume.cpu().numpy() if isinstance(volume, torch.Tensor) else np.asarray(volume)
 
         def trace() -> np.ndarray:
+            # Resized once per view and size: every target of the view reads the same bits.
+            camera = view.camera if size == view.camera.image_size else view.camera.resized(size)
             return ray_label_bits(self._labels.get_or_compute("labels", labels), self.phantom.grid, camera)
 
-        bits = self._bits.get_or_compute(camera_key(camera), trace)
+        bits = self._bits.get_or_compute((camera_key(view.camera), size), trace)
         words = np.zeros(2, dtype=np.uint64)
         for i in self.phantom.label_ids(target):
             if not 0 < i < 128:

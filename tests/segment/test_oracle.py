@@ -12,7 +12,7 @@ from fluorotwin.segment import (
     check_segmenter,
     segment_with_confidence,
 )
-from fluorotwin.segment.oracle import dice_2d, mean_dice, neighbour_names, signed_distance
+from fluorotwin.segment.oracle import _smooth_field, dice_2d, mean_dice, neighbour_names, signed_distance
 from fluorotwin.views import View
 
 from .spheres import SpherePhantom, make_views
@@ -27,6 +27,19 @@ def test_signed_distance_sign_is_the_mask_and_matches_edt():
     assert d[10, 14] == pytest.approx(ndimage.distance_transform_edt(mask)[10, 14] - 0.5)
     assert d[0, 0] < -5
     assert np.all(signed_distance(np.zeros((4, 4), bool)) < 0)
+
+
+@pytest.mark.parametrize(("nodes", "shape"), [(5, (128, 128)), (12, (96, 130)), (2, (7, 3))])
+def test_smooth_field_is_the_two_dimensional_cubic_interpolation(nodes, shape):
+    # The error model's smooth fields are computed separably: the same numbers as scipy's 2D cubic
+    # spline of the same normal draws on the pixel grid.
+    field = _smooth_field(np.random.default_rng(7), nodes, shape)
+    coarse = np.random.default_rng(7).standard_normal((nodes, nodes))
+    rows, cols = (np.linspace(0, nodes - 1, n) for n in shape)
+    grid = np.meshgrid(rows, cols, indexing="ij")
+    expected = ndimage.map_coordinates(coarse, grid, order=3, mode="nearest")
+    assert field.shape == shape
+    np.testing.assert_allclose(field, expected, rtol=0, atol=1e-12)
 
 
 def test_neighbour_names():
