@@ -54,6 +54,7 @@ camera are two views. Every cache is guarded by a lock, so one oracle may serve 
 from __future__ import annotations
 
 import functools
+import importlib.util
 import re
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
@@ -63,7 +64,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .._checks import check_image_size
+from .._checks import check_image_size, clip_text
 from ..geometry.camera import Camera
 from ..views import View
 from ._cache import LRUCache, camera_key
@@ -164,7 +165,7 @@ def _cubic_weights(nodes: int, n: int) -> np.ndarray:
 
 
 def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fraction: float = 0.5,
-                   chunk: int = 4096) -> np.ndarray:
+                   chunk: int = 4096, backend: str = "auto") -> np.ndarray:
     """(h, w, 2) uint64: per pixel, the bit set of the label ids (0 < id < 128) its ray meets.
 
     The ray from the source through each pixel centre is sampled every `step_fraction` voxels (nearest
@@ -172,7 +173,15 @@ def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fracti
     pass serves every prompt of a view (`OracleSegmenter(ground_truth="sampled")`); a ray that crosses
     a voxel over less than the step can be missed, so boundary pixels may differ from the exact
     `render.project_mask`.
+
+    `backend`: "numba" walks each ray in one compiled loop (extra `fast`; about 10x faster), "numpy"
+    samples `chunk` rays at a time as arrays; both give the same bits. "auto": numba when installed.
     """
+    if backend not in ("auto", "numba", "numpy"):
+        raise ValueError(f"backend: expected 'auto', 'numba' or 'numpy', got {clip_text(repr(backend))}")
+    compiled = importlib.util.find_spec("numba") is not None
+    if backend == "numba" and not compiled:
+        raise ImportError("backend='numba' needs numba: pip install 'fluorotwin[fast]'")
     h, w = camera.image_size
     rows, cols = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
     uv = torch.from_numpy(np.stack([cols, rows], -1).reshape(-1, 2))
@@ -198,6 +207,12 @@ def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fracti
     words = [np.where((ids >> np.uint64(6)) == word, np.uint64(1) << (ids & np.uint64(63)), np.uint64(0))
              for word in (0, 1)]
     words[0][0] = 0
+    if compiled and backend != "numpy":
+        from ._oracle_numba import ray_bits
+
+        ray_bits(np.ascontiguousarray(o), np.ascontiguousarray(d), near, far, step, hit, flat,
+                 shape.astype(np.int64), words[0], words[1], out)
+        return out.reshape(h, w, 2)
     for start in range(0, hit.size, chunk):
         r = hit[start:start + chunk]
         n = int(np.ceil(((far[r] - near[r]) / step[r]).max())) + 1

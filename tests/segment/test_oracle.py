@@ -136,7 +136,8 @@ def test_calibrate_reaches_the_target(phantom):
         calibrate(phantom, ["liver"], views, 1.5)
 
 
-def test_ray_label_bits_are_the_labels_each_rays_samples_meet(views):
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_ray_label_bits_are_the_labels_each_rays_samples_meet(views, backend):
     # Written out ray by ray: the samples every half voxel (nearest voxel) inside the grid, and the bit of
     # every label id in 1..127 among them; 0, negative and larger values set no bit.
     from fluorotwin.grid import VoxelGrid
@@ -151,7 +152,9 @@ def test_ray_label_bits_are_the_labels_each_rays_samples_meet(views):
     affine[:3, 3] = [-51.0, -49.0, -50.0]
     grid = VoxelGrid(labels.shape, torch.tensor(affine))
     camera = views[0].camera.resized((12, 10))
-    got = ray_label_bits(labels, grid, camera)
+    if backend == "numba":
+        pytest.importorskip("numba")
+    got = ray_label_bits(labels, grid, camera, backend=backend)
     origins, dirs = camera.to(dtype=torch.float64).rays(
         torch.tensor([[c + 0.5, r + 0.5] for r in range(12) for c in range(10)], dtype=torch.float64))
     inv = np.linalg.inv(affine)
@@ -173,6 +176,28 @@ def test_ray_label_bits_are_the_labels_each_rays_samples_meet(views):
                 expected[value >> 6] |= np.uint64(1) << np.uint64(value & 63)
         assert np.array_equal(got.reshape(-1, 2)[ray], expected), ray
     assert got.any() and (got[..., 1] != 0).any()
+
+
+def test_ray_label_bits_backends_agree_bit_for_bit(views):
+    # Many rays through a larger, finely labelled volume (every id of both words, and out-of-range
+    # values), from every test view: the compiled walk and the chunked arrays set the same bits.
+    pytest.importorskip("numba")
+    from fluorotwin.grid import VoxelGrid
+    from fluorotwin.segment.oracle import ray_label_bits
+
+    labels = np.random.default_rng(5).integers(-3, 140, (40, 36, 44)).astype(np.int16)
+    labels[labels % 5 == 0] = 0
+    affine = np.diag([2.5, 2.0, 3.0, 1.0])
+    affine[:3, 3] = [-50.0, -36.0, -66.0]
+    grid = VoxelGrid(labels.shape, torch.tensor(affine))
+    for view in views:
+        camera = view.camera.resized((33, 29))
+        compiled = ray_label_bits(labels, grid, camera, backend="numba")
+        arrays = ray_label_bits(labels, grid, camera, backend="numpy", chunk=100)
+        assert compiled.any()
+        np.testing.assert_array_equal(compiled, arrays)
+    with pytest.raises(ValueError, match="backend"):
+        ray_label_bits(labels, grid, camera, backend="cuda")
 
 
 def test_sampled_ground_truth_agrees_with_the_exact_projection(views):
