@@ -6,7 +6,8 @@ the blocks that are not settled for every prompt, then only the cells of unsettl
 re-bounding only their unsettled prompts, with summed-area tables cropped to each prompt's box of
 positive pixels. `_fuse_voxels` runs one slab (cell layer along i) per task: each cell with unsettled
 prompts is projected once for all its prompts (`_project_cell`), each of those prompts tested on its
-voxels (`_test_cell`), and the kept voxels' values computed there, as are the values of the cell's
+voxels (`_test_cell`; `_test_cell_mean` for the mean rule, whose test computes the q its values reuse),
+and the kept voxels' values computed there, as are the values of the cell's
 accepted prompts (the projections exist); then the slab is walked in C order, row by row, visiting only
 its active cells, so the kept voxels come out sorted, straight into the slab's region of the output
 buffers: nothing of grid size is ever allocated. Only the values of cells accepted for every prompt
@@ -486,6 +487,51 @@ def _test_cell(  # pragma: no cover - compiled
             vals[t] = psum / kc[t]
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _test_cell_mean(  # pragma: no cover - compiled
+    c, nv, logits, l_off, hs, ws, skip_cell, min_views, cell_scratch, qv, keep, vals
+):
+    """`_test_cell` for the mean rule where c is unsettled: the same keep flags and values, bit for bit.
+
+    The test needs every seen sample's q, so it is computed once per sample, for every voxel (a loop
+    without branches, which LLVM vectorizes), kept in qv (V, nv), and the kept voxels' values are summed
+    from it. A function of its own: the same code inside `_test_cell` slowed the other rules by 8%.
+    """
+    ok, t00, t01, t10, t11, wxs, wys, omxs, omys, kc, qs, ss = cell_scratch[4:]
+    n = skip_cell.shape[0]
+    for t in range(nv):
+        kc[t] = _ZERO
+        qs[t] = _ZERO
+    for v in range(n):
+        if skip_cell[v]:
+            continue
+        plane = logits[l_off[v] + c * hs[v] * ws[v] : l_off[v] + (c + 1) * hs[v] * ws[v]]
+        okv, a00, a01, a10, a11 = ok[v], t00[v], t01[v], t10[v], t11[v]
+        wxv, wyv, omxv, omyv, sv, qvv = wxs[v], wys[v], omxs[v], omys[v], ss[v], qv[v]
+        for t in range(nv):
+            wx, omx = wxv[t], omxv[t]
+            s = omyv[t] * (omx * plane[a00[t]] + wx * plane[a01[t]]) + wyv[t] * (
+                omx * plane[a10[t]] + wx * plane[a11[t]]
+            )
+            sv[t] = s
+            kc[t] += _ONE if okv[t] and s > _ZERO else _ZERO
+        for t in range(nv):
+            q = _half_tanh(sv[t])
+            qvv[t] = q
+            qs[t] += q if okv[t] else _ZERO
+    ok0 = ok[0]
+    fmin = _F(min_views)
+    for t in range(nv):
+        kt = ok0[t] and kc[t] >= fmin and qs[t] >= _ZERO
+        keep[t] = kt
+        if kt:
+            psum = _ZERO
+            for v in range(n):
+                if not skip_cell[v] and ok[v, t] and ss[v, t] > _ZERO:
+                    psum += _HALF + qv[v, t]
+            vals[t] = psum / kc[t]
+
+
 @nb.njit(cache=True, nogil=True)
 def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
     """The voxel stage of slab `ci` (one cell layer along i), in two passes over its active cells.
@@ -548,6 +594,7 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
     taps = np.empty((4, n, nvc), np.int32)
     counts_f = np.empty((2, nvc), np.float32)
     samples = np.empty((n, nvc), np.float32)
+    halves = np.empty((n, nvc), np.float32)  # the mean rule's q per view and voxel
     cell_scratch = (
         f32[0], f32[1], f32[2], np.empty(nvc, np.int32), np.empty((n, nvc), np.bool_),
         taps[0], taps[1], taps[2], taps[3], vf32[0], vf32[1], vf32[2], vf32[3], counts_f[0], counts_f[1],
@@ -585,10 +632,17 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
             skip_cell = skip[c_id * n : c_id * n + n]
             nv = _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch)
             for pair in range(first[q], b):
-                _test_cell(
-                    pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, False,
-                    cell_scratch, keep[pair * nvc : pair * nvc + nv], vals[pair * nvc : pair * nvc + nv],
-                )
+                keep_q, vals_q = keep[pair * nvc : pair * nvc + nv], vals[pair * nvc : pair * nvc + nv]
+                if rule == _MEAN:
+                    _test_cell_mean(
+                        pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, min_views, cell_scratch,
+                        halves, keep_q, vals_q,
+                    )
+                else:
+                    _test_cell(
+                        pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, False,
+                        cell_scratch, keep_q, vals_q,
+                    )
             for e in range(acc_first[q], a):
                 _test_cell(
                     acc_prompt[e], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, True,
