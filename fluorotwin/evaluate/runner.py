@@ -42,10 +42,9 @@ import json
 import multiprocessing
 import os
 import sys
-import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -90,10 +89,9 @@ class ProtocolResult:
     views_used : (S, P, C) int8, optional — views each answer used (1 in 2D mode).
     subsets : list of S tuples of view indices, optional — each subset, its primary view first.
     timings : dict str -> float, seconds
-        Wall time of "scenes" (calibration, segmentation and ground truth of every view: the prompts'
-        calibrations and runs of views shared out to the executor, the rest in the calling process)
-        and "evaluation" (the tasks); CPU time of the same, "scenes_cpu" (the calling process and the
-        scene tasks wherever they ran) and "evaluation_cpu" (summed over the tasks, wherever they ran).
+        Wall time of "scenes" (calibration, segmentation and ground truth of every view, in the calling
+        process) and "evaluation" (the tasks); CPU time of the same, "scenes_cpu" (the calling process)
+        and "evaluation_cpu" (summed over the tasks, wherever they ran).
     """
 
     prompts: tuple[str, ...]
@@ -384,8 +382,6 @@ def paper_protocol(
         Subsets, views and the oracle's draws.
     executor : Executor, optional
         Default: a process pool of `max_workers` (default `os.cpu_count()`) single-threaded workers.
-        It runs the scenes' calibration (the prompts dealt out in `max_workers` parts) and segmentation
-        (as many runs of views) as well as the evaluation tasks; the results do not depend on it.
     progress : bool or callable (done, total)
         tqdm when installed (the `progress` extra), else lines on stderr; a callable gets the counts.
 
@@ -409,46 +405,39 @@ def paper_protocol(
                          f"got {len(views)}")
     candidates = check_prompts(prompts) if prompts is not None else tuple(PAPER_TABLE1)
 
+    scenes, calibrations, singles = [], [], []
+    for index, phantom in enumerate(phantoms):
+        session = list(views[index]) if views is not None else _default_views(phantom, n_views, seed + index)
+        known = tuple(p for p in candidates if _knows(phantom, p))
+        oracle, cal = _oracle_for(phantom, known, session, severity, index, seed, logits_size,
+                                  calibration_views)
+        if cal is not None:
+            calibrations.append(cal)
+            kept = tuple(p for p in known if np.isfinite(cal.achieved[p]) and cal.achieved[p] > min_dice)
+        else:
+            kept = tuple(p for p in known if _oracle_dice(oracle, session, p) > min_dice)
+        scene = build_scene(phantom, session, kept, oracle, name=f"phantom{index}")
+        scenes.append(scene)
+        singles.append(single_image_stats(scene, [_pixel_mm(v, logits_size) for v in session]))
+
+    t_scenes, cpu_scenes = time.perf_counter(), time.process_time() - cpu_start
+    all_prompts = tuple(dict.fromkeys(p for s in scenes for p in s.prompts))
     own = executor is None
     workers = max_workers or os.cpu_count() or 1
-    # The pool serves the scenes too: the calibration (per prompt) and the segmentation (per view) are
-    # shared out to it, so its workers start while there is work for them.
+    tasks = []
+    for index, scene in enumerate(scenes):
+        drawn = draw_subsets(len(scene.views), total_subsets, n_range, seed + index,
+                             shows=scene.shows(min_pixels))
+        items = [(primary, subs) for primary, subs in enumerate(drawn) if subs]
+        # A task evaluates a run of consecutive primary views: the scene (~100 MB) travels to a worker
+        # once per task, not once per view; 4 tasks per worker keep the workers evenly loaded.
+        for run in np.array_split(np.arange(len(items)), min(len(items), 4 * workers)):
+            tasks.append((index, [items[k] for k in run]))
+
     pool = _process_pool(workers) if own else executor
-    scene_pool = _CpuCounting(pool)
-    results: list[tuple[list[dict], float] | None] = []
+    report = _progress(progress, len(tasks))
+    results: list[tuple[list[dict], float] | None] = [None] * len(tasks)
     try:
-        scenes, calibrations, singles = [], [], []
-        for index, phantom in enumerate(phantoms):
-            session = (list(views[index]) if views is not None
-                       else _default_views(phantom, n_views, seed + index))
-            known = tuple(p for p in candidates if _knows(phantom, p))
-            oracle, cal = _oracle_for(phantom, known, session, severity, index, seed, logits_size,
-                                      calibration_views, scene_pool, workers)
-            if cal is not None:
-                calibrations.append(cal)
-                kept = tuple(p for p in known if np.isfinite(cal.achieved[p]) and cal.achieved[p] > min_dice)
-            else:
-                kept = tuple(p for p in known if _oracle_dice(oracle, session, p) > min_dice)
-            scene = build_scene(phantom, session, kept, oracle, name=f"phantom{index}", executor=scene_pool,
-                                parts=workers)
-            scenes.append(scene)
-            singles.append(single_image_stats(scene, [_pixel_mm(v, logits_size) for v in session]))
-
-        t_scenes = time.perf_counter()
-        cpu_scenes = time.process_time() - cpu_start + scene_pool.cpu_s
-        all_prompts = tuple(dict.fromkeys(p for s in scenes for p in s.prompts))
-        tasks = []
-        for index, scene in enumerate(scenes):
-            drawn = draw_subsets(len(scene.views), total_subsets, n_range, seed + index,
-                                 shows=scene.shows(min_pixels))
-            items = [(primary, subs) for primary, subs in enumerate(drawn) if subs]
-            # A task evaluates a run of consecutive primary views: the scene (~100 MB) travels to a worker
-            # once per task, not once per view; 4 tasks per worker keep the workers evenly loaded.
-            for run in np.array_split(np.arange(len(items)), min(len(items), 4 * workers)):
-                tasks.append((index, [items[k] for k in run]))
-
-        report = _progress(progress, len(tasks))
-        results = [None] * len(tasks)
         options = {"min_gt_voxels": min_gt_voxels, "min_pixels": min_pixels, "twin_options": twin_options}
         futures = {pool.submit(_evaluate_primaries, scenes[i], items, configs, options): n
                    for n, (i, items) in enumerate(tasks)}
@@ -506,37 +495,6 @@ def _evaluate_primaries(scene: Scene, items: Sequence[tuple[int, Sequence[tuple[
     return out, time.process_time() - start
 
 
-def _timed(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[Any, float]:
-    """fn(*args, **kwargs) and the CPU seconds it took in the process that ran it."""
-    start = time.process_time()
-    return fn(*args, **kwargs), time.process_time() - start
-
-
-class _CpuCounting(Executor):
-    """An executor's tasks, with the CPU seconds they took wherever they ran added up in `cpu_s`."""
-
-    def __init__(self, executor: Executor) -> None:
-        self.executor = executor
-        self.cpu_s = 0.0
-        self._lock = threading.Lock()
-
-    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
-        out: Future = Future()
-
-        def unwrap(done: Future) -> None:
-            try:
-                value, cpu = done.result()
-            except BaseException as error:  # handed on to the caller's future
-                out.set_exception(error)
-                return
-            with self._lock:
-                self.cpu_s += cpu
-            out.set_result(value)
-
-        self.executor.submit(_timed, fn, *args, **kwargs).add_done_callback(unwrap)
-        return out
-
-
 def _finite_stats(x: np.ndarray) -> tuple[float, float]:
     """(mean, std) of the finite values of x (NaN, NaN when none): a box without voxel centres has no
     voxel-wise precision, a mask without a positive pixel no 2D centroid error."""
@@ -557,7 +515,7 @@ def _oracle_dice(oracle: OracleSegmenter, views: Sequence[View], prompt: str) ->
     return mean_dice(oracle, views, prompt, oracle.severity_of(prompt))
 
 
-def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size, calibration_views, pool, parts):
+def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size, calibration_views):
     from ..segment.oracle import Calibration, OracleSegmenter, calibrate
 
     size = (logits_size, logits_size)
@@ -570,17 +528,8 @@ def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size, cal
             raise ValueError(f"severity: expected 'paper', a number, a mapping or Calibrations, "
                              f"got {severity!r}")
         targets = {p: PAPER_TABLE1.get(p, (0.5,))[0] for p in prompts}
-        # Each prompt is calibrated on its own (its draws are seeded by view and prompt), so the prompts
-        # are dealt out to the pool, every `parts`-th to one task, and the answers merged in order.
-        futures = [pool.submit(calibrate, phantom, prompts[k::parts], views, targets, seed=seed + index,
-                               output_size=size, iterations=8, oracle=base, max_views=calibration_views)
-                   for k in range(min(parts, len(prompts)))]
-        found = [f.result() for f in futures]
-        merged = {key: {p: v for c in found for p, v in getattr(c, key).items()}
-                  for key in ("severity", "target", "achieved", "notes")}
-        ordered = [{p: merged[key][p] for p in prompts if p in merged[key]} for key in merged]
-        cal = Calibration(*ordered[:3], len(views) if calibration_views is None else calibration_views,
-                          ordered[3])
+        cal = calibrate(phantom, prompts, views, targets, seed=seed + index, output_size=size, iterations=8,
+                        oracle=base, max_views=calibration_views)
         return base.with_severity(cal.severity), cal
     if isinstance(severity, Sequence) and severity and isinstance(severity[0], Calibration):
         cal = severity[index]

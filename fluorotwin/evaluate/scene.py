@@ -28,8 +28,6 @@ from ..segment.protocol import check_prompts, check_view_and_prompts, logits_cam
 from ..views import View
 
 if TYPE_CHECKING:
-    from concurrent.futures import Executor
-
     from ..segment.oracle import OracleSegmenter
 
 
@@ -191,13 +189,6 @@ class _Segmented:
     dice: np.ndarray  # (v, P) float64
     cameras: list[Camera]  # the logits' cameras, float64
 
-    @staticmethod
-    def concatenate(parts: Sequence[_Segmented]) -> _Segmented:
-        """The parts' views one after the other (at least one part)."""
-        return _Segmented(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                            ("logits", "confidence", "truth_pixels", "truth_centroids_2d", "dice")),
-                          [c for p in parts for c in p.cameras])
-
 
 def _segment_views(phantom: Any, views: Sequence[View], prompts: Sequence[str], segmenter: Any) -> _Segmented:
     """Segment `views` for every prompt (one segmenter call per view) and project their ground truth.
@@ -248,8 +239,6 @@ def build_scene(
     segmenter: OracleSegmenter,
     *,
     name: str = "phantom",
-    executor: Executor | None = None,
-    parts: int = 1,
 ) -> Scene:
     """Segment every view for every prompt once and pack the ground truth (see `Scene`).
 
@@ -265,11 +254,6 @@ def build_scene(
     segmenter : Segmenter
         E.g. `OracleSegmenter`; a `ConfidentSegmenter`'s confidences are kept.
     name : str
-    executor : Executor, optional
-        Segment the views there, in `parts` runs of consecutive views (the segmenter and the phantom are
-        pickled to process workers: `OracleSegmenter` travels as its settings). The scene is the same.
-    parts : int
-        How many runs of views (>= 1).
 
     Returns
     -------
@@ -281,17 +265,9 @@ def build_scene(
     if None in ids or len(set(ids)) != len(ids):
         raise ValueError(f"views: expected unique, non-None view_ids, got {clip_text(repr(ids))} "
                          f"({len(ids)} views)")
-    if isinstance(parts, bool) or not isinstance(parts, int) or parts < 1:
-        raise ValueError(f"parts: expected an int >= 1, got {clip_text(repr(parts))}")
     grid = phantom.grid
     _axis_aligned(grid)
-    if executor is None or not views:
-        seg = _segment_views(phantom, views, prompts, segmenter)
-    else:
-        runs = [r for r in np.array_split(np.arange(len(views)), min(parts, len(views))) if r.size]
-        futures = [executor.submit(_segment_views, phantom, [views[k] for k in r], prompts, segmenter)
-                   for r in runs]
-        seg = _Segmented.concatenate([f.result() for f in futures])
+    seg = _segment_views(phantom, views, prompts, segmenter)
     gt = []
     for prompt in prompts:
         mask = phantom.mask(prompt)

@@ -103,14 +103,6 @@ def neighbour_names(names: Iterable[str], offset: int) -> frozenset[str]:
     return frozenset(out)
 
 
-def _rebuilt_oracle(phantom, severity, seed, output_size, default_severity, resolve, cache_size, ground_truth,
-                    device) -> OracleSegmenter:
-    """`OracleSegmenter.__reduce__`'s constructor (module level, so that pickle finds it)."""
-    return OracleSegmenter(phantom, severity, seed, output_size=output_size,
-                           default_severity=default_severity, resolve=resolve, cache_size=cache_size,
-                           ground_truth=ground_truth, device=device)
-
-
 def signed_distance(mask: np.ndarray) -> np.ndarray:
     """(h, w) float32 pixels: distance to the mask boundary, positive inside, negative outside.
 
@@ -377,13 +369,6 @@ class OracleSegmenter:
     def __repr__(self) -> str:
         sev = self.severity if isinstance(self.severity, float) else f"<{len(self.severity)} prompts>"
         return f"OracleSegmenter(severity={sev}, seed={self.seed}, output_size={self.output_size})"
-
-    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
-        # Pickled as its settings, for process pools: the caches (and their locks) stay behind, and the
-        # copy computes the same answers (every draw is seeded by the view and the prompt).
-        return _rebuilt_oracle, (self.phantom, self.severity, self.seed, self.output_size,
-                                 self.default_severity, self._resolve, self.cache_size,
-                                 self.ground_truth_mode, str(self.device))
 
     def with_severity(self, severity: float | Mapping[str, float]) -> OracleSegmenter:
         """The same oracle (phantom, seed, size, shared mask cache) with another severity."""

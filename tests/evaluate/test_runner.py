@@ -120,30 +120,6 @@ def test_protocol_on_a_local_dask_cluster(setup):
     np.testing.assert_array_equal(reference.metrics, result.metrics)
 
 
-@pytest.mark.slow  # process pools start workers that import torch
-def test_calibration_and_segmentation_shared_out_to_workers_are_the_serial_ones(setup):
-    # severity="paper": the prompts are calibrated in the pool's workers and the views segmented there;
-    # the calibration is what `calibrate` gives in this process, and the results are those of an
-    # in-process executor, bit for bit.
-    from fluorotwin.evaluate.tables import PAPER_TABLE1
-    from fluorotwin.segment import calibrate
-
-    phantom, views, _, _ = setup
-    kwargs = dict(views=[views], total_subsets=12, configs=CONFIGS[:2], severity="paper", logits_size=32,
-                  seed=6, progress=False, min_dice=0.0, calibration_views=4)
-    here = paper_protocol([phantom], PROMPTS, executor=ThreadPoolExecutor(1), **kwargs)
-    pool = paper_protocol([phantom], PROMPTS, max_workers=2, **kwargs)
-    assert_same_results(here, pool)
-    targets = {p: PAPER_TABLE1.get(p, (0.5,))[0] for p in PROMPTS}
-    serial = calibrate(phantom, PROMPTS, views, targets, seed=6, output_size=(32, 32), iterations=8,
-                       max_views=4)
-    for cal in (here.calibration[0], pool.calibration[0]):
-        assert list(cal.severity) == list(PROMPTS)
-        assert (cal.severity, cal.target, cal.achieved, cal.views, cal.notes) == (
-            serial.severity, serial.target, serial.achieved, serial.views, serial.notes)
-    assert pool.timings["scenes_cpu"] > 0
-
-
 def test_protocol_errors(setup):
     phantom, views, _, _ = setup
     with pytest.raises(ValueError, match="phantoms"):

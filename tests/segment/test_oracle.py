@@ -80,22 +80,6 @@ def test_deterministic_per_seed_view_prompt_whatever_the_order(phantom, views):
     assert not torch.equal(first[0], other_seed[0])
 
 
-def test_pickled_oracle_is_its_settings_and_answers_the_same(phantom, views):
-    # Process pools receive the oracle as its settings: the copy gives the same logits and confidences,
-    # and starts with empty caches of its own.
-    import pickle
-
-    oracle = OracleSegmenter(phantom, {"liver": 1.2, "spleen": 0.4}, seed=9, output_size=(24, 20),
-                             default_severity=0.7, cache_size=7)
-    before = oracle.segment_with_confidence(views[1], ["liver", "spleen", "left kidney"])
-    copy = pickle.loads(pickle.dumps(oracle))
-    assert len(copy._masks) == 0 < len(oracle._masks)
-    assert (copy.severity, copy.seed, copy.output_size, copy.default_severity, copy.cache_size) == (
-        {"liver": 1.2, "spleen": 0.4}, 9, (24, 20), 0.7, 7)
-    after = copy.segment_with_confidence(views[1], ["liver", "spleen", "left kidney"])
-    assert torch.equal(before[0], after[0]) and torch.equal(before[1], after[1])
-
-
 def test_error_grows_with_severity(phantom):
     views = make_views(12)
     oracle = OracleSegmenter(phantom, seed=1)
