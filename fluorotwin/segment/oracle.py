@@ -174,8 +174,9 @@ def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fracti
     a voxel over less than the step can be missed, so boundary pixels may differ from the exact
     `render.project_mask`.
 
-    `backend`: "numba" walks each ray in one compiled loop (extra `fast`; about 10x faster), "numpy"
-    samples `chunk` rays at a time as arrays; both give the same bits. "auto": numba when installed.
+    `backend`: "numba" walks each ray in one compiled loop (extra `fast`; 4.5x faster on a 128² view of
+    the torso), "numpy" samples `chunk` rays at a time as arrays; both give the same bits. "auto": numba
+    when installed.
     """
     if backend not in ("auto", "numba", "numpy"):
         raise ValueError(f"backend: expected 'auto', 'numba' or 'numpy', got {clip_text(repr(backend))}")
