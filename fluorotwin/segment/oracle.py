@@ -54,7 +54,6 @@ camera are two views. Every cache is guarded by a lock, so one oracle may serve 
 from __future__ import annotations
 
 import functools
-import importlib.util
 import re
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
@@ -65,6 +64,7 @@ import numpy as np
 import torch
 
 from .._checks import check_image_size, clip_text
+from ..backproject import numba_available
 from ..geometry.camera import Camera
 from ..views import View
 from ._cache import LRUCache, camera_key
@@ -180,7 +180,7 @@ def ray_label_bits(labels: np.ndarray, grid: Any, camera: Camera, *, step_fracti
     """
     if backend not in ("auto", "numba", "numpy"):
         raise ValueError(f"backend: expected 'auto', 'numba' or 'numpy', got {clip_text(repr(backend))}")
-    compiled = importlib.util.find_spec("numba") is not None
+    compiled = numba_available()
     if backend == "numba" and not compiled:
         raise ImportError("backend='numba' needs numba: pip install 'fluorotwin[fast]'")
     h, w = camera.image_size
