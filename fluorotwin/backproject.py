@@ -177,25 +177,17 @@ def backproject(
         max_bytes = MAX_BYTES
     if isinstance(max_bytes, bool) or not isinstance(max_bytes, int | np.integer) or max_bytes < 1:
         raise ValueError(f"max_bytes: expected a positive integer number of bytes or None, got {max_bytes!r}")
-    problem, batched = _prepare(logits, cameras, grid, min_views, rule, quorum, device, int(max_bytes))
     if method not in _METHODS:
         raise ValueError(f"method: expected one of {_METHODS}, got {method!r}")
     if backend not in _BACKENDS:
         raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
     if cell is not None and (isinstance(cell, bool) or not isinstance(cell, int | np.integer) or cell < 1):
         raise ValueError(f"cell: expected an integer >= 1 or None, got {cell!r}")
+    problem, batched, backend = _prepare(
+        logits, cameras, grid, min_views, rule, quorum, device, backend, int(max_bytes)
+    )
     hierarchical = method != "dense"
-    if backend == "auto":
-        backend = "torch"
-        # The compiled kernels are used once compiled (or loaded from numba's cache) on the background
-        # thread that the first call starts; until then pure torch gives the same result.
-        if problem.device.type == "cpu" and numba_available() and compile_numba(wait=False):
-            backend = "numba"
     if backend == "numba":
-        if problem.device.type != "cpu":
-            raise ValueError(f"backend: 'numba' runs on CPU only, got device {problem.device}; use 'torch'")
-        if not numba_available():
-            raise ImportError("backend 'numba' needs numba: pip install 'fluorotwin[fast]' (or use 'torch')")
         from ._kernels import fusion_numba
 
         results = fusion_numba.fuse(problem, hierarchical, int(cell or fusion_numba.CELL))
@@ -281,8 +273,10 @@ def sample_views(
 
 
 def _prepare(
-    logits, cameras, grid, min_views, rule, quorum, device, max_bytes=MAX_BYTES
-) -> tuple[FusionProblem, bool]:
+    logits, cameras, grid, min_views, rule, quorum, device, backend="auto", max_bytes=MAX_BYTES
+) -> tuple[FusionProblem, bool, str]:
+    """The validated call (`FusionProblem`, the logits in the layout of the backend that runs it),
+    whether the logits were (C, H, W), and that backend: `backend` resolved for the device."""
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid: expected a VoxelGrid, got {type(grid).__name__}")
     if isinstance(logits, torch.Tensor | np.ndarray) or not isinstance(logits, Sequence):
@@ -315,6 +309,17 @@ def _prepare(
                 "maps are not logits: convert them explicitly, e.g. mask.float() * 2 - 1)"
             )
     dev = torch.device(device) if device is not None else logits[0].device
+    if backend == "auto":
+        backend = "torch"
+        # The compiled kernels are used once compiled (or loaded from numba's cache) on the background
+        # thread that the first call starts; until then pure torch gives the same result.
+        if dev.type == "cpu" and numba_available() and compile_numba(wait=False):
+            backend = "numba"
+    if backend == "numba":
+        if dev.type != "cpu":
+            raise ValueError(f"backend: 'numba' runs on CPU only, got device {dev}; use 'torch'")
+        if not numba_available():
+            raise ImportError("backend 'numba' needs numba: pip install 'fluorotwin[fast]' (or use 'torch')")
     batched = logits[0].ndim == 3
     n_prompts = logits[0].shape[0] if batched else 1
     prepared, sizes, converted = [], [], []
@@ -349,27 +354,40 @@ def _prepare(
         t = t.detach()
         if t.dtype != torch.float32:
             t = t.to(torch.float32)
-        # On CPU numpy checks: torch's intra-op threads cost more than these small images on 2 cores.
-        finite = np.isfinite(t.numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
-        if not finite:
-            extra = "" if logits[i].dtype == torch.float32 else f" (as float32, from {logits[i].dtype})"
-            raise ValueError(f"logits[{i}]: expected finite values{extra}, got NaN or inf")
+        # The compiled backend tests finiteness as it copies (below). Otherwise, on CPU numpy tests:
+        # torch's intra-op threads cost more than these small images on 2 cores.
+        if backend != "numba":
+            finite = np.isfinite(t.numpy()).all() if t.device.type == "cpu" else bool(torch.isfinite(t).all())
+            if not finite:
+                raise ValueError(_not_finite(i, logits[i].dtype))
         converted.append(t)
         sizes.append(size)
     # Kernel layout: (H * W, C) float32 per view. On CPU all views share one buffer, planar (C, H, W) per
     # view (a plain copy, no transposition): the compiled backend reads it whole, and a prompt's image
     # stays compact there; the (H * W, C) tensors are transposed views of it. Elsewhere the tensors are
     # channels last and contiguous, and may share memory with the caller's (never written).
-    flat = None
-    if dev.type == "cpu":
-        lengths = [h * w * n_prompts for h, w in sizes]
-        flat = np.empty(sum(lengths), dtype=np.float32)
+    flat = boxes = tiny = None
+    if backend == "numba":
+        from ._kernels import fusion_numba
+
+        # One compiled pass per view copies, tests finiteness and finds the boxes of positive pixels.
+        images = [np.ascontiguousarray(t.cpu().numpy()).reshape(n_prompts, *size)
+                  for t, size in zip(converted, sizes)]
+        flat, boxes, tiny, bad = fusion_numba.ingest(images, n_prompts)
+        if bad >= 0:
+            raise ValueError(_not_finite(bad, logits[bad].dtype))
+    elif dev.type == "cpu":
+        flat = np.empty(sum(n_prompts * h * w for h, w in sizes), dtype=np.float32)
         start = 0
-        for t, length in zip(converted, lengths):
-            view = flat[start : start + length].reshape(n_prompts, -1)
-            view[...] = t.cpu().numpy().reshape(n_prompts, -1)
+        for t in converted:
+            flat[start : start + t.numel()] = t.cpu().numpy().reshape(-1)
+            start += t.numel()
+    if flat is not None:
+        start = 0
+        for h, w in sizes:
+            view = flat[start : start + n_prompts * h * w].reshape(n_prompts, -1)
             prepared.append(torch.from_numpy(view).T)
-            start += length
+            start += n_prompts * h * w
     else:
         for t in converted:
             prepared.append(t.to(device=dev).reshape(n_prompts, -1).T.contiguous())
@@ -386,6 +404,8 @@ def _prepare(
         pixel_from_index32=pixel_from_index.to(torch.float32),
         logits=prepared,
         flat_logits=flat,
+        positive_boxes=boxes,
+        tiny=tiny,
         sizes=sizes,
         rule=RULES[rule],
         min_views=int(min_views),
@@ -393,4 +413,9 @@ def _prepare(
         err=error_bounds(pixel_from_index, grid.shape),
         max_bytes=max_bytes,
     )
-    return problem, batched
+    return problem, batched, backend
+
+
+def _not_finite(view: int, dtype: torch.dtype) -> str:
+    extra = "" if dtype == torch.float32 else f" (as float32, from {dtype})"
+    return f"logits[{view}]: expected finite values{extra}, got NaN or inf"

@@ -204,7 +204,7 @@ def test_hierarchical_settles_cells_in_a_typical_scene():
         for c in cams
     ]
     for rule in RULES:
-        problem, _ = _prepare(logits, cams, grid, 2, rule, 0.5, None)
+        problem, _, _ = _prepare(logits, cams, grid, 2, rule, 0.5, None, "torch")
         _, lo, hi = fusion_torch.cell_layout(grid.shape, 2)
         status, _ = fusion_torch.classify(problem, lo, hi, True)
         counts = torch.bincount(status[:, 0].long(), minlength=3)
@@ -584,10 +584,12 @@ def _bad_inputs():
     )
 
 
-def test_bad_input_raises_naming_the_argument():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_input_raises_naming_the_argument(backend):
+    """On every backend: the compiled one tests finiteness in its own pass over the logits."""
     logits, cams, grid, cases = _bad_inputs()
     for change, error, message in cases:
-        kwargs = dict(logits=logits, cameras=cams, grid=grid) | change
+        kwargs = dict(logits=logits, cameras=cams, grid=grid, backend=backend) | change
         with pytest.raises(error, match=message):
             backproject(kwargs.pop("logits"), kwargs.pop("cameras"), kwargs.pop("grid"), **kwargs)
 
@@ -720,11 +722,10 @@ def test_cropped_tables_count_like_full_tables():
     planes[2] = np.where(planes[2] > 1.5, planes[2], -1.0)  # a few positive pixels
     planes[3, 4:9, 6:20] = 1e-30  # positive but below SAFE_POSITIVE: separate safe tables
     planes[4] = np.where(planes[4] > 0, np.float32(2.0**-60), 0.0)  # exactly SAFE_POSITIVE or zero
-    flat = planes.reshape(-1)
-    box = np.empty((5, 4), np.int64)
+    flat, boxes, tinies, bad = fusion_numba.ingest([planes], 5)
+    box, tiny = boxes[0], bool(tinies[0])
     off = np.zeros((5, 2), np.int64)
-    tiny = fusion_numba._positive_boxes(flat, h, w, 5, SAFE_POSITIVE, box)
-    assert tiny
+    assert tiny and bad == -1
     assert tuple(box[0]) == (h, -1, w, -1) and tuple(box[1]) == (0, h - 1, 0, w - 1)
     strict, safe = fusion_numba._cropped_tables(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off)
     assert strict.size < 5 * (h + 1) * (w + 1)
@@ -736,6 +737,44 @@ def test_cropped_tables_count_like_full_tables():
             got = fusion_numba._signs(strict, safe, box[c], off[c], r0, r1, c0, c1)
             expected = (bool((patch >= SAFE_POSITIVE).all()), bool((patch <= 0).all()))
             assert got == expected, (c, r0, r1, c0, c1)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_ingest_copies_tests_finiteness_and_finds_the_positive_boxes():
+    """The compiled backend's one pass over each view: the copy is exact, the boxes are those of the
+    pixels > 0 found by numpy, "tiny" says whether a logit lies in (0, SAFE_POSITIVE), and the first view
+    holding a NaN or an infinity is named, wherever in the image it lies."""
+    from fluorotwin._kernels import fusion_numba
+    from fluorotwin._kernels.problem import SAFE_POSITIVE
+
+    rng = np.random.default_rng(11)
+    images = [rng.normal(size=(4, h, w)).astype(np.float32) for h, w in ((17, 29), (1, 5), (33, 8))]
+    images[0][0] = -1.0  # no positive pixel
+    images[1][:] = np.float32(2.0**-60)  # exactly SAFE_POSITIVE: not tiny
+    images[2][3, 30, 7] = 1e-30  # positive below SAFE_POSITIVE, in a corner
+    before = [im.copy() for im in images]
+    flat, boxes, tiny, bad = fusion_numba.ingest(images, 4)
+    assert bad == -1
+    assert np.array_equal(flat, np.concatenate([im.reshape(-1) for im in images]))
+    assert all(np.array_equal(a, b) for a, b in zip(images, before))
+    assert tiny.tolist() == [
+        bool(((im > 0) & (im < SAFE_POSITIVE)).any()) for im in images
+    ] == [False, False, True]
+    for v, im in enumerate(images):
+        for c in range(4):
+            rows, cols = np.nonzero(im[c] > 0)
+            expected = (rows.min(), rows.max(), cols.min(), cols.max()) if rows.size else (
+                im.shape[1], -1, im.shape[2], -1)
+            assert tuple(boxes[v, c]) == tuple(int(x) for x in expected), (v, c)
+    for value in (np.nan, np.inf, -np.inf):
+        for where in ((0, 0, 0), (3, 32, 7), (2, 16, 4)):
+            hostile = [im.copy() for im in images]
+            hostile[2][where] = value
+            assert fusion_numba.ingest(hostile, 4)[3] == 2, (value, where)
+        hostile = [im.copy() for im in images]
+        hostile[1][3, 0, 4] = value
+        hostile[2][0, 0, 0] = value
+        assert fusion_numba.ingest(hostile, 4)[3] == 1
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")

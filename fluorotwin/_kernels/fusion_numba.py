@@ -704,24 +704,36 @@ _fuse_voxels_serial = _compiled(_fuse_voxels, "_serial", nogil=True)
 
 
 @nb.njit(cache=True, nogil=True)
-def _positive_boxes(logits, h, w, n_prompts, safe_positive, box):  # pragma: no cover - compiled
-    """Per prompt, the bounding box (row lo, row hi, col lo, col hi) of the pixels with logit > 0 of one
-    view (planar (C, H, W), flattened), written to `box` (C, 4); (h, -1, w, -1) when there is none.
-    Returns whether a logit lies in (0, SAFE_POSITIVE) (then the strict and the safe tables differ)."""
+def _ingest(src, dst, h, w, n_prompts, safe_positive, box):  # pragma: no cover - compiled
+    """Copy one view's float32 logits (planar (C, H, W), flattened) from `src` to `dst`, and in the
+    same pass find, per prompt, the bounding box (row lo, row hi, col lo, col hi) of the pixels with
+    logit > 0, written to `box` (C, 4); (h, -1, w, -1) when there is none.
+
+    Returns (every logit is finite, a logit lies in (0, SAFE_POSITIVE): then the strict and the safe
+    tables differ). One pass instead of numpy's finite test, a copy and a pass for the boxes: for 35
+    prompts on three 256^2 views, about 11 ms become 6 (docs/benchmarks.md). The boxes are meaningless
+    when a logit is not finite (the caller refuses the call).
+    """
+    finite = True
     tiny = False
     cols = np.zeros(w, np.bool_)
     for c in range(n_prompts):
         r_lo, r_hi = h, -1
         cols[:] = False
         for r in range(h):
-            src = (c * h + r) * w
+            at = (c * h + r) * w
             row = False
+            row_finite = True
             for col in range(w):
-                x = logits[src + col]
+                x = src[at + col]
+                dst[at + col] = x
+                # x - x is 0 for every finite x and NaN for NaN and +-inf: no branch, so it vectorizes.
+                row_finite &= (x - x) == 0
                 pos = x > 0
                 row |= pos
                 cols[col] |= pos
                 tiny |= pos and x < safe_positive
+            finite &= row_finite
             if row:
                 r_lo = min(r_lo, r)
                 r_hi = r
@@ -731,7 +743,36 @@ def _positive_boxes(logits, h, w, n_prompts, safe_positive, box):  # pragma: no 
                 c_lo = min(c_lo, col)
                 c_hi = col
         box[c, 0], box[c, 1], box[c, 2], box[c, 3] = r_lo, r_hi, c_lo, c_hi
-    return tiny
+    return finite, tiny
+
+
+def ingest(images: list[np.ndarray], n_prompts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The logits of every view in the kernels' layout, with their boxes of positive pixels.
+
+    Parameters
+    ----------
+    images : list of n C-contiguous float32 arrays (C, H_v, W_v), C = `n_prompts` (never written).
+
+    Returns
+    -------
+    flat : (sum_v C H_v W_v,) float32, the views back to back, each planar (C, H_v, W_v).
+    boxes : (n, C, 4) int64, per view and prompt (row lo, row hi, col lo, col hi) of the pixels > 0.
+    tiny : (n,) bool, a view holds a logit in (0, SAFE_POSITIVE).
+    bad : the first view holding a NaN or an infinite logit, or -1 (then `flat` is complete).
+    """
+    sizes = [image.shape[-2:] for image in images]
+    flat = np.empty(sum(n_prompts * h * w for h, w in sizes), dtype=np.float32)
+    boxes = np.empty((len(images), n_prompts, 4), dtype=np.int64)
+    tiny = np.zeros(len(images), dtype=np.bool_)
+    start = 0
+    for v, (image, (h, w)) in enumerate(zip(images, sizes)):
+        length = n_prompts * h * w
+        finite, tiny[v] = _ingest(image.reshape(-1), flat[start : start + length], h, w, n_prompts,
+                                  SAFE_POSITIVE, boxes[v])
+        if not finite:
+            return flat, boxes, tiny, v
+        start += length
+    return flat, boxes, tiny, -1
 
 
 @nb.njit(cache=True, nogil=True)
@@ -950,7 +991,7 @@ def cached() -> bool:
     """Whether numba's on-disk cache holds current builds of the kernels a call needs: then their first
     call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
     through its private API, so any failure reads as "not cached" (the caller then compiles)."""
-    kernels = (_positive_boxes, _cropped_tables, _classify, _fuse_voxels_serial, _values, _samples,
+    kernels = (_ingest, _cropped_tables, _classify, _fuse_voxels_serial, _values, _samples,
                _voxel_points, _masked_moments)
     try:
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
@@ -967,7 +1008,7 @@ def warm_up() -> None:
     _warming = True
     m = torch.tensor([[1.0, 0.0, 0.0, 0.5], [0.0, 1.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
     m = torch.stack([m, m])
-    flat = np.ones(2 * 64, dtype=np.float32)
+    flat, boxes, tiny, _ = ingest([np.ones((1, 8, 8), dtype=np.float32)] * 2, 1)
     problem = FusionProblem(
         shape=(8, 8, 8),
         n_views=2,
@@ -977,6 +1018,8 @@ def warm_up() -> None:
         pixel_from_index32=m.float(),
         logits=[torch.from_numpy(flat[:64]).reshape(1, -1).T, torch.from_numpy(flat[64:]).reshape(1, -1).T],
         flat_logits=flat,
+        positive_boxes=boxes,
+        tiny=tiny,
         sizes=[(8, 8), (8, 8)],
         rule=RULE_PAPER,
         min_views=2,
@@ -1020,23 +1063,26 @@ def fuse(
     hs = np.array([s[0] for s in problem.sizes], dtype=np.int64)
     ws = np.array([s[1] for s in problem.sizes], dtype=np.int64)
     need = np.array(problem.need, dtype=np.int64)
-    # The logits of every view, planar (C, H, W), back to back (`_prepare` builds them so on CPU).
+    # The logits of every view, planar (C, H, W), back to back, and per view and prompt the box of
+    # positive pixels (pbox), both from `ingest` (`backproject._prepare` calls it for this backend).
+    if problem.flat_logits is None or problem.positive_boxes is None or problem.tiny is None:
+        raise ValueError("problem: the compiled backend needs the logits ingested by `ingest` (flat_logits, "
+                         "positive_boxes, tiny)")
     logits = problem.flat_logits
+    pbox = problem.positive_boxes
     lengths = [c_count * h * w for h, w in problem.sizes]
     l_off = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    # Per view and prompt: the box of positive pixels (pbox) and, for the hierarchical bounds, the
-    # summed-area tables cropped to it (offsets sat_off into the flat strict / safe arrays).
-    pbox = np.empty((n, c_count, 4), dtype=np.int64)
+    # For the hierarchical bounds, the summed-area tables cropped to the boxes (offsets sat_off into the
+    # flat strict / safe arrays).
     sat_off = np.zeros((n, c_count, 2), dtype=np.int64)
     strict_parts, safe_parts = [], []
     base = 0
     for v in range(n):
         h, w = problem.sizes[v]
         flat_v = logits[l_off[v] : l_off[v] + lengths[v]]
-        tiny = _positive_boxes(flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v])
         if hierarchical:
             strict_v, safe_v = _cropped_tables(
-                flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v], tiny, sat_off[v]
+                flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v], bool(problem.tiny[v]), sat_off[v]
             )
             sat_off[v] += base
             base += strict_v.size

@@ -84,6 +84,10 @@ class FusionProblem:
         views of `flat_logits`.
     flat_logits : (sum_v C H_v W_v,) float32 numpy array holding the views back to back, each planar
         (C, H_v, W_v) (CPU), or None.
+    positive_boxes : (n, C, 4) int64 numpy array, per view and prompt (row lo, row hi, col lo, col hi) of
+        the pixels with logit > 0 ((H, -1, W, -1): none), found as the compiled backend copies the
+        logits into `flat_logits` (`fusion_numba.ingest`); None for the torch backend.
+    tiny : (n,) bool numpy array, a view holds a logit in (0, SAFE_POSITIVE); None with `positive_boxes`.
     sizes : list of (H_v, W_v).
     rule : RULE_PAPER, RULE_MEAN or RULE_VOTE: the voxel rule (not a `FusionConfig`).
     min_views : int.
@@ -102,6 +106,8 @@ class FusionProblem:
     pixel_from_index32: torch.Tensor
     logits: list[torch.Tensor]
     flat_logits: np.ndarray | None
+    positive_boxes: np.ndarray | None
+    tiny: np.ndarray | None
     sizes: list[tuple[int, int]]
     rule: int
     min_views: int
