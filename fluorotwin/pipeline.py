@@ -91,6 +91,20 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", text).strip("_")[:60] or "prompt"
 
 
+def _stems(names) -> list[str]:
+    """File stems for `names`, one each: their slugs, numbered from the second use of one on ("right
+    kidney" and "right-kidney", or cine frames "<64-character UID>#k", whose slugs are cut alike)."""
+    stems, used = [], set()
+    for name in names:
+        stem, k = _slug(name), 1
+        while stem in used:
+            k += 1
+            stem = f"{_slug(name)}_{k}"
+        used.add(stem)
+        stems.append(stem)
+    return stems
+
+
 def _localization_record(loc: Localization, views: Sequence[View]) -> dict:
     rects = {}
     for view in views:
@@ -152,7 +166,9 @@ def localize_files(
         raise ValueError(f"prompts: expected a non-empty list of prompts, got {clip_text(repr(prompts))}")
     if isinstance(segmenter, str):
         segmenter = segmenter_from_spec(segmenter)
-    views = views_from_dicom(paths)
+    # The readers need the source-isocentre distance of standard files without (0018,9402) too.
+    sid = twin_options.get("sid")
+    views = views_from_dicom(paths, sid=sid)
     if not views:
         raise ValueError(f"paths: no image found in {clip_text(repr(paths))}")
     twin = DigitalTwin(segmenter, **twin_options)
@@ -160,7 +176,7 @@ def localize_files(
         twin.add(view)
     chosen = views[-1]
     if current is not None:
-        wanted = view_from_dicom(current).view_id
+        wanted = view_from_dicom(current, sid=sid).view_id
         matches = [v for v in views if v.view_id == wanted]
         if not matches:
             raise ValueError(f"current: {clip_text(str(current))!r} is not one of the series' images")
@@ -183,10 +199,9 @@ def _write(result: FilesResult, twin: DigitalTwin, out: Path, figures: bool) -> 
     path = out / "results.json"
     path.write_text(json.dumps(document, indent=2))
     result.files.append(path)
-    for prompt, loc in result.localizations.items():
+    for loc, stem in zip(result.localizations.values(), _stems(result.localizations)):
         if loc.reconstruction is None or loc.reconstruction.is_empty:
             continue
-        stem = _slug(prompt)
         result.files.append(io.save_nifti(loc.reconstruction, out / f"{stem}.nii.gz"))
         result.files.append(io.export_mesh([io.reconstruction_mesh(loc.reconstruction)], out / f"{stem}.ply"))
     if figures:
@@ -200,7 +215,7 @@ def _overlays(result: FilesResult, twin: DigitalTwin, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     written = []
     prompts = list(result.localizations)
-    for view in result.views:
+    for view, stem in zip(result.views, _stems(str(v.view_id) for v in result.views)):
         logits = twin.segment(view, prompts)
         scores = {p: logits[i] for i, p in enumerate(prompts)}
         boxes = {p: loc.bbox for p, loc in result.localizations.items() if loc.bbox is not None}
@@ -208,7 +223,7 @@ def _overlays(result: FilesResult, twin: DigitalTwin, out: Path) -> list[Path]:
                  if loc.bbox is None and view is result.current and not loc.rect.is_empty}
         ax = viz.overlay(view, scores, box=boxes or None, rect=rects or None,
                          title=f"{view.view_id}" + (" (current)" if view is result.current else ""))
-        path = out / f"overlay_{_slug(str(view.view_id))}.png"
+        path = out / f"overlay_{stem}.png"
         ax.figure.savefig(path, dpi=100, bbox_inches="tight")
         plt.close(ax.figure)
         written.append(path)

@@ -89,3 +89,39 @@ def test_bad_segmenter_specs_are_one_readable_line(series, capsys):
     status = cli.main(["localize", str(series), "--prompt", "L4", "--segmenter", "sphere_segmenter:missing"])
     assert status == 1
     assert "has no callable 'missing'" in capsys.readouterr().err
+
+
+def test_standard_xa_files_take_the_sid_option_and_get_one_overlay_each(tmp_path, monkeypatch):
+    """Standard XA files without Distance Source to Isocenter (0018,9402) need `sid=` (the CLI's --sid):
+    it reaches the reader, and the views equal the poses written. Their 64-character SOP Instance UIDs
+    differ in the last digits only: each view still gets its own overlay file."""
+    pytest.importorskip("pydicom")
+    from fluorotwin.io.dicom import _monochrome_dataset
+
+    (tmp_path / "sphere_segmenter.py").write_text(SEGMENTER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    folder = tmp_path / "xa"
+    folder.mkdir()
+    views = make_views(3, 64)
+    for i, view in enumerate(views):
+        ds = _monochrome_dataset("1.2.840.10008.5.1.4.1.1.12.1", "XA", np.zeros((64, 64), np.uint16))
+        uid = "1.2.826.0.1.3680043.8.498." + "1" * 37 + str(i)  # 64 characters
+        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID = uid
+        ds.PositionerPrimaryAngle, ds.PositionerSecondaryAngle = view.pose.alpha, view.pose.beta
+        ds.DistanceSourceToDetector = view.pose.sdd
+        ds.ImagerPixelSpacing = [view.pose.detector_size[0] / 64, view.pose.detector_size[1] / 64]
+        ds.AcquisitionTime = f"1015{10 + i:02d}"
+        ds.save_as(folder / f"img{i}.dcm", enforce_file_format=True)
+    with pytest.raises(ValueError, match=r"DistanceSourceToIsocenter \(0018,9402\) or the sid= argument"):
+        localize_files([folder], ["L4"], "sphere_segmenter:segment", figures=False)
+    result = localize_files([folder], ["L4"], "sphere_segmenter:segment", output=tmp_path / "out",
+                            sid=views[0].pose.sid)
+    for read, written in zip(result.views, views):
+        assert np.allclose(read.camera.projection_matrix.numpy(), written.camera.projection_matrix.numpy(),
+                           atol=1e-6)
+    assert result.localizations["L4"].mode == "3d"
+    overlays = [p for p in result.files if p.name.startswith("overlay_")]
+    assert len(overlays) == len(set(overlays)) == 3 and all(p.exists() for p in overlays)
+    status = cli.main(["localize", str(folder), "--prompt", "L4", "--segmenter", "sphere_segmenter:segment",
+                       "--sid", str(views[0].pose.sid), "--no-figure", "--output", str(tmp_path / "cli")])
+    assert status == 0

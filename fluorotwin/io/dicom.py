@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .._checks import clip_text
 from ..geometry.camera import Camera
 from ..geometry.carm import CArmPose
 from ..views import View
@@ -82,6 +83,9 @@ _TAGS = {
     "FieldOfViewHorizontalFlip": "(0018,7034)",
     "AcquisitionTime": "(0008,0032)",
     "AcquisitionDate": "(0008,0022)",
+    "PatientOrientation": "(0020,0020)",
+    "AcquisitionDateTime": "(0008,002A)",
+    "FrameAcquisitionDateTime": "(0018,9074)",
     "FrameTime": "(0018,1063)",
     "FrameTimeVector": "(0018,1065)",
     "NumberOfFrames": "(0028,0008)",
@@ -162,22 +166,48 @@ def _number(dataset: Any, keyword: str, where: str, frame: int = 0) -> float | N
     return None if _empty(value) else _numbers(value, keyword, where, 1)[0]
 
 
-def _seconds_of_day(value: Any, where: str) -> float | None:
-    """DICOM TM 'HHMMSS.ffffff' -> seconds since midnight (None when absent, ValueError when malformed)."""
+def _seconds_of_day(value: Any, where: str, keyword: str = "AcquisitionTime") -> float | None:
+    """DICOM TM 'HH[MM[SS[.FFFFFF]]]' (PS3.5 6.2: the trailing components may be left out) -> seconds since
+    midnight (None when absent, a ValueError naming `keyword` when malformed)."""
     text = str(value or "").strip()
     if not text:
         return None
-    digits = text.split(".")[0]
+    digits, _, fraction = text.partition(".")
+    tag = _TAGS.get(keyword, "")
     try:
-        if len(digits) != 6 or not digits.isdigit():
+        if len(digits) not in (2, 4, 6) or not digits.isdigit() or (fraction and (
+                len(digits) != 6 or not fraction.isdigit() or len(fraction) > 6)):
             raise ValueError(text)
-        hours, minutes, seconds = int(text[:2]), int(text[2:4]), float(text[4:])
+        hours, minutes = int(digits[:2]), int(digits[2:4] or 0)
+        seconds = float(digits[4:] + ("." + fraction if fraction else "")) if len(digits) == 6 else 0.0
     except ValueError as error:
-        raise ValueError(f"{where}: AcquisitionTime (0008,0032): expected HHMMSS.FFFFFF, got "
+        raise ValueError(f"{where}: {keyword} {tag}: expected HH, HHMM or HHMMSS.FFFFFF, got "
                          f"{text[:200]!r}") from error
     if hours > 23 or minutes > 59 or not 0 <= seconds < 61:
-        raise ValueError(f"{where}: AcquisitionTime (0008,0032): out of range, got {text!r}")
+        raise ValueError(f"{where}: {keyword} {tag}: out of range, got {text!r}")
     return 3600.0 * hours + 60.0 * minutes + seconds
+
+
+def _acquired(dataset: Any, where: str, frame: int = 0) -> tuple[str, float] | None:
+    """(date 'YYYYMMDD' or '', seconds of the day) of `frame` of an image: Acquisition Date and Time
+    (0008,0022 and 0008,0032), else Acquisition DateTime (0008,002A), each plus the frame's offset
+    (`_frame_offset`); else the frame's own Frame Acquisition DateTime (0018,9074, Enhanced XA). None
+    when none is there. A DT's time zone offset is not applied: the images of one session share it."""
+    time = _seconds_of_day(getattr(dataset, "AcquisitionTime", None), where)
+    if time is not None:
+        return str(getattr(dataset, "AcquisitionDate", "") or "").strip(), time + _frame_offset(
+            dataset, frame, where)
+    for keyword in ("AcquisitionDateTime", "FrameAcquisitionDateTime"):
+        value = str(_find_attribute(dataset, keyword, frame) or "").strip()
+        if value:
+            stamp = value.split("+")[0].split("-")[0]
+            if len(stamp) < 10 or not stamp[:8].isdigit():
+                raise ValueError(f"{where}: {keyword} {_TAGS.get(keyword, '')}: expected "
+                                 f"YYYYMMDDHH[MM[SS[.FFFFFF]]], got {value[:200]!r}")
+            seconds = _seconds_of_day(stamp[8:], where, keyword)
+            offset = _frame_offset(dataset, frame, where) if keyword == "AcquisitionDateTime" else 0.0
+            return stamp[:8], seconds + offset
+    return None
 
 
 def _frame_offset(dataset: Any, frame: int, where: str) -> float:
@@ -196,13 +226,17 @@ def _frame_offset(dataset: Any, frame: int, where: str) -> float:
     return 0.0 if step is None else frame * step / 1000.0
 
 
-def _increment(dataset: Any, keyword: str, frame: int, where: str) -> float:
-    """The per-frame angle increment of a cine file (0 when the attribute is absent)."""
+def _increment(dataset: Any, keyword: str, frame: int, frames: int, where: str) -> float:
+    """The per-frame angle increment of a cine file (0 when the attribute is absent; a ValueError when it
+    holds fewer values than the file has frames: a later frame's angle would be a guess)."""
     increments = _find_attribute(dataset, keyword)
     if _empty(increments):
         return 0.0
     steps = _numbers(increments, keyword, where)
-    return steps[frame] if frame < len(steps) else 0.0
+    if len(steps) < frames:
+        raise ValueError(f"{where}: {keyword} {_TAGS.get(keyword, '')}: expected a value per frame "
+                         f"({frames}), got {len(steps)}")
+    return steps[frame]
 
 
 def _frames(dataset: Any, where: str) -> int:
@@ -232,6 +266,14 @@ def _image(dataset: Any, frame: int, frames: int, image_size: tuple[int, int], d
             raise ValueError(f"dtype: {dtype} cannot hold the pixel values of {where} (range "
                              f"{values.min():g}..{values.max():g}); use a float dtype or a wider integer one")
     image = torch.from_numpy(values).to(dtype)
+    if dtype in (torch.float16, torch.bfloat16) and values.size:
+        # Half precision rounds stored values above 2048 (float16) or 256 (bfloat16) and turns those above
+        # 65504 into inf (float16): refuse a cast that changes a pixel.
+        changed = int((image.double().numpy() != values).sum())
+        if changed:
+            raise ValueError(f"dtype: {dtype} cannot hold the pixel values of {where} exactly ({changed} "
+                             f"of {values.size} change; range {values.min():g}..{values.max():g}); use "
+                             "torch.float32")
     if tuple(image.shape) != image_size:
         raise ValueError(f"{where}: PixelData (7FE0,0010): a frame of shape {tuple(image.shape)} does not "
                          f"match Rows x Columns {image_size}")
@@ -428,7 +470,8 @@ def _loopx_view(dataset: Any, where: str, block: int, view_id: str | int | None,
         "loopx_encodings_gap_px": gap,
         **_loopx_descriptive(dataset, block, where),
     }
-    timestamp = _seconds_of_day(getattr(dataset, "AcquisitionTime", None), where)
+    acquired = _acquired(dataset, where)
+    timestamp = None if acquired is None else acquired[1]
     return View(image, camera, timestamp, uid if view_id is None else view_id, None, metadata)
 
 
@@ -500,6 +543,7 @@ def view_from_dicom(
     FileNotFoundError
         No file at `source`.
     """
+    _check_reader_options(sid, isocenter, dtype)
     dataset, where = _read(source)
     block = _loopx_block(dataset)
     if block is not None:
@@ -508,6 +552,81 @@ def view_from_dicom(
         return _loopx_view(dataset, where, block, view_id, dtype)
     return _positioner_view(dataset, where, sid=sid, isocenter=isocenter, frame=frame, view_id=view_id,
                             dtype=dtype)
+
+
+#: Patient Orientation letters (PS3.3 C.7.6.1.1.1) as LPS unit vectors.
+_ORIENTATION_LETTERS = {"L": (1.0, 0.0, 0.0), "R": (-1.0, 0.0, 0.0), "P": (0.0, 1.0, 0.0),
+                        "A": (0.0, -1.0, 0.0), "H": (0.0, 0.0, 1.0), "F": (0.0, 0.0, -1.0)}
+#: |cos| between the file's direction and the camera's below which neither agrees nor is mirrored.
+_ORIENTATION_MIN_COS = 0.3
+
+
+def _pixel_directions(camera: Camera) -> np.ndarray:
+    """(2, 3) world (LPS) unit directions in which +u (columns) and +v (rows) move on the detector."""
+    h, w = camera.image_size
+    uv = torch.tensor([[w / 2, h / 2], [w / 2 + 1.0, h / 2], [w / 2, h / 2 + 1.0]], dtype=torch.float64)
+    points = camera.to(dtype=torch.float64).unproject(uv, 1.0).numpy()
+    steps = points[1:] - points[0]
+    return steps / np.linalg.norm(steps, axis=1, keepdims=True)
+
+
+def _orientation_letters(camera: Camera) -> tuple[str, str]:
+    """Patient Orientation (0020,0020) of an image of `camera`: the patient directions of its rows (+u)
+    and columns (+v), each the letters of the LPS components over a quarter, in decreasing size."""
+    out = []
+    for direction in _pixel_directions(camera):
+        order = np.argsort(-np.abs(direction))
+        out.append("".join("LPH"[a] if direction[a] > 0 else "RAF"[a] for a in order
+                           if abs(direction[a]) > 0.25))
+    return out[0], out[1]
+
+
+def _oriented(dataset: Any, camera: Camera, frame: int, where: str) -> tuple[Camera, str | None]:
+    """`camera` mirrored to the pixels as Patient Orientation (0020,0020) describes them, when present.
+
+    The geometry puts the image as seen from the source; a file whose rows or columns run the other way
+    (a PA image stored as displayed, facing the patient, as the Loop-X stores its own) has its camera
+    flipped along that axis. Letters that neither agree with the geometry nor mirror it (a direction
+    nearly perpendicular to the camera's) are refused: the file contradicts itself."""
+    value = _find_attribute(dataset, "PatientOrientation", frame)
+    if _empty(value):
+        return camera, None
+    parts = [str(x) for x in value] if isinstance(value, Sequence) and not isinstance(value, str | bytes) \
+        else str(value).split("\\")
+    letters = [part.strip().upper() for part in parts]
+    if len(letters) != 2 or not all(x and set(x) <= set(_ORIENTATION_LETTERS) for x in letters):
+        raise ValueError(f"{where}: PatientOrientation (0020,0020): expected two values of the letters "
+                         f"L, R, A, P, H, F, got {clip_text(repr(value))}")
+    text = "\\".join(letters)
+    expected = "\\".join(_orientation_letters(camera))
+    for axis, (part, direction) in enumerate(zip(letters, _pixel_directions(camera))):
+        vector = np.sum([_ORIENTATION_LETTERS[c] for c in part], axis=0)
+        cos = float(vector @ direction) / float(np.linalg.norm(vector))
+        if abs(cos) < _ORIENTATION_MIN_COS:
+            raise ValueError(f"{where}: PatientOrientation (0020,0020) = {text!r} does not describe the "
+                             f"image of its positioner geometry, whose rows and columns run {expected!r} (as "
+                             "seen from the source)")
+        if cos < 0:
+            camera = camera.flip_u() if axis == 0 else camera.flip_v()
+    return camera, text
+
+
+def _check_reader_options(sid: object, isocenter: object, dtype: object) -> None:
+    """Refuse the caller's own bad options by name, before a file's attributes are blamed for them."""
+    real = int | float | np.integer | np.floating
+    if sid is not None and (isinstance(sid, bool) or not isinstance(sid, real)
+                            or not (math.isfinite(sid) and sid > 0)):
+        raise ValueError(f"sid: expected a positive source-isocentre distance in mm or None, got "
+                         f"{clip_text(repr(sid))}")
+    point = np.asarray(isocenter, dtype=object) if isinstance(isocenter, Sequence | np.ndarray) else None
+    if point is None or point.shape != (3,) or not all(
+            isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool)
+            and math.isfinite(x) for x in point):
+        raise ValueError(f"isocenter: expected 3 finite coordinates in mm (world LPS), got "
+                         f"{clip_text(repr(isocenter))}")
+    if not isinstance(dtype, torch.dtype) or dtype.is_complex or dtype == torch.bool:
+        raise TypeError(f"dtype: expected a real torch dtype (e.g. torch.float32), got "
+                        f"{clip_text(repr(dtype))}")
 
 
 def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: Sequence[float], frame: int,
@@ -532,13 +651,13 @@ def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: 
         raise ValueError(f"{where}: cannot build the X-ray geometry, missing {', '.join(missing)}{hint}")
     rows, columns, dv, du = _size_and_spacing(dataset, where)
     alpha = _numbers(values["PositionerPrimaryAngle"], "PositionerPrimaryAngle", where, 1)[0] + _increment(
-        dataset, "PositionerPrimaryAngleIncrement", frame, where)
+        dataset, "PositionerPrimaryAngleIncrement", frame, frames, where)
     beta = _numbers(values["PositionerSecondaryAngle"], "PositionerSecondaryAngle", where, 1)[0] + _increment(
-        dataset, "PositionerSecondaryAngleIncrement", frame, where)
+        dataset, "PositionerSecondaryAngleIncrement", frame, frames, where)
     sdd = _numbers(values["DistanceSourceToDetector"], "DistanceSourceToDetector", where, 1)[0]
     # Field of View Rotation is clockwise, and the flip applies after it (PS3.3 C.8.7.5.1.1): the
     # detector's own rows and columns are the stored ones turned back.
-    rotation_value = _number(dataset, "FieldOfViewRotation", where) or 0.0
+    rotation_value = _number(dataset, "FieldOfViewRotation", where, frame) or 0.0
     if rotation_value % 90:
         raise ValueError(f"{where}: FieldOfViewRotation (0018,7032): expected a multiple of 90, got "
                          f"{rotation_value}")
@@ -558,12 +677,16 @@ def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: 
                          f"and "
                          f"ImagerPixelSpacing (0018,1164) = {[dv, du]} is not a valid C-arm pose: "
                          f"{str(error)[:400]}") from error
-    flip = str(getattr(dataset, "FieldOfViewHorizontalFlip", "") or "NO").strip().upper()
+    # Read where the rotation is read: Enhanced XA keeps both in a functional group.
+    flip = str(_find_attribute(dataset, "FieldOfViewHorizontalFlip", frame) or "NO").strip().upper()
     if flip not in ("YES", "NO"):
         raise ValueError(f"{where}: FieldOfViewHorizontalFlip (0018,7034): expected YES or NO, got {flip!r}")
     flipped = flip == "YES"
     if flipped:
         camera = camera.flip_u()
+    unoriented = camera
+    camera, orientation = _oriented(dataset, camera, frame, where)
+    mirrored = camera is not unoriented
     image = _image(dataset, frame, frames, camera.image_size, dtype, where)
     uid = str(getattr(dataset, "SOPInstanceUID", "")) or None
     if view_id is None and uid is not None:
@@ -578,11 +701,13 @@ def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: 
         "imager_pixel_spacing": [dv, du],
         "field_of_view_rotation": rotation,
         "field_of_view_horizontal_flip": flipped,
+        "patient_orientation": orientation,
+        "patient_orientation_mirrored": mirrored,
     }
-    time = _seconds_of_day(getattr(dataset, "AcquisitionTime", None), where)
-    timestamp = None if time is None else time + _frame_offset(dataset, frame, where)
-    return View(image, camera, timestamp, view_id, pose if rotation % 360 == 0 and not flipped else None,
-                metadata)
+    acquired = _acquired(dataset, where, frame)
+    timestamp = None if acquired is None else acquired[1]
+    return View(image, camera, timestamp, view_id,
+                pose if rotation % 360 == 0 and not flipped and not mirrored else None, metadata)
 
 
 _DICOMDIR_SOP_CLASS = "1.2.840.10008.1.3.10"
@@ -603,9 +728,10 @@ def _folder_files(folder: Path) -> list[Path]:
     return files
 
 
-def _session_files(sources: str | Path | Iterable[str | Path]) -> list[Path]:
-    """The files of a session: a folder's DICOM Part 10 files (see `_folder_files`), a single file, or a
-    sequence of files and folders (the files given are all read)."""
+def _session_files(sources: str | Path | Iterable[str | Path]) -> list[tuple[Path, bool]]:
+    """The files of a session, each with whether it was found in a folder: a folder's DICOM Part 10
+    files (see `_folder_files`), a single file, or a sequence of files and folders (the files given are
+    all read)."""
     if isinstance(sources, str | Path):
         sources = [sources]
     if not isinstance(sources, Iterable):
@@ -617,7 +743,15 @@ def _session_files(sources: str | Path | Iterable[str | Path]) -> list[Path]:
         raise TypeError(f"sources: expected paths, got {', '.join(sorted(set(bad)))}")
     if not items:
         raise ValueError("sources: expected at least one file, got none")
-    return [f for item in items for f in (_folder_files(item) if item.is_dir() else [item])]
+    return [(f, item.is_dir()) for item in items for f in (_folder_files(item) if item.is_dir() else [item])]
+
+
+def _not_an_image(dataset: Any) -> bool:
+    """A DICOMDIR or an object without pixel data (a dose report, a presentation state): a folder's
+    files of an X-ray session include them, and they are skipped there."""
+    meta = getattr(dataset, "file_meta", None)
+    sop_class = str(getattr(meta, "MediaStorageSOPClassUID", "") or getattr(dataset, "SOPClassUID", "") or "")
+    return sop_class == _DICOMDIR_SOP_CLASS or "PixelData" not in dataset
 
 
 def views_from_dicom(
@@ -633,8 +767,9 @@ def views_from_dicom(
     Parameters
     ----------
     sources : folder, file, or sequence of files and folders
-        A folder gives its DICOM Part 10 files (by the "DICM" marker; not recursive; DICOMDIRs, hidden
-        and other files are skipped); given files are all read. One image per series is normal (Loop-X
+        A folder gives its DICOM Part 10 images (by the "DICM" marker; not recursive; DICOMDIRs, files
+        without Pixel Data such as dose reports, hidden and other files are skipped); given files are all
+        read. One image per series is normal (Loop-X
         writes each image as its own series).
     frame_of_reference : str, optional
         The Frame of Reference UID (0020,0052) to keep. Images of different frames have unrelated world
@@ -646,7 +781,8 @@ def views_from_dicom(
 
     Returns
     -------
-    list of View, sorted by Acquisition Date (0008,0022) and Time (0008,0032) (then file name and frame),
+    list of View, sorted by Acquisition Date (0008,0022) and Time (0008,0032), or Acquisition DateTime
+    (0008,002A), or each frame's Frame Acquisition DateTime (0018,9074) (then file name and frame),
     so the last is the current image; a multi-frame (cine) file gives one view per frame, each frame's
     time offset from Frame Time (0018,1063) or Frame Time Vector (0018,1065).
 
@@ -654,11 +790,19 @@ def views_from_dicom(
     ------
     ValueError
         Several frames of reference and none chosen (or an unknown one chosen); an image without
-        Acquisition Time (the order decides which image is current: never guessed); two files with one
+        an acquisition time, or dated images mixed with undated ones (the order decides which image is
+        current: never guessed); two files with one
         SOP Instance UID; anything `view_from_dicom` refuses. Every message names the files.
     """
-    files = _session_files(sources)
-    datasets = [_read(file) for file in files]
+    _check_reader_options(sid, isocenter, dtype)
+    datasets = []
+    for file, in_folder in _session_files(sources):
+        dataset, where = _read(file)
+        if not (in_folder and _not_an_image(dataset)):
+            datasets.append((dataset, where))
+    if not datasets:
+        raise ValueError(f"sources: no image among the DICOM files of {clip_text(str(sources))} (DICOMDIRs "
+                         "and files without Pixel Data (7FE0,0010) are skipped in folders)")
     groups: dict[str, list[str]] = {}
     for dataset, where in datasets:
         groups.setdefault(str(getattr(dataset, "FrameOfReferenceUID", "") or ""), []).append(where)
@@ -673,10 +817,10 @@ def views_from_dicom(
                              f"{str(frame_of_reference)[:200]!r}")
         datasets = [(d, w) for d, w in datasets if str(getattr(d, "FrameOfReferenceUID", "") or "")
                     == frame_of_reference]
-    untimed = [where for dataset, where in datasets
-               if _empty(getattr(dataset, "AcquisitionTime", None))]
+    untimed = [where for dataset, where in datasets if _acquired(dataset, where) is None]
     if untimed:
-        raise ValueError(f"sources: no AcquisitionTime (0008,0032) in {', '.join(untimed[:10])}: the "
+        raise ValueError(f"sources: no AcquisitionTime (0008,0032) or AcquisitionDateTime (0008,002A) in "
+                         f"{', '.join(untimed[:10])}: the "
                          "session's order (which image is current) cannot be known")
     seen: dict[str, str] = {}
     for dataset, where in datasets:
@@ -686,12 +830,17 @@ def views_from_dicom(
         seen[uid] = where
     entries = []
     for dataset, where in datasets:
-        date = str(getattr(dataset, "AcquisitionDate", "") or "").strip()
-        time = _seconds_of_day(dataset.AcquisitionTime, where)
         is_loopx = _loopx_block(dataset) is not None
         for frame in range(1 if is_loopx else _frames(dataset, where)):
-            offset = 0.0 if is_loopx else _frame_offset(dataset, frame, where)
-            entries.append(((date, time + offset, where, frame), dataset))
+            date, time = _acquired(dataset, where, frame)
+            entries.append(((date, time, where, frame), dataset))
+    dated = {bool(key[0]) for key, _ in entries}
+    if len(dated) > 1:
+        # An undated image would sort before every dated one, and could become the current image unseen.
+        undated = sorted({key[2] for key, _ in entries if not key[0]})
+        raise ValueError(f"sources: some images have an AcquisitionDate (0008,0022) and "
+                         f"{', '.join(undated[:10])} have none: the session's order (which image is current) "
+                         "cannot be known")
     entries.sort(key=lambda entry: entry[0])
     return [view_from_dicom(dataset, sid=sid, isocenter=isocenter, frame=key[3], dtype=dtype)
             for key, dataset in entries]
@@ -788,6 +937,30 @@ def write_loopx_dicom(
     _pydicom()  # the ImportError naming the extra, before any work
     from pydicom.uid import generate_uid
 
+    # The reader's own rules, so that every file written can be read back.
+    descriptive = {"view_label": view_label, "source_angle": source_angle,
+                   "source_direction": source_direction, "detector_angle": detector_angle,
+                   "detector_direction": detector_direction,
+                   "gantry_tilt": gantry_tilt, "gantry_tilt_direction": gantry_tilt_direction}
+    for (name, value), (_, allowed) in zip(descriptive.items(), _LOOPX_DESCRIPTIVE.values()):
+        if allowed == "text":
+            if not isinstance(value, str) or not value.isascii() or "\\" in value:
+                raise ValueError(f"{name}: expected ASCII text, got {clip_text(repr(value))}")
+        elif allowed is None:
+            real = int | float | np.integer | np.floating
+            if isinstance(value, bool) or not isinstance(value, real) or not math.isfinite(value):
+                raise ValueError(f"{name}: expected a finite number of degrees, got {clip_text(repr(value))}")
+        elif not isinstance(value, str) or value.upper() not in allowed:
+            raise ValueError(f"{name}: expected one of {' or '.join(allowed)}, got {clip_text(repr(value))}")
+    date = str(acquisition_date)
+    if len(date) != 8 or not date.isdigit():
+        raise ValueError(f"acquisition_date: expected DICOM DA 'YYYYMMDD', got "
+                         f"{clip_text(repr(acquisition_date))}")
+    try:
+        _seconds_of_day(acquisition_time, "acquisition_time")
+    except ValueError:
+        raise ValueError(f"acquisition_time: expected DICOM TM 'HHMMSS.FFFFFF', got "
+                         f"{clip_text(repr(acquisition_time))}") from None
     if not isinstance(camera, Camera) or camera.batch_shape:
         raise TypeError(f"camera: expected an unbatched Camera, got {type(camera).__name__}")
     spacing = [float(pixel_spacing)] * 2 if isinstance(pixel_spacing, int | float) else [
@@ -832,7 +1005,7 @@ def write_loopx_dicom(
     ds.Manufacturer = "medPhoton"
     ds.ManufacturerModelName = "ImagingRing"
     ds.PatientPosition = "HFS"
-    ds.PatientOrientation = ["L", "F"]
+    ds.PatientOrientation = list(_orientation_letters(camera))
     ds.AcquisitionDate = acquisition_date
     ds.AcquisitionTime = acquisition_time
     ds.PositionerPrimaryAngle = None

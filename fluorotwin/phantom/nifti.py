@@ -69,6 +69,13 @@ def _load(path: Path, name: str):
         shape = shape[:3]
     if len(shape) != 3:
         raise ValueError(f"{name}: expected a 3D volume, got shape {img.shape} in {path}")
+    header = getattr(img, "header", None)
+    if header is not None and hasattr(header, "get_sform") and (
+            int(header["sform_code"]) == 0 and int(header["qform_code"]) == 0):
+        # nibabel then makes up an affine from the voxel sizes alone: the volume's place in the patient is
+        # unknown, and a label map resampled onto it keeps almost nothing.
+        raise ValueError(f"{name}: {path} has no spatial information (sform_code = qform_code = 0); set its "
+                         "sform or qform to the scanner frame")
     affine = np.asarray(img.affine, dtype=np.float64)
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
         raise ValueError(f"{name}: expected an invertible, finite affine in {path}, got {affine.tolist()}")
@@ -306,7 +313,10 @@ def save_nifti(volume: torch.Tensor | np.ndarray, world_from_index: torch.Tensor
     ras = LPS_FROM_RAS @ affine
     img = nib.Nifti1Image(np.ascontiguousarray(data), ras)
     img.set_sform(ras, code=1)
-    img.set_qform(ras, code=1)
+    # A qform holds a rotation and voxel sizes only: for a sheared grid (a gantry tilt) nibabel would
+    # write the nearest such affine, and a viewer preferring the qform would misplace the volume.
+    columns = ras[:3, :3] / np.linalg.norm(ras[:3, :3], axis=0)
+    img.set_qform(ras, code=1 if np.allclose(columns.T @ columns, np.eye(3), atol=1e-9) else 0)
     img.header.set_xyzt_units("mm")
     path = Path(path)
     nib.save(img, str(path))

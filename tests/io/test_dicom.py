@@ -252,6 +252,32 @@ def test_loopx_corrupt_descriptive_element_names_the_tag(tmp_path, offset, text)
         io.view_from_dicom(path)
 
 
+@pytest.mark.parametrize(
+    "option, value, message",
+    [
+        ("source_angle", math.nan, "source_angle: expected a finite number of degrees"),
+        ("gantry_tilt", math.inf, "gantry_tilt: expected a finite number of degrees"),
+        ("detector_angle", "90", "detector_angle: expected a finite number of degrees"),
+        ("source_direction", "clockwise", "source_direction: expected one of CW or CCW"),
+        ("gantry_tilt_direction", "forward", "gantry_tilt_direction: expected one of FW or BW"),
+        ("view_label", "PA \u2013 links", "view_label: expected ASCII text"),
+        ("acquisition_time", "10:15", "acquisition_time: expected DICOM TM"),
+        ("acquisition_date", "2024-01-01", "acquisition_date: expected DICOM DA"),
+    ],
+)
+def test_loopx_writer_refuses_what_its_reader_would(tmp_path, option, value, message):
+    """Every file `write_loopx_dicom` writes reads back: a value the reader refuses is refused by name
+    before anything is written."""
+    pytest.importorskip("pydicom")
+    with pytest.raises(ValueError, match=message):
+        io.write_loopx_dicom(tmp_path / "x.dcm", _loopx_camera(30, 32), **{option: value})
+    assert not (tmp_path / "x.dcm").exists()
+    written = io.write_loopx_dicom(tmp_path / "y.dcm", _loopx_camera(30, 32), source_direction="ccw",
+                                   source_angle=np.float32(12.5), acquisition_time="1015")
+    metadata = io.view_from_dicom(written).metadata
+    assert metadata["loopx_source_direction"] == "CCW" and metadata["loopx_source_angle"] == 12.5
+
+
 def test_loopx_encodings_that_disagree_are_refused(tmp_path):
     pydicom = pytest.importorskip("pydicom")
     path = io.write_loopx_dicom(tmp_path / "x.dcm", _loopx_camera(30, 32))
@@ -342,7 +368,8 @@ def test_views_from_dicom_cine_gives_a_view_per_frame_and_needs_times(tmp_path):
     assert [v.timestamp for v in views] == pytest.approx([start, start + 0.1, start + 0.2])
     assert [v.view_id for v in views] == [f"{ds.SOPInstanceUID}#{k}" for k in range(3)]
     untimed, _ = _dicom(tmp_path, "untimed.dcm", drop=("AcquisitionTime",))
-    with pytest.raises(ValueError, match=r"no AcquisitionTime \(0008,0032\) in .*untimed\.dcm"):
+    with pytest.raises(ValueError, match=r"no AcquisitionTime \(0008,0032\) or AcquisitionDateTime "
+                                         r"\(0008,002A\) in .*untimed\.dcm"):
         io.views_from_dicom([path, untimed], sid=600.0)
 
 
@@ -376,3 +403,180 @@ def test_an_integer_dtype_too_narrow_for_the_pixels_is_refused(tmp_path):
         io.view_from_dicom(path, dtype=torch.int8)
     assert int(io.view_from_dicom(path, dtype=torch.int32).image.max()) == 40000
     assert float(io.view_from_dicom(path).image.max()) == 40000.0
+
+
+def test_enhanced_field_of_view_flip_in_a_functional_group_is_read(tmp_path):
+    """Enhanced XA keeps Field of View Rotation and Horizontal Flip in a functional group (Field of View
+    Sequence (0018,9432)): the flip found there mirrors the camera exactly as a top-level one does."""
+    pydicom = pytest.importorskip("pydicom")
+    top_path, _ = _dicom(tmp_path, "top.dcm", DistanceSourceToIsocenter=600.0, FieldOfViewRotation=0,
+                         FieldOfViewHorizontalFlip="YES")
+    nested_path, _ = _dicom(tmp_path, "nested.dcm", DistanceSourceToIsocenter=600.0)
+    ds = pydicom.dcmread(nested_path)
+    fov = pydicom.Dataset()
+    fov.FieldOfViewRotation = 0
+    fov.FieldOfViewHorizontalFlip = "YES"
+    shared = pydicom.Dataset()
+    shared.FieldOfViewSequence = pydicom.sequence.Sequence([fov])
+    ds.SharedFunctionalGroupsSequence = pydicom.sequence.Sequence([shared])
+    ds.save_as(nested_path)
+    top, nested = io.view_from_dicom(top_path), io.view_from_dicom(nested_path)
+    plain = io.view_from_dicom(_dicom(tmp_path, "plain.dcm", DistanceSourceToIsocenter=600.0)[0])
+    assert nested.metadata["field_of_view_horizontal_flip"] and nested.pose is None
+    assert torch.allclose(nested.camera.projection_matrix, top.camera.projection_matrix)
+    assert torch.allclose(nested.camera.projection_matrix, plain.camera.flip_u().projection_matrix)
+
+
+def test_cine_angle_increments_shorter_than_the_frames_are_refused(tmp_path):
+    pydicom = pytest.importorskip("pydicom")
+    path, pixels = _dicom(tmp_path, "cine.dcm", DistanceSourceToIsocenter=600.0)
+    ds = pydicom.dcmread(path)
+    ds.NumberOfFrames = 3
+    ds.PixelData = np.stack([pixels] * 3).tobytes()
+    ds.PositionerPrimaryAngleIncrement = [0.0, 30.0]
+    ds.save_as(path)
+    with pytest.raises(ValueError, match=r"PositionerPrimaryAngleIncrement \(0018,1520\): expected a value "
+                                         r"per frame \(3\), got 2"):
+        io.views_from_dicom(path)
+    ds.PositionerPrimaryAngleIncrement = [0.0, 30.0, 60.0]
+    ds.save_as(path)
+    assert [v.pose.alpha for v in io.views_from_dicom(path)] == [30.0, 60.0, 90.0]
+
+
+@pytest.mark.filterwarnings("ignore:Invalid value for VR TM")
+def test_reduced_precision_times_and_acquisition_datetime_order_the_session(tmp_path):
+    """TM may leave out its trailing components (PS3.5: "1015" is 10:15); Enhanced XA files may carry
+    only Acquisition DateTime (0008,002A). Both order the session; a malformed TM is still refused."""
+    early, _ = _dicom(tmp_path, "early.dcm", AcquisitionTime="1015", AcquisitionDate="20261217")
+    late, _ = _dicom(tmp_path, "late.dcm", drop=("AcquisitionTime",), AcquisitionDateTime="20261217101600.5")
+    hour, _ = _dicom(tmp_path, "hour.dcm", AcquisitionTime="09", AcquisitionDate="20261217")
+    views = io.views_from_dicom([late, early, hour], sid=600.0)
+    assert [v.timestamp for v in views] == [9 * 3600.0, 10 * 3600 + 15 * 60.0, 10 * 3600 + 16 * 60 + 0.5]
+    for bad in ("101", "10:15", "1015.5", "256000"):
+        path, _ = _dicom(tmp_path, "bad.dcm", AcquisitionTime=bad)
+        with pytest.raises(ValueError, match=r"AcquisitionTime \(0008,0032\)"):
+            io.view_from_dicom(path, sid=600.0)
+
+
+def test_dated_and_undated_images_are_not_ordered_by_guess(tmp_path):
+    """An undated image would sort before every dated one and could become the current image unseen."""
+    dated, _ = _dicom(tmp_path, "dated.dcm", AcquisitionDate="20261217", AcquisitionTime="090000")
+    undated, _ = _dicom(tmp_path, "undated.dcm", AcquisitionTime="170000")
+    with pytest.raises(ValueError, match=r"undated\.dcm have none"):
+        io.views_from_dicom([dated, undated], sid=600.0)
+
+
+def test_a_folder_skips_its_dicomdir_and_objects_without_pixels(tmp_path):
+    pydicom = pytest.importorskip("pydicom")
+    folder = tmp_path / "session"
+    folder.mkdir()
+    _dicom(folder, "a.dcm", AcquisitionTime="100000")
+    _dicom(folder, "b.dcm", AcquisitionTime="100100", PositionerPrimaryAngle=90.0)
+    report, _ = _dicom(folder, "dose.dcm", drop=("AcquisitionTime",))
+    ds = pydicom.dcmread(report)
+    del ds.PixelData
+    ds.save_as(report)
+    from pydicom.fileset import FileSet
+
+    listed = pydicom.dcmread(folder / "a.dcm")
+    listed.PatientID, listed.PatientName, listed.StudyID = "P1", "X", "1"
+    listed.StudyInstanceUID, listed.SeriesInstanceUID = "1.2.3", "1.2.3.1"
+    listed.StudyDate, listed.StudyTime = "20261217", "100000"
+    listed.SeriesNumber = listed.InstanceNumber = 1
+    directory = FileSet()
+    directory.add(listed)
+    directory.write(tmp_path / "export")
+    (tmp_path / "export" / "DICOMDIR").rename(folder / "DICOMDIR")
+    views = io.views_from_dicom(folder, sid=600.0)
+    assert [v.pose.alpha for v in views] == [30.0, 90.0]
+    with pytest.raises(ValueError, match=r"dose\.dcm"):  # a file named explicitly is read, and refused
+        io.views_from_dicom([folder / "a.dcm", report], sid=600.0)
+
+
+def test_half_precision_that_would_change_pixels_is_refused(tmp_path):
+    path, pixels = _dicom(tmp_path, rows=4, columns=4)
+    assert torch.equal(io.view_from_dicom(path, sid=600.0, dtype=torch.float16).image,
+                       torch.from_numpy(pixels.astype(np.float16)))  # 0..15: exact
+    pydicom = pytest.importorskip("pydicom")
+    ds = pydicom.dcmread(path)
+    ds.PixelData = np.full((4, 4), 65535, np.uint16).tobytes()  # inf in float16
+    ds.save_as(path)
+    for dtype in (torch.float16, torch.bfloat16):
+        with pytest.raises(ValueError, match=f"dtype: {dtype} cannot hold the pixel values"):
+            io.view_from_dicom(path, sid=600.0, dtype=dtype)
+    assert float(io.view_from_dicom(path, sid=600.0).image.max()) == 65535.0
+
+
+@pytest.mark.parametrize(
+    ("options", "error", "message"),
+    [
+        (dict(isocenter=(0.0, 0.0)), ValueError, "isocenter: expected 3 finite coordinates"),
+        (dict(isocenter=(math.nan, 0.0, 0.0)), ValueError, "isocenter: expected 3 finite coordinates"),
+        (dict(isocenter="abc"), ValueError, "isocenter: expected 3 finite coordinates"),
+        (dict(sid="600mm"), ValueError, "sid: expected a positive source-isocentre distance"),
+        (dict(sid=math.nan), ValueError, "sid: expected a positive source-isocentre distance"),
+        (dict(sid=-5.0), ValueError, "sid: expected a positive source-isocentre distance"),
+        (dict(dtype=np.float32), TypeError, "dtype: expected a real torch dtype"),
+        (dict(dtype=torch.complex64), TypeError, "dtype: expected a real torch dtype"),
+    ],
+)
+def test_reader_options_are_refused_by_name(tmp_path, options, error, message):
+    """The caller's own bad option is named, not blamed on the file's attributes."""
+    path, _ = _dicom(tmp_path)
+    for read in (io.view_from_dicom, io.views_from_dicom):
+        with pytest.raises(error, match=message):
+            read(path, **({"sid": 600.0} | options))
+
+
+@pytest.mark.parametrize("alpha", [0.0, 30.0, -90.0])
+def test_patient_orientation_mirrors_the_camera_to_the_stored_pixels(tmp_path, alpha):
+    """The positioner geometry puts the image as seen from the source. Patient Orientation (0020,0020)
+    says where the patient's directions run in the stored pixels: letters that agree leave the camera
+    (and its pose) as it is; the opposite row letter (a PA image stored facing the patient, as the Loop-X
+    stores its own) flips u; the opposite column letter flips v; a perpendicular direction is refused."""
+    plain = io.view_from_dicom(_dicom(tmp_path, "plain.dcm", PositionerPrimaryAngle=alpha)[0], sid=600.0)
+    # Independently: LPS +x is the patient's left, +y posterior; at LAO alpha the camera's +u runs toward
+    # the patient's right and anterior (as seen from the source, the detector anterior at alpha = 0).
+    a = math.radians(alpha)
+    row = np.array([-math.cos(a), -math.sin(a)])
+    axis = int(abs(row[1]) > abs(row[0]))
+    letter = ("L" if row[0] > 0 else "R") if axis == 0 else ("P" if row[1] > 0 else "A")
+    opposite = {"L": "R", "R": "L", "A": "P", "P": "A"}[letter]
+
+    def read(name, orientation):
+        path, _ = _dicom(tmp_path, name, PositionerPrimaryAngle=alpha, PatientOrientation=orientation)
+        return io.view_from_dicom(path, sid=600.0)
+
+    view = read("agree.dcm", [letter, "F"])
+    assert torch.allclose(view.camera.projection_matrix, plain.camera.projection_matrix)
+    assert view.pose is not None and not view.metadata["patient_orientation_mirrored"]
+    view = read("mirrored.dcm", [opposite, "F"])
+    assert torch.allclose(view.camera.projection_matrix, plain.camera.flip_u().projection_matrix)
+    assert view.pose is None and view.metadata["patient_orientation_mirrored"]
+    view = read("upside.dcm", [letter, "H"])
+    assert torch.allclose(view.camera.projection_matrix, plain.camera.flip_v().projection_matrix)
+    crossed, _ = _dicom(tmp_path, "crossed.dcm", PositionerPrimaryAngle=alpha, PatientOrientation=["F", "L"])
+    with pytest.raises(ValueError, match=r"crossed\.dcm: PatientOrientation \(0020,0020\) = "
+                                         r"'F\\\\L' does not"):
+        io.view_from_dicom(crossed, sid=600.0)
+    bad, _ = _dicom(tmp_path, "bad.dcm", PatientOrientation=["X", "F"])
+    with pytest.raises(ValueError, match=r"PatientOrientation \(0020,0020\): expected two values"):
+        io.view_from_dicom(bad, sid=600.0)
+
+
+@pytest.mark.parametrize("mirrored", [True, False])
+def test_loopx_writer_labels_the_patient_orientation_of_its_camera(tmp_path, mirrored):
+    """A real Loop-X PA image (mirrored, FACTS) says "L\\F"; the writer derives the letters from the
+    camera, so an unmirrored one says "R\\F"; each letter agrees with where the camera moves the patient."""
+    pydicom = pytest.importorskip("pydicom")
+    camera = _loopx_camera(30, 32, mirrored=mirrored, alpha=0.0, beta=0.0)
+    ds = pydicom.dcmread(io.write_loopx_dicom(tmp_path / "x.dcm", camera))
+    assert list(ds.PatientOrientation) == (["L", "F"] if mirrored else ["R", "F"])
+    oblique = _loopx_camera(30, 32, alpha=60.0, beta=0.0)
+    row, column = pydicom.dcmread(io.write_loopx_dicom(tmp_path / "o.dcm", oblique)).PatientOrientation
+    iso = torch.tensor([5.0, -12.0, 30.0], dtype=torch.float64)
+    unit = {"L": (1, 0, 0), "R": (-1, 0, 0), "P": (0, 1, 0), "A": (0, -1, 0), "H": (0, 0, 1), "F": (0, 0, -1)}
+    step = float(oblique.project(iso + 10.0 * torch.tensor(unit[row[0]], dtype=torch.float64))[0][0]
+                 - oblique.project(iso)[0][0])
+    assert len(row) == 2 and step > 0  # an oblique view: two letters, the first one's way is +u
+    assert column == "F"

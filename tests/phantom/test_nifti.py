@@ -211,3 +211,47 @@ def test_totalsegmentator_total_class_map():
                 86: "autochthon_left", 92: "rib_left_1", 103: "rib_left_12", 104: "rib_right_1",
                 115: "rib_right_12", 116: "sternum", 117: "costal_cartilages"}
     assert {k: TOTALSEGMENTATOR_TOTAL[k] for k in expected} == expected
+
+
+def test_a_volume_without_spatial_information_is_refused(tmp_path):
+    """sform_code = qform_code = 0: nibabel would make up an affine from the voxel sizes, and the labels
+    resampled onto it would all but vanish; the file is refused by name instead. One code set is enough."""
+    ras = np.array([[-1.5, 0, 0, 100.0], [0, -1.5, 0, 80.0], [0, 0, 2.0, -300.0], [0, 0, 0, 1]])
+    for target, (sform, qform), refused in (("ct", (0, 0), True), ("labels", (0, 0), True),
+                                             ("ct", (0, 1), False), ("labels", (2, 0), False)):
+        paths = {}
+        volumes = (("ct", np.zeros((8, 9, 10), np.float32)), ("labels", np.ones((8, 9, 10), np.uint8)))
+        for key, data in volumes:
+            img = nib.Nifti1Image(data, ras)
+            codes = (sform, qform) if key == target else (1, 1)
+            img.set_sform(ras, code=codes[0])
+            img.set_qform(ras, code=codes[1])
+            paths[key] = tmp_path / f"{key}_{target}{sform}{qform}.nii.gz"
+            nib.save(img, paths[key])
+        if refused:
+            with pytest.raises(ValueError, match=rf"{target}_path: .* has no spatial information "
+                                                 r"\(sform_code = qform_code = 0\)"):
+                load_ct_and_labels(paths["ct"], paths["labels"], {1: "liver"})
+        else:
+            _, labels, world_from_index, _ = load_ct_and_labels(paths["ct"], paths["labels"], {1: "liver"})
+            assert int(labels.sum()) == 8 * 9 * 10
+            assert np.allclose(world_from_index.numpy(), np.diag([-1.0, -1.0, 1.0, 1.0]) @ ras)
+
+
+def test_save_nifti_writes_no_qform_for_a_sheared_grid(tmp_path):
+    """A gantry-tilted CT's grid is sheared: no qform (rotation and voxel sizes) can hold it, so none is
+    written (code 0) and every reader takes the sform; an orthogonal grid gets both."""
+    tilt = np.deg2rad(20)
+    sheared = np.array([[0.8, 0, 0, -100], [0, 0.8, 2.5 * np.sin(tilt), -50],
+                        [0, 0, 2.5 * np.cos(tilt), -300], [0, 0, 0, 1.0]])
+    volume = np.zeros((6, 7, 8), np.int16)
+    volume[1:3, 2:4, 3:6] = 1
+    img = nib.load(save_nifti(volume, sheared, tmp_path / "sheared.nii.gz"))
+    assert int(img.header["qform_code"]) == 0 and int(img.header["sform_code"]) == 1
+    assert np.allclose(img.affine, np.diag([-1.0, -1.0, 1.0, 1.0]) @ sheared, atol=1e-4)
+    rotated = np.eye(4)
+    quarter_turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    rotated[:3, :3] = quarter_turn @ np.diag([0.8, 0.8, 2.5])
+    img = nib.load(save_nifti(volume, rotated, tmp_path / "rotated.nii.gz"))
+    assert int(img.header["qform_code"]) == int(img.header["sform_code"]) == 1
+    assert np.allclose(img.get_qform(), img.get_sform(), atol=1e-5)
