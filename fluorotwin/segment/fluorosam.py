@@ -4,10 +4,11 @@ Written against the released code (github.com/arcadelab/fluorosam, package `fluo
 CC BY-NC-SA 4.0, weights about 2.5 GB; neither is shipped nor downloaded here):
 
 * `model.encode_image(image)`: `image` a numpy (H, W) float32 in [0, 1]; the model remembers (H, W) as
-  the original size, resizes and normalizes to its own input size itself, and returns an embedding.
+  the original size, resizes the longest side to its square input size S (1024; albumentations
+  `LongestMaxSize`), normalizes, pads bottom/right to S x S (`Sam.preprocess`) and returns an embedding.
 * `model.predict_mask(embedding, text_prompt, original_size=None, iou_threshold=0, return_iou=False)`
-  decodes three candidates, keeps the one of highest predicted IoU and returns its logits at the original
-  size, in one of four forms:
+  decodes three candidates, keeps the one of highest predicted IoU and returns its logits at
+  `original_size`, in one of four forms:
 
   ==========================  ===================  ======================================
   outcome                     return_iou=False     return_iou=True
@@ -16,17 +17,27 @@ CC BY-NC-SA 4.0, weights about 2.5 GB; neither is shipped nor downloaded here):
   best IoU < iou_threshold    np.zeros((H, W))     (np.zeros((H, W)), iou)
   ==========================  ===================  ======================================
 
-  mask (H, W), multimask (3, H, W), iou a float.
+  mask (H, W), multimask (3, H, W), iou a float; (H, W) = `original_size`.
 
-The adapter brings the image to [0, 1] (`normalize`), encodes it once at its own size (embeddings cached
-under the exact content of the encoded array, so views that share a `view_id` but not their pixels never
-share an embedding), decodes every prompt with `original_size` = the image's (H, W) (the model's
-remembered size belongs to whichever image it encoded last), and returns logits at the view's
-resolution, or `output_size`. Both "nothing found" forms become a uniform `NO_MASK_LOGIT` (zero logits
-would read as p = 0.5 everywhere). It asks for the predicted IoU (`return_iou=True`) unless told
-otherwise and returns it, per prompt, as the confidence of `segment_with_confidence`
-(`fluorotwin.segment.protocol`). Model calls are serialized by a lock (the model keeps per-image state),
-so one adapter may serve several threads.
+Geometry: `predict_mask` upsamples the decoder's output to S x S and hands `postprocess_masks` the whole
+square as the input size, so nothing of the bottom/right padding is cropped: the padded square is
+stretched onto `original_size`. Only a square image comes back registered: for H < W, row r of the image
+comes back at about r H / W (a 48 x 64 image's centre row 23.5 at 17.5), and likewise for the columns
+when W < H. The adapter therefore pads as FluoroSAM's CLI does (for PNG/JPEG input): the image goes
+centred in an L x L square, L = max(H, W), filled with the image's mean value (the odd pixel of an odd
+difference below or right); it encodes that square, decodes at `original_size` = (L, L), and crops the
+view's (H, W) window back out of the returned logits. Pixel (i, j) of the view is pixel (i + top, j + left)
+of the square, top = (L - H) // 2, left = (L - W) // 2.
+
+The adapter brings the image to [0, 1] (`normalize`), pads it as above and encodes it once (embeddings
+cached under the exact content of the encoded square, so views that share a `view_id` but not their pixels
+never share an embedding), decodes every prompt with `original_size` = (L, L) of that image (the model's
+remembered size belongs to whichever image it encoded last), and returns logits at the view's resolution,
+or `output_size`. Both "nothing found" forms become a uniform `NO_MASK_LOGIT` (zero logits would read as
+p = 0.5 everywhere). It asks for the predicted IoU (`return_iou=True`) unless told otherwise and returns
+it, per prompt, as the confidence of `segment_with_confidence` (`fluorotwin.segment.protocol`). Model
+calls are serialized by a lock (the model keeps per-image state), so one adapter may serve several
+threads.
 
 Note: the released `encode_image` writes a debug picture to `debug/sam/model_input.png` under the
 working directory on every call.
@@ -89,9 +100,12 @@ class FluoroSAMSegmenter:
 
     Notes
     -----
-    The image goes to `encode_image` at its own size, so the mask comes back at the view's (H, W); it is
-    resized bilinearly (align_corners=False, antialiased when shrinking) to `output_size` when one is set.
-    Only single-channel images, (H, W) or (1, H, W), are accepted.
+    The image goes to `encode_image` padded to a centred square with its mean value (`model_input`), and
+    the view's (H, W) window is cropped out of the logits (see the module docstring: the released
+    `predict_mask` stretches the model's padded square onto `original_size`, so an unpadded non-square
+    image would come back misregistered). The crop is resized bilinearly (align_corners=False,
+    antialiased when shrinking) to `output_size` when one is set. Only single-channel images, (H, W) or
+    (1, H, W), are accepted.
     """
 
     def __init__(
@@ -118,8 +132,8 @@ class FluoroSAMSegmenter:
             raise ValueError(f"cache_size: expected a non-negative int, got {cache_size!r}")
         kwargs = {"return_iou": True, **dict(predict_kwargs or {})}
         if "original_size" in kwargs:
-            raise ValueError("predict_kwargs: expected no 'original_size' (the adapter passes each image's "
-                             f"(H, W)), got {sorted(kwargs)}")
+            raise ValueError("predict_kwargs: expected no 'original_size' (the adapter passes the size of "
+                             f"each padded image), got {sorted(kwargs)}")
         self.model = model
         self.output_size = None if output_size is None else check_image_size(output_size, "output_size")
         self.normalize = normalize
@@ -185,7 +199,7 @@ class FluoroSAMSegmenter:
 
     # ------------------------------------------------------------------ image side
     def preprocess(self, image: torch.Tensor) -> torch.Tensor:
-        """(H, W) or (1, H, W) image -> (H, W) float32 CPU tensor in [0, 1], what `encode_image` gets."""
+        """(H, W) or (1, H, W) image -> (H, W) float32 CPU tensor in [0, 1] (`normalize`, `invert`)."""
         if not isinstance(image, torch.Tensor):
             raise TypeError(f"image: expected a torch.Tensor, got {type(image).__name__}")
         x = image.detach().to(device="cpu", dtype=torch.float32)
@@ -212,11 +226,26 @@ class FluoroSAMSegmenter:
             x = torch.full_like(x, 0.5) if hi <= lo else ((x - lo) / (hi - lo)).clamp(0.0, 1.0)
         return 1.0 - x if self.invert else x
 
+    def model_input(self, image: torch.Tensor) -> np.ndarray:
+        """(H, W) or (1, H, W) image -> (L, L) float32 numpy in [0, 1], L = max(H, W), for `encode_image`.
+
+        The preprocessed image (`preprocess`) centred in a square filled with its mean value, as
+        FluoroSAM's CLI pads non-square images; the view's pixel (i, j) is the square's
+        (i + (L - H) // 2, j + (L - W) // 2).
+        """
+        x = self.preprocess(image).numpy()
+        if x.shape[0] == x.shape[1]:
+            return x
+        (top, left), side = _square_offsets(x.shape)
+        square = np.full((side, side), x.mean(dtype=np.float64), dtype=np.float32)
+        square[top:top + x.shape[0], left:left + x.shape[1]] = x
+        return square
+
     def embed(self, view: View) -> Any:
-        """The model's embedding of `view.image` (cached under the content of the encoded array)."""
+        """The model's embedding of `model_input(view.image)` (cached under the content of that square)."""
         if view.image is None:
             raise ValueError("view.image: FluoroSAMSegmenter reads pixels, got a view without an image")
-        x = self.preprocess(view.image).numpy()
+        x = self.model_input(view.image)
 
         def encode() -> Any:
             with self._model_lock, torch.no_grad():
@@ -244,18 +273,21 @@ class FluoroSAMSegmenter:
         """
         prompts = check_view_and_prompts(view, prompts)
         size = self.output_size or view.camera.image_size
-        original = view.camera.image_size
+        h, w = view.camera.image_size
+        (top, left), side = _square_offsets((h, w))
         embedding = self.embed(view) if prompts else None
         maps, ious = [], []
         for prompt in prompts:
             with self._model_lock, torch.no_grad():
-                returned = self.model.predict_mask(embedding, prompt, original_size=original,
+                returned = self.model.predict_mask(embedding, prompt, original_size=(side, side),
                                                    **self.predict_kwargs)
-            mask, iou = _read_prediction(returned, prompt, original)
+            mask, iou = _read_prediction(returned, prompt, (side, side), (h, w))
             ious.append(iou)
             if mask is None:
                 maps.append(torch.full(size, self.no_mask_logit, dtype=torch.float32))
-            elif tuple(mask.shape) != size:
+                continue
+            mask = mask[top:top + h, left:left + w]
+            if tuple(mask.shape) != size:
                 shrink = mask.shape[0] > size[0] or mask.shape[1] > size[1]
                 maps.append(F.interpolate(mask[None, None], size=size, mode="bilinear", align_corners=False,
                                           antialias=shrink)[0, 0])
@@ -283,10 +315,20 @@ def _is_scalar(value: object) -> bool:
     return isinstance(value, np.ndarray) and value.ndim <= 1 and value.size == 1
 
 
+def _square_offsets(shape: tuple[int, ...]) -> tuple[tuple[int, int], int]:
+    """((top, left), L) of an (H, W) image centred in its L x L square, L = max(H, W)."""
+    h, w = int(shape[0]), int(shape[1])
+    side = max(h, w)
+    return ((side - h) // 2, (side - w) // 2), side
+
+
 def _read_prediction(
-    returned: object, prompt: str, size: tuple[int, int]
+    returned: object, prompt: str, size: tuple[int, int], view_size: tuple[int, int]
 ) -> tuple[torch.Tensor | None, float | None]:
-    """(mask or None for "nothing found", predicted IoU or None) from one `predict_mask` return."""
+    """(mask or None for "nothing found", predicted IoU or None) from one `predict_mask` return.
+
+    `size` is the `original_size` the model was given (the padded square), `view_size` the view's (H, W).
+    """
     call = f"model.predict_mask(..., {prompt!r})"
     if isinstance(returned, tuple | list):
         if len(returned) == 3:
@@ -308,8 +350,8 @@ def _read_prediction(
     while mask.ndim > 2 and mask.shape[0] == 1:
         mask = mask[0]
     if tuple(mask.shape) != size:
-        raise ValueError(f"{call}: expected a mask at the original size (H, W) = {size}, "
-                         f"got {tuple(mask.shape)}")
+        raise ValueError(f"{call}: expected a mask at the original_size it was given, {size} (the view's "
+                         f"(H, W) = {view_size} padded to a square), got {tuple(mask.shape)}")
     if iou is not None:
         iou = float(iou.reshape(()) if isinstance(iou, np.ndarray | torch.Tensor) else iou)
         if not np.isfinite(iou):

@@ -48,7 +48,8 @@ Caches
 ------
 Ground-truth masks and error fields are cached under the camera's exact identity (the bytes of K and
 `camera_from_world`, the image size), never the `view_id` alone: two views that share an id but not a
-camera are two views. Every cache is guarded by a lock, so one oracle may serve several threads.
+camera are two views. Every cache is guarded by a lock, so one oracle may serve several threads. The
+cached masks are read-only and `ground_truth` hands out copies, so no caller can change a later answer.
 """
 
 from __future__ import annotations
@@ -395,7 +396,25 @@ class OracleSegmenter:
         return _stable_key(np.round(view.camera.projection_matrix.double().cpu().numpy(), 6).tobytes())
 
     def ground_truth(self, view: View, target: str, size: tuple[int, int] | None = None) -> np.ndarray:
-        """(h, w) bool: the phantom's projected mask of a prompt or structure name (cached per camera)."""
+        """(h, w) bool: the phantom's projected mask of a prompt or structure name.
+
+        Parameters
+        ----------
+        view : View
+        target : str
+            A prompt or structure name the phantom's `project_mask` knows.
+        size : (h, w) int, optional
+            Resolution over the whole detector; default `output_size` or the view's (H, W).
+
+        Returns
+        -------
+        (h, w) bool numpy array, the caller's own: a copy of the mask cached per camera, so editing it
+        cannot change the oracle's later answers (the copy costs one pass over h * w bytes).
+        """
+        return self._truth(view, target, size).copy()
+
+    def _truth(self, view: View, target: str, size: tuple[int, int] | None = None) -> np.ndarray:
+        """`ground_truth` without the copy: the cached mask itself, read-only (for the error model)."""
         size = size or self.output_size or view.camera.image_size
 
         def project() -> np.ndarray:
@@ -410,6 +429,9 @@ class OracleSegmenter:
             if mask.shape != size:
                 raise ValueError(f"phantom.project_mask({target!r}, camera): expected shape {size}, "
                                  f"got {mask.shape}")
+            # The array is the oracle's own (astype and the bit test allocate); locking it makes any
+            # in-place edit of a cached mask by internal code fail loudly instead of corrupting answers.
+            mask.setflags(write=False)
             return mask
 
         return self._masks.get_or_compute((camera_key(view.camera), target, size), project)
@@ -451,7 +473,7 @@ class OracleSegmenter:
             return None
         out = np.zeros(size, dtype=bool)
         for name in sorted(others):
-            out |= self.ground_truth(view, name, size)
+            out |= self._truth(view, name, size)
         return out
 
     # ------------------------------------------------------------------ error model
@@ -465,7 +487,7 @@ class OracleSegmenter:
         """(h, w) float32 logits of one prompt (numpy), at `severity` (default: this oracle's for it)."""
         s = self.severity_of(prompt) if severity is None else float(severity)
         size = self.output_size or view.camera.image_size
-        mask = self.ground_truth(view, prompt, size)
+        mask = self._truth(view, prompt, size)
         if s == 0:
             return np.clip(signed_distance(mask), -LOGIT_CLIP, LOGIT_CLIP)
         draws = self._draws(view, prompt)
@@ -498,7 +520,7 @@ class OracleSegmenter:
     def _compute_fields(
         self, view: View, prompt: str, size: tuple[int, int], draws: _Draws, confused: bool
     ) -> _Fields:
-        mask = self.ground_truth(view, prompt, size)
+        mask = self._truth(view, prompt, size)
         if confused:
             other = self._neighbour_mask(view, prompt, draws.confuse_offset, size)
             if other is not None:
@@ -545,7 +567,7 @@ class OracleSegmenter:
             return 1.0
         if logits is None:
             logits = self.logits_one(view, prompt, s)
-        truth = self.ground_truth(view, prompt, tuple(logits.shape))
+        truth = self._truth(view, prompt, tuple(logits.shape))
         dice = dice_2d(logits > 0, truth)
         quality = 1.0 if np.isnan(dice) else dice
         z = np.random.default_rng([*self._seed_words(view, prompt), _IOU_STREAM]).standard_normal()
@@ -611,7 +633,7 @@ def mean_dice(oracle: OracleSegmenter, views: Sequence[View], prompt: str, sever
     """Mean 2D DICE of the oracle at `severity` against the exact masks, over views where the prompt shows."""
     scores = []
     for view in views:
-        truth = oracle.ground_truth(view, prompt)
+        truth = oracle._truth(view, prompt)
         if not truth.any():
             continue
         scores.append(dice_2d(oracle.logits_one(view, prompt, severity) > 0, truth))
@@ -679,7 +701,7 @@ def calibrate(
     for p in prompts:
         views = all_views
         if max_views is not None:
-            views = [v for v in all_views if oracle.ground_truth(v, p).any()][:max_views]
+            views = [v for v in all_views if oracle._truth(v, p).any()][:max_views]
         lo, hi = 0.0, float(max_severity)
         d_lo = mean_dice(oracle, views, p, lo)
         if not np.isfinite(d_lo):

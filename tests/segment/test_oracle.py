@@ -122,6 +122,27 @@ def test_ground_truth_is_cached(phantom, views):
     assert phantom.calls == calls
 
 
+@pytest.mark.parametrize("mode", ["exact", "sampled"])
+def test_editing_a_returned_ground_truth_changes_no_later_answer(views, mode):
+    from fluorotwin.phantom import Phantom
+
+    labels = np.zeros((40, 40, 40), dtype=np.int16)
+    labels[10:20, 12:30, 15:25] = 5
+    affine = np.diag([4.0, 4.0, 4.0, 1.0])
+    affine[:3, 3] = -78.0
+    phantom = Phantom.from_volumes(np.zeros(labels.shape, np.float32), labels, affine, {5: "liver"})
+    oracle = OracleSegmenter(phantom, output_size=(32, 32), ground_truth=mode)
+    before_logits = oracle(views[0], ["liver"])
+    truth = oracle.ground_truth(views[0], "liver")
+    before = truth.copy()
+    assert before.any() and truth.flags.writeable  # the caller's own array, to edit as it likes
+    truth[:] = False
+    assert np.array_equal(oracle.ground_truth(views[0], "liver"), before)
+    assert torch.equal(oracle(views[0], ["liver"]), before_logits)
+    assert torch.equal(OracleSegmenter(phantom, severity=1.0, output_size=(32, 32), ground_truth=mode)(
+        views[0], ["liver"]), oracle.with_severity(1.0)(views[0], ["liver"]))
+
+
 def test_calibrate_reaches_the_target(phantom):
     views = make_views(10)
     cal = calibrate(phantom, ["liver", "lower lumbar vertebrae"], views,
