@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import os
 import subprocess
 import sys
@@ -47,16 +48,27 @@ def _output(path: str) -> Path:
     return out
 
 
-def _prompts(prompts: Sequence[str] | None) -> None:
-    """Refuse unknown anatomy before any phantom is built (that takes seconds)."""
+def _prompts(prompts: Sequence[str] | None, option: str = "--prompts") -> None:
+    """Refuse unknown anatomy before any phantom is built (that takes seconds), naming `option`."""
     from .anatomy import UnknownPromptError, resolve
 
     for prompt in prompts or ():
         try:
             resolve(prompt)
         except UnknownPromptError as error:
-            raise CliError(f"--prompts: {str(error).removeprefix('prompt: ')}; all of them: python -c "
+            raise CliError(f"{option}: {str(error).removeprefix('prompt: ')}; all of them: python -c "
                            "'import fluorotwin as ft; print(ft.anatomy.known_prompts())'") from error
+
+
+def _positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0 (checked at parsing, before any work starts)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
 
 
 def _int_at_least(minimum: int) -> Callable[[str], int]:
@@ -314,12 +326,22 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from .demo import format_table
     from .pipeline import TABLE_COLUMNS, localize_files, segmenter_from_spec
 
-    _prompts(args.prompt)
+    from .estimators import config_from
+
+    _prompts(args.prompt, "--prompt")
     _device(args.device)
+    try:
+        config_from(args.rule)  # before the files are read
+    except ValueError as error:
+        raise CliError(f"--rule: {str(error).removeprefix('rule: ')}") from error
     missing = [f for f in args.files if not Path(f).exists()]
     if missing:
         raise CliError(f"FILES: no such file or folder: {', '.join(missing[:3])}")
     out = _output(args.output)
+    # As `python -m` does: --segmenter mymodule:segment names a module of the current folder, which an
+    # installed console script does not put on sys.path.
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     segmenter = segmenter_from_spec(args.segmenter, device=args.device)
     options = {"rule": args.rule, "device": args.device}
     if args.sid is not None:
@@ -357,9 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="segmentation error strength of the oracle (0 = exact masks; default: 0)")
     demo.add_argument("--image-size", type=_int_at_least(16), default=256, metavar="PIXELS",
                       help="image side in pixels (default: 256)")
-    demo.add_argument("--spacing-mm", type=float, default=3.0, metavar="MM",
+    demo.add_argument("--spacing-mm", type=_positive_float, default=3.0, metavar="MM",
                       help="phantom voxel size in mm (default: 3)")
-    demo.add_argument("--grid-mm", type=float, default=3.0, metavar="MM",
+    demo.add_argument("--grid-mm", type=_positive_float, default=3.0, metavar="MM",
                       help="voxel size of the twin's fusion grid in mm (default: 3, the paper's)")
     demo.add_argument("--no-figure", action="store_true", help="skip the figure (no matplotlib needed)")
     demo.set_defaults(func=_cmd_demo)
@@ -379,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     localize.add_argument("--current", metavar="FILE", help="the image to localize in (default: the newest)")
     localize.add_argument("--rule", default="best", help="fusion configuration: best (default), paper, mean, "
                                                          "vote")
-    localize.add_argument("--sid", type=float, default=None, metavar="MM",
+    localize.add_argument("--sid", type=_positive_float, default=None, metavar="MM",
                           help="source-isocentre distance for views without a pose (default: derived from "
                                "the views' geometry)")
     localize.add_argument("--no-figure", action="store_true", help="skip the overlay PNGs")

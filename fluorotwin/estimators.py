@@ -110,7 +110,7 @@ class FusionConfig:
     def __post_init__(self) -> None:
         if self.rule not in ("paper", "mean", "vote"):
             raise ValueError(f"rule: expected 'paper', 'mean' or 'vote', got {self.rule!r}")
-        if not (isinstance(self.quorum, int | float) and 0 < self.quorum <= 1):
+        if not (_real(self.quorum) and 0 < self.quorum <= 1):
             raise ValueError(f"quorum: expected a fraction in (0, 1], got {self.quorum!r}")
         if isinstance(self.min_views, bool) or not isinstance(self.min_views, int) or self.min_views < 1:
             raise ValueError(f"min_views: expected an int >= 1, got {self.min_views!r}")
@@ -118,23 +118,25 @@ class FusionConfig:
             raise ValueError(f"component: expected 'all', 'largest' or 'consistent', got {self.component!r}")
         if self.weight not in ("uniform", "score", "consensus"):
             raise ValueError(f"weight: expected 'uniform', 'score' or 'consensus', got {self.weight!r}")
-        if not (isinstance(self.gamma, int | float) and math.isfinite(self.gamma) and self.gamma >= 0):
+        if not (_real(self.gamma) and math.isfinite(self.gamma) and self.gamma >= 0):
             raise ValueError(f"gamma: expected a finite exponent >= 0, got {self.gamma!r}")
-        if self.trim is not None and not (isinstance(self.trim, int | float) and 0 <= self.trim < 0.5):
+        if self.trim is not None and not (_real(self.trim) and 0 <= self.trim < 0.5):
             raise ValueError(f"trim: expected a quantile in [0, 0.5) or None, got {self.trim!r}")
         if self.centroid not in ("voxels", "pairwise", "rays"):
             raise ValueError(f"centroid: expected 'voxels', 'pairwise' or 'rays', got {self.centroid!r}")
         if self.box not in ("voxels", "window", "intersection"):
             raise ValueError(f"box: expected 'voxels', 'window' or 'intersection', got {self.box!r}")
+        # Finite: an infinite weight or window fails deep in post-processing (or moves the centroid).
         for name, low, high in (("current_weight", 0.0, math.inf), ("window_mm", 0.0, math.inf),
                                 ("wide_deg", 0.0, 90.0)):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and low < value <= high):
-                raise ValueError(f"{name}: expected a number in ({low:g}, {high:g}], got {value!r}")
-        if not (isinstance(self.window_quantile, int | float) and 0 <= self.window_quantile < 0.5):
+            if not (_real(value) and math.isfinite(value) and low < value <= high):
+                bound = f"a finite number > {low:g}" if high == math.inf else f"a number in ({low:g}, {high:g}]"
+                raise ValueError(f"{name}: expected {bound}, got {value!r}")
+        if not (_real(self.window_quantile) and 0 <= self.window_quantile < 0.5):
             raise ValueError(f"window_quantile: expected a quantile in [0, 0.5), got "
                              f"{self.window_quantile!r}")
-        if not (isinstance(self.prior_weight, int | float) and math.isfinite(self.prior_weight)
+        if not (_real(self.prior_weight) and math.isfinite(self.prior_weight)
                 and self.prior_weight >= 0):
             raise ValueError(f"prior_weight: expected a finite weight >= 0, got {self.prior_weight!r}")
 
@@ -143,6 +145,11 @@ class FusionConfig:
         """True when the post-processing samples the views again at the kept voxels."""
         return (self.component == "consistent" or self.weight == "consensus" or self.centroid != "voxels"
                 or self.box != "voxels")
+
+
+def _real(value: object) -> bool:
+    """A real number, not a bool (True would read as 1)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 #: The paper's reconstruction (Killeen et al., eq. 1): >= 2 positive views, all voxels, plain centroid.

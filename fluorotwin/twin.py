@@ -234,7 +234,8 @@ class DigitalTwin:
         self.sid = None if sid is None else float(sid)
         self.device = device
         self.history: list[View] = []
-        self._cache: OrderedDict[tuple, tuple[View | None, torch.Tensor]] = OrderedDict()
+        # (key, prompt) -> (the view when keyed by its id, logits, confidence, the image segmented)
+        self._cache: OrderedDict[tuple, tuple] = OrderedDict()
         # The last default grid, with the views (held, so compared by identity) and settings it was built
         # from: every question between two shots fuses the same views on the same grid.
         self._last_grid: tuple[tuple[View, ...], tuple, VoxelGrid] | None = None
@@ -258,11 +259,19 @@ class DigitalTwin:
         """Append a view to the history; it becomes the current view.
 
         Raises ValueError when the history already holds another view with the same `view_id` but a
-        different camera or image (its cached segmentation would otherwise be ambiguous).
+        different camera or image (its cached segmentation would otherwise be ambiguous), or when the
+        view has a timestamp and the history's do not, or the other way round (recency needs them all).
         """
         if not isinstance(view, View):
             raise TypeError(f"view: expected a View, got {type(view).__name__}")
         with self._lock:
+            if self.history and (view.timestamp is None) != (self.history[-1].timestamp is None):
+                # View selection orders by timestamp when every view has one and refuses a mix: a view
+                # let in here would make every later localize fail.
+                history = "have" if view.timestamp is None else "have no"
+                this = "has none" if view.timestamp is None else f"has {view.timestamp!r}"
+                raise ValueError(f"view: timestamp: the history's views {history} timestamps and this one "
+                                 f"{this}; give every view a timestamp, or none")
             if view.view_id is not None:
                 for old in self.history:
                     if old is view or old.view_id != view.view_id:
@@ -294,15 +303,24 @@ class DigitalTwin:
     def _segment(self, view: View, prompts: Sequence[str]) -> tuple[torch.Tensor, list[float | None]]:
         """Logits (len(prompts), h, w) and the segmenter's per-prompt confidences (None: not given)."""
         prompts = check_prompts(prompts)
+        if not prompts:
+            raise ValueError("prompts: expected at least one prompt, got none")
         key = self._key(view)
         missing = [p for p in dict.fromkeys(prompts) if (key, p) not in self._cache]
+        for p in dict.fromkeys(prompts):
+            if p not in missing and not _same_image(self._cache[(key, p)][3], view.image):
+                # The key is (view_id, camera): another image under both (not in the history, where `add`
+                # refuses it) would otherwise be served the cached image's logits.
+                raise ValueError(f"view: view_id {clip_text(repr(view.view_id))} with this camera was "
+                                 "segmented for another image; give each distinct image its own view_id")
         if missing:
             out, confidence = segment_with_confidence(self.segmenter, view, missing)
             # A view without a view_id is keyed by id(view); the entry keeps the view alive so that its id
             # cannot be reused by another view (which would otherwise be served this view's logits).
             owner = view if view.view_id is None else None
             for i, (p, lg) in enumerate(zip(missing, out)):
-                self._cache[(key, p)] = (owner, lg, None if confidence is None else float(confidence[i]))
+                conf = None if confidence is None else float(confidence[i])
+                self._cache[(key, p)] = (owner, lg, conf, view.image)
                 self._cache.move_to_end((key, p))
         entries = []
         for p in prompts:
@@ -401,18 +419,26 @@ class DigitalTwin:
         from .backproject import backproject
 
         prompts = check_prompts(prompts)
+        if not prompts:
+            return []
         t0 = time.perf_counter()
         views = self._selected(current)
         segmented = [self._segment(v, prompts) for v in views]
         logits = [lg for lg, _ in segmented]
         t1 = time.perf_counter()
         cfg = self.config
+        reason = None
         if len(views) < max(2, cfg.min_views):
             if len(views) < 2:
                 reason = f"no second view >= {self.min_separation:g}° from the current one"
             else:
                 reason = (f"{len(views)} views >= {self.min_separation:g}° apart, the rule "
                           f"{cfg.name!r} needs min_views = {cfg.min_views}")
+        elif self.grid is None and self.isocenter(views[0], views) is None:
+            # Views without poses whose principal rays are parallel (min_separation = 0 lets them through)
+            # fix no point to build the default grid around: no depth either.
+            reason = "the selected views are parallel and have no pose: no depth"
+        if reason is not None:
             camera, iso = logits_camera(views[0], logits[0]), self.isocenter(views[0])
             return [self._fallback(p, views[0], logits[0][i], camera, iso, t0, t1, reason)
                     for i, p in enumerate(prompts)]
@@ -479,43 +505,46 @@ class DigitalTwin:
         camera that differs by a translation parallel to the detector, as in the paper's 2D mode).
         An empty `Rect` when nothing was found.
         """
-        loc = self.localize(prompt)
-        cam = self.current.camera if camera is None else camera
-        if not isinstance(cam, Camera):
-            raise TypeError(f"camera: expected a Camera or None, got {type(cam).__name__}")
-        if loc.mode == "3d":
-            return loc.bbox.expand(margin_mm).project(cam)
-        if loc.rect.is_empty:
-            return Rect.empty()
-        current = self.current.camera
-        if cam.allclose(current):
-            return loc.rect
-        corners = torch.tensor([[loc.rect.u0, loc.rect.v0], [loc.rect.u1, loc.rect.v0],
-                                [loc.rect.u0, loc.rect.v1], [loc.rect.u1, loc.rect.v1]], dtype=torch.float64)
-        iso = self.isocenter(self.current)
-        if iso is None:
-            raise ValueError("camera: the current view has no pose and no other view fixes its depth, so its "
-                             "2D rectangle cannot be moved to another camera; pass sid= to the twin")
-        c64 = current.to(dtype=torch.float64, device="cpu")
-        origins, dirs = c64.rays(corners)
-        axis = c64.principal_axis
-        t = float(axis @ (iso - c64.center)) / (dirs @ axis)
-        uv, _ = cam.to(dtype=torch.float64, device="cpu").project(origins + t[:, None] * dirs)
-        if not bool(torch.isfinite(uv).all()):
-            return Rect.empty()
-        lo, hi = uv.min(0).values, uv.max(0).values
-        return Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(cam.image_size)
+        with self._lock:
+            loc = self.localize(prompt)
+            cam = self.current.camera if camera is None else camera
+            if not isinstance(cam, Camera):
+                raise TypeError(f"camera: expected a Camera or None, got {type(cam).__name__}")
+            if loc.mode == "3d":
+                return loc.bbox.expand(margin_mm).project(cam)
+            if loc.rect.is_empty:
+                return Rect.empty()
+            current = self.current.camera
+            if cam.allclose(current):
+                return loc.rect
+            r = loc.rect
+            corners = torch.tensor([[r.u0, r.v0], [r.u1, r.v0], [r.u0, r.v1], [r.u1, r.v1]],
+                                   dtype=torch.float64)
+            iso = self.isocenter(self.current)
+            if iso is None:
+                raise ValueError("camera: the current view has no pose and no other view fixes its depth, so "
+                                 "its 2D rectangle cannot be moved to another camera; pass sid= to the twin")
+            c64 = current.to(dtype=torch.float64, device="cpu")
+            origins, dirs = c64.rays(corners)
+            axis = c64.principal_axis
+            t = float(axis @ (iso - c64.center)) / (dirs @ axis)
+            uv, _ = cam.to(dtype=torch.float64, device="cpu").project(origins + t[:, None] * dirs)
+            if not bool(torch.isfinite(uv).all()):
+                return Rect.empty()
+            lo, hi = uv.min(0).values, uv.max(0).values
+            return Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])).clip(cam.image_size)
 
     def collimation_box(self, prompt: str, *, margin_mm: float = 0.0) -> Box3D:
         """The patient-space collimation box (mm, world) of a structure (the Loop-X's 3D collimation).
 
         Raises EmptyReconstructionError in 2D mode or when nothing was found: a box needs depth.
         """
-        loc = self.localize(prompt)
-        if loc.bbox is None:
-            raise EmptyReconstructionError(f"collimation_box: no 3D box for {prompt!r} "
-                                           f"({loc.mode} mode: {loc.reason})")
-        return loc.bbox.expand(margin_mm)
+        with self._lock:
+            loc = self.localize(prompt)
+            if loc.bbox is None:
+                raise EmptyReconstructionError(f"collimation_box: no 3D box for {prompt!r} "
+                                               f"({loc.mode} mode: {loc.reason})")
+            return loc.bbox.expand(margin_mm)
 
     def suggest_view(
         self,
@@ -561,8 +590,7 @@ class DigitalTwin:
         with self._lock:
             loc = self.localize(prompt)
             if loc.uncertainty is None:
-                raise EmptyReconstructionError(f"suggest_view: {clip_text(prompt)!r} was not found in the "
-                                               "current view")
+                raise EmptyReconstructionError(f"suggest_view: {clip_text(repr(prompt))} {_not_placed(loc)}")
             base = preset if preset is not None else (self.current.pose or LOOP_X.binned(2))
             if not isinstance(base, CArmPose):
                 raise TypeError(f"preset: expected a CArmPose or None, got {type(preset).__name__}")
@@ -622,50 +650,70 @@ class DigitalTwin:
         EmptyReconstructionError
             When the structure is not found in any view.
         """
-        from .geometry.carm import LOOP_X, CArmPose
+        with self._lock:
+            from .geometry.carm import LOOP_X, CArmPose
 
-        if orientation not in ("ap", "lateral", "current"):
-            raise ValueError(f"orientation: expected 'ap', 'lateral' or 'current', got {orientation!r}")
-        current = self.current
-        base = preset if preset is not None else current.pose
-        if base is None:
-            base = LOOP_X.binned(2)
-        if not isinstance(base, CArmPose):
-            raise TypeError(f"preset: expected a CArmPose or None, got {type(preset).__name__}")
-        if prompt.strip().lower() == "current":
-            target = self.isocenter(current)
-            if target is None:
-                raise ValueError("prompt: 'current' needs the current isocentre, unknown for one view "
-                                 "without a pose; pass sid= to the twin")
-        else:
-            loc = self.localize(prompt)
-            if loc.centroid is None:
-                raise EmptyReconstructionError(f"viewfinder: {prompt!r} was not found in the current view")
-            target = loc.centroid
-        if orientation == "current":
-            if current.pose is not None:
-                alpha, beta = current.pose.alpha, current.pose.beta
+            if not isinstance(prompt, str):
+                raise TypeError(f"prompt: expected a str, got {type(prompt).__name__}")
+            if orientation not in ("ap", "lateral", "current"):
+                raise ValueError(f"orientation: expected 'ap', 'lateral' or 'current', got {orientation!r}")
+            current = self.current
+            base = preset if preset is not None else current.pose
+            if base is None:
+                base = LOOP_X.binned(2)
+            if not isinstance(base, CArmPose):
+                raise TypeError(f"preset: expected a CArmPose or None, got {type(preset).__name__}")
+            if prompt.strip().lower() == "current":
+                target = self.isocenter(current)
+                if target is None:
+                    raise ValueError("prompt: 'current' needs the current isocentre, unknown for one view "
+                                     "without a pose; pass sid= to the twin")
             else:
-                from .geometry.carm import angles_from_direction
+                loc = self.localize(prompt)
+                if loc.centroid is None:
+                    raise EmptyReconstructionError(
+                        f"viewfinder: {clip_text(repr(prompt))} {_not_placed(loc)}")
+                target = loc.centroid
+            if orientation == "current":
+                if current.pose is not None:
+                    alpha, beta = current.pose.alpha, current.pose.beta
+                else:
+                    from .geometry.carm import angles_from_direction
 
-                alpha, beta = angles_from_direction(current.camera.principal_axis)
-        else:
-            alpha, beta = _PRESET_ANGLES[orientation]
-        target = torch.as_tensor(target, dtype=torch.float64).cpu()
-        pose = base.replace(alpha=alpha, beta=beta, isocenter=tuple(float(x) for x in target))
-        keep_isocenter = prompt.strip().lower() == "current"
-        if not keep_isocenter and any(float(x) != 0.0 for x in base.detector_offset):
-            # A slid detector puts the isocentre at the principal point, not the image centre: translate
-            # the whole C-arm (source and detector move rigidly with the isocentre) by the offset, at the
-            # target's depth, between the target and the image centre's ray.
-            cam = pose.camera(dtype=torch.float64)
-            h, w = cam.image_size
-            origin, direction = cam.rays(torch.tensor([[w / 2.0, h / 2.0]], dtype=torch.float64))
-            axis = cam.principal_axis
-            t = float(axis @ (target - cam.center)) / float(direction[0] @ axis)
-            centre_point = origin[0] + t * direction[0]
-            pose = pose.replace(isocenter=tuple(float(x) for x in 2 * target - centre_point))
-        return pose
+                    alpha, beta = angles_from_direction(current.camera.principal_axis)
+            else:
+                alpha, beta = _PRESET_ANGLES[orientation]
+            target = torch.as_tensor(target, dtype=torch.float64).cpu()
+            pose = base.replace(alpha=alpha, beta=beta, isocenter=tuple(float(x) for x in target))
+            keep_isocenter = prompt.strip().lower() == "current"
+            if not keep_isocenter and any(float(x) != 0.0 for x in base.detector_offset):
+                # A slid detector puts the isocentre at the principal point, not the image centre: translate
+                # the whole C-arm (source and detector move rigidly with the isocentre) by the offset, at the
+                # target's depth, between the target and the image centre's ray.
+                cam = pose.camera(dtype=torch.float64)
+                h, w = cam.image_size
+                origin, direction = cam.rays(torch.tensor([[w / 2.0, h / 2.0]], dtype=torch.float64))
+                axis = cam.principal_axis
+                t = float(axis @ (target - cam.center)) / float(direction[0] @ axis)
+                centre_point = origin[0] + t * direction[0]
+                pose = pose.replace(isocenter=tuple(float(x) for x in 2 * target - centre_point))
+            return pose
+
+
+def _not_placed(loc: Localization) -> str:
+    """Why a localization has no centroid: not found, or found in the image with its depth unknown."""
+    if loc.rect is not None and not loc.rect.is_empty:
+        return f"was found in the current image, but its depth is unknown ({loc.reason})"
+    return "was not found in the current view"
+
+
+def _same_image(a: torch.Tensor | None, b: torch.Tensor | None) -> bool:
+    """Whether two view images are one (the same tensor: the usual case, free) or equal."""
+    if a is b:
+        return True
+    if a is None or b is None:
+        return False
+    return a.shape == b.shape and a.dtype == b.dtype and a.device == b.device and torch.equal(a, b)
 
 
 def _angle_ranges(limits: object) -> tuple[tuple[float, float], tuple[float, float]]:

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from ._checks import clip_text
 from .geometry.camera import Camera, Direction
 
 if TYPE_CHECKING:  # only for annotations: the C-arm module (pydantic) loads on first use
@@ -86,6 +87,11 @@ class View:
             raise ValueError(
                 f"timestamp: expected a finite number of seconds or None, got {self.timestamp!r}"
             )
+        if self.view_id is not None and (isinstance(self.view_id, bool)
+                                         or not isinstance(self.view_id, str | int)):
+            # A list breaks the twin's cache keys; a float or tuple, the saved session's schema.
+            raise TypeError(f"view_id: expected a str, an int or None, got {type(self.view_id).__name__} "
+                            f"{clip_text(repr(self.view_id))}")
         if self.pose is not None and not _is_pose(self.pose):
             raise TypeError(f"pose: expected a CArmPose or None, got {type(self.pose).__name__}")
 

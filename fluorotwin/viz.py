@@ -569,10 +569,11 @@ def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int 
     Parameters
     ----------
     loc : Localization
-        Drawn: the collimation rectangle (dashed: `loc.rect` in the localization's current view — the
-        one whose `view_id` is `loc.views[0]` —, in any other view `loc.bbox` projected into it; none for
-        a 2D result in another view), `loc.bbox` projected through `view.camera` (3D mode), and
-        `loc.centroid` projected (a cross). Nothing found: the caption says why (`loc.reason`).
+        Drawn: the collimation rectangle (dashed: `loc.rect` in the localization's current view —
+        `loc.current`, else the one whose `view_id` is `loc.views[0]` —, in any other view `loc.bbox`
+        projected into it; none for a 2D result in another view), `loc.bbox` projected through
+        `view.camera` (3D mode), and `loc.centroid` projected (a cross). Nothing found: the caption
+        says why (`loc.reason`).
     view : View
         The picture (a geometry-only view gives a black detector).
     scores : (h, w) mask, logits or probabilities, optional
@@ -595,7 +596,10 @@ def localization_png(loc: Any, view: View, *, scores: Any = None, max_size: int 
     caption = (f"{label}: {loc.mode.upper()} from {len(loc.views)} view(s)" if found
                else f"{label}: not found" + (f" ({loc.reason})" if getattr(loc, "reason", "") else ""))
     # loc.rect is in the current view's pixels; another view's rectangle is the box projected into it.
-    is_current = bool(loc.views) and view.view_id == loc.views[0]
+    # The view itself when the localization knows it: two views without a view_id compare equal by id.
+    current = getattr(loc, "current", None)
+    is_current = view is current if current is not None else (
+        bool(loc.views) and view.view_id is not None and view.view_id == loc.views[0])
     rect = loc.rect if is_current else (loc.bbox.project(view.camera) if loc.bbox is not None else None)
     fig = overlay(_picture_of(view), {label: scores} if scores is not None else None, camera=view.camera,
                   rect={label: rect} if rect is not None and not rect.is_empty else None,

@@ -189,9 +189,40 @@ def test_command_runs_a_script_and_saves_images(tmp_path, capsys):
     (["eval", "--views", "1"], "argument --views: expected an integer >= 2, got 1"),
     (["eval", "--workers", "x"], "argument --workers: expected an integer, got 'x'"),
     (["demo", "--image-size", "5"], "argument --image-size: expected an integer >= 16, got 5"),
+    (["demo", "--grid-mm", "0"], "argument --grid-mm: expected a finite number > 0, got '0'"),
+    (["demo", "--spacing-mm", "nan"], "argument --spacing-mm: expected a finite number > 0, got 'nan'"),
+    (["localize", "x.dcm", "--prompt", "liver", "--segmenter", "m:f", "--sid", "-600"],
+     "argument --sid: expected a finite number > 0, got '-600'"),
 ])
 def test_bad_numbers_are_refused_while_parsing(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(argv)
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].endswith(message)
+
+
+def test_localize_names_its_own_options_before_reading_files(tmp_path, capsys):
+    """--prompt (not --prompts) in the message; a bad --rule is refused before any file is read."""
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    assert cli.main(["localize", str(folder), "--prompt", "livr", "--segmenter", "m:f"]) == 1
+    assert capsys.readouterr().err.startswith("fluorotwin localize: error: --prompt: unknown anatomy 'livr'")
+    assert cli.main(["localize", str(folder), "--prompt", "liver", "--segmenter", "m:f", "--rule", "bogus"]) == 1
+    err = capsys.readouterr().err
+    assert "--rule: expected a FusionConfig or one of" in err and "DICOM" not in err
+
+
+def test_localize_imports_a_segmenter_module_of_the_current_folder(tmp_path, monkeypatch, capsys):
+    """An installed console script does not put the current folder on sys.path (``python -m`` does): the
+    documented ``--segmenter mymodule:segment`` still finds mymodule.py there."""
+    import os
+
+    (tmp_path / "my_cwd_segmenter.py").write_text("def segment(view, prompts):\n    raise RuntimeError\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", os.getcwd(), str(tmp_path))])
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    assert cli.main(["localize", str(folder), "--prompt", "liver", "--segmenter", "my_cwd_segmenter:segment",
+                     "--output", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert "cannot import module" not in err and "no DICOM file in the folder" in err

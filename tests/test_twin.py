@@ -689,3 +689,101 @@ def test_views_localizations_and_twins_show_themselves_in_a_notebook(phantom, vi
     html = twin._repr_html_()
     assert "<iframe" in html and len(html) > 1000
     assert DigitalTwin(OracleSegmenter(phantom))._repr_html_() is None  # nothing to draw yet
+
+
+def _with_image(view: View, fill: float, **changes) -> View:
+    import dataclasses
+
+    image = torch.full(view.camera.image_size, fill)
+    return dataclasses.replace(view, image=image, **changes)
+
+
+def test_a_current_view_with_another_image_under_a_cached_id_is_refused(phantom, views):
+    """The cache key is (view_id, camera): a view outside the history with a history view's id and camera
+    but another image must not be served that image's logits (`add` refuses it for the history)."""
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    history = [_with_image(v, 1.0) for v in views[:2]]
+    for view in history:
+        twin.add(view)
+    assert twin.localize("liver").mode == "3d"
+    same = _with_image(views[1], 1.0)  # another object, the same pixels: served from the cache
+    assert twin.localize("liver", current=same).mode == "3d"
+    other = _with_image(views[1], 0.0)
+    with pytest.raises(ValueError, match=r"view: view_id 'v1' with this camera was segmented for another "
+                                         r"image"):
+        twin.localize("liver", current=other)
+    with pytest.raises(ValueError, match="segmented for another image"):
+        twin.segment(other, ["liver"])
+    assert torch.equal(twin.segment(history[1], ["liver"]), twin.segment(same, ["liver"]))
+
+
+def test_collimation_viewfinder_and_box_hold_the_twin_lock(phantom, views):
+    """Each action localizes and then reads the current view: under the lock, so a view added by another
+    thread in between cannot pair one view's rectangle with another's camera."""
+    import threading
+
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    for view in views[:3]:
+        twin.add(view)
+    for action in (lambda: twin.collimation("liver"), lambda: twin.collimation_box("liver"),
+                   lambda: twin.viewfinder("liver")):
+        with twin._lock:
+            worker = threading.Thread(target=action)
+            worker.start()
+            worker.join(timeout=0.3)
+            assert worker.is_alive()  # waiting for the lock
+        worker.join(timeout=30)
+        assert not worker.is_alive()
+
+
+def test_a_view_without_a_timestamp_cannot_join_a_timed_history(phantom, views):
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    for i, view in enumerate(views[:2]):
+        twin.add(_with_image(view, 1.0, timestamp=float(i), view_id=f"t{i}"))
+    with pytest.raises(ValueError, match="view: timestamp: the history's views have timestamps and this one "
+                                         "has none"):
+        twin.add(views[2])
+    assert twin.localize("liver").mode == "3d"  # the history is unharmed
+    untimed = DigitalTwin(OracleSegmenter(phantom))
+    untimed.add(views[0])
+    with pytest.raises(ValueError, match="have no timestamps and this one has 5.0"):
+        untimed.add(_with_image(views[1], 1.0, timestamp=5.0))
+
+
+def test_parallel_views_without_poses_answer_in_2d(phantom):
+    """min_separation = 0 lets two pose-less views 0.5° apart through: they fix no depth (and no grid)."""
+    import dataclasses
+
+    pose = make_views(1, 64)[0].pose
+    cams = [pose.replace(alpha=a).camera() for a in (0.0, 0.5)]
+    twin = DigitalTwin(OracleSegmenter(phantom), min_separation=0.0, dedupe=0.0)
+    for i, cam in enumerate(cams):
+        twin.add(dataclasses.replace(make_views(1, 64)[0], camera=cam, pose=None, view_id=f"p{i}"))
+    loc = twin.localize("liver")
+    assert loc.mode == "2d" and loc.centroid is None and "parallel" in loc.reason
+    with pytest.raises(EmptyReconstructionError, match="found in the current image, but its depth is unknown"):
+        twin.viewfinder("liver")
+    with pytest.raises(TypeError, match="prompt: expected a str, got int"):
+        twin.viewfinder(123)
+
+
+def test_no_prompts(phantom, views):
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    twin.add(views[0])
+    assert twin.localize_many([]) == []
+    with pytest.raises(ValueError, match="prompts: expected at least one prompt"):
+        twin.segment(views[0], [])
+
+
+@pytest.mark.parametrize(("field", "value"), [("window_mm", math.inf), ("current_weight", math.inf),
+                                              ("current_weight", True), ("quorum", True), ("gamma", math.nan)])
+def test_fusion_config_refuses_infinite_and_boolean_numbers(field, value):
+    with pytest.raises(ValueError, match=f"{field}: expected"):
+        FusionConfig("x", rule="mean", centroid="pairwise", box="window", **{field: value})
+
+
+@pytest.mark.parametrize("view_id", [[1, 2], 2.5, ("a", 1), np.int64(3), True])
+def test_view_ids_are_str_or_int(views, view_id):
+    """A list breaks the twin's cache keys, a float or a tuple the saved session's schema."""
+    with pytest.raises(TypeError, match="view_id: expected a str, an int or None"):
+        View(None, views[0].camera, view_id=view_id)

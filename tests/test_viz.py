@@ -267,3 +267,30 @@ def test_uncertainty_ellipse_holds_the_projected_probability():
     # An unknown depth is left out: a 2D answer's region is its lateral error only, and still drawn.
     lateral = Uncertainty(unc.mean, axes, torch.tensor([3.0, 6.0, math.inf], dtype=torch.float64))
     assert uncertainty_ellipse(ax, lateral, camera) is not None
+
+
+def test_localization_png_finds_the_current_view_without_view_ids(monkeypatch):
+    """Views without a view_id (the README's example) all compare equal by id: the current view is the
+    localization's own `current`, so another view gets the box projected into it, not the rectangle."""
+    from fluorotwin.segment import OracleSegmenter
+    from fluorotwin.twin import DigitalTwin
+    from tests.segment.spheres import GridSpheres, make_views
+
+    views = [View(None, v.camera, pose=v.pose) for v in make_views(3, 64)]
+    twin = DigitalTwin(OracleSegmenter(GridSpheres()))
+    for view in views:
+        twin.add(view)
+    loc = twin.localize("liver")
+    assert loc.views == (None, None, None) and loc.current is views[-1]
+    drawn = {}
+    real = viz.overlay
+
+    def spy(*args, **kwargs):
+        drawn.update(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(viz, "overlay", spy)
+    for view, expected in ((views[0], loc.bbox.project(views[0].camera)), (views[-1], loc.rect)):
+        viz.localization_png(loc, view)
+        assert drawn["rect"]["liver"] == expected
+    assert loc.bbox.project(views[0].camera) != loc.rect

@@ -26,6 +26,7 @@ synthetic and the navigation-registration matrices are not written).
 
 from __future__ import annotations
 
+import datetime
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -208,6 +209,21 @@ def _acquired(dataset: Any, where: str, frame: int = 0) -> tuple[str, float] | N
             offset = _frame_offset(dataset, frame, where) if keyword == "AcquisitionDateTime" else 0.0
             return stamp[:8], seconds + offset
     return None
+
+
+def _timestamp(acquired: tuple[str, float] | None, where: str) -> float | None:
+    """A view's timestamp from `_acquired`: seconds since 1970-01-01 (naive) with a date, else seconds
+    of the day."""
+    if acquired is None:
+        return None
+    date, seconds = acquired
+    if not date:
+        return seconds
+    try:
+        day = datetime.date(int(date[:4]), int(date[4:6]), int(date[6:8]))
+    except ValueError as error:
+        raise ValueError(f"{where}: AcquisitionDate (0008,0022): expected YYYYMMDD, got {date[:200]!r}") from error
+    return (day - datetime.date(1970, 1, 1)).days * 86400.0 + seconds
 
 
 def _frame_offset(dataset: Any, frame: int, where: str) -> float:
@@ -470,8 +486,7 @@ def _loopx_view(dataset: Any, where: str, block: int, view_id: str | int | None,
         "loopx_encodings_gap_px": gap,
         **_loopx_descriptive(dataset, block, where),
     }
-    acquired = _acquired(dataset, where)
-    timestamp = None if acquired is None else acquired[1]
+    timestamp = _timestamp(_acquired(dataset, where), where)
     return View(image, camera, timestamp, uid if view_id is None else view_id, None, metadata)
 
 
@@ -529,9 +544,12 @@ def view_from_dicom(
 
     Returns
     -------
-    View with image (H, W) as stored (assumed as seen from the source), its camera, timestamp =
-    Acquisition Time (0008,0032) in seconds of the day (plus the frame's offset from Frame Time
-    (0018,1063) or Frame Time Vector (0018,1065)) or None when absent, and the attributes used in
+    View with image (H, W) as stored (assumed as seen from the source), its camera, timestamp = the
+    acquisition time (Acquisition Date and Time, else Acquisition DateTime, else the frame's own Frame
+    Acquisition DateTime; plus the frame's offset from Frame Time (0018,1063) or Frame Time Vector
+    (0018,1065)) in seconds since 1970-01-01 of the file's own clock (no time zone applied) when the date
+    is known, so that a session crossing midnight stays in order, in seconds of the day without a date,
+    or None when absent, and the attributes used in
     ``metadata`` (``metadata["geometry"]`` is ``"loopx"`` or ``"positioner"``). Standard files get a
     `CArmPose` unless a display rotation or flip makes the camera differ from the pose's.
 
@@ -704,8 +722,7 @@ def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: 
         "patient_orientation": orientation,
         "patient_orientation_mirrored": mirrored,
     }
-    acquired = _acquired(dataset, where, frame)
-    timestamp = None if acquired is None else acquired[1]
+    timestamp = _timestamp(_acquired(dataset, where, frame), where)
     return View(image, camera, timestamp, view_id,
                 pose if rotation % 360 == 0 and not flipped and not mirrored else None, metadata)
 

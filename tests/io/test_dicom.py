@@ -180,7 +180,8 @@ def test_loopx_real_size_round_trip_is_exact(tmp_path):
     assert view.metadata["distance_source_to_detector"] == pytest.approx(1219.4, abs=1e-6)
     assert view.metadata["principal_point"] == pytest.approx([704.0, 1051.0], abs=1e-6)
     assert view.pose is None and view.metadata["geometry"] == "loopx"
-    assert view.timestamp == pytest.approx(10 * 3600 + 15 * 60 + 2.25)
+    # 2024-01-01 (the writer's default date) is 19723 days after 1970-01-01.
+    assert view.timestamp == pytest.approx(19723 * 86400 + 10 * 3600 + 15 * 60 + 2.25, abs=1e-6)
     assert view.metadata["loopx_source_angle"] == pytest.approx(175.020058)
     assert view.metadata["loopx_detector_angle"] == pytest.approx(355.026187)
     directions = (view.metadata["loopx_source_direction"], view.metadata["loopx_gantry_tilt_direction"])
@@ -451,7 +452,8 @@ def test_reduced_precision_times_and_acquisition_datetime_order_the_session(tmp_
     late, _ = _dicom(tmp_path, "late.dcm", drop=("AcquisitionTime",), AcquisitionDateTime="20261217101600.5")
     hour, _ = _dicom(tmp_path, "hour.dcm", AcquisitionTime="09", AcquisitionDate="20261217")
     views = io.views_from_dicom([late, early, hour], sid=600.0)
-    assert [v.timestamp for v in views] == [9 * 3600.0, 10 * 3600 + 15 * 60.0, 10 * 3600 + 16 * 60 + 0.5]
+    day = 20804 * 86400.0  # 2026-12-17, days after 1970-01-01
+    assert [v.timestamp - day for v in views] == [9 * 3600.0, 10 * 3600 + 15 * 60.0, 10 * 3600 + 16 * 60 + 0.5]
     for bad in ("101", "10:15", "1015.5", "256000"):
         path, _ = _dicom(tmp_path, "bad.dcm", AcquisitionTime=bad)
         with pytest.raises(ValueError, match=r"AcquisitionTime \(0008,0032\)"):
@@ -580,3 +582,19 @@ def test_loopx_writer_labels_the_patient_orientation_of_its_camera(tmp_path, mir
                  - oblique.project(iso)[0][0])
     assert len(row) == 2 and step > 0  # an oblique view: two letters, the first one's way is +u
     assert column == "F"
+
+
+def test_a_session_crossing_midnight_stays_in_order(tmp_path):
+    """With the date known the timestamp counts from 1970-01-01, so 23:59 comes before 00:01 of the next
+    day for the twin too (it orders views by timestamp); without a date it is the second of the day."""
+    late, _ = _dicom(tmp_path, "late.dcm", AcquisitionDate="20261217", AcquisitionTime="235900")
+    early, _ = _dicom(tmp_path, "early.dcm", AcquisitionDate="20261218", AcquisitionTime="000100",
+                      PositionerPrimaryAngle=90.0)
+    views = io.views_from_dicom([early, late], sid=600.0)
+    assert [v.pose.alpha for v in views] == [30.0, 90.0]
+    assert views[1].timestamp - views[0].timestamp == pytest.approx(120.0)
+    assert io.view_from_dicom(_dicom(tmp_path, "undated.dcm")[0], sid=600.0).timestamp == pytest.approx(
+        10 * 3600 + 15 * 60 + 2.5)
+    bad, _ = _dicom(tmp_path, "bad.dcm", AcquisitionDate="20261341")
+    with pytest.raises(ValueError, match=r"AcquisitionDate \(0008,0022\): expected YYYYMMDD"):
+        io.view_from_dicom(bad, sid=600.0)
