@@ -324,9 +324,8 @@ def _cmd_command(args: argparse.Namespace) -> int:
 
 def _cmd_localize(args: argparse.Namespace) -> int:
     from .demo import format_table
-    from .pipeline import TABLE_COLUMNS, localize_files, segmenter_from_spec
-
     from .estimators import config_from
+    from .pipeline import TABLE_COLUMNS, localize_files, segmenter_from_spec
 
     _prompts(args.prompt, "--prompt")
     _device(args.device)
