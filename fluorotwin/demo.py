@@ -141,9 +141,13 @@ def run_demo(
     from . import metrics
     from .phantom import torso
     from .segment import OracleSegmenter
+    from .segment.protocol import check_prompts
     from .twin import DigitalTwin
     from .views import View
 
+    prompts = check_prompts(prompts)  # a bare string would be read letter by letter
+    if not prompts:
+        raise ValueError("prompts: expected at least one prompt, got none")
     if not (isinstance(image_size, int) and 16 <= image_size <= 2880):
         raise ValueError(f"image_size: expected an integer number of pixels in [16, 2880], "
                          f"got {image_size!r}")

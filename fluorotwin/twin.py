@@ -510,6 +510,9 @@ class DigitalTwin:
             cam = self.current.camera if camera is None else camera
             if not isinstance(cam, Camera):
                 raise TypeError(f"camera: expected a Camera or None, got {type(cam).__name__}")
+            if cam.batch_shape:
+                raise ValueError(f"camera: expected an unbatched Camera, got batch shape "
+                                 f"{tuple(cam.batch_shape)}")
             if loc.mode == "3d":
                 return loc.bbox.expand(margin_mm).project(cam)
             if loc.rect.is_empty:
@@ -566,8 +569,8 @@ class DigitalTwin:
         ----------
         prompt : str
         limits : object with `primary` and `secondary` (lo, hi) degree ranges (e.g.
-            `fluorotwin.command.JointLimits`), or a mapping with those keys; default primary
-            (-90, 90), secondary (-30, 30).
+            `fluorotwin.command.JointLimits`), or a mapping with those keys; a range left out (or
+            None) is the default: primary (-90, 90), secondary (-30, 30).
         step_deg : float > 0, the angle grid's step (degrees).
         preset : CArmPose, optional
 
@@ -718,12 +721,19 @@ def _same_image(a: torch.Tensor | None, b: torch.Tensor | None) -> bool:
 
 def _angle_ranges(limits: object) -> tuple[tuple[float, float], tuple[float, float]]:
     """(primary, secondary) (lo, hi) degree ranges from JointLimits-like objects, mappings or None."""
+    defaults = {"primary": (-90.0, 90.0), "secondary": (-30.0, 30.0)}
     if limits is None:
-        return (-90.0, 90.0), (-30.0, 30.0)
+        return defaults["primary"], defaults["secondary"]
+    if isinstance(limits, dict):
+        unknown = sorted(set(limits) - set(defaults), key=str)
+        if unknown:
+            raise ValueError(f"limits: expected the keys 'primary' and 'secondary', got {unknown!r}")
     get = limits.get if isinstance(limits, dict) else (lambda name: getattr(limits, name, None))
     out = []
     for name, bound in (("primary", 180.0), ("secondary", 90.0)):
+        # A range left out keeps its default (limits={"primary": (-45, 45)}).
         value = get(name)
+        value = defaults[name] if value is None else value
         try:
             lo, hi = (float(x) for x in value)
         except (TypeError, ValueError):

@@ -746,7 +746,7 @@ def test_a_view_without_a_timestamp_cannot_join_a_timed_history(phantom, views):
     assert twin.localize("liver").mode == "3d"  # the history is unharmed
     untimed = DigitalTwin(OracleSegmenter(phantom))
     untimed.add(views[0])
-    with pytest.raises(ValueError, match="have no timestamps and this one has 5.0"):
+    with pytest.raises(ValueError, match=r"have no timestamps and this one has 5\.0"):
         untimed.add(_with_image(views[1], 1.0, timestamp=5.0))
 
 
@@ -761,7 +761,8 @@ def test_parallel_views_without_poses_answer_in_2d(phantom):
         twin.add(dataclasses.replace(make_views(1, 64)[0], camera=cam, pose=None, view_id=f"p{i}"))
     loc = twin.localize("liver")
     assert loc.mode == "2d" and loc.centroid is None and "parallel" in loc.reason
-    with pytest.raises(EmptyReconstructionError, match="found in the current image, but its depth is unknown"):
+    with pytest.raises(EmptyReconstructionError, match="found in the current image, but its depth is "
+                                                       "unknown"):
         twin.viewfinder("liver")
     with pytest.raises(TypeError, match="prompt: expected a str, got int"):
         twin.viewfinder(123)
@@ -776,7 +777,8 @@ def test_no_prompts(phantom, views):
 
 
 @pytest.mark.parametrize(("field", "value"), [("window_mm", math.inf), ("current_weight", math.inf),
-                                              ("current_weight", True), ("quorum", True), ("gamma", math.nan)])
+                                              ("current_weight", True), ("quorum", True),
+                                              ("gamma", math.nan)])
 def test_fusion_config_refuses_infinite_and_boolean_numbers(field, value):
     with pytest.raises(ValueError, match=f"{field}: expected"):
         FusionConfig("x", rule="mean", centroid="pairwise", box="window", **{field: value})
@@ -787,3 +789,25 @@ def test_view_ids_are_str_or_int(views, view_id):
     """A list breaks the twin's cache keys, a float or a tuple the saved session's schema."""
     with pytest.raises(TypeError, match="view_id: expected a str, an int or None"):
         View(None, views[0].camera, view_id=view_id)
+
+
+def test_suggest_view_limits_default_what_they_leave_out(phantom, views):
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    for view in views[:2]:
+        twin.add(view)
+    partial = twin.suggest_view("L4", limits={"primary": (-40, 40)}, step_deg=20)
+    full = twin.suggest_view("L4", limits={"primary": (-40, 40), "secondary": (-30, 30)}, step_deg=20)
+    assert (partial.pose.alpha, partial.pose.beta) == (full.pose.alpha, full.pose.beta)
+    with pytest.raises(ValueError, match="limits: expected the keys 'primary' and 'secondary', got"):
+        twin.suggest_view("L4", limits={"primary": (-40, 40), "tilt": (0, 0)})
+
+
+def test_collimation_refuses_a_batched_camera(phantom, views):
+    from fluorotwin.geometry.camera import Camera
+
+    twin = DigitalTwin(OracleSegmenter(phantom))
+    twin.add(views[0])  # 2D mode
+    cam = views[0].camera
+    batched = Camera(cam.intrinsic.expand(2, 3, 3), cam.camera_from_world.expand(2, 4, 4), cam.image_size)
+    with pytest.raises(ValueError, match="camera: expected an unbatched Camera, got batch shape"):
+        twin.collimation("liver", batched)
