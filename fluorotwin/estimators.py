@@ -131,7 +131,8 @@ class FusionConfig:
                                 ("wide_deg", 0.0, 90.0)):
             value = getattr(self, name)
             if not (_real(value) and math.isfinite(value) and low < value <= high):
-                bound = f"a finite number > {low:g}" if high == math.inf else f"a number in ({low:g}, {high:g}]"
+                bound = (f"a finite number > {low:g}" if high == math.inf
+                         else f"a number in ({low:g}, {high:g}]")
                 raise ValueError(f"{name}: expected {bound}, got {value!r}")
         if not (_real(self.window_quantile) and 0 <= self.window_quantile < 0.5):
             raise ValueError(f"window_quantile: expected a quantile in [0, 0.5), got "

@@ -207,7 +207,8 @@ def test_localize_names_its_own_options_before_reading_files(tmp_path, capsys):
     folder.mkdir()
     assert cli.main(["localize", str(folder), "--prompt", "livr", "--segmenter", "m:f"]) == 1
     assert capsys.readouterr().err.startswith("fluorotwin localize: error: --prompt: unknown anatomy 'livr'")
-    assert cli.main(["localize", str(folder), "--prompt", "liver", "--segmenter", "m:f", "--rule", "bogus"]) == 1
+    argv = ["localize", str(folder), "--prompt", "liver", "--segmenter", "m:f", "--rule", "bogus"]
+    assert cli.main(argv) == 1
     err = capsys.readouterr().err
     assert "--rule: expected a FusionConfig or one of" in err and "DICOM" not in err
 

@@ -44,11 +44,11 @@ from ..reconstruction import Box3D, Rect
 from ..views import View
 from . import actions
 from .actions import Action
-from .device import CArmDevice, MoveResult
+from .device import CArmDevice, JointLimits, MoveResult, joint_values, moved_values
 from .interpreters import Context, Interpreter, InterpreterError
 from .protocol import ProtocolError, format_action
 from .rules import RuleInterpreter
-from .text import confusable_numbers, echo, says_stop
+from .text import confusable_numbers, echo, negation, says_stop, tokens
 
 #: A confirmation hook: (action, description) -> True to go ahead.
 Confirm = Callable[[Action, str], bool]
@@ -185,6 +185,41 @@ def restate(action: actions.Move, pose: CArmPose) -> str:
     return f"Moving {abs(action.amount):g} mm {toward}."
 
 
+def describe_motion(what: str, start: CArmPose, target: CArmPose, home: CArmPose) -> str:
+    """A whole-pose motion (view, reset) in clinical words: the angles' start and end, the isocentre's shift.
+
+    Parameters
+    ----------
+    what : str
+        What the motion is for ("Lateral view", "Back to the home position").
+    start, target : CArmPose
+        The pose now and the pose it goes to (angles in degrees, LAO+ and cranial+; isocentres in world mm).
+    home : CArmPose
+        The home pose, whose isocentre the translation axes are measured from.
+
+    Returns
+    -------
+    str
+        E.g. "Lateral view: rotating from RAO 40 to LAO 90; isocentre 91 mm toward the head."
+    """
+    parts = []
+    if abs(target.alpha - start.alpha) > 1e-6:
+        swing = abs(target.alpha - start.alpha)
+        parts.append(f"rotating {swing:g}° from {_oblique(round(start.alpha, 1))} to "
+                     f"{_oblique(round(target.alpha, 1))}")
+    if abs(target.beta - start.beta) > 1e-6:
+        parts.append(f"tilting from {_tilt(round(start.beta, 1))} to {_tilt(round(target.beta, 1))}")
+    before, after = joint_values(start, home), joint_values(target, home)
+    shifts = []
+    for axis, (positive, negative) in _TOWARD.items():
+        delta = after[axis] - before[axis]
+        if abs(delta) >= 0.05:
+            shifts.append(f"{abs(delta):.0f} mm {positive if delta > 0 else negative}")
+    if shifts:
+        parts.append("isocentre " + ", ".join(shifts))
+    return f"{what}: {'; '.join(parts) if parts else 'no motion'}."
+
+
 def _name(prompt: str, capital: bool = False) -> str:
     """An anatomy prompt as it goes into a message (an overlong one cut, its length noted)."""
     text = echo(prompt, quote=False)
@@ -315,6 +350,12 @@ class Assistant:
             self.device.stop()
             return Result(text, tuple(parsed), (Step(actions.Stop(), True, "Stopped."),))
         question = next((a for a in parsed if isinstance(a, actions.NoAction) and a.question), None)
+        negated = negation(tokens(text))
+        if question is None and negated is not None and any(a.kind in actions.DEVICE_KINDS for a in parsed):
+            # "Don't take a shot": whatever an interpreter made of it, a negated command never moves or
+            # exposes.
+            question = actions.NoAction(question=f'Heard "{negated}": nothing done. What should I do?')
+            parsed = [question]
         if question is not None:
             asked = Step(question, False, f"{question.question} Nothing done.")
             return Result(text, tuple(parsed), (asked,))
@@ -376,7 +417,31 @@ class Assistant:
     def _run(self, action: Action, notes: str = "") -> Step:
         """One action; `notes` (warnings about the utterance's numbers) go with a move's description."""
         wire = format_action(action)
-        description = restate(action, self.device.pose) + notes if isinstance(action, actions.Move) else wire
+        try:
+            if isinstance(action, actions.ViewAction):
+                prompt = self._prompt(action)
+                action = action if prompt is None else action.model_copy(update={"prompt": prompt})
+            plan = self._plan(action)
+        except ValueError as error:  # unknown anatomy, nothing found, empty reconstruction, bad pose
+            return Step(action, False, f"Could not {action.kind}: {echo(str(error), quote=False)}")
+        if isinstance(plan, Step):
+            return plan
+        description = wire
+        if plan is not None:
+            target, what = plan
+            beyond = self._beyond_limits(target)
+            if beyond and not self.allow_clipped:
+                # Refused before the confirmation and before any motion: clipping it would leave the C-arm
+                # swung part of the way, at a pose nobody asked for.
+                why = "; ".join(beyond)
+                return Step(action, False, f"Refused, not moved: beyond the joint limits ({why}).",
+                            pose=self.device.pose)
+            if isinstance(target, dict):
+                description = restate(action, self.device.pose) + notes  # type: ignore[arg-type]
+            else:
+                description = describe_motion(what, self.device.pose, target, self.device.home)
+            if beyond:
+                description += f" Beyond the joint limits ({'; '.join(beyond)}): it stops at the limit."
         if not self._confirmed(action, description):
             return Step(action, False, f"Not confirmed: {wire} not done.")
         try:
@@ -394,21 +459,40 @@ class Assistant:
                 return Step(action, True, "Collimation opened to the full field.")
             if isinstance(action, actions.NoAction):
                 return Step(action, True, "Not a command; nothing done.")
-            if isinstance(action, actions.Highlight | actions.Collimate
-                          | actions.ViewAction | actions.Suggest):
+            if isinstance(action, actions.ViewAction):
+                return self._view(action, *plan)  # type: ignore[misc]
+            if isinstance(action, actions.Highlight | actions.Collimate | actions.Suggest):
                 prompt = self._prompt(action)
-                if prompt is None and not isinstance(action, actions.ViewAction):
+                if prompt is None:
                     return Step(action, False, "No anatomy named yet: say which structure.")
                 if isinstance(action, actions.Highlight):
                     return self._highlight(action.model_copy(update={"prompt": prompt}))
                 if isinstance(action, actions.Collimate):
                     return self._collimate(action.model_copy(update={"prompt": prompt}))
-                if isinstance(action, actions.Suggest):
-                    return self._suggest(action.model_copy(update={"prompt": prompt}))
-                return self._view(action if prompt is None else action.model_copy(update={"prompt": prompt}))
+                return self._suggest(action.model_copy(update={"prompt": prompt}))
         except ValueError as error:  # unknown anatomy, nothing found, empty reconstruction, bad pose
             return Step(action, False, f"Could not {action.kind}: {echo(str(error), quote=False)}")
         raise TypeError(f"action: expected an Action model, got {type(action).__name__}")
+
+    def _plan(self, action: Action) -> tuple[CArmPose | dict[str, float], str] | Step | None:
+        """(target pose or joint values, what it is for) of an action that moves the device; a failed Step;
+        else None."""
+        if isinstance(action, actions.Move):
+            return moved_values(self.device.pose, self.device.home, action.axis, action.amount,
+                                action.relative), "Move"
+        if isinstance(action, actions.Reset):
+            return self.device.home, "Back to the home position"
+        if isinstance(action, actions.ViewAction):
+            return self._view_target(action)
+        return None
+
+    def _beyond_limits(self, target: CArmPose | dict[str, float]) -> list[str]:
+        """The joint values of `target` outside the device's `limits` (none known: [])."""
+        limits = getattr(self.device, "limits", None)
+        if not isinstance(limits, JointLimits):
+            return []
+        values = target if isinstance(target, dict) else joint_values(target, self.device.home)
+        return limits.beyond(values)
 
     def _moved(self, action: Action, result: MoveResult, what: str) -> Step:
         if result.refused:
@@ -512,16 +596,16 @@ class Assistant:
                    "nearest view). Not moved.")
         return Step(action, True, message, suggestion=advice)
 
-    def _view(self, action: actions.ViewAction) -> Step:
+    def _view_target(self, action: actions.ViewAction) -> tuple[CArmPose, str] | Step:
+        """(pose, what it is) a view goes to, from the twin's viewfinder; a failed Step when it cannot."""
         pose = self.device.pose
         orientation = action.view_name
-        if action.prompt == actions.CURRENT:
+        if action.prompt in (None, actions.CURRENT):
             # No anatomy: turn to the orientation about the current isocentre.
             angles = {"ap": (0.0, 0.0), "lateral": (90.0, 0.0),
                       "current": (pose.alpha, pose.beta)}[orientation]
-            target = pose.replace(alpha=angles[0], beta=angles[1])
             name = {"ap": "AP view", "lateral": "Lateral view", "current": "Current view kept"}[orientation]
-            return self._moved(action, self.device.move_to(target), name)
+            return pose.replace(alpha=angles[0], beta=angles[1]), name
         if self._no_image():
             return Step(action, False, "No image yet: take a shot first.")
         loc = self.twin.localize(action.prompt)
@@ -531,13 +615,16 @@ class Assistant:
                                       preset=pose)
         if orientation == "current":
             target = target.replace(alpha=pose.alpha, beta=pose.beta)
-        if self._collimation is not None and self._collimation.prompt != action.prompt:
-            self._collimation = None
-            self.device.collimate(None)  # the old field would cut off the new target
         name = {"ap": "AP view", "lateral": "Lateral view", "current": "View"}[orientation]
         how = f"3D, {len(loc.views)} views" if loc.mode == "3d" else "2D: depth kept"
-        what = f"{name} centred on {_name(action.prompt)} ({how})"
+        return target, f"{name} centred on {_name(action.prompt)} ({how})"
+
+    def _view(self, action: actions.ViewAction, target: CArmPose, what: str) -> Step:
+        if (action.prompt not in (None, actions.CURRENT) and self._collimation is not None
+                and self._collimation.prompt != action.prompt):
+            self._collimation = None
+            self.device.collimate(None)  # the old field would cut off the new target
         return self._moved(action, self.device.move_to(target), what)
 
 
-__all__ = ["Assistant", "Confirm", "Result", "Step", "auto_confirm", "restate"]
+__all__ = ["Assistant", "Confirm", "Result", "Step", "auto_confirm", "describe_motion", "restate"]

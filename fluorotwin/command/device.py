@@ -69,6 +69,48 @@ class JointLimits(BaseModel):
             raise ValueError(f"secondary: expected a range within [-90, 90] degrees, got {self.secondary}")
         return self
 
+    def beyond(self, values: dict[str, float]) -> list[str]:
+        """One line per joint value outside its range ("primary 500 outside [-120, 120] deg"), else [].
+
+        Parameters
+        ----------
+        values : dict
+            Joint values by axis name (`joint_values`): degrees for primary/secondary, mm for the others.
+        """
+        return [f"{axis} {value:g} outside [{getattr(self, axis)[0]:g}, {getattr(self, axis)[1]:g}]"
+                f" {'deg' if axis in ANGULAR_AXES else 'mm'}"
+                for axis, value in values.items() if _in(value, getattr(self, axis)) != value]
+
+
+def joint_values(pose: CArmPose, home: CArmPose) -> dict[str, float]:
+    """The joint values of `pose`: its angles (degrees) and its isocentre's offsets from `home`'s (mm).
+
+    Returns
+    -------
+    dict
+        ``primary`` (LAO+), ``secondary`` (cranial+), ``lateral`` (world +x), ``longitudinal`` (world +z),
+        ``vertical`` (world -y): the axes of `JointLimits` and `fluorotwin.command.actions.Move`.
+    """
+    d = [float(pose.isocenter[i]) - home.isocenter[i] for i in range(3)]
+    return {"primary": pose.alpha, "secondary": pose.beta, "lateral": d[0], "longitudinal": d[2],
+            "vertical": -d[1]}
+
+
+def moved_values(pose: CArmPose, home: CArmPose, axis: Axis, amount: float,
+                 relative: bool = True) -> dict[str, float]:
+    """The joint values (`joint_values`) of `pose` after moving one axis by (relative) or to (absolute)
+    `amount`, degrees or mm, without limits (a value may be beyond what a pose can hold).
+
+    Absolute translations are offsets from `home`'s isocentre (as `SimulatedCArm.move` takes them).
+    """
+    if axis not in ("primary", "secondary", *_TRANSLATION):
+        raise ValueError(f"axis: expected one of primary, secondary, {', '.join(_TRANSLATION)}, got {axis!r}")
+    if not isinstance(amount, int | float) or not math.isfinite(amount):
+        raise ValueError(f"amount: expected a finite number, got {amount!r}")
+    values = joint_values(pose, home)
+    values[axis] = values[axis] + amount if relative else float(amount)
+    return values
+
 
 #: Mobile C-arm (approximate Cios Spin-like ranges: orbital/angular ±95°/±190° combined into what the
 #: DICOM angles can express at a fixed isocentre; translations of a mobile base over a table).
@@ -274,13 +316,9 @@ class SimulatedCArm:
         return list(self._counters.log)
 
     # ------------------------------------------------------------------------------- motion
-    def _limited(self, alpha: float, beta: float, offset: tuple[float, float, float]) -> MoveResult:
+    def _limited(self, wanted: dict[str, float]) -> MoveResult:
         limits = self.limits
-        wanted = {"primary": alpha, "secondary": beta, "lateral": offset[0], "longitudinal": offset[1],
-                  "vertical": offset[2]}
-        beyond = [f"{axis} {value:g} outside [{getattr(limits, axis)[0]:g}, {getattr(limits, axis)[1]:g}]"
-                  f" {'deg' if axis in ANGULAR_AXES else 'mm'}"
-                  for axis, value in wanted.items() if _in(value, getattr(limits, axis)) != value]
+        beyond = limits.beyond(wanted)
         if beyond and limits.policy == "refuse":
             reason = "refused: " + "; ".join(beyond)
             self._counters.log.append(f"move {reason}")
@@ -295,36 +333,18 @@ class SimulatedCArm:
         self._counters.log.append(f"move to {where}" + (f" {reason}" if reason else ""))
         return MoveResult(self._pose, clipped=bool(beyond), reason=reason)
 
-    def _offset(self, isocenter: Sequence[float]) -> tuple[float, float, float]:
-        d = [float(isocenter[i]) - self._home.isocenter[i] for i in range(3)]
-        return (d[0], d[2], -d[1])  # lateral (+x), longitudinal (+z), vertical (-y)
-
     def move(self, axis: Axis, amount: float, relative: bool = True) -> MoveResult:
         """Move one axis by (relative) or to (absolute) `amount` (degrees or mm); limits per `limits.policy`.
 
         Absolute translations are offsets from the home isocentre.
         """
-        if axis not in ("primary", "secondary", *_TRANSLATION):
-            raise ValueError(f"axis: expected one of primary, secondary, {', '.join(_TRANSLATION)}, "
-                             f"got {axis!r}")
-        if not isinstance(amount, int | float) or not math.isfinite(amount):
-            raise ValueError(f"amount: expected a finite number, got {amount!r}")
-        alpha, beta = self._pose.alpha, self._pose.beta
-        offset = list(self._offset(self._pose.isocenter))
-        if axis == "primary":
-            alpha = alpha + amount if relative else float(amount)
-        elif axis == "secondary":
-            beta = beta + amount if relative else float(amount)
-        else:
-            i = ("lateral", "longitudinal", "vertical").index(axis)
-            offset[i] = offset[i] + amount if relative else float(amount)
-        return self._limited(alpha, beta, (offset[0], offset[1], offset[2]))
+        return self._limited(moved_values(self._pose, self._home, axis, amount, relative))
 
     def move_to(self, pose: CArmPose) -> MoveResult:
         """Move to the angles and isocentre of `pose` (its detector geometry is ignored)."""
         if not isinstance(pose, CArmPose):
             raise TypeError(f"pose: expected a CArmPose, got {type(pose).__name__}")
-        return self._limited(pose.alpha, pose.beta, self._offset(pose.isocenter))
+        return self._limited(joint_values(pose, self._home))
 
     def stop(self) -> None:
         """Halt: the simulation moves instantaneously, so this records the stop (nothing is in flight)."""
@@ -377,4 +397,5 @@ class SimulatedCArm:
                     metadata={"field": rect, "dap_mgy_cm2": dap, "exposure": n})
 
 
-__all__ = ["LOOP_X_LIMITS", "MOBILE_CARM_LIMITS", "CArmDevice", "JointLimits", "MoveResult", "SimulatedCArm"]
+__all__ = ["LOOP_X_LIMITS", "MOBILE_CARM_LIMITS", "CArmDevice", "JointLimits", "MoveResult", "SimulatedCArm",
+           "joint_values", "moved_values"]

@@ -58,7 +58,7 @@ from types import MappingProxyType
 from .. import anatomy
 from . import actions
 from .interpreters import Context
-from .text import COMMAND_WORDS, anatomy_words, says_stop
+from .text import COMMAND_WORDS, UNREAD_NUMBER, anatomy_words, negation, says_stop
 from .text import tokens as _tokens
 
 _REFERENCE_WORDS = frozenset({"it", "that", "this", "there", "same", "them", "those", "its"})
@@ -209,6 +209,8 @@ class _Amount:
     absolute: bool
 
 
+# Words that may stand between a number and its unit ("ten more degrees").
+_BETWEEN_NUMBER_AND_UNIT = frozenset({"more", "extra", "additional", "further", "another", "of"})
 # Words that may stand between "to" and the number of an absolute move ("rotate to RAO 30").
 _BETWEEN_TO_AND_NUMBER = frozenset({"lao", "rao", "cranial", "caudal", "minus", "negative", "plus", "the"})
 
@@ -224,7 +226,10 @@ def _amount(t: list[str]) -> _Amount | None:
             magnitude = float(token.lstrip("="))
             negative = i > 0 and t[i - 1] in ("minus", "negative")
             unit = None
-            following = t[i + 1:i + 2]
+            k = i + 1
+            while k < len(t) and t[k] in _BETWEEN_NUMBER_AND_UNIT:
+                k += 1  # "ten more degrees"
+            following = t[k:k + 1]
             if following == ["degrees"]:
                 unit = "deg"
             elif following in (["mm"], ["cm"]):
@@ -241,7 +246,8 @@ def _is_move(t: list[str]) -> bool:
             or (_has(t, *_TRANSLATE) and _has(t, "left", "right", "up", "down", "head", "feet", "foot",
                                               "superior", "inferior", "superiorly", "inferiorly"))
             or (amount is not None and _has(t, "degrees", "mm", "more", "left", "right", "up", "down",
-                                            "back")))
+                                            "back"))
+            or (_has(t, *_REVERSE) and (amount is not None or _has(t, *_ROTATE, *_TILT, *_TRANSLATE))))
 
 
 # Direction words of each axis: (positive, negative) phrases and their names for a question back.
@@ -295,11 +301,26 @@ def _ask(axis: str) -> actions.NoAction:
     return actions.NoAction(question=f"{pos[0].upper()}{pos[1:]} or {neg}?")
 
 
-def _back(last: actions.Move | None) -> tuple[str, int] | actions.NoAction:
+def _back(last: actions.Move | None, unit: str | None) -> tuple[str, int] | actions.NoAction:
     """(axis, direction) of "back thirty": the last move reversed; a question when there was none."""
     if last is None:
         return actions.NoAction(question="Back along which axis, and which way?")
-    return last.axis, -1 if last.amount >= 0 else 1
+    return _repeat(last, unit, reverse=True)
+
+
+# "The other way", "the opposite direction", "reverse": the last move's axis, the other way.
+_REVERSE = ("other way", "opposite way", "other direction", "opposite direction", "the opposite", "reverse")
+
+
+def _repeat(last: actions.Move, unit: str | None, *, reverse: bool) -> tuple[str, int] | actions.NoAction:
+    """(axis, direction) of the last move, kept or reversed; a question when the unit said does not fit it
+    ("ten more degrees" after a move in mm)."""
+    angular = last.axis in ("primary", "secondary")
+    if unit is not None and (unit == "deg") != angular:
+        said = "Degrees" if unit == "deg" else "A length"
+        return actions.NoAction(question=f"{said} after a {last.axis} move: which axis, and which way?")
+    way = 1 if last.amount >= 0 else -1
+    return last.axis, -way if reverse else way
 
 
 _CORRECTIONS = ("no", "sorry", "i mean", "actually", "rather", "correction", "not")
@@ -315,6 +336,21 @@ def _corrected_direction(parsed: list[actions.Action], t: list[str]) -> actions.
             signs.setdefault(action.axis, set()).add(action.amount > 0)
     axis = next((a for a, s in signs.items() if len(s) == 2), None)
     return _ask(axis) if axis is not None else None
+
+
+_WHICH_AMOUNT = "How much? The number was not understood: say it in digits, in degrees, mm or cm."
+
+
+def _unit_without_number(t: list[str]) -> bool:
+    """True when a unit ("degrees", "mm", "cm") follows no number ("a few degrees", "some mm")."""
+    for i, token in enumerate(t):
+        if token in ("degrees", "mm", "cm"):
+            k = i - 1
+            while k >= 0 and t[k] in _BETWEEN_NUMBER_AND_UNIT:
+                k -= 1
+            if k < 0 or not re.fullmatch(r"=?\d+(?:\.\d+)?", t[k]):
+                return True
+    return False
 
 
 class RuleInterpreter:
@@ -406,6 +442,14 @@ class RuleInterpreter:
                 so_far: list[actions.Action]) -> list[actions.Action]:
         # References inside one utterance ("highlight the liver and collimate to it") see earlier actions.
         local = Context([*(context.history if context else []), *so_far]) if (context or so_far) else None
+        if self._has_intent(t):
+            negated = negation(t)
+            if negated is not None:
+                # "Don't move left", "no need to take a shot": never the action itself (it ran before).
+                return [actions.NoAction(question=f'Heard "{negated}": nothing done. What should I do?')]
+            if UNREAD_NUMBER in t:
+                # "1e9", "1,5", "thirty thousand", "a couple of", "2 meters": never a default or a fragment.
+                return [actions.NoAction(question=_WHICH_AMOUNT)]
         if _is_suggest(t):
             kept = [w for w in t if w not in _SUGGEST_WORDS or w in ("it", "that", "this")]
             return [actions.Suggest(prompt=self._prompt(kept, local))]
@@ -452,10 +496,16 @@ class RuleInterpreter:
                         *_FEET, *_UP, *_DOWN)
         other_axis = (_has(t, *_TILT) and last is not None and last.axis != "secondary") or (
             _has(t, *_ROTATE) and last is not None and last.axis != "primary")
+        if _has(t, *_REVERSE):
+            # "Rotate 20 degrees the other way" after LAO 20 is RAO 20 (it was LAO 20 again before): the
+            # last move reversed, when the clause names no other axis and no direction of its own.
+            if last is None or directed or other_axis:
+                return actions.NoAction(question="The other way from which move? Say the direction.")
+            return _repeat(last, unit, reverse=True)
         if last is not None and _has(t, "more", "another", "again") and not directed and not other_axis:
             # "Another ten degrees" after RAO 20 is RAO 10: a repeat keeps the last move's way (it was
             # read as LAO 10, a reversed direction, before).
-            return last.axis, 1 if last.amount >= 0 else -1
+            return _repeat(last, unit, reverse=False)
         named_oblique = _has(t, "lao", "rao")
         if _has(t, "primary", "secondary"):
             axis = "primary" if _has(t, "primary") else "secondary"
@@ -472,7 +522,7 @@ class RuleInterpreter:
             # RAO" ("... on the") or "tilt ten degrees caudal" ("table ten degrees gallbladder") was
             # run as LAO before. "Back thirty degrees" reverses the last move, as "back thirty" does.
             if _has(t, "back"):
-                return _back(last)
+                return _back(last, unit)
             return actions.NoAction(question=_WHICH_ANGLE)
         # "Move toward the head" slides the table (it tilted cranial 5 degrees before); "cranial" itself,
         # or any head/feet word with an angle's verb or unit, names the secondary axis.
@@ -499,12 +549,16 @@ class RuleInterpreter:
         if _has(t, *_UP, *_DOWN):
             return "vertical", _direction(t, _UP, _DOWN)
         if _has(t, "back"):
-            return _back(last)
+            return _back(last, unit)
         if _amount(t) is not None and last is not None:
-            return last.axis, 1 if last.amount >= 0 else -1
+            return _repeat(last, unit, reverse=False)
         return None
 
     def _move(self, t: list[str], context: Context | None) -> actions.Move | actions.NoAction | None:
+        if _unit_without_number(t):
+            # "Rotate LAO some degrees", "move a bit of a cm": a unit said, its number not understood. The
+            # default step would move an amount nobody said.
+            return actions.NoAction(question=_WHICH_AMOUNT)
         amount = _amount(t)
         axis = self._axis(t, amount.unit if amount is not None else None, context)
         if axis is None or isinstance(axis, actions.NoAction):
@@ -515,6 +569,9 @@ class RuleInterpreter:
         if amount is None:
             if _has(t, "straighten", "level", "neutral", "zero"):
                 return actions.Move(axis=name, amount=0.0, relative=False)
+            if direction is None:
+                # Neither a number nor a direction ("keep the present angle", "rotate"): no move was said.
+                return actions.NoAction(question=_WHICH_ANGLE)
             step = self.default_angle if name in ("primary", "secondary") else self.default_translation
             amount = _Amount(step, False, None, False)
         if amount.negative and direction == -1:

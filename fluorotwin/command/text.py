@@ -23,6 +23,7 @@ import unicodedata
 
 from .. import anatomy
 from .._checks import clip_text
+from ._lexicon import NEAR_VOCABULARY
 
 #: How many characters of user input an error message quotes.
 ECHO_LIMIT = 200
@@ -54,10 +55,25 @@ def echo(text: object, limit: int = ECHO_LIMIT, *, quote: bool = True) -> str:
     return f"{value[:limit]!r}… ({len(value)} characters)"
 
 
-def fold(text: str) -> str:
-    """Lower-case ASCII-ish text: NFKC (full-width, ligatures), case folding, accents stripped."""
+# Minus signs that are not dashes (category Pd): the mathematical, heavy and modifier-letter minus.
+_MINUS_SIGNS = frozenset("\u2212\u2796\u02d7")
+
+
+def _unify_dash(c: str) -> str:
+    return "-" if c in _MINUS_SIGNS or unicodedata.category(c) == "Pd" else c
+
+
+def fold(text: str, *, format_characters: str = "") -> str:
+    """Lower-case ASCII-ish text: NFKC (full-width, ligatures), case folding, accents stripped.
+
+    Every dash and minus sign (Unicode category Pd: the en dash "–" and em dash "—" that word processors
+    and phones autocorrect "-30" into, the hyphen "‐"; and "−") becomes "-", so that a typed minus keeps
+    its sign. Invisible format characters (category Cf: zero-width space, soft hyphen, word joiner, BOM)
+    are replaced by `format_characters` (default: dropped, so "st\u200bop" is "stop").
+    """
+    text = "".join(format_characters if unicodedata.category(c) == "Cf" else c for c in text)
     text = unicodedata.normalize("NFKC", text).casefold()
-    text = "".join(c for c in unicodedata.normalize("NFD", text) if not unicodedata.combining(c))
+    text = "".join(_unify_dash(c) for c in unicodedata.normalize("NFD", text) if not unicodedata.combining(c))
     return text.replace("’", "'").replace("‘", "'")
 
 
@@ -65,18 +81,31 @@ def fold(text: str) -> str:
 #: Every word or phrase that stops the device, wherever it stands in an utterance ("don't stop" stops
 #: too: a false stop costs a repeated command, a missed one can cost a collision or dose).
 STOP_WORDS: tuple[str, ...] = ("stop", "halt", "abort", "wait", "hold on", "hold it", "freeze", "cancel",
-                               "emergency")
-# Inflections and mis-hearings of the stop words seen from speech recognizers and typists.
+                               "emergency", "pause", "whoa", "hold position", "don't move")
+# Inflections and mis-hearings of the stop words seen from speech recognizers and typists, compared with
+# repeated letters collapsed ("stooop", "stopp" -> "stop").
 _STOP_FORMS = frozenset("""
-stop stops stopped stopping stopp stob stahp stap shtop stoop halt halts halted halting hault abort
-aborts aborted aborting abord wait waits waiting freeze freezes freezing froze cancel cancels canceled
-cancelled canceling cancelling emergency
+stop stops stopped stopping stob stahp stap shtop halt halts halted halting hault abort aborts aborted
+aborting abord wait waits waiting freeze freezes freezing froze cancel cancels canceled cancelled canceling
+cancelling emergency estop pause paused pausing whoa woah whoah
 """.split())
-_STOP_PHRASES = ("hold on", "hold it", "hang on")
+# Phrases, matched on whole words; "hold" alone stops only at the end of an utterance ("okay, hold!"):
+# "hold the retractor" does not.
+_STOP_PHRASES = ("hold on", "hold it", "hang on", "hold up", "hold position", "hold still", "hold there",
+                 "hold everything", "e stop", "don't move", "dont move", "do not move")
 
 
-def _stop_tokens(text: str) -> list[str]:
-    words = re.sub(r"[^a-z0-9']+", " ", fold(text)).split()
+def _collapsed(word: str) -> str:
+    return re.sub(r"(.)\1+", r"\1", word)
+
+
+_COLLAPSED_STOP_FORMS = frozenset(_collapsed(w) for w in _STOP_FORMS)
+
+
+def _stop_tokens(text: str, format_characters: str) -> list[str]:
+    words = re.sub(r"[^a-z0-9']+", " ", fold(text, format_characters=format_characters)).split()
+    # A zero typed for an o inside a word ("ST0P"); a number stays a number.
+    words = [w.replace("0", "o") if re.search(r"[a-z]", w) else w for w in words]
     # Spelled-out letters ("s t o p", "S.T.O.P", "s-t-o-p") are one word.
     joined: list[str] = []
     run: list[str] = []
@@ -95,14 +124,19 @@ def _stop_tokens(text: str) -> list[str]:
 def says_stop(text: str) -> bool:
     """True when `text` contains a stop word (`STOP_WORDS`, their inflections and common mis-hearings).
 
-    Interpreter-independent: Unicode-folded (`fold`), punctuation and spelled-out letters ignored; words
-    match whole ("stopcock", "nonstop" and "waiter" do not stop), phrases ("hold on") anywhere.
+    Interpreter-independent: Unicode-folded (`fold`; invisible format characters are read both as
+    nothing and as a word break), punctuation and spelled-out letters ignored, repeated letters collapsed
+    ("stooop"); words match whole ("stopcock", "nonstop" and "waiter" do not stop), phrases ("hold on")
+    anywhere, and "hold" at the end of an utterance.
     """
-    words = _stop_tokens(text)
-    if any(w.strip("'") in _STOP_FORMS for w in words):
-        return True
-    joined = f" {' '.join(words)} "
-    return any(f" {phrase} " in joined for phrase in _STOP_PHRASES)
+    for format_characters in ("", " "):
+        words = _stop_tokens(text, format_characters)
+        if any(_collapsed(w.strip("'")) in _COLLAPSED_STOP_FORMS for w in words):
+            return True
+        joined = f" {' '.join(words)} "
+        if words[-1:] == ["hold"] or any(f" {phrase} " in joined for phrase in _STOP_PHRASES):
+            return True
+    return False
 
 
 # --------------------------------------------------------------------------------------- numbers
@@ -191,13 +225,16 @@ def _words_to_numbers(tokens: list[str]) -> list[str]:
         following = tokens[i + 1] if i + 1 < len(tokens) else ""
         # "the left one" is a pronoun; "left one twenty", "left one hundred", "left one mm" are numbers.
         number_follows = (following in ("hundred", "mm", "cm", "degrees", "point")
-                          or _NUMBER_WORDS.get(following, 0) >= 20)
+                          or _NUMBER_WORDS.get(following, 0) >= 20
+                          or tokens[i + 1:i + 4] in (["and", "a", "half"], ["and", "a", "quarter"]))
         if word == "one" and out and out[-1] in _PRONOUN_ONE_AFTER and not number_follows:
             out.append(word)
             i += 1
             continue
         if re.fullmatch(r"\d+(?:\.\d+)?", word):
             run: tuple[float, int] | None = (float(word), i + 1)
+        elif word == "point" and not (out and _is_number(out[-1])) and _fraction(tokens, i)[1] > i:
+            run = (0.0, i)  # "point five" alone is 0.5: its digits are read as the fraction below
         else:
             run = _number_run(tokens, i)
         if run is None:
@@ -207,9 +244,50 @@ def _words_to_numbers(tokens: list[str]) -> list[str]:
         value, j = run
         part, j = _fraction(tokens, j) if j < len(tokens) and "." not in word else (0.0, j)
         value += part
-        out.append(repr(value) if value != int(value) else str(int(value)))
+        out.append(_number_token(value))
         i = j
+    return _fractions_of_a_unit(out)
+
+
+def _is_number(token: str) -> bool:
+    return re.fullmatch(r"\d+(?:\.\d+)?", token) is not None
+
+
+def _number_token(value: float) -> str:
+    return repr(value) if value != int(value) else str(int(value))
+
+
+_UNITS = ("mm", "cm", "degrees")
+
+
+def _fractions_of_a_unit(tokens: list[str]) -> list[str]:
+    """ "half a centimetre" -> 0.5 cm, "a quarter of a", "3 quarters of a", "a millimetre" -> 1 mm."""
+    out: list[str] = []
+    i = 0
+    while i < len(tokens):
+        for pattern, value in _FRACTION_PHRASES:
+            n = len(pattern)
+            span = tokens[i:i + n]
+            fits = all(w == p or (p == "N" and _is_number(w)) or (p == "A" and w in ("a", "an"))
+                       for w, p in zip(span, pattern))
+            if len(span) == n and fits and tokens[i + n:i + n + 1] in [[u] for u in _UNITS]:
+                number = float(span[0]) if pattern[0] == "N" else 1.0
+                out.append(_number_token(number * value))
+                i += n
+                break
+        else:
+            out.append(tokens[i])
+            i += 1
     return out
+
+
+# Token patterns ("N": a number, "A": a or an) before a unit, and the fraction of the unit they say.
+_FRACTION_PHRASES: tuple[tuple[tuple[str, ...], float], ...] = (
+    (("half", "of", "A"), 0.5), (("half", "A"), 0.5), (("A", "half"), 0.5),
+    (("A", "quarter", "of", "A"), 0.25), (("quarter", "of", "A"), 0.25), (("A", "quarter"), 0.25),
+    (("N", "quarters", "of", "A"), 0.25), (("N", "quarter", "of", "A"), 0.25), (("N", "quarters"), 0.25),
+    (("A",), 1.0),
+)
 
 
 # -------------------------------------------------------------------------------- normalization
@@ -256,7 +334,7 @@ more another again show highlight where segment outline display mark point find 
 overlay see take shot shoot fluoro acquire xray image picture exposure snap fire radiograph one me us please
 now can could you would will i want need let lets let's a an the of on in into at it that this there its
 for and then also with bit little slightly some just quickly okay ok so back neutral level straight zero
-straighten set make put over onto minus negative plus
+straighten set make put over onto minus negative plus switch
 """.split())
 # Common words that must never be "corrected" toward a command word ("about" is 0.8 from "abort",
 # "minus" 0.83 from the anatomy word "minimus").
@@ -283,35 +361,80 @@ def anatomy_words() -> frozenset[str]:
 
 
 @functools.lru_cache(maxsize=1)
-def _correctable_words() -> tuple[str, ...]:
+def correctable_words() -> tuple[str, ...]:
+    """The words a misspelling may be corrected to: the command and anatomy vocabularies."""
     return tuple(sorted((COMMAND_WORDS | anatomy_words()) - {"a", "an", "i"}))
 
 
 @functools.lru_cache(maxsize=4096)
 def _correct_word(word: str) -> str:
+    # A real English word is never a misspelling: "present" is not "reset", "figure" not "fire"
+    # (`_lexicon.NEAR_VOCABULARY`: the dictionary words a correction would change).
     if (len(word) < 5 or not word.isalpha() or word in COMMAND_WORDS or word in _PLAIN_WORDS
-            or word in anatomy_words()):
+            or word in anatomy_words() or word in NEAR_VOCABULARY):
         return word
-    match = difflib.get_close_matches(word, _correctable_words(), n=1, cutoff=0.8)
+    match = difflib.get_close_matches(word, correctable_words(), n=1, cutoff=0.8)
     return match[0] if match else word
+
+
+#: The token `tokens` writes for a number it cannot read ("1e9", "1,5", "nan", "thirty thousand", "a
+#: couple", "2 meters"): an interpreter asks back rather than move a default or a fragment of it.
+UNREAD_NUMBER = "#"
+_UNREADABLE = re.compile(
+    r"\d[\d.]*e[+-]?\d+\b"  # exponents: 1e9
+    r"|\d+(?:,\d+)+(?:\.\d+)?"  # 1,5 (decimal comma) or 1,000 (thousands): which one was meant?
+    r"|\d+\.\d+\.\d[\d.]*"  # 1.2.3
+    r"|\d{16,}(?:\.\d*)?"  # more digits than a float keeps
+    r"|\b(?:nan|inf|infinity|infinite|thousands?|millions?|billions?|dozens?|couple|few|several|hundreds)\b"
+    r"|\b(?:meters?|metres?|km|inch|inches|ft|yards?|radians?|rad|microns?|miles?)\b|(?<=\d)\s*m\b")
+
+
+def _vulgar_fractions(text: str) -> str:
+    """ "2½" -> "2.5", "¾" -> "0.75": before NFKC, which writes "2½" as "21⁄2"."""
+    def value(match: re.Match[str]) -> str:
+        whole = float(match.group(1)) if match.group(1) else 0.0
+        return f" {_number_token(whole + unicodedata.numeric(match.group(2)))} "
+    return re.sub(r"(\d*)\s*([\u00bc-\u00be\u2150-\u215e])", value, text)
+
+
+def _slash_fraction(match: re.Match[str]) -> str:
+    whole, numerator, denominator = (float(g) if g else 0.0 for g in match.groups())
+    return f" {_number_token(whole + numerator / denominator)} " if denominator else f" {UNREAD_NUMBER} "
 
 
 def tokens(text: str) -> list[str]:
     """The normalized tokens of an utterance (see the module docstring); ``|`` marks a sentence end."""
-    text = fold(text).replace("°", " degrees ")
+    text = fold(_vulgar_fractions(text).replace(UNREAD_NUMBER, " ")).replace("°", " degrees ")
     text = re.sub(r"\b(where|what|that|it|there|here)'s\b", r"\1 is", text)
     for pattern, replacement in _SPEECH_FIXES:
         text = re.sub(pattern, replacement, text)
+    text = re.sub(r"(?<![\w.])(?:(\d+)\s+)?(\d+)\s*[⁄/]\s*(\d+)(?![\w.])", _slash_fraction, text)  # 2 1/2
+    text = _UNREADABLE.sub(f" {UNREAD_NUMBER} ", text)
+    text = re.sub(r"(?<![\w.])\.(\d)", r"0.\1", text)  # ".5" is 0.5, not a sentence stop and 5
     text = re.sub(r"(\d)\s*(degrees|mm|cm|deg)\b", r"\1 \2", text)
-    text = re.sub(r"(?<![\w.])[-−]\s*(\d)", r"minus \1", text)
+    text = re.sub(r"(?<![\w.])-\s*(\d)", r"minus \1", text)  # every dash is "-" (`fold`)
     text = re.sub(r"(?<![\w.])\+\s*(\d)", r"plus \1", text)
     text = re.sub(r"[?!;]", " | ", text)  # sentence ends split clauses; commas do not ("20 degrees, LAO")
-    text = re.sub(r"[^a-z0-9.'=\s|]", " ", text.replace("-", " "))
+    text = re.sub(r"[^a-z0-9.'=\s|#]", " ", text.replace("-", " "))
     text = re.sub(r"(?<!\d)\.|\.(?!\d)", " | ", text)  # sentence stops (not decimal points) split clauses
     words = [t.strip("'") for t in text.split()]
     words = _words_to_numbers([t for t in words if t])
     return [_correct_word(t) for t in words]
 
 
-__all__ = ["COMMAND_WORDS", "CONFUSABLE_NUMBERS", "ECHO_LIMIT", "STOP_WORDS", "anatomy_words",
-           "confusable_numbers", "echo", "fold", "says_stop", "tokens"]
+#: Words and phrases that negate a command ("don't move left", "no need to take a shot"), as `tokens`
+#: writes them: an interpreter asks back rather than act on a negated command.
+NEGATIONS: tuple[str, ...] = ("don't", "dont", "do not", "does not", "doesn't", "never", "no need", "not",
+                              "shouldn't", "should not", "mustn't", "must not", "needn't", "won't", "can't",
+                              "cannot", "avoid")
+
+
+def negation(words: list[str]) -> str | None:
+    """The first negation (`NEGATIONS`) among `tokens` output `words`, else None."""
+    joined = f" {' '.join(words)} "
+    return next((n for n in NEGATIONS if f" {n} " in joined), None)
+
+
+__all__ = ["COMMAND_WORDS", "CONFUSABLE_NUMBERS", "ECHO_LIMIT", "NEGATIONS", "STOP_WORDS", "UNREAD_NUMBER",
+           "anatomy_words", "confusable_numbers", "correctable_words", "echo", "fold", "negation",
+           "says_stop", "tokens"]

@@ -222,7 +222,8 @@ def _timestamp(acquired: tuple[str, float] | None, where: str) -> float | None:
     try:
         day = datetime.date(int(date[:4]), int(date[4:6]), int(date[6:8]))
     except ValueError as error:
-        raise ValueError(f"{where}: AcquisitionDate (0008,0022): expected YYYYMMDD, got {date[:200]!r}") from error
+        raise ValueError(f"{where}: AcquisitionDate (0008,0022): expected YYYYMMDD, got "
+                         f"{date[:200]!r}") from error
     return (day - datetime.date(1970, 1, 1)).days * 86400.0 + seconds
 
 

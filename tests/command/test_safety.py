@@ -119,10 +119,15 @@ def test_echoed_input_is_cut_with_its_length_noted():
 # ----------------------------------------------------------------------------------- clipped moves
 def test_a_clipped_move_fails_and_skips_the_exposure_unless_allowed():
     device = _device()  # primary limited to [-120, 120]
-    result = Assistant(None, FakeTwin(), device)("roll over 150 degrees and take a shot")
-    assert not result.ok and "only in part" in result.steps[0].message
+    heard: list[str] = []
+    assistant = Assistant(None, FakeTwin(), device, confirm=lambda action, text: heard.append(text) or True)
+    result = assistant("roll over 150 degrees and take a shot")
+    # Refused before the confirmation hook and before any motion (it swung to the limit, 120, before).
+    assert not result.ok and result.steps[0].message == (
+        "Refused, not moved: beyond the joint limits (primary 150 outside [-120, 120] deg).")
     assert result.steps[1].message == "Skipped the rest (action;acquire)."
-    assert device.exposures == 0 and device.pose.alpha == 120
+    assert device.exposures == 0 and device.pose.alpha == 0 and heard == []
+    assert not any(line.startswith("move") for line in device.log)
     allowed = _device()
     permissive = Assistant(None, FakeTwin(), allowed, allow_clipped=True)
     assert permissive("roll over 150 degrees and take a shot").ok

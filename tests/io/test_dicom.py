@@ -453,7 +453,8 @@ def test_reduced_precision_times_and_acquisition_datetime_order_the_session(tmp_
     hour, _ = _dicom(tmp_path, "hour.dcm", AcquisitionTime="09", AcquisitionDate="20261217")
     views = io.views_from_dicom([late, early, hour], sid=600.0)
     day = 20804 * 86400.0  # 2026-12-17, days after 1970-01-01
-    assert [v.timestamp - day for v in views] == [9 * 3600.0, 10 * 3600 + 15 * 60.0, 10 * 3600 + 16 * 60 + 0.5]
+    expected = [9 * 3600.0, 10 * 3600 + 15 * 60.0, 10 * 3600 + 16 * 60 + 0.5]
+    assert [v.timestamp - day for v in views] == expected
     for bad in ("101", "10:15", "1015.5", "256000"):
         path, _ = _dicom(tmp_path, "bad.dcm", AcquisitionTime=bad)
         with pytest.raises(ValueError, match=r"AcquisitionTime \(0008,0032\)"):
