@@ -110,7 +110,7 @@ def _localization_record(loc: Localization, views: Sequence[View]) -> dict:
     for view in views:
         if loc.bbox is not None:
             rect = loc.bbox.project(view.camera)
-        elif view.view_id == loc.views[0]:
+        elif view is loc.current:
             rect = loc.rect
         else:
             continue  # 2D mode: the rectangle exists in the current view only
