@@ -76,7 +76,8 @@ def pixel_moments(scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def pixel_from_index(camera: Camera, grid: VoxelGrid) -> torch.Tensor:
-    """(3, 4) float64 on CPU: voxel index (i, j, k, 1) -> pixel homogeneous, P @ world_from_index.
+    """(3, 4) float64 on CPU: voxel index (i, j, k, 1) -> pixel homogeneous, P @ world_from_index
+    ((..., 3, 4) for a batched camera).
 
     Rounded to float32 it is the matrix M of the kernels' exactness contract.
     """
@@ -174,6 +175,16 @@ def sample_voxels(
     -------
     values : (C, N) float32 (or (N,) for 2D logits), 0 where unseen; seen : (N,) bool.
     """
+    if not isinstance(camera, Camera) or camera.batch_shape:
+        raise ValueError(f"camera: expected an unbatched Camera, got {camera!r:.200}")
+    if not isinstance(logits, torch.Tensor) or logits.ndim not in (2, 3):
+        raise ValueError(f"logits: expected a (C, H, W) or (H, W) tensor, got "
+                         f"{tuple(getattr(logits, 'shape', ()))}")
+    if tuple(logits.shape[-2:]) != camera.image_size:
+        # Projected against the wrong size, every sample would silently read another pixel.
+        raise ValueError(f"logits: expected (H, W) = {camera.image_size} (camera.image_size), got "
+                         f"{tuple(logits.shape[-2:])}; for logits at another resolution pass "
+                         "camera.resized((H, W))")
     squeeze = logits.ndim == 2
     maps = (logits[None] if squeeze else logits).detach().to(device="cpu", dtype=F32)
     m32 = pixel_from_index(camera, grid).to(F32)

@@ -73,3 +73,22 @@ def test_post_processing_reads_every_kept_voxel_as_fusion_did():
         values, seen = sample_voxels(lg, cam, grid, rec.indices)
         positive += (seen & (values > 0)).to(torch.int64)
     assert bool((positive >= 2).all())
+
+
+def test_sample_voxels_refuses_logits_at_another_size_and_batched_cameras():
+    """Projected against the logits' own shape, half-size logits would silently read other pixels."""
+    from fluorotwin.geometry.camera import Camera
+
+    cam = MOBILE_CARM.replace(pixels=(32, 32)).camera()
+    grid = VoxelGrid.around((0.0, 0.0, 0.0), 60.0, 6.0)
+    ijk = torch.tensor([[5, 5, 5], [2, 7, 4]])
+    full = torch.arange(32 * 32, dtype=torch.float32).reshape(32, 32)
+    values, seen = sample_voxels(full, cam, grid, ijk)
+    assert bool(seen.all()) and bool((values > 0).all())
+    with pytest.raises(ValueError, match=r"logits: expected \(H, W\) = \(32, 32\) \(camera.image_size\)"):
+        sample_voxels(full[::2, ::2], cam, grid, ijk)
+    half, _ = sample_voxels(full[::2, ::2].contiguous(), cam.resized((16, 16)), grid, ijk)
+    assert half.shape == values.shape
+    batched = Camera(cam.intrinsic.expand(2, 3, 3), cam.camera_from_world.expand(2, 4, 4), cam.image_size)
+    with pytest.raises(ValueError, match="camera: expected an unbatched Camera"):
+        sample_voxels(full, batched, grid, ijk)

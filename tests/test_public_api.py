@@ -110,3 +110,19 @@ def test_lower_lumbar_vertebrae_is_l3_to_l5():
     assert ft.anatomy.resolve("Lower lumbar vertebrae") == frozenset(
         {"vertebrae_L3", "vertebrae_L4", "vertebrae_L5"}
     )
+
+
+@pytest.mark.parametrize("package", ["fluorotwin", "fluorotwin.geometry", "fluorotwin.segment",
+                                     "fluorotwin.io", "fluorotwin.phantom", "fluorotwin.command"])
+def test_every_listed_name_imports_in_a_fresh_interpreter(package):
+    """`from <package> import <name>` for each name of its __all__, first thing in a new process: a lazy
+    loader (PEP 562) must not depend on another import having loaded the submodule first (the geometry
+    package's once recursed without end)."""
+    import subprocess
+    import sys
+
+    code = (f"import importlib; m = importlib.import_module({package!r}); names = list(m.__all__); "
+            f"exec('from {package} import ' + ', '.join(names)); print(len(names))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert int(done.stdout) > 0

@@ -10,8 +10,11 @@ _CARM_NAMES = ("LOOP_X", "MOBILE_CARM", "CArmPose", "angles_from_direction", "de
 
 def __getattr__(name: str) -> object:
     if name == "carm" or name in _CARM_NAMES:
-        from . import carm
+        # importlib, not `from . import carm`: that form asks this module for `carm` first, which would
+        # call this hook again, without end, until the submodule is loaded.
+        import importlib
 
+        carm = importlib.import_module(f"{__name__}.carm")
         return carm if name == "carm" else getattr(carm, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 

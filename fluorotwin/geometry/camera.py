@@ -108,6 +108,15 @@ def intrinsic_matrix(
     return torch.tensor(rows, dtype=dtype, device=device)
 
 
+def _first_bad(bad: torch.Tensor, values: torch.Tensor) -> str:
+    """The values at the first True of a batch's `bad` flags, with its index and the count (an error
+    message about one camera of 10,000 quotes that one, not all of them)."""
+    if bad.ndim == 0:
+        return str(values.tolist())
+    first = tuple(int(i) for i in bad.nonzero()[0])
+    return f"{values[first].tolist()} at batch index {first} ({int(bad.sum())} of {bad.numel()} cameras)"
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """A pinhole X-ray camera (source + flat detector), optionally batched.
@@ -154,15 +163,16 @@ class Camera:
         tol = orthonormality_tol(dtype)
         last = k[..., 2, :]
         scale = k[..., :2, :2].abs().amax(dim=(-2, -1), keepdim=False).clamp_min(1.0)
-        if not bool(((last[..., :2].abs() / scale.unsqueeze(-1)) < tol).all()) or not bool(
-            ((last[..., 2] - 1).abs() < tol).all()
-        ):
-            raise ValueError(f"intrinsic: expected last row (0, 0, 1), got {last.tolist()}")
+        bad = ((last[..., :2].abs() / scale.unsqueeze(-1)) >= tol).any(-1) | ((last[..., 2] - 1).abs() >= tol)
+        if bool(bad.any()):
+            raise ValueError(f"intrinsic: expected last row (0, 0, 1), got {_first_bad(bad, last)}")
         if not bool((k[..., 1, 0].abs() / scale < tol).all()):
             raise ValueError("intrinsic: expected an upper-triangular K (K[1, 0] = 0)")
         focal = torch.stack([k[..., 0, 0], k[..., 1, 1]], dim=-1).abs()
-        if not bool((focal > tol * scale.unsqueeze(-1)).all()):
-            raise ValueError(f"intrinsic: singular K (a zero focal length), got diagonal {focal.tolist()}")
+        bad = (focal <= tol * scale.unsqueeze(-1)).any(-1)
+        if bool(bad.any()):
+            raise ValueError(f"intrinsic: singular K (a zero focal length), got diagonal "
+                             f"{_first_bad(bad, focal)}")
         check_rigid(e, "camera_from_world")
         object.__setattr__(self, "intrinsic", k)
         object.__setattr__(self, "camera_from_world", e)
@@ -474,10 +484,18 @@ class Camera:
         return origins, directions
 
     def unproject(self, uv: object, depth: object) -> torch.Tensor:
-        """(..., 3) world points (mm) at camera depth `depth` (mm, camera z) behind pixels `uv` (..., 2)."""
+        """(..., 3) world points (mm) at camera depth `depth` (mm, camera z; a scalar or (...,)) behind pixels
+        `uv` (..., 2). Both finite."""
         q = as_tensor(uv, "uv")
         check_shape(q, "uv", (2,), "(pixels (column, row))")
+        check_finite(q, "uv")
         z = as_tensor(depth, "depth").to(device=self.device)
+        check_finite(z, "depth")
+        try:
+            torch.broadcast_shapes(q.shape[:-1], z.shape)
+        except RuntimeError:
+            raise ValueError(f"depth: expected a shape that broadcasts against uv's {tuple(q.shape[:-1])} "
+                             f"(one depth per pixel point), got {tuple(z.shape)}") from None
         q = q.to(device=self.device, dtype=torch.promote_types(q.dtype, self.dtype))
         homogeneous = torch.cat([q, torch.ones_like(q[..., :1])], dim=-1) * z.to(q.dtype).unsqueeze(-1)
         k_inv = torch.linalg.inv(self.intrinsic.to(q.dtype))
@@ -541,7 +559,9 @@ class Camera:
     def scaled(self, factor: float) -> Camera:
         """The camera of the image resampled by `factor` (new size = round(H·factor), round(W·factor)).
 
-        The exact ratio of the rounded sizes is used, so rays stay tied to detector points (see `resized`).
+        The exact ratio of the rounded sizes is used, so rays stay tied to detector points (see `resized`):
+        it pairs with ``F.interpolate(image, size=camera.scaled(f).image_size)``, not with
+        ``scale_factor=f`` (torch floors the size and maps u' = u f).
         """
         if not (isinstance(factor, int | float) and math.isfinite(factor) and factor > 0):
             raise ValueError(f"factor: expected a positive finite scale, got {factor!r}")
@@ -550,11 +570,18 @@ class Camera:
         return self.resized(size)
 
     def cropped(self, top: int, left: int, height: int, width: int) -> Camera:
-        """The camera of `image[..., top:top + height, left:left + width]`: u' = u - left, v' = v - top."""
+        """The camera of `image[..., top:top + height, left:left + width]`: u' = u - left, v' = v - top.
+
+        The crop lies inside the image: a slice out of bounds would not have the shape (height, width).
+        """
         for name, value in (("top", top), ("left", left)):
             if not isinstance(value, int) or isinstance(value, bool):
                 raise TypeError(f"{name}: expected an int pixel offset, got {value!r}")
         size = check_image_size((height, width), "(height, width)")
+        h, w = self.image_size
+        if top < 0 or left < 0 or top + size[0] > h or left + size[1] > w:
+            raise ValueError(f"(top, left, height, width): expected a crop inside the {h} x {w} image, got "
+                             f"rows {top}..{top + size[0]} and columns {left}..{left + size[1]}")
         a = torch.tensor([[1.0, 0.0, -left], [0.0, 1.0, -top], [0.0, 0.0, 1.0]], dtype=torch.float64)
         return self._pixel_transform(a, size)
 

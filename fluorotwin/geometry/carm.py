@@ -186,7 +186,17 @@ class CArmPose(BaseModel):
         else:
             dv, du = detector_size[0] / h, detector_size[1] / w
             sdd = fu * du
+            if not math.isclose(fv * dv, sdd, rel_tol=1e-6):
+                # One source-detector distance: K's aspect must be the detector's.
+                raise ValueError(f"detector_size: {tuple(detector_size)} mm gives K[0, 0] du = {sdd:.6g} mm "
+                                 f"but K[1, 1] dv = {fv * dv:.6g} mm: K's aspect is not this detector's")
         alpha, beta = angles_from_direction(camera.principal_axis)
+        axis64 = camera.principal_axis.to(torch.float64)
+        if math.hypot(float(axis64[0]), float(axis64[1])) < 1e-9:
+            # Straight up or down (beta = ±90): the direction holds no alpha, the detector's x axis does
+            # (`camera`: x = (-cos alpha, -sin alpha, 0)).
+            x = camera.camera_from_world.to(torch.float64)[0, :3]
+            alpha = math.degrees(math.atan2(-float(x[1]), -float(x[0])))
         axis = camera.principal_axis.to(torch.float64)
         isocenter = camera.center.to(torch.float64) + sid * axis
         offset = ((w / 2.0 - float(k[0, 2])) * du, (h / 2.0 - float(k[1, 2])) * dv)

@@ -138,7 +138,11 @@ def from_opencv(
         tt = tt[..., 0]
     check_shape(tt, "t", (3,), "(a translation in mm)")
     shift = torch.linalg.inv(torch.as_tensor(_TO_INTEGER_CENTERS, dtype=dtype, device=k.device))
-    batch = torch.broadcast_shapes(r.shape[:-2], tt.shape[:-1])
+    try:
+        batch = torch.broadcast_shapes(r.shape[:-2], tt.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"R, t: batch shapes {tuple(r.shape[:-2])} and {tuple(tt.shape[:-1])} do not "
+                         "broadcast") from None
     e = torch.zeros(*batch, 4, 4, dtype=dtype, device=k.device)
     e[..., :3, :3] = r
     e[..., :3, 3] = tt
@@ -227,6 +231,18 @@ def from_projection(
     return Camera.from_projection_matrix(p, image_size)
 
 
+#: Skew (pixels moved across the image) that converters to skew-free models drop as rounding: a
+#: float32 camera, or a rotation accurate to 1e-7, leaves K[0, 1] of about f 1e-7 after the RQ split.
+SKEW_TOL_PX = 1e-3
+
+
+def _skew_px(k: torch.Tensor, image_size: tuple[int, int]) -> float:
+    """The most a (3, 3) K's skew K[0, 1] moves a pixel of an (H, W) image: |K[0, 1]| * max |y / z|."""
+    h, _ = image_size
+    rows = max(abs(float(k[1, 2])), abs(h - float(k[1, 2])))
+    return abs(float(k[0, 1])) * rows / abs(float(k[1, 1]))
+
+
 # -------------------------------------------------------------------------------- killeengeo / DeepDRR
 def to_deepdrr(camera: Camera) -> dict[str, object]:
     """killeengeo / DeepDRR `CameraProjection` arrays of a camera (any batch shape).
@@ -237,8 +253,12 @@ def to_deepdrr(camera: Camera) -> dict[str, object]:
 
     Returns
     -------
-    dict with "intrinsic" (..., 3, 3) (pass to `CameraIntrinsicTransform`), "extrinsic" (..., 4, 4)
-    camera3d_from_world (mm), "index_from_world" (..., 3, 4) and "sensor_size" (W, H).
+    dict with "intrinsic" (..., 3, 3), "extrinsic" (..., 4, 4) camera3d_from_world (mm),
+    "index_from_world" (..., 3, 4), "sensor_size" (W, H), and "sensor_height" / "sensor_width" (H, W).
+    Build killeengeo's intrinsic with the size given:
+    ``CameraIntrinsicTransform(out["intrinsic"], sensor_height=out["sensor_height"],
+    sensor_width=out["sensor_width"])``: without them killeengeo guesses the size from the principal
+    point (twice it), which is wrong for any off-centre principal point (a slid detector, a crop).
     """
     camera = _require_camera(camera)
     h, w = camera.image_size
@@ -247,6 +267,8 @@ def to_deepdrr(camera: Camera) -> dict[str, object]:
         "extrinsic": _numpy(camera.camera_from_world),
         "index_from_world": _numpy(camera.projection_matrix),
         "sensor_size": (w, h),
+        "sensor_height": h,
+        "sensor_width": w,
     }
 
 
@@ -355,8 +377,9 @@ def to_diffdrr(camera: Camera, *, sdd: float) -> dict[str, object]:
     canonical = _canonical(camera)
     k = canonical.intrinsic
     fu, fv = float(k[0, 0]), float(k[1, 1])
-    if abs(float(k[0, 1])) > 1e-9 * abs(fu):
-        raise ValueError(f"camera: DiffDRR has no skew, got K[0, 1] = {float(k[0, 1])}")
+    if _skew_px(k, camera.image_size) > SKEW_TOL_PX:
+        raise ValueError(f"camera: DiffDRR has no skew, got K[0, 1] = {float(k[0, 1])} (it moves pixels by "
+                         f"up to {_skew_px(k, camera.image_size):.3g} px, over {SKEW_TOL_PX:g})")
     h, w = camera.image_size
     reverse = fu > 0
     sigma = -1.0 if reverse else 1.0
@@ -562,8 +585,10 @@ def to_tigre(cameras: Camera, *, pixel_spacing: object, tigre_from_world: object
     h, w = cams.image_size
     if bool((k[:, 0, 0] < 0).any()):
         raise ValueError("cameras: TIGRE cannot represent a mirrored image (flip it back first)")
-    if bool((k[:, 0, 1].abs() > 1e-9 * k[:, 0, 0]).any()):
-        raise ValueError("cameras: TIGRE has no skew, got a non-zero K[0, 1]")
+    skews = [_skew_px(k[i], (h, w)) for i in range(k.shape[0])]
+    if max(skews) > SKEW_TOL_PX:
+        raise ValueError(f"cameras: TIGRE has no skew, got K[0, 1] moving pixels by up to "
+                         f"{max(skews):.3g} px (over {SKEW_TOL_PX:g})")
     dsd = k[:, 0, 0] * du
     if not bool(((k[:, 1, 1] * dv - dsd).abs() <= 1e-6 * dsd).all()):
         raise ValueError(f"pixel_spacing: K[1, 1] * dv = {(k[:, 1, 1] * dv).tolist()} must equal "

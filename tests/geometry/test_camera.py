@@ -506,3 +506,35 @@ def test_angle_between_is_accurate_near_0_and_90_degrees(degrees: float) -> None
     for direction in ("principal", "center"):
         angle = float(angle_between(a, b, direction))
         assert angle == pytest.approx(degrees, rel=1e-9, abs=1e-13)
+
+
+def test_cropped_refuses_a_crop_outside_the_image() -> None:
+    cam = Camera(torch.tensor([[100.0, 0.0, 16.0], [0.0, 100.0, 12.0], [0.0, 0.0, 1.0]], dtype=F64),
+                 torch.eye(4, dtype=F64), (24, 32))
+    assert cam.cropped(0, 0, 24, 32).image_size == (24, 32)
+    for crop in ((-1, 0, 4, 4), (0, -20, 4, 4), (21, 0, 4, 4), (0, 29, 4, 4)):
+        with pytest.raises(ValueError, match=r"expected a crop inside the 24 x 32 image"):
+            cam.cropped(*crop)
+
+
+def test_a_bad_camera_in_a_large_batch_is_named_by_its_index() -> None:
+    k = torch.eye(3, dtype=F64).repeat(1000, 1, 1) * torch.tensor([1000.0, 1000.0, 1.0], dtype=F64)[:, None]
+    k[5, 0, 0] = 0.0
+    message = r"diagonal \[0.0, 1000.0\] at batch index \(5,\) \(1 of 1000 cameras\)"
+    with pytest.raises(ValueError, match=message) as info:
+        Camera(k, torch.eye(4, dtype=F64), (32, 32))
+    assert len(str(info.value)) < 200
+
+
+def test_unproject_checks_depth_and_finiteness() -> None:
+    cam = Camera(torch.tensor([[100.0, 0.0, 16.0], [0.0, 100.0, 12.0], [0.0, 0.0, 1.0]], dtype=F64),
+                 torch.eye(4, dtype=F64), (24, 32))
+    uv = torch.zeros(3, 2, dtype=F64)
+    assert cam.unproject(uv, torch.ones(3, dtype=F64)).shape == (3, 3)
+    assert cam.unproject(uv[0], torch.ones(5, dtype=F64)).shape == (5, 3)
+    with pytest.raises(ValueError, match=r"depth: expected a shape that broadcasts against uv's \(3,\)"):
+        cam.unproject(uv, torch.ones(3, 2, dtype=F64))
+    with pytest.raises(ValueError, match="uv: expected finite"):
+        cam.unproject(torch.tensor([math.nan, 0.0]), 10.0)
+    with pytest.raises(ValueError, match="depth: expected finite"):
+        cam.unproject(uv, math.inf)

@@ -66,6 +66,22 @@ def test_from_camera_round_trip(pose: CArmPose) -> None:
             assert a == pytest.approx(b, abs=1e-7)
 
 
+@pytest.mark.parametrize("alpha", [-135.0, 0.0, 45.0, 170.0])
+@pytest.mark.parametrize("beta", [-90.0, 90.0])
+def test_from_camera_round_trip_straight_up_or_down(alpha: float, beta: float) -> None:
+    """At beta = ±90 the viewing direction holds no alpha; the detector's x axis still does."""
+    pose = MOBILE_CARM.replace(pixels=(64, 64), alpha=alpha, beta=beta, isocenter=(5.0, -3.0, 20.0))
+    back = CArmPose.from_camera(pose.camera(), sid=pose.sid, sdd=pose.sdd)
+    assert back.camera().allclose(pose.camera(), rtol=1e-9, atol=1e-7)
+
+
+def test_from_camera_refuses_a_detector_size_k_does_not_fit() -> None:
+    cam = MOBILE_CARM.replace(pixels=(64, 64)).camera()
+    height, width = MOBILE_CARM.detector_size
+    with pytest.raises(ValueError, match=r"detector_size: .* K's aspect is not this detector's"):
+        CArmPose.from_camera(cam, sid=MOBILE_CARM.sid, detector_size=(height * 1.5, width))
+
+
 @settings(max_examples=60, deadline=None)
 @given(unit_vectors())
 def test_angles_from_direction_inverts_detector_direction(direction: torch.Tensor) -> None:

@@ -125,17 +125,40 @@ def test_deepdrr_matches_frozen_killeengeo_projection(case: dict) -> None:
                                rtol=2e-6, atol=1e-3)  # killeengeo computes in float32
 
 
+def _killeengeo_projection(kg, out):
+    intrinsic = kg.CameraIntrinsicTransform(out["intrinsic"], sensor_height=out["sensor_height"],
+                                            sensor_width=out["sensor_width"])
+    return kg.CameraProjection(intrinsic, kg.frame_transform(out["extrinsic"]))
+
+
 def test_deepdrr_cross_check_with_killeengeo() -> None:
     kg = pytest.importorskip("killeengeo")
     cam = POSE.camera()
     out = interop.to_deepdrr(cam)
-    projection = kg.CameraProjection(kg.CameraIntrinsicTransform(out["intrinsic"]),
-                                     kg.frame_transform(out["extrinsic"]))
+    projection = _killeengeo_projection(kg, out)
     np.testing.assert_allclose(np.asarray(projection), out["index_from_world"], rtol=2e-6, atol=1e-3)
     x = np.array([15.0, -5.0, 40.0])
     uv, _ = cam.project(torch.tensor(x, dtype=F64))
     np.testing.assert_allclose(np.asarray(projection @ kg.point(*x)), uv.numpy(), rtol=0, atol=1e-3)
     np.testing.assert_allclose(np.asarray(projection.center_in_world)[:3], cam.center.numpy(), atol=1e-3)
+
+
+@pytest.mark.parametrize("which", ["slid detector", "crop"])
+def test_deepdrr_sensor_size_survives_an_off_centre_principal_point(which) -> None:
+    """killeengeo guesses a sensor of twice the principal point when none is given: `to_deepdrr` gives
+    the size, and a killeengeo camera built with it comes back with our image size."""
+    kg = pytest.importorskip("killeengeo")
+    from fluorotwin.geometry.carm import LOOP_X
+
+    cam = (LOOP_X.binned(2).replace(detector_offset=(60.0, -40.0)).camera() if which == "slid detector"
+           else LOOP_X.binned(2).camera().cropped(100, 0, 1000, 1200))
+    out = interop.to_deepdrr(cam)
+    projection = _killeengeo_projection(kg, out)
+    assert (projection.intrinsic.sensor_width, projection.intrinsic.sensor_height) == cam.image_size[::-1]
+    back = interop.from_deepdrr(np.asarray(projection.intrinsic), np.asarray(projection.extrinsic),
+                                projection.intrinsic.sensor_size)
+    assert back.image_size == cam.image_size
+    assert torch.allclose(back.projection_matrix, cam.projection_matrix, atol=1e-6)
 
 
 # --------------------------------------------------------------------------------- DeepDRR MobileCArm
@@ -425,3 +448,25 @@ def test_converters_never_mutate_inputs() -> None:
     rows_copy = rows.copy()
     interop.from_astra_vectors(rows, (30, 40))
     assert np.array_equal(rows, rows_copy)
+
+
+def test_skew_free_converters_take_float32_cameras_and_drop_only_rounding():
+    """A float32 camera (or a rotation accurate to 1e-7) leaves K[0, 1] of about f 1e-7 after the RQ split,
+    which moves no pixel by 1e-3: TIGRE and DiffDRR take it and agree with the float64 camera; a real skew
+    of 0.05 px across the image is refused."""
+    cam = POSE.camera()
+    single = POSE.camera(dtype=torch.float32)
+    diffdrr32, diffdrr64 = interop.to_diffdrr(single, sdd=POSE.sdd), interop.to_diffdrr(cam, sdd=POSE.sdd)
+    for key in ("delx", "dely"):
+        assert diffdrr32[key] == pytest.approx(diffdrr64[key], rel=1e-6)
+    geo32 = interop.to_tigre(single, pixel_spacing=POSE.pixel_spacing)
+    geo64 = interop.to_tigre(cam, pixel_spacing=POSE.pixel_spacing)
+    assert np.allclose(geo32["DSD"], geo64["DSD"], rtol=1e-6)
+    h, _ = cam.image_size
+    skew = 0.05 * float(cam.intrinsic[1, 1]) / h  # 0.05 px over the image
+    skewed = Camera(cam.intrinsic + torch.tensor([[0, skew, 0], [0, 0, 0], [0, 0, 0]], dtype=F64),
+                    cam.camera_from_world, cam.image_size)
+    with pytest.raises(ValueError, match="DiffDRR has no skew"):
+        interop.to_diffdrr(skewed, sdd=POSE.sdd)
+    with pytest.raises(ValueError, match="TIGRE has no skew"):
+        interop.to_tigre(skewed, pixel_spacing=POSE.pixel_spacing)
