@@ -43,6 +43,7 @@ import multiprocessing
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -51,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from .._checks import clip_text
 from ..backproject import numba_available
 from ..estimators import PAPER, FusionConfig
 from ..views import View
@@ -345,7 +347,10 @@ def paper_protocol(
     Parameters
     ----------
     phantoms : sequence of Phantom
-        Each with `.grid` (axis-aligned), `.mask(prompt)` and `.project_mask(prompt, camera)`.
+        Each with `.grid`, `.mask(prompt)` and `.project_mask(prompt, camera)`. The grid must be
+        axis-aligned: each index axis along a world LPS axis, in either direction (a RAS-ordered NIfTI
+        or slices stored head to feet are evaluated as they are, e.g. from `Phantom.from_nifti`); an
+        oblique grid must be resampled first.
     prompts : sequence of str, optional
         Candidates (default: the prompts of the paper's Table 1 the phantom knows).
     views : per phantom a sequence of View, optional
@@ -388,6 +393,21 @@ def paper_protocol(
     Returns
     -------
     ProtocolResult
+        Its `phantom` indices refer to `phantoms`; a skipped phantom has no subsets (its calibration,
+        if any, is kept, so that `calibration` can be given back as `severity`).
+
+    Warns
+    -----
+    UserWarning
+        For each phantom skipped because it gives nothing to evaluate: it has none of the prompts, none of
+        its prompts has an oracle DICE above `min_dice`, or no subset of `n_range` views has a prompt that
+        every view shows with `min_pixels`. A run over many phantoms keeps the others' results.
+
+    Raises
+    ------
+    ValueError
+        When no phantom gives anything to evaluate (naming each phantom's reason), and for invalid
+        arguments.
     """
     from ..segment.protocol import check_prompts
 
@@ -405,7 +425,11 @@ def paper_protocol(
                          f"got {len(views)}")
     candidates = check_prompts(prompts) if prompts is not None else tuple(PAPER_TABLE1)
 
-    scenes, calibrations, singles = [], [], []
+    # A phantom that gives nothing to evaluate is skipped with a warning naming why, so that one odd case
+    # does not cost the scenes already built (each a calibration of minutes) of a run over many
+    # phantoms; a run where no phantom gives anything raises, with every phantom's reason.
+    scenes: dict[int, Scene] = {}
+    calibrations, singles, skipped = [], [], []
     for index, phantom in enumerate(phantoms):
         session = list(views[index]) if views is not None else _default_views(phantom, n_views, seed + index)
         known = tuple(p for p in candidates if _knows(phantom, p))
@@ -413,26 +437,39 @@ def paper_protocol(
                                   calibration_views)
         if cal is not None:
             calibrations.append(cal)
-            kept = tuple(p for p in known if np.isfinite(cal.achieved[p]) and cal.achieved[p] > min_dice)
+            dice = {p: float(cal.achieved[p]) for p in known}
         else:
-            kept = tuple(p for p in known if _oracle_dice(oracle, session, p) > min_dice)
+            dice = {p: _oracle_dice(oracle, session, p) for p in known}
+        kept = tuple(p for p in known if np.isfinite(dice[p]) and dice[p] > min_dice)
+        if not kept:
+            why = (f"has none of the prompts {clip_text(repr(candidates))}" if not known else
+                   f"no prompt has an oracle DICE above min_dice={min_dice}: "
+                   f"{clip_text(repr({p: round(d, 3) for p, d in dice.items()}))}")
+            skipped.append(_skip(index, why))
+            continue
         scene = build_scene(phantom, session, kept, oracle, name=f"phantom{index}")
-        scenes.append(scene)
+        scenes[index] = scene
         singles.append(single_image_stats(scene, [_pixel_mm(v, logits_size) for v in session]))
 
     t_scenes, cpu_scenes = time.perf_counter(), time.process_time() - cpu_start
-    all_prompts = tuple(dict.fromkeys(p for s in scenes for p in s.prompts))
     own = executor is None
     workers = max_workers or os.cpu_count() or 1
     tasks = []
-    for index, scene in enumerate(scenes):
+    for index, scene in scenes.items():
         drawn = draw_subsets(len(scene.views), total_subsets, n_range, seed + index,
                              shows=scene.shows(min_pixels))
         items = [(primary, subs) for primary, subs in enumerate(drawn) if subs]
+        if not items:
+            skipped.append(_skip(index, f"no subset of n_range={tuple(n_range)} views has a prompt that "
+                                        f"every view shows with min_pixels={min_pixels} pixels"))
+            continue
         # A task evaluates a run of consecutive primary views: the scene (~100 MB) travels to a worker
         # once per task, not once per view; 4 tasks per worker keep the workers evenly loaded.
         for run in np.array_split(np.arange(len(items)), min(len(items), 4 * workers)):
             tasks.append((index, [items[k] for k in run]))
+    if not tasks:
+        raise ValueError("phantoms: nothing to evaluate in any phantom; " + "; ".join(skipped))
+    all_prompts = tuple(dict.fromkeys(p for scene in scenes.values() for p in scene.prompts))
 
     pool = _process_pool(workers) if own else executor
     report = _progress(progress, len(tasks))
@@ -495,6 +532,13 @@ def _evaluate_primaries(scene: Scene, items: Sequence[tuple[int, Sequence[tuple[
     return out, time.process_time() - start
 
 
+def _skip(index: int, why: str) -> str:
+    """Warn that phantoms[index] is skipped, and why; returns the reason for a final error."""
+    reason = f"phantoms[{index}]: {why}"
+    warnings.warn(f"{reason}; skipped", UserWarning, stacklevel=3)
+    return reason
+
+
 def _finite_stats(x: np.ndarray) -> tuple[float, float]:
     """(mean, std) of the finite values of x (NaN, NaN when none): a box without voxel centres has no
     voxel-wise precision, a mask without a positive pixel no 2D centroid error."""
@@ -520,8 +564,12 @@ def _oracle_for(phantom, prompts, views, severity, index, seed, logits_size, cal
 
     size = (logits_size, logits_size)
     # Ray-sampled ground truth (one ray pass per view for every prompt) when the phantom has labels:
-    # the exact per-prompt projection costs about 50x more (oracle.ray_label_bits).
-    mode = "sampled" if all(hasattr(phantom, a) for a in ("labels", "grid", "label_ids")) else "exact"
+    # the exact per-prompt projection costs about 50x more (oracle.ray_label_bits). Its per-pixel bit
+    # sets hold label ids 1..127 only; a phantom whose prompts use other ids gets the exact projection.
+    mode = "exact"
+    if all(hasattr(phantom, a) for a in ("labels", "grid", "label_ids")):
+        if all(0 < i < 128 for p in prompts for i in phantom.label_ids(p)):
+            mode = "sampled"
     base = OracleSegmenter(phantom, 0.0, seed + index, output_size=size, ground_truth=mode)
     if isinstance(severity, str):
         if severity != "paper":

@@ -40,7 +40,7 @@ class Scene:
     ----------
     name : str
     grid : VoxelGrid
-        The evaluation grid = the ground truth's grid (axis-aligned, positive spacing); the protocol's
+        The evaluation grid = the ground truth's grid (axis-aligned, either sign of spacing); the protocol's
         twins fuse on it.
     views : list of View
         The session as the protocol's twins are given it: each view's camera and pose, no image (the
@@ -166,15 +166,16 @@ class SceneSegmenter:
 
 
 def _axis_aligned(grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
-    """(origin (3,), spacing (3,)) mm of an axis-aligned grid with positive spacing; ValueError otherwise.
+    """(origin (3,), signed spacing (3,)) mm of an axis-aligned grid; ValueError otherwise.
 
-    The evaluation's voxel-wise box counts index the grid along the world axes.
+    The evaluation's voxel-wise box counts index the grid along the world axes. An index axis may run
+    against its world axis (negative spacing: a RAS-ordered NIfTI, slices stored head to feet).
     """
     a = grid.world_from_index.numpy()
     block = a[:3, :3]
-    if not np.allclose(block, np.diag(np.diag(block))) or not bool((np.diag(block) > 0).all()):
-        raise ValueError("grid: the evaluation needs an axis-aligned grid with positive spacing (LPS axes), "
-                         f"got world_from_index[:3, :3] = {np.round(block, 6).tolist()}")
+    if not np.allclose(block, np.diag(np.diag(block))) or not bool((np.diag(block) != 0).all()):
+        raise ValueError("grid: the evaluation needs an axis-aligned grid (each index axis along a world "
+                         f"LPS axis), got world_from_index[:3, :3] = {np.round(block, 6).tolist()}")
     return a[:3, 3].copy(), np.diag(block).copy()
 
 
@@ -316,6 +317,10 @@ def draw_subsets(
     Returns
     -------
     list over primaries of lists of tuples of view indices, the primary first, the others ascending.
+    `evaluate_primary` takes that order as the acquisition order, lowest index most recent. The paper
+    ignores acquisition time and `random_views` draws its poses at random (a repeat, later in the
+    session, jitters an earlier pose by a few degrees), so the order only breaks ties between views too
+    close to keep both; it stays fixed so that every published protocol number reproduces.
     """
     lo, hi = n_range
     if not 2 <= lo <= hi or hi > n_views:

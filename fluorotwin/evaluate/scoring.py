@@ -118,10 +118,13 @@ def _voxel_counts(box: Box3D, truth: _Truth, origin: np.ndarray, spacing: np.nda
     """
     if box.is_empty:  # metrics: an empty box holds nothing
         return 0, 0
-    lo, hi = box.lo.numpy(), box.hi.numpy()
+    # The box's faces in index coordinates; a negative spacing (an index axis against its world axis)
+    # swaps which face maps to the lower index.
+    a, b = (box.lo.numpy() - origin) / spacing, (box.hi.numpy() - origin) / spacing
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
     # Clipped on one side each: a box wholly beyond the grid on an axis keeps last < first there.
-    first = np.maximum(np.ceil((lo - origin) / spacing - 1e-9).astype(np.int64), 0)
-    last = np.minimum(np.floor((hi - origin) / spacing + 1e-9).astype(np.int64), np.array(shape) - 1)
+    first = np.maximum(np.ceil(lo - 1e-9).astype(np.int64), 0)
+    last = np.minimum(np.floor(hi + 1e-9).astype(np.int64), np.array(shape) - 1)
     in_box = int(np.prod(np.clip(last - first + 1, 0, None)))
     return in_box, (_count_in(truth.table_origin, truth.table, first, last) if in_box else 0)
 

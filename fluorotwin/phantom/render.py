@@ -76,6 +76,10 @@ _CUDA_CHUNK_SAMPLES = 1 << 24
 #: Rays set up at a time (float64 geometry, ~0.3 kB per ray of temporaries): ~20 MB.
 _BLOCK_RAYS = 1 << 16
 
+#: Default of `drr(max_bytes=...)` and `project_mask(max_bytes=...)`: 4 GiB (as `backproject`'s), far
+#: above any detector (a 3000 x 3000 DRR needs 72 MB) yet below what would swap a workstation.
+MAX_IMAGE_BYTES = 4 * 2**30
+
 #: Linear attenuation coefficient of water, 1/mm, at about 70 keV effective energy (NIST XCOM:
 #: 0.193 cm^2/g x 1 g/cm^3), the usual reference for converting Hounsfield units.
 MU_WATER = 0.0193
@@ -246,18 +250,36 @@ def _norm_coefficients(source_1d: float, slope: torch.Tensor, s_dominant: float,
     return a, b
 
 
-def _backend(backend: object, dev: torch.device) -> str:
-    """"numba" or "torch": ``backend`` checked, "auto" resolved (numba on CPU when installed)."""
+def _backend(backend: object, dev: torch.device, volume: torch.Tensor, name: str) -> str:
+    """"numba" or "torch": ``backend`` checked, "auto" resolved (numba on CPU when installed, torch for a
+    `volume` that requires grad: only torch's kernels are differentiable)."""
     if backend not in ("auto", "numba", "torch"):
         raise ValueError(f"backend: expected 'auto', 'numba' or 'torch', got {backend!r}")
     if backend == "auto":
-        return "numba" if dev.type == "cpu" and importlib.util.find_spec("numba") is not None else "torch"
+        numba = dev.type == "cpu" and importlib.util.find_spec("numba") is not None
+        return "numba" if numba and not volume.requires_grad else "torch"
     if backend == "numba":
         if dev.type != "cpu":
             raise ValueError(f"backend: numba runs on CPU only, got device {dev}")
+        if volume.requires_grad:
+            raise ValueError(f"{name}: requires grad, which backend='numba' cannot propagate; use "
+                             f"backend='torch' or 'auto', or pass {name}.detach()")
         if importlib.util.find_spec("numba") is None:
             raise ImportError("backend='numba' needs numba: pip install fluorotwin[fast]")
     return str(backend)
+
+
+def _check_image_bytes(camera: Camera, bytes_per_pixel: int, max_bytes: object) -> None:
+    """Refuse an image whose result and kernel output (`bytes_per_pixel` in all) exceed `max_bytes`."""
+    if max_bytes is None:
+        max_bytes = MAX_IMAGE_BYTES
+    if isinstance(max_bytes, bool) or not isinstance(max_bytes, int | np.integer) or max_bytes < 1:
+        raise ValueError(f"max_bytes: expected a positive integer number of bytes or None, got {max_bytes!r}")
+    h, w = camera.image_size
+    needed = h * w * bytes_per_pixel
+    if needed > max_bytes:
+        raise ValueError(f"camera.image_size: {(h, w)} needs {needed / 2**30:.3g} GiB ({bytes_per_pixel} "
+                         f"bytes per pixel), above max_bytes = {int(max_bytes) / 2**30:.3g} GiB")
 
 
 def _pixel_matrices(camera: Camera, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -317,6 +339,7 @@ def drr(
     chunk_rays: int | None = None,
     supersample: int = 1,
     backend: Backend = "auto",
+    max_bytes: int | None = None,
 ) -> torch.Tensor:
     """Line integrals of attenuation along the ray through each pixel centre.
 
@@ -334,7 +357,7 @@ def drr(
         `step_mm` is given, else "slices".
     step_mm : float, mm, optional
         Step of "march"; default half the smallest voxel size. Each ray uses the largest step <= step_mm
-        that divides its chord into whole steps (midpoint rule).
+        that divides its chord into whole steps (midpoint rule), whatever `chunk_rays`.
     device : torch device, optional
         Where to compute; default the device of `attenuation`. The result lives there.
     chunk_rays : int, optional
@@ -344,8 +367,12 @@ def drr(
     supersample : int
         s: trace s x s rays per pixel at the centres of its sub-pixels and average their line integrals.
     backend : "auto", "numba" or "torch"
-        Implementation of "slices" (module docstring); "auto" is numba on CPU when installed, else torch.
-        "march" always runs on torch.
+        Implementation of "slices" (module docstring); "auto" is numba on CPU when installed and
+        `attenuation` does not require grad, else torch (whose result is differentiable in
+        `attenuation`; "numba" refuses a volume that requires grad). "march" always runs on torch.
+    max_bytes : int, optional
+        Largest memory for the image, checked before it is allocated (default `MAX_IMAGE_BYTES`,
+        4 GiB): 8 bytes per pixel (the float32 result and the kernel's float32 output).
 
     Returns
     -------
@@ -369,8 +396,9 @@ def drr(
             raise ValueError("step_mm: the 'slices' method samples once per voxel plane; use method='march'")
     if method == "auto":
         method = "march" if step_mm is not None else "slices"
+    _check_image_bytes(camera, 8, max_bytes)
     dev = torch.device(device) if device is not None else volume.device
-    use = _backend(backend, dev)
+    use = _backend(backend, dev, volume if method == "slices" else volume.detach(), "attenuation")
     vol = volume.to(device=dev, dtype=torch.float32)
 
     h, w = camera.image_size
@@ -489,15 +517,20 @@ def _drr_march(vol, source, velocity, t_near, t_far, step, chunk_rays):
     for start in range(0, order.numel(), chunk):
         rays = order[start : start + chunk]
         chord = length[rays]
-        count = max(1, math.ceil(float(chord.max()) / step - 1e-9))
-        h = chord / count  # per-ray step <= `step`, dividing the chord into `count` equal parts
+        # Per ray, the fewest equal steps <= `step` that divide its chord: each ray's integral is the same
+        # whatever chunk it falls in. The chunk samples as many points as its longest ray needs; a
+        # shorter ray's points past its own count are dropped from its sum.
+        counts = torch.ceil(chord / step - 1e-9).clamp_min(1.0)
+        count = int(counts.max())
+        h = chord / counts
         first = (start_norm[rays] + 0.5 * h[:, None] * vel_norm[rays]).to(device=dev, dtype=torch.float32)
         inc = (h[:, None] * vel_norm[rays]).to(device=dev, dtype=torch.float32)
         m = torch.arange(count, device=dev, dtype=torch.float32)
         points = torch.addcmul(first[:, None, :], m[None, :, None], inc[:, None, :])
         samples = F.grid_sample(volume5, points[None, None], mode="bilinear", padding_mode="zeros",
-                                align_corners=False)
-        sums = samples.reshape(rays.numel(), count).sum(dim=1)
+                                align_corners=False).reshape(rays.numel(), count)
+        keep = m[None, :] < counts.to(device=dev, dtype=torch.float32)[:, None]
+        sums = torch.where(keep, samples, torch.zeros((), device=dev, dtype=samples.dtype)).sum(dim=1)
         out[rays.to(dev)] = sums * h.to(device=dev, dtype=torch.float32)
     return out
 
@@ -511,6 +544,7 @@ def project_mask(
     device: torch.device | str | None = None,
     chunk_rays: int | None = None,
     backend: Backend = "auto",
+    max_bytes: int | None = None,
 ) -> torch.Tensor:
     """The pixels whose ray (source -> pixel centre) passes through a voxel of a 3D mask.
 
@@ -525,6 +559,9 @@ def project_mask(
         Rays per kernel call of the torch backend (default: about 4M slab samples per chunk on CPU).
     backend : "auto", "numba" or "torch"
         As for `drr`; both give the same mask.
+    max_bytes : int, optional
+        Largest memory for the image, checked before it is allocated (default `MAX_IMAGE_BYTES`,
+        4 GiB): 2 bytes per pixel (the bool result and the kernel's bool output).
 
     Returns
     -------
@@ -535,8 +572,9 @@ def project_mask(
     camera = _check_camera(camera)
     if chunk_rays is not None:
         chunk_rays = _check_positive_int(chunk_rays, "chunk_rays")
+    _check_image_bytes(camera, 2, max_bytes)
     dev = torch.device(device) if device is not None else mask.device
-    use = _backend(backend, dev)
+    use = _backend(backend, dev, mask, "mask")
     h, w = camera.image_size
     result = torch.zeros(h, w, dtype=torch.bool, device=dev)
     if use == "numba":

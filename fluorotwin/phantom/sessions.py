@@ -92,13 +92,15 @@ def _label_centroids(labels: torch.Tensor) -> torch.Tensor:
     flat = labels.detach().cpu().reshape(-1).to(torch.int64)
     if flat.numel() == 0 or int(flat.min()) < 0:
         return torch.zeros(0, 3, dtype=torch.float64)
-    counts = torch.bincount(flat).to(torch.float64)
+    # Bins over the distinct ids, not over 0..max id: an id of 2^30 would otherwise ask for gigabytes.
+    ids, inverse = torch.unique(flat, return_inverse=True)
+    counts = torch.bincount(inverse, minlength=len(ids)).to(torch.float64)
     axes = [torch.arange(n, dtype=torch.float64) for n in labels.shape]
     index = torch.meshgrid(*axes, indexing="ij")
     # One weighted bincount per axis: a single pass over the volume for all structures at once.
-    sums = torch.stack([torch.bincount(flat, weights=i.reshape(-1), minlength=len(counts)) for i in index],
+    sums = torch.stack([torch.bincount(inverse, weights=i.reshape(-1), minlength=len(ids)) for i in index],
                        dim=-1)
-    present = torch.nonzero(counts[1:] > 0).squeeze(1) + 1
+    present = ids != 0
     return sums[present] / counts[present, None]
 
 

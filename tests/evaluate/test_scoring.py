@@ -258,12 +258,13 @@ def test_the_fast_scores_equal_fluorotwin_metrics_bit_for_bit():
     # The evaluation's one re-implementation (the voxel-wise box count by summed-volume table) and the
     # rest of `_scores` against `fluorotwin.metrics` on random anisotropic grids, masks and boxes: boxes
     # of whole voxels (faces on half-voxels), arbitrary boxes reaching past the grid, boxes outside it and
-    # an empty (flat) box. Equality is exact (NaN where metrics gives NaN).
+    # an empty (flat) box. Every other grid has index axes against their world axes (negative spacing,
+    # e.g. a RAS-ordered NIfTI). Equality is exact (NaN where metrics gives NaN).
     rng = np.random.default_rng(7)
     checked = 0
-    for _ in range(12):
+    for trial in range(16):
         shape = tuple(int(n) for n in rng.integers(3, 14, 3))
-        spacing = rng.uniform(0.5, 4.0, 3)
+        spacing = rng.uniform(0.5, 4.0, 3) * (rng.choice([-1.0, 1.0], 3) if trial % 2 else 1.0)
         origin = rng.uniform(-50.0, 50.0, 3)
         world_from_index = torch.eye(4, dtype=torch.float64)
         world_from_index[:3, :3] = torch.diag(torch.from_numpy(spacing))
@@ -283,8 +284,10 @@ def test_the_fast_scores_equal_fluorotwin_metrics_bit_for_bit():
         boxes.append((origin - 10 * extent, origin - 9 * extent))  # outside the grid
         half_side = np.array([1.0, 0.0, 1.0])
         boxes.append((origin + extent / 2 - half_side, origin + extent / 2 + half_side))  # a zero side
-        for lo, hi in boxes:
-            box = Box3D(torch.from_numpy(lo), torch.from_numpy(np.maximum(lo, hi)))
+        for p, q in boxes:
+            # Corners ordered per axis (a negative spacing swaps them); a zero side stays flat.
+            lo, hi = np.minimum(p, q), np.maximum(p, q)
+            box = Box3D(torch.from_numpy(lo), torch.from_numpy(hi))
             centroid = torch.from_numpy(origin + rng.uniform(0, 1, 3) * extent)
             got = _scores(centroid, box, truth, origin, spacing, shape, axis)
             target = metrics.mask_centroid(mask, grid)
@@ -294,7 +297,7 @@ def test_the_fast_scores_equal_fluorotwin_metrics_bit_for_bit():
                         abs(float((centroid - target) @ axis))]
             np.testing.assert_array_equal(got, expected)
             checked += np.isfinite(got).all()
-    assert checked > 100  # most boxes give six defined numbers, so the comparison is not of NaNs
+    assert checked > 130  # most boxes give six defined numbers, so the comparison is not of NaNs
 
 
 def test_single_image_scores_are_dice_and_weighted_centroid_distances(setup):

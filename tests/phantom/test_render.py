@@ -391,6 +391,21 @@ def test_slices_and_march_agree_on_smooth_volume():
     assert ((a - b).abs()[inner] / b[inner]).max() < 5e-3
 
 
+def test_march_steps_per_ray_whatever_the_chunking():
+    # Each ray's step is the largest <= step_mm dividing its own chord: one ray per chunk is the reference,
+    # and any chunking must give it to float32 rounding (a step per chunk was off by ~0.6%).
+    shape = (20, 24, 16)
+    grid = VoxelGrid(shape, torch.diag(torch.tensor([3.0, 2.0, 4.0, 1.0], dtype=torch.float64)))
+    vol = torch.rand(shape, generator=torch.Generator().manual_seed(0)) * 0.02
+    camera = POSE.replace(alpha=30, beta=10, pixels=(16, 16), detector_size=(150.0, 150.0),
+                          isocenter=(30.0, 24.0, 30.0)).camera()
+    reference = drr(vol, grid, camera, method="march", step_mm=1.0, chunk_rays=1)
+    assert (reference > 0).sum() > 150
+    for chunk_rays in (None, 7, 100):
+        got = drr(vol, grid, camera, method="march", step_mm=1.0, chunk_rays=chunk_rays)
+        torch.testing.assert_close(got, reference, rtol=1e-6, atol=1e-6)
+
+
 def test_supersample_averages_the_rays_of_the_finer_image():
     shape = (30, 30, 30)
     grid = oblique_grid(shape, np.array([2.0, 2.0, 2.0]), (0.0, 0.0, 0.0), np.eye(3))
@@ -465,6 +480,48 @@ def test_drr_bad_input():
         drr(vol, grid, camera, device="cuda", backend="numba")
     with pytest.raises(ValueError, match="backend: expected"):
         project_mask(vol > 0, grid, camera, backend="jax")
+
+
+def test_drr_of_a_volume_that_requires_grad_is_differentiable_with_the_default_backend():
+    # The DRR is linear in the volume, J x: the gradient of <w, J x> is J^T w, so <J^T w, y> must equal
+    # <w, J y> with J y from the other backend (numba, no autograd) for any volume y.
+    grid = oblique_grid((9, 10, 8), (4.0, 3.0, 5.0), (0.0, 0.0, 0.0), rotation((1, 2, 3), 20))
+    camera = POSE.replace(pixels=(24, 24)).camera()
+    generator = torch.Generator().manual_seed(0)
+    x = torch.rand(grid.shape, generator=generator).mul(0.02).requires_grad_()
+    y = torch.rand(grid.shape, generator=generator).mul(0.02)
+    weights = torch.rand(24, 24, generator=generator)
+    for method in ("slices", "march"):
+        image = drr(x, grid, camera, method=method)
+        assert image.requires_grad
+        (gradient,) = torch.autograd.grad((weights * image).sum(), x)
+        other = "numba" if HAS_NUMBA and method == "slices" else "torch"
+        expected = (weights * drr(y, grid, camera, method=method, backend=other)).sum()
+        assert float((gradient * y).sum()) == pytest.approx(float(expected), rel=1e-5)
+    if HAS_NUMBA:
+        with pytest.raises(ValueError, match="attenuation: requires grad, which backend='numba'"):
+            drr(x, grid, camera, backend="numba")
+        drr(x, grid, camera, method="march", backend="numba")  # "march" always runs on torch
+
+
+def test_images_beyond_max_bytes_are_refused_before_allocation():
+    grid = VoxelGrid.around((0.0, 0.0, 0.0), 60.0, 6.0)
+    vol = torch.full(grid.shape, 0.01)
+    camera = POSE.replace(pixels=(16, 16)).camera()
+    assert drr(vol, grid, camera, max_bytes=16 * 16 * 8).shape == (16, 16)
+    with pytest.raises(ValueError, match=r"camera.image_size: \(16, 16\) needs .* above max_bytes"):
+        drr(vol, grid, camera, max_bytes=16 * 16 * 8 - 1)
+    assert project_mask(vol > 0, grid, camera, max_bytes=16 * 16 * 2).any()
+    with pytest.raises(ValueError, match=r"camera.image_size: \(16, 16\)"):
+        project_mask(vol > 0, grid, camera, max_bytes=16 * 16 * 2 - 1)
+    with pytest.raises(ValueError, match="max_bytes: expected a positive integer"):
+        drr(vol, grid, camera, max_bytes=0)
+    # The default (4 GiB): a 60000^2 detector would need 26.8 GiB for a DRR, 6.7 GiB for a mask.
+    huge = POSE.replace(pixels=(60000, 60000)).camera()
+    with pytest.raises(ValueError, match=r"camera.image_size: \(60000, 60000\) needs 26.8 GiB"):
+        drr(vol, grid, huge)
+    with pytest.raises(ValueError, match=r"camera.image_size: \(60000, 60000\) needs 6.71 GiB"):
+        project_mask(vol > 0, grid, huge)
 
 
 def test_hu_to_mu_and_display():

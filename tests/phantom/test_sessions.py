@@ -98,6 +98,21 @@ def test_phantom_duck_typing_labels_and_prompts():
         random_views(GRID, 5, targets=["liver"])
 
 
+def test_targets_of_huge_label_ids_cost_memory_of_the_volume_not_of_the_ids():
+    # Ids far beyond any allocatable bincount (2^45 bins of 8 bytes = 256 TiB): the centroids must come
+    # from the distinct ids present, as for small ids.
+    small = torch.zeros(GRID.shape, dtype=torch.int64)
+    small[30:40, 20:30, 60:80] = 3
+    small[5:8, 10:11, 2:4] = 7
+    huge = torch.where(small == 7, torch.tensor(2**45), small)
+    expected = GRID.index_to_world(torch.tensor([[34.5, 24.5, 69.5], [6.0, 10.0, 2.5]], dtype=torch.float64))
+    views = random_views(SimpleNamespace(grid=GRID, labels=huge), 40, seed=2)
+    targets = {tuple(v.metadata["target"]) for v in views}
+    assert len(targets) == 2
+    assert all(any(np.allclose(t, e, atol=1e-9) for e in expected.numpy()) for t in targets)
+    assert signature(views) == signature(random_views(SimpleNamespace(grid=GRID, labels=small), 40, seed=2))
+
+
 def test_preset_and_downsample():
     views = random_views(GRID, 3, preset=LOOP_X, downsample=4)
     assert views[0].camera.image_size == (720, 720)
