@@ -62,7 +62,7 @@ POW2_MIN = -126  # table of 2^k, k in [-126, 0]
 SAFE_POSITIVE = 2.0**-60
 
 # Relative error bound of h_r computed in float32 (M rounded, 3 products, 3 sums: <= 6 * 2^-24),
-# with a 16x safety factor: the hierarchical bounds widen every footprint by this much.
+# with a safety factor of about 10.7 (2^-18): the hierarchical bounds widen every footprint by this much.
 H_REL_ERR = 2.0**-18
 
 
