@@ -205,7 +205,10 @@ def weighted_box(
     for d in range(3):
         order = torch.argsort(x[:, d])
         cum = torch.cumsum(w[order], 0) / w.sum()
-        lo.append(x[order[int(torch.searchsorted(cum, torch.tensor(trim, dtype=torch.float64)))], d])
+        # The same weight cut from each end: below, the points whose cumulative weight is <= trim; above,
+        # those after the first to reach 1 - trim (mirrored points give the mirrored box).
+        low = int(torch.searchsorted(cum, torch.tensor(trim, dtype=torch.float64), right=True))
+        lo.append(x[order[min(low, x.shape[0] - 1)], d])
         top = int(torch.searchsorted(cum, torch.tensor(1 - trim, dtype=torch.float64)))
         hi.append(x[order[min(top, x.shape[0] - 1)], d])
     return Box3D(torch.stack(lo) - half, torch.stack(hi) + half)
@@ -270,13 +273,16 @@ class Estimate:
 class _Views:
     """What post-processing reads of the views and the grid, the same for every prompt of a call.
 
-    cameras : per view, float64 on CPU, current first; centers : (V, 3) float64 mm, world, their sources;
+    cameras : per view, float64 on CPU, current first; given : the same cameras as the caller gave them
+    (sampled as fusion sampled them: it forms P in the camera's own dtype); centers : (V, 3) float64 mm,
+    world, their sources;
     angles : per view, degrees between its viewing line and the current view's (`angle_between`);
     bounds : the box the grid's voxels cover (mm, world); half : (3,) half a voxel's extent
     per world axis (mm).
     """
 
     cameras: tuple[Camera, ...]
+    given: tuple[Camera, ...]
     centers: torch.Tensor
     angles: tuple[float, ...]
     bounds: Box3D
@@ -288,8 +294,8 @@ class _Views:
         bounds = Box3D(*grid.bounds())
         half = 0.5 * grid.world_from_index[:3, :3].abs().sum(1).to(torch.float64).cpu()
         if not cams:
-            return cls((), torch.zeros(0, 3, dtype=torch.float64), (), bounds, half)
-        return cls(cams, torch.stack([c.center for c in cams]),
+            return cls((), (), torch.zeros(0, 3, dtype=torch.float64), (), bounds, half)
+        return cls(cams, tuple(cameras), torch.stack([c.center for c in cams]),
                    (0.0, *(float(angle_between(cams[0], c)) for c in cams[1:])),
                    bounds, half)
 
@@ -300,8 +306,9 @@ class _Image:
 
     origin, direction : (3,) float64, mm, world: its own ray through the 2D centroid (`image_rays`);
     spread_px : the positive pixels' RMS spread (pixels); reach : (least (3,), greatest (3,)) float64,
-    per world axis the extremes of X - source over the first and last positive pixel of every row, X the
-    pixel's point at camera depth 1 mm (points at depth z are source + z (X - source)).
+    per world axis the extremes of X - source over the centres of the first and last positive pixel of
+    every row, X the pixel's point at camera depth 1 mm (points at depth z are source + z (X - source));
+    corner_reach : the same over those pixels' corners (their areas' hull).
     All None when no pixel is positive.
     """
 
@@ -309,6 +316,7 @@ class _Image:
     direction: np.ndarray | None = None
     spread_px: float | None = None
     reach: tuple[torch.Tensor, torch.Tensor] | None = None
+    corner_reach: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 def _images(logits: torch.Tensor, camera: Camera) -> list[_Image]:
@@ -323,17 +331,24 @@ def _images(logits: torch.Tensor, camera: Camera) -> list[_Image]:
     first = torch.where(positive[prompt, rows], index, width).min(1).values
     last = torch.where(positive[prompt, rows], index, -1).max(1).values
     uv = torch.stack([torch.cat([first, last]), torch.cat([rows, rows])], -1).to(torch.float64) + 0.5
-    # Camera depth is along the principal axis: a pixel's point at depth z is source + z * (its point at
-    # depth 1 - source).
-    unit = camera.unproject(uv, torch.ones(uv.shape[0], dtype=torch.float64)) - camera.center
-    owner = torch.cat([prompt, prompt])[:, None].expand(-1, 3)
-    empty = torch.zeros(c, 3, dtype=torch.float64)
-    lo = empty.scatter_reduce(0, owner, unit, "amin", include_self=False)
-    hi = empty.scatter_reduce(0, owner, unit, "amax", include_self=False)
+    # The same pixels' outer corners: (first, r), (first, r + 1), (last + 1, r), (last + 1, r + 1).
+    corners = torch.stack([torch.cat([first, first, last + 1, last + 1]),
+                           torch.cat([rows, rows + 1, rows, rows + 1])], -1).to(torch.float64)
+
+    def reach(points: torch.Tensor, copies: int) -> tuple[torch.Tensor, torch.Tensor]:
+        # Camera depth is along the principal axis: a pixel's point at depth z is source + z * (its point
+        # at depth 1 - source).
+        unit = camera.unproject(points, torch.ones(points.shape[0], dtype=torch.float64)) - camera.center
+        owner = prompt.repeat(copies)[:, None].expand(-1, 3)
+        empty = torch.zeros(c, 3, dtype=torch.float64)
+        return (empty.scatter_reduce(0, owner, unit, "amin", include_self=False),
+                empty.scatter_reduce(0, owner, unit, "amax", include_self=False))
+
+    (lo, hi), (corner_lo, corner_hi) = reach(uv, 2), reach(corners, 4)
     found = torch.zeros(c, dtype=torch.bool)
     found[prompt] = True
-    return [_Image(origins[i], directions[i], float(spread[i]), (lo[i], hi[i])) if found[i] else _Image()
-            for i in range(c)]
+    return [_Image(origins[i], directions[i], float(spread[i]), (lo[i], hi[i]), (corner_lo[i], corner_hi[i]))
+            if found[i] else _Image() for i in range(c)]
 
 
 @dataclass
@@ -542,8 +557,10 @@ def _pairwise_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tens
 
 def _ray_centroid(ev: _Evidence, config: FusionConfig, weighted: torch.Tensor) -> torch.Tensor:
     """The same least squares weighted by each ray's own error (`fluorotwin.uncertainty`: 1 / sigma^2, the
-    segmenter's confidence included) and the prior by 1 / `PRIOR_SIGMA_MM`^2: the maximum-likelihood point
-    of the uncertainty model, so that a doubtful or narrow view weighs what it is worth."""
+    segmenter's confidence included) and the prior by 1 / `PRIOR_SIGMA_MM`^2, so that a doubtful or narrow
+    view weighs what it is worth. Not quite the uncertainty model's maximum-likelihood point: the model
+    also divides the other views' information by their number (they share the current view's error),
+    which this weighting leaves out (about 0.6 mm apart on the liver)."""
     rays = ev.rays
     if rays is None:
         return weighted
@@ -587,7 +604,12 @@ def _window_box(ev: _Evidence, config: FusionConfig, voxels: Box3D, centroid: to
     # the reach's bounds, whose extremes per axis are among the four products.
     least, greatest = ev.image.reach
     products = torch.stack([lo * least, lo * greatest, hi * least, hi * greatest])
-    box = Box3D(source + products.min(0).values - ev.half, source + products.max(0).values + ev.half)
+    # Half a voxel around the pixel centres' points, and at least the pixels' own areas: on a grid finer
+    # than the pixels' footprint the centres alone would cut the collimation inside the positive pixels.
+    corner_least, corner_greatest = ev.image.corner_reach
+    areas = torch.stack([lo * corner_least, lo * corner_greatest, hi * corner_least, hi * corner_greatest])
+    box = Box3D(torch.minimum(source + products.min(0).values - ev.half, source + areas.min(0).values),
+                torch.maximum(source + products.max(0).values + ev.half, source + areas.max(0).values))
     box = box.intersection(ev.views.bounds)
     return voxels if box.is_empty else box
 
@@ -680,9 +702,14 @@ def postprocess(rec: Reconstruction, config: FusionConfig, logits: Sequence[torc
             raise ValueError(f"logits[{i}]: expected an (h, w) tensor of one prompt, got "
                              f"{type(lg).__name__} {tuple(getattr(lg, 'shape', ()))}")
     iso = _check_isocenter(isocenter)
+    confidences = tuple(confidences)
+    if confidences and len(confidences) != len(logits):
+        raise ValueError(f"confidences: expected one per view ({len(logits)}) or none, got "
+                         f"{clip_text(repr(confidences))}")
+    _check_confidences(confidences)
     views = _Views.of(cameras, rec.grid)
     image = _images(logits[0][None], views.cameras[0])[0] if logits else _Image()
-    return _postprocess(rec, config, list(logits), views, image, iso, tuple(confidences))
+    return _postprocess(rec, config, list(logits), views, image, iso, confidences)
 
 
 def postprocess_many(recs: Sequence[Reconstruction], config: FusionConfig,
@@ -724,6 +751,8 @@ def postprocess_many(recs: Sequence[Reconstruction], config: FusionConfig,
     if confidences and (len(confidences) != len(logits) or any(len(cf) != c for cf in confidences)):
         raise ValueError(f"confidences: expected per view ({len(logits)}) a sequence of {c} confidences, "
                          f"got {clip_text(repr(confidences))}")
+    for per_view in confidences:
+        _check_confidences(per_view)
     iso = _check_isocenter(isocenter)
     views = _Views.of(cameras, grid)
     images = _images(logits[0], views.cameras[0]) if logits else [_Image()] * c
@@ -737,6 +766,14 @@ def _check_views(config: FusionConfig, logits: Sequence[torch.Tensor], cameras: 
     if len(logits) != len(cameras) or (config.needs_view_statistics and not logits):
         raise ValueError(f"logits: config {config.name!r} needs the views' logits and cameras, "
                          f"got {len(logits)} logits and {len(cameras)} cameras")
+
+
+def _check_confidences(confidences: Sequence[float | None]) -> None:
+    """A segmenter's confidences: None (not given) or a probability in [0, 1] (e.g. a predicted IoU)."""
+    for value in confidences:
+        if value is not None and not (_real(value) and 0.0 <= value <= 1.0):
+            raise ValueError(f"confidences: expected values in [0, 1] or None, got "
+                             f"{clip_text(repr(tuple(confidences)))}")
 
 
 def _check_isocenter(isocenter: object) -> torch.Tensor | None:
@@ -755,7 +792,7 @@ def _postprocess(rec: Reconstruction, config: FusionConfig, logits: list[torch.T
         return Estimate(rec, None, None)
     probabilities = seen = None
     if logits:  # also for the uncertainty, whatever the config
-        probabilities, seen = view_statistics(rec, logits, views.cameras)
+        probabilities, seen = view_statistics(rec, logits, views.given)
     ev = _Evidence(rec, _points(rec), probabilities, seen, views, image, isocenter, confidences)
     ev = ev.restricted(_COMPONENTS[config.component](ev))
     points, half = ev.points, views.half

@@ -102,7 +102,8 @@ def localize_2d(logits: torch.Tensor, camera: Camera, isocenter: object) -> Fall
         raise ValueError(f"logits: expected shape (H, W) = {camera.image_size} to match camera.image_size, "
                          f"got {tuple(logits.shape)}")
     check_finite(logits, "logits")
-    iso = as_tensor(isocenter, "isocenter").to(device=camera.device, dtype=torch.float64)
+    # A copy: the result must not change when the caller edits its tensor later.
+    iso = as_tensor(isocenter, "isocenter").to(device=camera.device, dtype=torch.float64).clone()
     if iso.shape != (3,):
         raise ValueError(f"isocenter: expected shape (3,) (a world point in mm), got {tuple(iso.shape)}")
     check_finite(iso, "isocenter")

@@ -81,7 +81,8 @@ class Localization:
         region by `uncertainty.radii(0.9)`. In 2D mode the sigma along the current principal axis is
         infinite (the depth is unknown). None when nothing was found.
     box_confidence : float
-        Probability, under `uncertainty`, that the centroid lies inside `bbox` (NaN in 2D mode).
+        Probability, under `uncertainty`, that the centroid lies inside `bbox` (NaN when the depth is
+        unknown: in 2D mode, or a 3D answer whose views fix no depth).
     current : View or None
         The view localized in (what a notebook draws the result on).
     """

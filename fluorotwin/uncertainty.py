@@ -24,7 +24,8 @@ the 90% region holds the true centroid 90% of the time on phantoms (docs/evaluat
 "Uncertainty"); nothing is fitted per image.
 
 The 2D fallback has no depth: its `Uncertainty` has an infinite standard deviation along the current
-view's principal axis, and `covariance` is None.
+view's ray through the centroid, and `covariance` is None; so has a 3D answer whose views fix no depth
+(the paper's rule with fewer than 3 voxels two views agree on).
 """
 
 from __future__ import annotations
@@ -83,10 +84,12 @@ class Uncertainty:
         return self.axes @ torch.diag(self.sigmas**2) @ self.axes.T
 
     def radii(self, level: float = 0.9) -> torch.Tensor:
-        """(3,) mm: semi-axes of the region holding the point with probability `level` (chi-square, 3 dof)."""
-        if not 0 < level < 1:
-            raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
-        return self.sigmas * math.sqrt(_chi2_quantile(level, 3))
+        """(3,) mm: semi-axes of the region holding the point with probability `level` (chi-square with
+        one degree of freedom per known direction, as `contains`; inf along an unknown one)."""
+        return self.sigmas * math.sqrt(_chi2_quantile(_check_level(level), self._known()))
+
+    def _known(self) -> int:
+        return max(int(torch.isfinite(self.sigmas).sum()), 1)
 
     def mahalanobis(self, point: object) -> float:
         """Mahalanobis distance of a world point (3,) mm from the mean (inf-sigma directions ignored)."""
@@ -97,8 +100,7 @@ class Uncertainty:
 
     def contains(self, point: object, level: float = 0.9) -> bool:
         """True when `point` lies in the `level` region (in the known directions for the 2D fallback)."""
-        dof = int(torch.isfinite(self.sigmas).sum())
-        return self.mahalanobis(point) ** 2 <= _chi2_quantile(level, max(dof, 1))
+        return self.mahalanobis(point) ** 2 <= _chi2_quantile(_check_level(level), self._known())
 
     def box_confidence(self, lo: torch.Tensor, hi: torch.Tensor, samples: int = 4096) -> float:
         """Probability that the point lies in the box [lo, hi] (mm, world), by seeded sampling; NaN in 2D."""
@@ -114,6 +116,12 @@ class Uncertainty:
         return {"mean_mm": [float(x) for x in self.mean],
                 "axes": [[float(x) for x in self.axes[:, i]] for i in range(3)],
                 "sigmas_mm": [float(s) if math.isfinite(s) else None for s in self.sigmas.tolist()]}
+
+
+def _check_level(level: object) -> float:
+    if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
+        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
+    return float(level)
 
 
 @functools.lru_cache(maxsize=4)

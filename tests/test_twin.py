@@ -16,6 +16,7 @@ from fluorotwin.estimators import (
     triangulate,
     weighted_box,
 )
+from fluorotwin.backproject import backproject
 from fluorotwin.fallback import localize_2d
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction
@@ -432,8 +433,13 @@ def test_weighted_box_trims_quantiles():
     full = weighted_box(points, torch.ones(100, dtype=torch.float64), None, half)
     assert full.lo[0] == 0 and full.hi[0] == 99
     trimmed = weighted_box(points, torch.ones(100, dtype=torch.float64), 0.05, half)
-    # Cumulative weight reaches 5% at the 5th point (x = 4) and 95% at the 95th (x = 94).
-    assert trimmed.lo[0] == 4 and trimmed.hi[0] == 94
+    # 5% of the weight off each end: the 5 points x = 0..4 below and x = 95..99 above.
+    assert trimmed.lo[0] == 5 and trimmed.hi[0] == 94
+    # Mirrored points give the mirrored box, for uneven weights too.
+    weights = torch.rand(100, generator=torch.Generator().manual_seed(3), dtype=torch.float64) + 0.5
+    box = weighted_box(points, weights, 0.1, half)
+    mirrored = weighted_box(-points, weights, 0.1, half)
+    assert mirrored.lo[0] == -box.hi[0] and mirrored.hi[0] == -box.lo[0]
 
 
 def test_postprocess_components():
@@ -811,3 +817,73 @@ def test_collimation_refuses_a_batched_camera(phantom, views):
     batched = Camera(cam.intrinsic.expand(2, 3, 3), cam.camera_from_world.expand(2, 4, 4), cam.image_size)
     with pytest.raises(ValueError, match="camera: expected an unbatched Camera, got batch shape"):
         twin.collimation("liver", batched)
+
+
+@pytest.mark.parametrize("spacing", [2.0, 1.0, 0.5])
+def test_window_box_covers_the_positive_pixels_on_any_grid(phantom, spacing):
+    """The window box holds the current view's positive pixels' areas (collimation must not cut into the
+    structure), also on grids finer than the pixels' footprint, where half a voxel around the pixel
+    centres' points would not reach the pixels' edges."""
+    from fluorotwin.boxes import Rect
+
+    views = make_views(3, 64)[::2]  # alpha -60 and +60
+    oracle = OracleSegmenter(phantom)
+    logits = [oracle(v, ["L4"])[0] for v in views]
+    cams = [v.camera for v in views]
+    pixels = Rect.from_mask(logits[0] > 0)
+    grid = VoxelGrid.around(tuple(L4.tolist()), 60.0, spacing)
+    rec = backproject(logits, cams, grid, rule="mean")
+    est = postprocess(rec, BEST, logits, cams, torch.tensor(views[0].pose.isocenter, dtype=torch.float64))
+    shown = est.bbox.project(cams[0])
+    assert shown.u0 <= pixels.u0 and shown.v0 <= pixels.v0
+    assert shown.u1 >= pixels.u1 and shown.v1 >= pixels.v1
+
+
+def test_post_processing_reads_float32_cameras_as_fusion_does():
+    """Fusion forms P in the camera's own dtype: post-processing samples the cameras as given, so every
+    kept voxel is read as seen by the views that kept it (float64-converted cameras misread a few)."""
+    from fluorotwin.estimators import _Views, view_statistics
+
+    views = make_views(3, 64)[::2]
+    cams32 = [v.camera.to(dtype=torch.float32) for v in views]
+    grid = VoxelGrid.around((0.0, 0.0, 0.0), 240.0, 1.0)
+    logits = [torch.ones(64, 64) for _ in views]
+    rec = backproject(logits, cams32, grid, rule="paper", min_views=2)
+    _, seen = view_statistics(rec, logits, _Views.of(cams32, grid).given)
+    assert rec.count > 10**6 and bool(seen.all())
+
+
+def test_uncertainty_regions_of_an_unknown_depth_and_bad_levels():
+    from fluorotwin.uncertainty import Uncertainty
+
+    unc = Uncertainty(torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64),
+                      torch.tensor([2.0, 2.0, math.inf], dtype=torch.float64))
+    radius = float(unc.radii(0.9)[0])
+    assert radius == pytest.approx(2.0 * math.sqrt(-2 * math.log(0.1)))  # chi-square, 2 dof
+    assert unc.contains(torch.tensor([0.999 * radius, 0.0, 1e6])) and not unc.contains(
+        torch.tensor([1.001 * radius, 0.0, 0.0]))
+    for level in (0.0, 1.0, 1.5, True):
+        with pytest.raises(ValueError, match="level: expected a probability in"):
+            unc.contains(torch.zeros(3), level)
+
+
+def test_postprocess_refuses_confidences_that_are_not_probabilities(phantom):
+    views = make_views(3, 64)[::2]
+    oracle = OracleSegmenter(phantom)
+    logits = [oracle(v, ["L4"])[0] for v in views]
+    cams = [v.camera for v in views]
+    rec = backproject(logits, cams, VoxelGrid.around(tuple(L4.tolist()), 60.0, 4.0), rule="mean")
+    for confidences in ((40.0, 0.5), (0.5,), (0.5, 0.5, 0.5), (math.nan, 0.5)):
+        with pytest.raises(ValueError, match="confidences: expected"):
+            postprocess(rec, BEST, logits, cams, confidences=confidences)
+    assert postprocess(rec, BEST, logits, cams, confidences=(None, 0.7)).centroid is not None
+
+
+def test_the_2d_fallback_keeps_its_own_isocenter():
+    cam = make_views(1, 64)[0].camera
+    iso = torch.zeros(3, dtype=torch.float64)
+    logits = torch.full((64, 64), -5.0)
+    logits[20:40, 25:35] = 5.0
+    fb = localize_2d(logits, cam, iso)
+    iso += 1000.0
+    assert float(fb.isocenter.abs().max()) == 0.0
