@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from fluorotwin.backproject import backproject
 from fluorotwin.estimators import (
     BEST,
     PAPER,
@@ -16,7 +17,6 @@ from fluorotwin.estimators import (
     triangulate,
     weighted_box,
 )
-from fluorotwin.backproject import backproject
 from fluorotwin.fallback import localize_2d
 from fluorotwin.grid import VoxelGrid
 from fluorotwin.reconstruction import EmptyReconstructionError, Reconstruction
