@@ -419,6 +419,9 @@ def tokens(text: str) -> list[str]:
     text = re.sub(r"(?<!\d)\.|\.(?!\d)", " | ", text)  # sentence stops (not decimal points) split clauses
     words = [t.strip("'") for t in text.split()]
     words = _words_to_numbers([t for t in words if t])
+    # "2 feet" is a length in feet, not 2 mm toward the feet: an amount in a unit it does not know.
+    words = [UNREAD_NUMBER if _is_number(w) and words[i + 1:i + 2] in (["feet"], ["foot"]) else w
+             for i, w in enumerate(words)]
     return [_correct_word(t) for t in words]
 
 

@@ -116,10 +116,18 @@ def test_unreadable_numbers_ask_back(amount, template):
 
 
 @pytest.mark.parametrize("text", ["move left 2 meters", "move left 3 inches", "move up 1 m",
-                                  "rotate LAO 2 radians"])
+                                  "rotate LAO 2 radians", "move 2 feet", "move the table two feet",
+                                  "slide 1 foot"])
 def test_unknown_units_ask_back(text):
+    # "2 feet" is a length, not 2 mm toward the feet ("move 2 cm toward the feet" is; below).
     (got,) = RuleInterpreter()(text)
     assert isinstance(got, NoAction) and got.question
+
+
+def test_the_feet_as_a_direction_still_move():
+    for text in ("move the table 2 cm toward the feet", "move feet 2 cm"):
+        (move,) = RuleInterpreter()(text)
+        assert move.axis == "longitudinal" and move.amount == -20.0, text
 
 
 # ------------------------------------------------------------------------------ 5: the other way
