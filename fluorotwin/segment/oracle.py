@@ -282,6 +282,27 @@ class _Fields:
     false: list
 
 
+@functools.lru_cache(maxsize=4096)
+def _canonical_or_none(prompt: str) -> str | None:
+    from ..anatomy import UnknownPromptError, canonical
+
+    try:
+        return canonical(prompt)
+    except UnknownPromptError:
+        return None
+
+
+@functools.lru_cache(maxsize=64)
+def _canonical_severities(items: tuple[tuple[str, float], ...]) -> dict[str, float]:
+    """A severity mapping keyed by its prompts' canonical phrases (the first key of a phrase wins)."""
+    out: dict[str, float] = {}
+    for key, value in items:
+        canonical = _canonical_or_none(key)
+        if canonical is not None:
+            out.setdefault(canonical, value)
+    return out
+
+
 class OracleSegmenter:
     """Logits from a phantom's projected ground truth, with seeded failure modes.
 
@@ -383,10 +404,14 @@ class OracleSegmenter:
         return other
 
     def severity_of(self, prompt: str) -> float:
-        """The severity used for `prompt`."""
+        """The severity used for `prompt`: its own entry, else the entry of the same structure written
+        another way ("the pelvis" for "Pelvis": the keys' canonical phrases), else `default_severity`."""
         if isinstance(self.severity, float):
             return self.severity
-        return self.severity.get(prompt, self.default_severity)
+        if prompt in self.severity:
+            return self.severity[prompt]
+        key = _canonical_or_none(prompt)
+        return _canonical_severities(tuple(self.severity.items())).get(key, self.default_severity)
 
     # ------------------------------------------------------------------ ground truth
     def _draw_key(self, view: View) -> object:

@@ -336,3 +336,16 @@ def test_confidence_correlation_on_the_torso_with_table1_severities():
     # 0.63 over 532 (view, prompt) pairs when IOU_NOISE_SD = 0.4 was chosen.
     assert len(true) > 300
     assert 0.55 <= np.corrcoef(predicted, true)[0, 1] <= 0.7
+
+
+def test_a_severity_applies_to_its_prompt_however_it_is_written():
+    """A per-prompt severity keyed "Pelvis" holds for "pelvis", "the pelvis " too (the keys' canonical
+    phrases); an exact key still wins, and unknown prompts get the default."""
+    from tests.segment.spheres import GridSpheres
+
+    oracle = OracleSegmenter(GridSpheres(), severity={"Liver": 2.0, "the liver": 3.0, "blob": 1.0},
+                             default_severity=0.5)
+    assert oracle.severity_of("Liver") == 2.0 and oracle.severity_of("the liver") == 3.0
+    assert oracle.severity_of("liver") == 2.0 and oracle.severity_of("  LIVER ") == 2.0
+    assert oracle.severity_of("blob") == 1.0 and oracle.severity_of("spleen") == 0.5
+    assert oracle.severity_of("no such organ") == 0.5
