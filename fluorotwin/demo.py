@@ -145,6 +145,10 @@ def run_demo(
     from .twin import DigitalTwin
     from .views import View
 
+    if figure:
+        from . import viz
+
+        viz._mpl()  # the viz extra's ImportError now, not after a minute of work
     prompts = check_prompts(prompts)  # a bare string would be read letter by letter
     if not prompts:
         raise ValueError("prompts: expected at least one prompt, got none")

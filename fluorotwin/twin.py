@@ -108,9 +108,11 @@ class Localization:
             return None
         try:
             from .viz import localization_png
+
+            # viz loads matplotlib on first use: the call, not the import, raises without the extra.
+            return localization_png(self, self.current)
         except ImportError:
             return None
-        return localization_png(self, self.current)
 
     @property
     def found(self) -> bool:
@@ -251,9 +253,10 @@ class DigitalTwin:
             return None
         try:
             from .viz import scene_html
+
+            return scene_html([v.camera for v in self.history])
         except ImportError:
             return None
-        return scene_html([v.camera for v in self.history])
 
     # ------------------------------------------------------------------ history
     def add(self, view: View) -> None:

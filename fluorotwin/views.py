@@ -56,9 +56,11 @@ class View:
         """The view as a picture in a notebook (`fluorotwin.viz.view_png`); None without matplotlib."""
         try:
             from .viz import view_png
+
+            # viz loads matplotlib on first use: the call, not the import, raises without the extra.
+            return view_png(self)
         except ImportError:
             return None
-        return view_png(self)
 
     def __post_init__(self) -> None:
         if not isinstance(self.camera, Camera):

@@ -104,7 +104,25 @@ class _Images:
         return ImageRef(file=str(self.file), key=key, shape=list(array.shape), dtype=str(array.dtype))
 
 
+def _non_finite(value: Any, path: str) -> tuple[str, float] | None:
+    """(path, value) of the first NaN or infinite float in JSON-like metadata (JSON would write null)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path, value
+    if isinstance(value, dict):
+        items = value.items()
+    else:
+        items = enumerate(value) if isinstance(value, list | tuple) else ()
+    for key, item in items:
+        found = _non_finite(item, f"{path}[{key!r}]")
+        if found is not None:
+            return found
+    return None
+
+
 def _view_model(view: View, images: _Images | None, where: str) -> ViewModel:
+    bad = _non_finite(view.metadata, f"{where}.metadata")
+    if bad is not None:
+        raise ValueError(f"{bad[0]}: expected a finite number (JSON has no NaN or infinity), got {bad[1]!r}")
     try:
         metadata = TypeAdapter(dict[str, JsonValue]).validate_python(view.metadata)
     except ValidationError as error:
@@ -234,6 +252,9 @@ def _localization_from_model(m: LocalizationModel, device: torch.device | str | 
 _CONVERSION_ERRORS = (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError,
                       OverflowError, ArithmeticError)
 # What reading an archive may raise on a truncated, corrupted or foreign file.
+#: The largest image a document may load (bytes): a 2880^2 float64 Loop-X image is 66 MB.
+MAX_IMAGE_BYTES = 2**30
+
 _ARCHIVE_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error,
                    NotImplementedError, RuntimeError, OverflowError, MemoryError)
 
@@ -321,8 +342,16 @@ class _Archives:
         for archive in self.open.values():
             archive.close()
 
-    def image(self, ref: ImageRef, key: str) -> torch.Tensor:
+    def image(self, ref: ImageRef, key: str, image_size: tuple[int, int]) -> torch.Tensor:
+        """The image `ref` names, (H, W) or (C, H, W) with (H, W) = `image_size` (its camera's): both the
+        document's shape and the archive's are checked before any pixel is decompressed, and an image
+        over `MAX_IMAGE_BYTES` is refused (a small hand-edited archive could otherwise expand to
+        gigabytes)."""
         where = self.where
+        size = tuple(int(n) for n in image_size)
+        if len(ref.shape) not in (2, 3) or tuple(ref.shape[-2:]) != size:
+            raise DocumentError(f"{where}: {key}.shape: expected (H, W) = {size} (the camera's image_size) "
+                                f"or (C, H, W), got {list(ref.shape)}")
         if self.base is None:
             raise DocumentError(f"{where}: {key}: the image is stored in {ref.file!r}; load the document "
                                 "with load_json(path) so the archive beside it can be found")
@@ -355,6 +384,11 @@ class _Archives:
                                         f"{tuple(shape)}, but the document says {expected} "
                                         f"{tuple(ref.shape)}: the archive belongs to another document or "
                                         "was changed")
+                nbytes = math.prod(shape) * stored.itemsize
+                if nbytes > MAX_IMAGE_BYTES:
+                    raise DocumentError(f"{where}: {key}: array {ref.key!r} of {ref.file!r} would take "
+                                        f"{nbytes / 2**30:.3g} GiB, above MAX_IMAGE_BYTES = "
+                                        f"{MAX_IMAGE_BYTES / 2**30:.3g} GiB")
             with archive.open(member) as stream:
                 array = np.lib.format.read_array(stream, allow_pickle=False)
         except DocumentError:
@@ -366,7 +400,8 @@ class _Archives:
 
 
 def _view_from_model(m: ViewModel, archives: _Archives, device: torch.device | str | None, key: str) -> View:
-    image = archives.image(m.image, f"{key}.image").to(device) if m.image is not None else None
+    image = (archives.image(m.image, f"{key}.image", m.camera.image_size).to(device)
+             if m.image is not None else None)
     with _at(archives.where, key):
         return View(image, m.camera.to_camera(device), m.timestamp, m.view_id, m.pose, dict(m.metadata))
 

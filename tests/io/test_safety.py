@@ -267,3 +267,43 @@ def test_bad_session_settings_fail_at_load_not_at_the_first_localization(tmp_pat
     path.write_text(json.dumps(document))
     with pytest.raises(io.DocumentError, match=r"session\.json.*max_views: expected an integer >= 1, got 0"):
         io.load_session(path, segmenter)
+
+
+def test_an_image_larger_than_its_camera_or_the_limit_is_refused_before_decompressing(tmp_path, monkeypatch):
+    """A small hand-edited archive can expand to gigabytes: the document's shape must be the camera's
+    image size, and an image over MAX_IMAGE_BYTES is refused from the .npy header alone."""
+    from fluorotwin.io import documents
+
+    views = _views()
+    io.save_json(views, tmp_path / "s.json")
+    text = json.loads((tmp_path / "s.json").read_text())
+    size = list(views[0].camera.image_size)
+
+    def image_refs(node):
+        if isinstance(node, dict):
+            if "shape" in node and "key" in node:
+                yield node
+            for value in node.values():
+                yield from image_refs(value)
+        elif isinstance(node, list):
+            for value in node:
+                yield from image_refs(value)
+
+    ref = next(image_refs(text))
+    assert ref["shape"][-2:] == size
+    ref["shape"] = [4 * n for n in size]
+    (tmp_path / "s.json").write_text(json.dumps(text))
+    with pytest.raises(io.DocumentError, match=r"shape: expected \(H, W\) = .* \(the camera's image_size\)"):
+        io.load_json(tmp_path / "s.json")
+    io.save_json(views, tmp_path / "s.json")
+    monkeypatch.setattr(documents, "MAX_IMAGE_BYTES", 100)
+    with pytest.raises(io.DocumentError, match="above MAX_IMAGE_BYTES"):
+        io.load_json(tmp_path / "s.json")
+
+
+def test_non_finite_metadata_is_refused_at_save(tmp_path):
+    """JSON has no NaN: it would come back as null, breaking the exact round trip."""
+    view = _views(n=1)[0]
+    for metadata in ({"kvp": float("nan")}, {"dose": [1.0, float("inf")]}, {"a": {"b": float("-inf")}}):
+        with pytest.raises(ValueError, match=r"metadata\[.*: expected a finite number"):
+            io.save_json(View(view.image, view.camera, 0.0, "v", None, metadata), tmp_path / "v.json")
