@@ -554,6 +554,8 @@ def uncertainty_ellipse(ax: Any, uncertainty: Any, camera: Camera, *, level: flo
     axes, sigmas = uncertainty.axes[:, finite], uncertainty.sigmas[finite]
     covariance = jacobian @ (axes * sigmas**2) @ axes.T @ jacobian.T
     values, vectors = torch.linalg.eigh(covariance)
+    if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
+        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
     scale = math.sqrt(-2.0 * math.log(1.0 - level))  # chi-square quantile, 2 degrees of freedom
     width, height = (2 * scale * values.clamp(min=0).sqrt()).tolist()[::-1]
     angle = math.degrees(math.atan2(float(vectors[1, 1]), float(vectors[0, 1])))

@@ -103,7 +103,7 @@ def _pydicom() -> Any:
     try:
         import pydicom
     except ImportError as error:
-        raise ImportError("reading DICOM needs pydicom: pip install fluorotwin[io]") from error
+        raise ImportError("reading and writing DICOM needs pydicom: pip install fluorotwin[io]") from error
     return pydicom
 
 

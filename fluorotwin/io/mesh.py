@@ -3,6 +3,7 @@ boxes, and their export to PLY, STL, OBJ or GLB (trimesh)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,6 +45,8 @@ def reconstruction_mesh(source: Any, grid: VoxelGrid | None = None, *, level: fl
     except ImportError as error:
         raise ImportError("reconstruction_mesh needs scikit-image: pip install fluorotwin[mesh]") from error
     trimesh = _import_trimesh()
+    if isinstance(level, bool) or not isinstance(level, int | float) or not math.isfinite(level):
+        raise ValueError(f"level: expected a finite iso-value, got {level!r}")
     volume, grid = _volume_and_grid(source, grid)
     if not bool((volume > level).any()):
         raise ValueError(f"source: empty at level {level} (no voxel above it): there is no surface to mesh")
