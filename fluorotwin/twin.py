@@ -102,6 +102,22 @@ class Localization:
     box_confidence: float = math.nan
     current: View | None = field(default=None, repr=False, compare=False)
 
+    def __post_init__(self) -> None:
+        # What a hand-edited results file is checked by (the twin builds only consistent ones).
+        if self.mode not in ("3d", "2d"):
+            raise ValueError(f"mode: expected '3d' or '2d', got {self.mode!r}")
+        if self.mode == "3d" and (self.bbox is None or self.centroid is None):
+            raise ValueError("mode: a '3d' localization needs its centroid and bbox")
+        if self.centroid is not None and (not isinstance(self.centroid, torch.Tensor)
+                                          or tuple(self.centroid.shape) != (3,)
+                                          or not bool(torch.isfinite(self.centroid).all())):
+            raise ValueError(f"centroid: expected a finite (3,) world point in mm or None, got "
+                             f"{self.centroid!r:.200}")
+        if not (isinstance(self.box_confidence, int | float) and (
+                math.isnan(self.box_confidence) or 0.0 <= self.box_confidence <= 1.0)):
+            raise ValueError(f"box_confidence: expected a probability in [0, 1] or NaN, got "
+                             f"{self.box_confidence!r}")
+
     def _repr_png_(self) -> bytes | None:
         """The result drawn on its current view in a notebook (`fluorotwin.viz.localization_png`)."""
         if self.current is None:

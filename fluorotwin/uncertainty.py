@@ -60,6 +60,23 @@ class Uncertainty:
     axes: torch.Tensor
     sigmas: torch.Tensor
 
+    def __post_init__(self) -> None:
+        # Cheap (3 and 3 x 3 numbers), and what a hand-edited results file is checked by.
+        for name, shape in (("mean", (3,)), ("axes", (3, 3)), ("sigmas", (3,))):
+            value = getattr(self, name)
+            if not isinstance(value, torch.Tensor) or tuple(value.shape) != shape:
+                raise ValueError(f"{name}: expected a {shape} tensor, got {type(value).__name__} "
+                                 f"{tuple(getattr(value, 'shape', ()))}")
+        if not bool(torch.isfinite(self.mean).all()) or not bool(torch.isfinite(self.axes).all()):
+            raise ValueError(f"mean, axes: expected finite values, got {self.mean.tolist()} and "
+                             f"{self.axes.tolist()}")
+        gram = self.axes.T.to(torch.float64) @ self.axes.to(torch.float64)
+        if not bool(torch.allclose(gram, torch.eye(3, dtype=torch.float64), atol=1e-6)):
+            raise ValueError(f"axes: expected orthonormal columns, got {self.axes.tolist()}")
+        if bool(torch.isnan(self.sigmas).any()) or bool((self.sigmas < 0).any()):
+            raise ValueError(f"sigmas: expected standard deviations >= 0 (inf: unknown), got "
+                             f"{self.sigmas.tolist()}")
+
     @classmethod
     def from_information(cls, mean: torch.Tensor, information: np.ndarray) -> Uncertainty:
         """From an information (inverse covariance) matrix (3, 3) mm^-2; a zero eigenvalue is unknown."""

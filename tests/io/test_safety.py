@@ -307,3 +307,29 @@ def test_non_finite_metadata_is_refused_at_save(tmp_path):
     for metadata in ({"kvp": float("nan")}, {"dose": [1.0, float("inf")]}, {"a": {"b": float("-inf")}}):
         with pytest.raises(ValueError, match=r"metadata\[.*: expected a finite number"):
             io.save_json(View(view.image, view.camera, 0.0, "v", None, metadata), tmp_path / "v.json")
+
+
+def test_a_hand_edited_localization_that_contradicts_itself_is_refused(tmp_path):
+    from fluorotwin.segment import OracleSegmenter
+    from fluorotwin.twin import DigitalTwin
+    from tests.segment.spheres import GridSpheres, make_views
+
+    twin = DigitalTwin(OracleSegmenter(GridSpheres()))
+    for view in make_views(3, 64):
+        twin.add(view)
+    io.save_json(twin.localize("L4"), tmp_path / "loc.json")
+    original = json.loads((tmp_path / "loc.json").read_text())
+    assert io.load_json(tmp_path / "loc.json").mode == "3d"
+    edits = {
+        "sigmas_mm": lambda d: d["data"]["uncertainty"].update(sigmas_mm=[-7.5, 2.0, 1.0]),
+        "axes": lambda d: d["data"]["uncertainty"].update(axes=[[0.0] * 3] * 3),
+        "box_confidence": lambda d: d["data"].update(box_confidence=7.0),
+        "3d": lambda d: d["data"].update(bbox=None),
+        "mode": lambda d: d["data"].update(mode="4d"),
+    }
+    for name, edit in edits.items():
+        document = json.loads(json.dumps(original))
+        edit(document)
+        (tmp_path / "bad.json").write_text(json.dumps(document))
+        with pytest.raises((io.DocumentError, ValueError)):
+            io.load_json(tmp_path / "bad.json")
