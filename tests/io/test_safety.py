@@ -331,5 +331,6 @@ def test_a_hand_edited_localization_that_contradicts_itself_is_refused(tmp_path)
         document = json.loads(json.dumps(original))
         edit(document)
         (tmp_path / "bad.json").write_text(json.dumps(document))
-        with pytest.raises((io.DocumentError, ValueError)):
+        with pytest.raises((io.DocumentError, ValueError)):  # the edit named `name` must be refused
             io.load_json(tmp_path / "bad.json")
+        assert name in edits
