@@ -13,15 +13,25 @@ Matching
 A prompt is normalized before lookup: lower case; punctuation dropped; ordinals and number words become
 digits ("fifth", "5th" -> "5"); a level letter followed by a number is joined ("L-4", "l 4" -> "l4");
 plurals become singular ("vertebrae" -> "vertebra", "ribs" -> "rib"); a few word synonyms are mapped
-("clavicula" -> "clavicle", "thighbone" -> "femur"); noise words are dropped ("the", "a", "of", "bone",
-"muscle", "all", "both", ...). The normalized phrase is looked up as is, then as an unordered bag of
-words ("femur left" = "left femur") when that bag names one set only. Failing that, a prompt joined by
-"and" resolves to the union of its parts, and a level range ("L3-L5", "T1 to T6") to its levels.
+("clavicula" -> "clavicle", "thighbone" -> "femur", "heart muscle" -> "myocardium"); noise words are
+dropped ("the", "a", "of", "bone", "muscle", "all", "both", ...). The normalized phrase is looked up as
+is, then as an unordered bag of words ("femur left" = "left femur") when that bag names one set only.
 An unsided name of a paired structure means both sides ("femur" = "femurs" = both femurs).
 
+Failing that, the prompt is a list: its parts, split at commas, semicolons, "&" and "and" of the raw
+text, resolve to the union ("liver, spleen", "L3, L4 and L5"). A part that names nothing alone takes the
+trailing words of the list's last part ("left and right femur" = left femur + right femur, "upper and
+lower lumbar vertebrae"). A part may be a level range, which needs a marker between its ends: a dash or
+en dash, "to", "through", "thru" or "until" ("L3-L5", "T10 to L2", "L5 to L3": the levels between,
+inclusive, over the one order C1..C7, T1..T12, L1..L5, S1). A bare number at the end takes the first
+level's letter and counts down the spine ("L4-5"). A slash names a disc level, i.e. its two adjacent
+vertebrae ("L5/S1" = L5 + S1; "L3/L5" is refused). Levels with no marker are a list ("L3 L5" = L3 + L5).
+
 Structures outside the vocabulary (a label map's own names, e.g. a phantom's): ``resolve(prompt,
-structures=names)`` also takes each of ``names`` as a prompt for itself, exactly or normalized
-("Lung vessels" = ``lung_vessels``), so a name that a label table brings can always be prompted.
+structures=names)`` also takes each of ``names`` as a prompt for itself, exactly, in any case, or
+normalized ("Vertebrae" = ``vertebrae``, "Lung vessels" = ``lung_vessels``), so a name that a label
+table brings can always be prompted. A vocabulary name present in ``names`` is met only exactly
+("sacrum" is that class; "Sacrum" stays the group sacrum + S1, as the paper's tables mean it).
 
 Group decisions (the paper's tables do not define them)
 -------------------------------------------------------
@@ -191,8 +201,10 @@ _WORD_SYNONYMS = {
 }
 _NOISE = frozenset({
     "the", "a", "an", "of", "bone", "muscle", "all", "both", "whole", "entire", "patient", "s", "my",
-    "structure", "organ", "please",
+    "structure", "organ", "please", "side", "sided",
 })
+# Two words that mean one structure, joined before the noise words go ("muscle" is one of them).
+_COMPOUNDS = {("heart", "muscle"): "myocardium"}
 _LEVEL_LETTERS = frozenset({"c", "t", "l", "s"})
 
 
@@ -230,13 +242,67 @@ def _tokens(text: str) -> list[str]:
         elif len(word) > 3 and word.endswith("s") and not word.endswith(_SINGULAR_ENDINGS):
             word = word[:-1]
         word = _WORD_SYNONYMS.get(word, word)
-        if word not in _NOISE:
+        if out and (out[-1], word) in _COMPOUNDS:
+            out[-1] = _COMPOUNDS[out[-1], word]
+        elif word not in _NOISE:
             out.append(word)
     return out
 
 
 def _bag(key: str) -> tuple[str, ...]:
     return tuple(sorted(key.split()))
+
+
+# ----------------------------------------------------------------------------------------- lists, levels
+# A list part ends at a comma, semicolon, ampersand or "and" ("L3, L4 and L5" = three parts).
+_LIST_SEPARATOR = re.compile(r"\s*(?:[,;&]|\band\b)\s*", re.IGNORECASE)
+_LEVEL = re.compile(r"([ctls])(\d+)")
+# The vertebral levels in cranio-caudal order: a range may cross regions ("T12-L1", "L5-S1").
+_SPINE: tuple[str, ...] = (*(f"{letter}{n}" for letter, count in _LEVELS.items()
+                             for n in range(1, count + 1)), "s1")
+_RANGE_WORDS = frozenset({"to", "through", "thru", "until"})
+_DASHES = "-\u2013\u2014"  # hyphen, en dash, em dash
+_RANGE_FILLERS = frozenset({"vertebra", "from", "level"})
+
+
+def _level_tokens(part: str) -> list[str]:
+    """Normalized words of `part` with its dashes and slashes kept as the tokens "-" and "/"."""
+    out: list[str] = []
+    for chunk in re.split(f"([{_DASHES}/])", part):
+        if chunk == "/" or (len(chunk) == 1 and chunk in _DASHES):
+            out.append("/" if chunk == "/" else "-")
+            continue
+        words = _tokens(chunk)
+        if len(out) >= 2 and out[-1] == "-" and out[-2] in _LEVEL_LETTERS and words and words[0].isdigit():
+            out[-2:] = [out[-2] + words.pop(0)]  # "L-4" is the level l4, not a range
+        out += words
+    return out
+
+
+def _level_range(part: str) -> list[str] | None:
+    """Canonical phrases of a level range ("L3-L5", "T10 to L2", "L4-5", "L5/S1"), or None.
+
+    A range needs a marker between its two ends: a dash, "to", "through", "thru", "until" (all levels
+    between, inclusive, either order), or a slash, which names a disc level, so its two vertebrae must
+    be adjacent. A bare number at the end takes the first level's letter and must be below it ("L4-5");
+    "L5-3" is not standard notation and is refused.
+    """
+    words = [w for w in _level_tokens(part) if w not in _RANGE_FILLERS]
+    if len(words) != 3 or not (words[1] in _RANGE_WORDS or words[1] in ("-", "/")):
+        return None
+    first, mark, last = words
+    if _LEVEL.fullmatch(first) is None:
+        return None
+    bare = last.isdigit()
+    if bare:
+        last = first[0] + last
+    if first not in _SPINE or last not in _SPINE:
+        return None
+    lo, hi = _SPINE.index(first), _SPINE.index(last)
+    if (bare and hi <= lo) or (mark == "/" and abs(hi - lo) != 1):
+        return None
+    lo, hi = min(lo, hi), max(lo, hi)
+    return [f"{level} vertebra" for level in _SPINE[lo:hi + 1]]
 
 
 # ----------------------------------------------------------------------------------------- built-ins
@@ -443,9 +509,9 @@ class Vocabulary:
             if unknown:  # a bug in the tables above, not a user error
                 raise RuntimeError(f"built-in prompt {phrase!r} names unknown structures {sorted(unknown)}")
             self._groups[phrase] = structures
-            self._keys[normalize(phrase)] = phrase
+            self._claim(normalize(phrase), phrase, phrase)
         for alias, phrase in aliases.items():
-            self._keys.setdefault(normalize(alias), phrase)
+            self._claim(normalize(alias), phrase, alias)
         # Every structure name is a prompt for itself ("vertebrae_L3", "femur_left"), unless a phrase
         # with the same words already means a group (e.g. "sacrum" = sacrum + S1).
         by_set: dict[frozenset[str], str] = {}
@@ -461,6 +527,14 @@ class Vocabulary:
                 self._groups[phrase] = frozenset({name})
             self._keys[key] = phrase
         self._bags = self._build_bags()
+
+    def _claim(self, key: str, phrase: str, text: str) -> None:
+        # Two built-in phrases whose words normalize alike must mean the same set: otherwise one would
+        # silently shadow the other (as "heart muscle" once became "heart", "muscle" being noise).
+        taken = self._keys.setdefault(key, phrase)
+        if self._groups[taken] != self._groups[phrase]:  # a bug in the tables above, not a user error
+            raise RuntimeError(f"built-in prompt {text!r} (of {phrase!r}) normalizes to {key!r}, which "
+                               f"already means {taken!r}, a different set")
 
     def copy(self) -> Vocabulary:
         """An independent copy (same built-ins and registrations)."""
@@ -498,36 +572,42 @@ class Vocabulary:
         phrase = self._lookup(key, own)
         if phrase is not None:
             return [phrase]
-        words = key.split()
-        level_range = self._level_range(words)
-        if level_range is not None:
-            return level_range
-        if "and" in words:
-            parts, current = [], []
-            for word in [*words, "and"]:
-                if word == "and":
-                    if current:
-                        parts.append(" ".join(current))
-                    current = []
-                else:
-                    current.append(word)
-            found = [self._lookup(p, own) for p in parts]
-            if parts and all(f is not None for f in found):
-                return [f for f in found if f is not None]
-        raise UnknownPromptError(prompt, self.suggest(prompt))
+        # A list: "liver, spleen", "L3, L4 and L5", "left and right femur". Parts are split on the raw
+        # text, before punctuation is dropped, so that "L3, L5" (a list) stays apart from "L3-L5" (a range).
+        parts = [part for part in _LIST_SEPARATOR.split(prompt) if normalize(part)]
+        keys = [normalize(part) for part in parts]
+        found: list[str] = []
+        for i, (part, part_key) in enumerate(zip(parts, keys)):
+            phrases = self._part(part, part_key, keys[-1] if i < len(keys) - 1 else None, own)
+            if phrases is None:
+                raise UnknownPromptError(prompt, self.suggest(prompt))
+            found += [f for f in phrases if f not in found]
+        return found
 
-    def _level_range(self, words: list[str]) -> list[str] | None:
-        # "l3 l5", "l3 to l5", "l3 through l5" -> L3, L4, L5 (same region, ascending).
-        words = [w for w in words if w not in ("to", "through", "thru", "until", "vertebra")]
-        if len(words) != 2:
-            return None
-        a, b = (re.fullmatch(r"([ctl])(\d+)", w) for w in words)
-        if not a or not b or a.group(1) != b.group(1):
-            return None
-        letter, lo, hi = a.group(1), int(a.group(2)), int(b.group(2))
-        if not 1 <= lo < hi <= _LEVELS[letter]:
-            return None
-        return [f"{letter}{n} vertebra" for n in range(lo, hi + 1)]
+    def _part(self, part: str, key: str, last: str | None, own: Mapping[str, str]) -> list[str] | None:
+        """Canonical phrases of one list part (raw text `part`, normalized `key`), or None.
+
+        `last` is the normalized last part of the list (None for the last part itself): a part that
+        names nothing alone borrows its trailing words ("left" + "right femur" -> "left femur").
+        """
+        phrase = self._lookup(key, own)
+        if phrase is not None:
+            return [phrase]
+        levels = _level_range(part)
+        if levels is not None:
+            return levels
+        words = key.split()
+        # "L3 L5": two levels, not the range L3..L5. "L3/L5" is neither: a slash marks a disc level.
+        if (all(_LEVEL.fullmatch(w) and w in self._keys for w in words)
+                and not re.search(f"[{_DASHES}/]", part)):
+            return [self._keys[w] for w in words]
+        if last is not None:
+            tail = last.split()
+            for k in range(1, len(tail)):
+                phrase = self._lookup(" ".join([*words, *tail[k:]]), own)
+                if phrase is not None:
+                    return [phrase]
+        return None
 
     def resolve(self, prompt: str, structures: Iterable[str] = ()) -> frozenset[str]:
         """The structures a prompt names.
@@ -536,11 +616,12 @@ class Vocabulary:
         ----------
         prompt : str
             Free text, case- and punctuation-insensitive ("Lower lumbar vertebrae", "the left thigh bone",
-            "L4 vertebra bone", "rib 5", "liver and spleen", "L3-L5").
+            "L4 vertebra bone", "rib 5", "liver, spleen", "L3-L5", "L5/S1").
         structures : iterable of str, optional
             Structure names that exist where the prompt is asked (a label map's, e.g.
-            ``phantom.structures``), known or not. A prompt equal to one of them gives that name alone;
-            a name outside `KNOWN_STRUCTURES` is also a prompt for itself after normalization
+            ``phantom.structures``), known or not. A prompt equal to one of them gives that name alone
+            (ignoring case and surrounding spaces for a name outside `KNOWN_STRUCTURES`); such a name
+            is also a prompt for itself after normalization
             ("Lung vessels" for ``lung_vessels``, "carpal and liver") where no vocabulary prompt has its
             words.
 
@@ -562,6 +643,13 @@ class Vocabulary:
         names = [n for n in structures if isinstance(n, str)]
         if prompt in names:
             return frozenset({prompt})
+        # A name outside the vocabulary ("vertebrae", TotalSegmentator MR's one spine class) is also met
+        # whatever its case ("Vertebrae"). A known name is not: "Sacrum" stays the group sacrum + S1, as
+        # the paper's tables mean it, where the exact "sacrum" is the one class.
+        folded = prompt.strip().casefold()
+        for name in names:
+            if name not in KNOWN_STRUCTURES and name.strip().casefold() == folded:
+                return frozenset({name})
         own: dict[str, str] = {}
         for name in names:
             key = normalize(name.replace("_", " ")) if name not in KNOWN_STRUCTURES else ""
@@ -577,24 +665,48 @@ class Vocabulary:
 
         ``canonical("The left thigh bone") == "left femur"``.
 
-        A conjunction or level range gives its parts joined by " and ". Raises `UnknownPromptError` like
-        `resolve`.
+        A list or level range gives its parts joined by " and " (a range in spine order, a part named
+        twice once). Raises `UnknownPromptError` like `resolve`.
         """
         return " and ".join(self._canonical_parts(prompt))
 
     def suggest(self, prompt: str, n: int = 5) -> list[str]:
-        """Up to `n` canonical prompts closest to `prompt` (difflib ratio on normalized words), best first."""
+        """Up to `n` canonical prompts closest to `prompt`, best first.
+
+        Ranked by the share of normalized words in common (Jaccard) plus difflib's ratio; numbered
+        siblings ("left rib 8", "left rib 9") appear once, as their group ("left ribs") where one exists.
+        """
         if not isinstance(n, int) or isinstance(n, bool) or n < 1:
             raise ValueError(f"n: expected a positive int, got {n!r}")
         # No prompt is longer than 200 characters: a longer one is compared by its start (bounded work).
         key = normalize(prompt[:200])
-        matches = difflib.get_close_matches(key, list(self._keys), n=max(4 * n, 20), cutoff=0.3)
+        words = set(key.split())
+        matcher = difflib.SequenceMatcher(b=key)
+        scored = []
+        for candidate in self._keys:
+            matcher.set_seq1(candidate)
+            shared = words & set(candidate.split())
+            ratio = matcher.ratio()
+            if shared or ratio >= 0.3:
+                # Shared words count besides spelling: "left side ribs" is nearer "left ribs" than "liver".
+                scored.append((len(shared) / len(words | set(candidate.split())) + ratio, candidate))
+        scored.sort(key=lambda item: (-item[0], item[1]))
         out: list[str] = []
-        for match in matches:
-            phrase = self._keys[match]
+        stems: set[tuple[str, ...]] = set()
+        for _, candidate in scored:
+            # Numbered siblings ("left rib 9", "left rib 8") count once, as their group where one has
+            # their words ("left ribs"), else as the best of them.
+            stem = _bag(re.sub(r"\d+", " ", candidate))  # "rib left 9" and "left rib 8": one stem
+            numbered = stem != _bag(candidate)
+            if numbered and stem in stems:
+                continue
+            stems.add(stem)
+            phrase = (self._bags.get(stem) if numbered else None) or self._keys[candidate]
             if phrase not in out:
                 out.append(phrase)
-        return out[:n]
+            if len(out) == n:
+                break
+        return out
 
     def known_prompts(self) -> list[str]:
         """Every canonical phrase (built-in and registered), sorted."""

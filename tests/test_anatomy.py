@@ -309,3 +309,235 @@ def test_a_huge_prompt_gives_a_short_message():
     with pytest.raises(UnknownPromptError) as caught:
         anatomy.resolve("x" * 300_000)
     assert len(str(caught.value)) < 600 and "(300002 characters)" in str(caught.value)
+
+
+# ----------------------------------------------------------------------------------------- frozen prompts
+# Every prompt the evaluation and the benchmarks send (both paper tables, the speech and demo prompts,
+# benchmarks/bench_latency.py): prompt -> (canonical phrase, the PAPER_PROMPTS entry with the same set or
+# the set itself). Computed with the vocabulary before the list/range parsing was rewritten and frozen
+# here, so that no published evaluation number can move with a vocabulary change.
+EVALUATION_PROMPTS: dict[str, tuple[str, str | set[str]]] = {
+    "Vertebrae": ("vertebrae", "Vertebrae"),
+    "Lumbar vertebrae": ("lumbar vertebrae", "Lumbar vertebrae"),
+    "Lower lumbar vertebrae": ("lower lumbar vertebrae", "Lower lumbar vertebrae"),
+    "Right lung": ("right lung", "Right lung"),
+    "Femurs": ("femurs", "Femurs"),
+    "Thoracic vertebrae": ("thoracic vertebrae", "Thoracic vertebrae"),
+    "Left femur bone": ("left femur", "Left femur bone"),
+    "Lungs": ("lungs", "Lungs"),
+    "Spinal cord": ("spinal cord", "Spinal cord"),
+    "Left lung": ("left lung", "Left lung"),
+    "Ribs": ("ribs", "Ribs"),
+    "Pelvis": ("pelvis", "Pelvis"),
+    "Left ribs": ("left ribs", "Left ribs"),
+    "Left scapula bone": ("left scapula", "Left scapula bone"),
+    "Right femur bone": ("right femur", "Right femur bone"),
+    "Left half of the pelvis": ("left half of the pelvis", "Left half of the pelvis"),
+    "Right half of the pelvis": ("right half of the pelvis", "Right half of the pelvis"),
+    "Right scapula bone": ("right scapula", "Right scapula bone"),
+    "Right ribs": ("right ribs", "Right ribs"),
+    "Left autochthon": ("left autochthon", "Left autochthon"),
+    "Small bowel": ("small bowel", "Small bowel"),
+    "Right autochthon": ("right autochthon", "Right autochthon"),
+    "Upper lumbar vertebrae": ("upper lumbar vertebrae", "Upper lumbar vertebrae"),
+    "Right gluteus maximus": ("right gluteus maximus", "Right gluteus maximus"),
+    "Left gluteus minimus": ("left gluteus minimus", "Left gluteus minimus"),
+    "Left gluteus maximus": ("left gluteus maximus", "Left gluteus maximus"),
+    "Sacrum": ("sacrum", "Sacrum"),
+    "Upper thoracic vertebrae": ("upper thoracic vertebrae", "Upper thoracic vertebrae"),
+    "Urinary bladder": ("urinary bladder", "Urinary bladder"),
+    "Heart": ("heart", "Heart"),
+    "Left gluteus medius": ("left gluteus medius", "Left gluteus medius"),
+    "Lower thoracic vertebrae": ("lower thoracic vertebrae", "Lower thoracic vertebrae"),
+    "L5 vertebra bone": ("l5 vertebra", "L5 vertebra bone"),
+    "Right clavicle bone": ("right clavicle", "Right clavicle bone"),
+    "L3 vertebra bone": ("l3 vertebra", "L3 vertebra bone"),
+    "Right kidney": ("right kidney", "Right kidney"),
+    "Right gluteus minimus": ("right gluteus minimus", "Right gluteus minimus"),
+    "Left clavicle bone": ("left clavicle", "Left clavicle bone"),
+    "Sternum bone": ("sternum", "Sternum bone"),
+    "L4 vertebra bone": ("l4 vertebra", "L4 vertebra bone"),
+    "Kidneys": ("kidneys", "Kidneys"),
+    "Right gluteus medius": ("right gluteus medius", "Right gluteus medius"),
+    "Colon": ("colon", "Colon"),
+    "Liver": ("liver", "Liver"),
+    "liver": ("liver", "Liver"),
+    "spleen": ("spleen", {"spleen"}),
+    "heart": ("heart", "Heart"),
+    "stomach": ("stomach", {"stomach"}),
+    "pancreas": ("pancreas", {"pancreas"}),
+    "gallbladder": ("gallbladder", {"gallbladder"}),
+    "urinary bladder": ("urinary bladder", "Urinary bladder"),
+    "colon": ("colon", "Colon"),
+    "aorta": ("aorta", {"aorta"}),
+    "esophagus": ("esophagus", {"esophagus"}),
+    "trachea": ("trachea", {"trachea"}),
+    "sternum": ("sternum", "Sternum bone"),
+    "sacrum": ("sacrum", "Sacrum"),
+    "pelvis": ("pelvis", "Pelvis"),
+    "spinal cord": ("spinal cord", "Spinal cord"),
+    "lungs": ("lungs", "Lungs"),
+    "left lung": ("left lung", "Left lung"),
+    "right lung": ("right lung", "Right lung"),
+    "kidneys": ("kidneys", "Kidneys"),
+    "left kidney": ("left kidney", {"kidney_left"}),
+    "right kidney": ("right kidney", "Right kidney"),
+    "ribs": ("ribs", "Ribs"),
+    "left ribs": ("left ribs", "Left ribs"),
+    "right ribs": ("right ribs", "Right ribs"),
+    "vertebrae": ("vertebrae", "Vertebrae"),
+    "cervical vertebrae": ("cervical vertebrae", {f"vertebrae_C{n}" for n in range(1, 8)}),
+    "thoracic vertebrae": ("thoracic vertebrae", "Thoracic vertebrae"),
+    "lumbar vertebrae": ("lumbar vertebrae", "Lumbar vertebrae"),
+    "upper thoracic vertebrae": ("upper thoracic vertebrae", "Upper thoracic vertebrae"),
+    "lower thoracic vertebrae": ("lower thoracic vertebrae", "Lower thoracic vertebrae"),
+    "upper lumbar vertebrae": ("upper lumbar vertebrae", "Upper lumbar vertebrae"),
+    "lower lumbar vertebrae": ("lower lumbar vertebrae", "Lower lumbar vertebrae"),
+    "l1 vertebra": ("l1 vertebra", {"vertebrae_L1"}),
+    "l2 vertebra": ("l2 vertebra", {"vertebrae_L2"}),
+    "l3 vertebra": ("l3 vertebra", "L3 vertebra bone"),
+    "l4 vertebra": ("l4 vertebra", "L4 vertebra bone"),
+    "l5 vertebra": ("l5 vertebra", "L5 vertebra bone"),
+    "t11 vertebra": ("t11 vertebra", {"vertebrae_T11"}),
+    "t12 vertebra": ("t12 vertebra", {"vertebrae_T12"}),
+    "left femur": ("left femur", "Left femur bone"),
+    "right femur": ("right femur", "Right femur bone"),
+    "left hip": ("left half of the pelvis", "Left half of the pelvis"),
+    "right hip": ("right half of the pelvis", "Right half of the pelvis"),
+    "left scapula": ("left scapula", "Left scapula bone"),
+    "right scapula": ("right scapula", "Right scapula bone"),
+    "left clavicle": ("left clavicle", "Left clavicle bone"),
+    "right clavicle": ("right clavicle", "Right clavicle bone"),
+    "left lower lobe": ("left lower lobe", {"lung_lower_lobe_left"}),
+    "right lower lobe": ("right lower lobe", {"lung_lower_lobe_right"}),
+    "L3": ("l3 vertebra", "L3 vertebra bone"),
+}
+
+
+def test_evaluation_prompts_cover_the_tables_and_benchmarks():
+    from fluorotwin.command.speech import SPEECH_PROMPTS
+    from fluorotwin.demo import DEFAULT_PROMPTS
+    from fluorotwin.evaluate.tables import PAPER_TABLE1, PAPER_TABLE2
+
+    sent = {*PAPER_TABLE1, *PAPER_TABLE2, *SPEECH_PROMPTS, *DEFAULT_PROMPTS}
+    assert sent <= set(EVALUATION_PROMPTS), sorted(sent - set(EVALUATION_PROMPTS))
+
+
+@pytest.mark.parametrize("prompt", sorted(EVALUATION_PROMPTS))
+def test_evaluation_prompt_resolves_as_frozen(prompt):
+    phrase, same = EVALUATION_PROMPTS[prompt]
+    expected = PAPER_PROMPTS[same] if isinstance(same, str) else same
+    assert anatomy.canonical(prompt) == phrase
+    assert anatomy.resolve(prompt) == expected
+    # With a TotalSegmentator v2 label map's names, as the torso phantom and a real CT's labels give
+    # them: only the exact class name "sacrum" means that one class.
+    assert anatomy.resolve(prompt, STRUCTURES) == ({"sacrum"} if prompt == "sacrum" else expected)
+
+
+# ----------------------------------------------------------------------------------------- lists and ranges
+@pytest.mark.parametrize(
+    ("prompt", "expected"),
+    [
+        ("L3, L5", _lumbar(3, 5)),
+        ("L3 L5", _lumbar(3, 5)),
+        ("T10 T12", _thoracic(10, 12)),
+        ("L3 and L5", _lumbar(3, 5)),
+        ("L3; L5", _lumbar(3, 5)),
+    ],
+)
+def test_a_list_of_levels_is_not_a_range(prompt, expected):
+    assert anatomy.resolve(prompt) == expected
+
+
+@pytest.mark.parametrize(
+    ("prompt", "expected"),
+    [
+        ("L4-5", _lumbar(4, 5)),
+        ("L5-S1", _lumbar(5) | {"vertebrae_S1"}),
+        ("L5/S1", _lumbar(5) | {"vertebrae_S1"}),  # a disc level: its two vertebrae
+        ("T12-L1", _thoracic(12) | _lumbar(1)),
+        ("T12/L1", _thoracic(12) | _lumbar(1)),
+        ("C7-T1", {"vertebrae_C7", "vertebrae_T1"}),
+        ("C5-6", {"vertebrae_C5", "vertebrae_C6"}),
+        ("T10 to L2", _thoracic(10, 11, 12) | _lumbar(1, 2)),
+        ("L5 to L3", _lumbar(3, 4, 5)),
+        ("L3\u2013L5", _lumbar(3, 4, 5)),  # en dash
+        ("L3 through L5", _lumbar(3, 4, 5)),
+        ("L3 thru L5", _lumbar(3, 4, 5)),
+        ("vertebrae L-3 to L-5", _lumbar(3, 4, 5)),
+    ],
+)
+def test_clinical_level_notation(prompt, expected):
+    assert anatomy.resolve(prompt) == expected
+
+
+@pytest.mark.parametrize("prompt", ["L3/L5", "L5-3", "T12-1", "L5 to S3", "L3-L9", "L3 to"])
+def test_level_notation_that_is_refused(prompt):
+    # A slash names a disc level (two adjacent vertebrae); a bare second number counts down the spine.
+    with pytest.raises(UnknownPromptError):
+        anatomy.resolve(prompt)
+
+
+def test_a_range_is_canonical_in_spine_order():
+    assert anatomy.canonical("T12-L1") == "t12 vertebra and l1 vertebra"
+    assert anatomy.canonical("L5/S1") == "l5 vertebra and s1 vertebra"
+
+
+@pytest.mark.parametrize(
+    ("prompt", "expected"),
+    [
+        ("L3, L4 and L5", _lumbar(3, 4, 5)),
+        ("liver, spleen", {"liver", "spleen"}),
+        ("liver, spleen, and the left kidney", {"liver", "spleen", "kidney_left"}),
+        ("left and right femur", {"femur_left", "femur_right"}),
+        ("left and right kidneys", {"kidney_left", "kidney_right"}),
+        ("upper and lower lumbar vertebrae", _lumbar(1, 2, 3, 4, 5)),
+        ("L1-L2 and L4", _lumbar(1, 2, 4)),
+    ],
+)
+def test_comma_lists_and_shared_nouns_give_the_union(prompt, expected):
+    assert anatomy.resolve(prompt) == expected
+
+
+def test_side_words_alone_are_no_list():
+    with pytest.raises(UnknownPromptError):
+        anatomy.resolve("left and right")
+
+
+# ----------------------------------------------------------------------------------------- aliases
+def test_heart_muscle_is_the_myocardium():
+    assert anatomy.resolve("heart muscle") == {"heart_myocardium"}
+    assert anatomy.resolve("the heart muscles") == {"heart_myocardium"}
+    assert anatomy.resolve("heart") == {"heart"}
+
+
+def test_a_builtin_alias_that_shadows_another_set_raises(monkeypatch):
+    # "heart bone" normalizes to "heart" ("bone" is a noise word), which already means another set.
+    groups = {"heart": frozenset({"heart"}), "myocardium": frozenset({"heart_myocardium"})}
+    monkeypatch.setattr(anatomy, "_builtin_groups", lambda: (groups, {"heart bone": "myocardium"}))
+    with pytest.raises(RuntimeError, match=r"'heart bone'.*'heart'"):
+        Vocabulary()
+
+
+def test_an_exact_name_outside_the_vocabulary_ignores_case():
+    present = ["lung_left", "lung_right", "vertebrae"]  # TotalSegmentator MR's names
+    assert anatomy.resolve("Vertebrae", present) == {"vertebrae"}
+    assert anatomy.resolve(" VERTEBRAE ", present) == {"vertebrae"}
+    # A vocabulary name keeps the vocabulary's meaning when its case differs (the paper's "Sacrum").
+    assert anatomy.resolve("Sacrum", ["sacrum", "vertebrae_S1"]) == {"sacrum", "vertebrae_S1"}
+
+
+# ----------------------------------------------------------------------------------------- hints
+@pytest.mark.parametrize(("prompt", "expected"),
+                         [("left side ribs", {f"rib_left_{n}" for n in range(1, 13)}),
+                          ("left-sided ribs", {f"rib_left_{n}" for n in range(1, 13)}),
+                          ("left side of the pelvis", {"hip_left"})])
+def test_side_words_are_noise(prompt, expected):
+    assert anatomy.resolve(prompt) == expected
+
+
+def test_numbered_siblings_are_suggested_once_as_their_group():
+    out = anatomy.suggest("left rib 13")
+    assert out[0] == "left ribs"
+    assert not any(p.startswith("left rib ") for p in out), out
+    assert anatomy.suggest("gluteus maximum")[0] == "gluteus maximus"

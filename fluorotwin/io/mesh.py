@@ -47,12 +47,20 @@ def reconstruction_mesh(source: Any, grid: VoxelGrid | None = None, *, level: fl
     trimesh = _import_trimesh()
     if isinstance(level, bool) or not isinstance(level, int | float) or not math.isfinite(level):
         raise ValueError(f"level: expected a finite iso-value, got {level!r}")
-    volume, grid = _volume_and_grid(source, grid)
-    if not bool((volume > level).any()):
+    volume, grid, origin = _volume_and_grid(source, grid)
+    inside = volume > level
+    if not bool(inside.any()):
         raise ValueError(f"source: empty at level {level} (no voxel above it): there is no surface to mesh")
-    padded = np.pad(volume.astype(np.float32), 1, constant_values=min(0.0, float(level) - 1.0))
+    # Only the voxels above the level and their neighbours shape the surface: mesh their box (one voxel
+    # of margin), so the cost follows the structure, not the grid.
+    lo = [max(int(np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != d))).min()) - 1, 0)
+          for d in range(3)]
+    hi = [min(int(np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != d))).max()) + 2, n)
+          for d, n in enumerate(volume.shape)]
+    crop = volume[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    padded = np.pad(crop.astype(np.float32), 1, constant_values=min(0.0, float(level) - 1.0))
     vertices, faces, _, _ = marching_cubes(padded, level=float(level))
-    index = vertices.astype(np.float64) - 1.0
+    index = vertices.astype(np.float64) - 1.0 + np.asarray(lo, dtype=np.float64) + origin
     affine = grid.world_from_index.numpy()
     world = index @ affine[:3, :3].T + affine[:3, 3]
     mesh = trimesh.Trimesh(world, faces, process=True)
@@ -61,15 +69,25 @@ def reconstruction_mesh(source: Any, grid: VoxelGrid | None = None, *, level: fl
     return mesh
 
 
-def _volume_and_grid(source: Any, grid: VoxelGrid | None) -> tuple[np.ndarray, VoxelGrid]:
-    if hasattr(source, "mask") and hasattr(source, "grid"):
-        return source.mask.detach().cpu().numpy().astype(np.float32), source.grid
+def _volume_and_grid(source: Any, grid: VoxelGrid | None) -> tuple[np.ndarray, VoxelGrid, np.ndarray]:
+    """(volume, its grid, the index (3,) of the volume's first voxel in the grid): a reconstruction gives
+    the box of its voxels only (one voxel of margin), not a grid-sized mask."""
+    if hasattr(source, "indices") and hasattr(source, "grid"):
+        ijk = source.indices.detach().cpu().numpy().astype(np.int64).reshape(-1, 3)
+        shape = np.asarray(source.grid.shape)
+        if not len(ijk):
+            return np.zeros((1, 1, 1), np.float32), source.grid, np.zeros(3)
+        lo = np.maximum(ijk.min(0) - 1, 0)
+        hi = np.minimum(ijk.max(0) + 2, shape)
+        volume = np.zeros(tuple(hi - lo), np.float32)
+        volume[tuple((ijk - lo).T)] = 1.0
+        return volume, source.grid, lo.astype(np.float64)
     if not isinstance(grid, VoxelGrid):
         raise TypeError(f"grid: expected the VoxelGrid of the volume, got {type(grid).__name__}")
     volume = source.detach().cpu().numpy() if isinstance(source, torch.Tensor) else np.asarray(source)
     if volume.shape != grid.shape:
         raise ValueError(f"source: expected a volume of shape {grid.shape} (grid.shape), got {volume.shape}")
-    return volume.astype(np.float32), grid
+    return volume.astype(np.float32), grid, np.zeros(3)
 
 
 def box_mesh(box: Any) -> trimesh.Trimesh:

@@ -116,3 +116,26 @@ def test_nifti_of_a_reconstruction_overlays_in_ras(tmp_path):
         io.save_nifti(inside[1:], tmp_path / "bad.nii", grid)
 
 
+
+
+def test_a_surface_costs_its_structure_not_its_grid():
+    """The surface of a few voxels is meshed from their box: the same world vertices from a
+    Reconstruction and from its dense mask, on a small grid and on a large one around it."""
+    pytest.importorskip("skimage")
+    from fluorotwin.reconstruction import Reconstruction
+
+    small = VoxelGrid.around((0.0, 0.0, 0.0), 30.0, 3.0)
+    large = VoxelGrid.around((0.0, 0.0, 0.0), 1500.0, 3.0)  # 500^3 voxels
+    meshes = []
+    for grid in (small, large):
+        centre = torch.tensor([s // 2 for s in grid.shape])
+        ijk = centre + torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1]])
+        flat = ijk[:, 0] * grid.shape[1] * grid.shape[2] + ijk[:, 1] * grid.shape[2] + ijk[:, 2]
+        rec = Reconstruction(grid, flat.sort().values, torch.ones(4))
+        meshes.append(io.reconstruction_mesh(rec))
+        if grid is small:
+            dense = io.reconstruction_mesh(rec.mask.float(), grid)
+            assert np.allclose(np.sort(dense.vertices, axis=0), np.sort(meshes[0].vertices, axis=0))
+    offset = (large.world_from_index[:3, 3] - small.world_from_index[:3, 3]).numpy()
+    shift = np.array([large.shape[i] // 2 - small.shape[i] // 2 for i in range(3)]) * 3.0 + offset
+    assert np.allclose(np.sort(meshes[1].vertices - shift, axis=0), np.sort(meshes[0].vertices, axis=0))
