@@ -637,6 +637,8 @@ def _check_reader_options(sid: object, isocenter: object, dtype: object) -> None
                             or not (math.isfinite(sid) and sid > 0)):
         raise ValueError(f"sid: expected a positive source-isocentre distance in mm or None, got "
                          f"{clip_text(repr(sid))}")
+    if isinstance(isocenter, torch.Tensor):
+        isocenter = isocenter.detach().cpu().tolist()
     point = np.asarray(isocenter, dtype=object) if isinstance(isocenter, Sequence | np.ndarray) else None
     if point is None or point.shape != (3,) or not all(
             isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool)

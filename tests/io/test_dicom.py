@@ -510,6 +510,13 @@ def test_half_precision_that_would_change_pixels_is_refused(tmp_path):
     assert float(io.view_from_dicom(path, sid=600.0).image.max()) == 65535.0
 
 
+def test_reader_options_take_any_point_type(tmp_path):
+    path, _ = _dicom(tmp_path)
+    points = [(1.0, 2.0, 3.0), [1, 2, 3], np.array([1.0, 2.0, 3.0]), torch.tensor([1.0, 2.0, 3.0])]
+    centres = [io.view_from_dicom(path, sid=600.0, isocenter=p).pose.isocenter for p in points]
+    assert all(c == (1.0, 2.0, 3.0) for c in centres)
+
+
 @pytest.mark.parametrize(
     ("options", "error", "message"),
     [
