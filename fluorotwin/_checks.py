@@ -124,6 +124,13 @@ def finite_float(value: object, name: str) -> float:
     return out
 
 
+def check_probability(value: object, name: str) -> float:
+    """`value` as a float in the open interval (0, 1) (bool excluded), else ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < 1:
+        raise ValueError(f"{name}: expected a probability in (0, 1), got {value!r}")
+    return float(value)
+
+
 def describe(value: object) -> str:
     """A short description of a value for error messages: dtype and shape of a tensor, else its type."""
     if isinstance(value, torch.Tensor):

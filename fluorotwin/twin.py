@@ -454,10 +454,13 @@ class DigitalTwin:
             else:
                 reason = (f"{len(views)} views >= {self.min_separation:g}° apart, the rule "
                           f"{cfg.name!r} needs min_views = {cfg.min_views}")
-        elif self.grid is None and self.isocenter(views[0], views) is None:
-            # Views without poses whose principal rays are parallel (min_separation = 0 lets them through)
-            # fix no point to build the default grid around: no depth either.
-            reason = "the selected views are parallel and have no pose: no depth"
+        else:
+            # Found once: the default grid and the post-processing's depth prior both use it.
+            fused_iso = self.isocenter(views[0], views)
+            if self.grid is None and fused_iso is None:
+                # Views without poses whose principal rays are parallel (min_separation = 0 lets them
+                # through) fix no point to build the default grid around: no depth either.
+                reason = "the selected views are parallel and have no pose: no depth"
         if reason is not None:
             camera, iso = logits_camera(views[0], logits[0]), self.isocenter(views[0])
             return [self._fallback(p, views[0], logits[0][i], camera, iso, t0, t1, reason)
@@ -468,9 +471,8 @@ class DigitalTwin:
                            quorum=cfg.quorum, device=self.device)
         t2 = time.perf_counter()
         ids = tuple(v.view_id for v in views)
-        iso = self.isocenter(views[0], views)
         t3 = time.perf_counter()
-        estimates = postprocess_many(recs, cfg, logits, cameras, iso,
+        estimates = postprocess_many(recs, cfg, logits, cameras, fused_iso,
                                      confidences=[conf for _, conf in segmented])
         t4 = time.perf_counter()
         out = []

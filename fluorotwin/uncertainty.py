@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ._checks import check_probability
 from .geometry.camera import Camera
 from .pixels import pixel_moments
 
@@ -103,7 +104,8 @@ class Uncertainty:
     def radii(self, level: float = 0.9) -> torch.Tensor:
         """(3,) mm: semi-axes of the region holding the point with probability `level` (chi-square with
         one degree of freedom per known direction, as `contains`; inf along an unknown one)."""
-        return self.sigmas * math.sqrt(_chi2_quantile(_check_level(level), self._known()))
+        level = check_probability(level, "level")
+        return self.sigmas * math.sqrt(_chi2_quantile(level, self._known()))
 
     def _known(self) -> int:
         return max(int(torch.isfinite(self.sigmas).sum()), 1)
@@ -117,7 +119,8 @@ class Uncertainty:
 
     def contains(self, point: object, level: float = 0.9) -> bool:
         """True when `point` lies in the `level` region (in the known directions for the 2D fallback)."""
-        return self.mahalanobis(point) ** 2 <= _chi2_quantile(_check_level(level), self._known())
+        level = check_probability(level, "level")
+        return self.mahalanobis(point) ** 2 <= _chi2_quantile(level, self._known())
 
     def box_confidence(self, lo: torch.Tensor, hi: torch.Tensor, samples: int = 4096) -> float:
         """Probability that the point lies in the box [lo, hi] (mm, world), by seeded sampling; NaN in 2D."""
@@ -133,12 +136,6 @@ class Uncertainty:
         return {"mean_mm": [float(x) for x in self.mean],
                 "axes": [[float(x) for x in self.axes[:, i]] for i in range(3)],
                 "sigmas_mm": [float(s) if math.isfinite(s) else None for s in self.sigmas.tolist()]}
-
-
-def _check_level(level: object) -> float:
-    if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
-        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
-    return float(level)
 
 
 @functools.lru_cache(maxsize=4)

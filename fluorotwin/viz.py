@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ._checks import check_probability
 from .evaluate.tables import PAPER_TABLES, paper_table
 from .geometry.camera import Camera
 from .geometry.carm import angles_from_direction
@@ -554,9 +555,8 @@ def uncertainty_ellipse(ax: Any, uncertainty: Any, camera: Camera, *, level: flo
     axes, sigmas = uncertainty.axes[:, finite], uncertainty.sigmas[finite]
     covariance = jacobian @ (axes * sigmas**2) @ axes.T @ jacobian.T
     values, vectors = torch.linalg.eigh(covariance)
-    if isinstance(level, bool) or not isinstance(level, int | float) or not 0 < level < 1:
-        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
-    scale = math.sqrt(-2.0 * math.log(1.0 - level))  # chi-square quantile, 2 degrees of freedom
+    # The chi-square quantile with 2 degrees of freedom.
+    scale = math.sqrt(-2.0 * math.log(1.0 - check_probability(level, "level")))
     width, height = (2 * scale * values.clamp(min=0).sqrt()).tolist()[::-1]
     angle = math.degrees(math.atan2(float(vectors[1, 1]), float(vectors[0, 1])))
     patch = mpl.patches.Ellipse(tuple(uv0.tolist()), width, height, angle=angle, fill=False, ls=":", lw=1.5,
