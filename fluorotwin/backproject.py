@@ -59,9 +59,10 @@ def compile_numba(wait: bool = True) -> bool:
 
     Where the cache holds them, loading takes a few seconds: with `wait` it is done here, else left to
     their first call, as numba does. Where it does not (a fresh install, a new numba), compiling takes
-    tens of seconds on a small machine: the first call starts it on a background thread, and
-    `backproject(backend="auto")` uses torch until it is done. That thread is not a daemon: a process
-    that ends while it compiles waits for it, so that the next process finds the kernels in the cache.
+    tens of seconds on a small machine: the first call starts it on a background thread (which has a
+    child Python compile them into the cache, then loads them), and `backproject(backend="auto")` uses
+    torch until it is done. That thread is not a daemon: a process that ends while it compiles waits for
+    it, so that the next process finds the kernels in the cache.
     An application may call this at start-up; `backproject(backend="auto")` calls it with `wait=False`.
 
     Parameters
@@ -84,7 +85,8 @@ def compile_numba(wait: bool = True) -> bool:
             if fusion_numba.cached():
                 fusion_numba.ready.set()
             else:
-                _compiling = threading.Thread(target=fusion_numba.warm_up, name="fluorotwin-numba-compile")
+                _compiling = threading.Thread(target=fusion_numba.warm_up_in_background,
+                                              name="fluorotwin-numba-compile")
                 _compiling.start()
     if wait:
         if _compiling is not None:

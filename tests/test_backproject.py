@@ -14,6 +14,7 @@ import copy
 import importlib
 import math
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -693,14 +694,16 @@ def test_cuda_matches_cpu_bitwise():
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")
-def test_parallel_voxel_stage_equals_serial(monkeypatch):
-    """Large grids run the compiled voxel stage on a thread pool, slab by slab: same output as one thread."""
+def test_parallel_builds_equal_serial(monkeypatch):
+    """Large problems run the compiled stages on a thread pool (the classification by block column, the
+    voxel stage by slab, the per-view passes by prompt): the same output as one thread."""
     from fluorotwin._kernels import fusion_numba
 
-    assert compile_numba(wait=True)  # else the voxel stage stays serial until it is compiled
-    cases = [scene(61 + s, n_views=3 + s, n_prompts=1 + s) for s in range(3)]
+    assert compile_numba(wait=True)  # else the stages stay serial until they are compiled
+    cases = [scene(61 + s, n_views=3 + s, n_prompts=1 + 2 * s) for s in range(3)]
     serial = [as_list(backproject(lg, cams, g, rule="mean", backend="numba")) for lg, cams, g in cases]
-    monkeypatch.setattr(fusion_numba, "PARALLEL_MIN_VOXELS", 0)
+    for threshold in ("PARALLEL_MIN_VOXELS", "PARALLEL_MIN_CELL_TESTS", "PARALLEL_MIN_PIXELS"):
+        monkeypatch.setattr(fusion_numba, threshold, 0)
     for (lg, cams, g), expected in zip(cases, serial):
         for a, b in zip(expected, as_list(backproject(lg, cams, g, rule="mean", backend="numba"))):
             assert torch.equal(a.voxels, b.voxels) and torch.equal(a.values, b.values)
@@ -727,8 +730,12 @@ def test_cropped_tables_count_like_full_tables():
     off = np.zeros((5, 2), np.int64)
     assert tiny and bad == -1
     assert tuple(box[0]) == (h, -1, w, -1) and tuple(box[1]) == (0, h - 1, 0, w - 1)
-    strict, safe = fusion_numba._cropped_tables(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off)
+    strict, safe = fusion_numba._cropped_tables_serial(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off)
     assert strict.size < 5 * (h + 1) * (w + 1)
+    # The thread-pool build (prompts shared out) writes the same tables at the same offsets.
+    off_pool = np.zeros((5, 2), np.int64)
+    pool = fusion_numba._cropped_tables_parallel(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off_pool)
+    assert np.array_equal(off_pool, off) and all(np.array_equal(a, b) for a, b in zip(pool, (strict, safe)))
     for _ in range(400):
         r0, r1 = sorted(rng.integers(0, h, 2))
         c0, c1 = sorted(rng.integers(0, w, 2))
@@ -740,12 +747,16 @@ def test_cropped_tables_count_like_full_tables():
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")
-def test_ingest_copies_tests_finiteness_and_finds_the_positive_boxes():
+@pytest.mark.parametrize("pool", [False, True], ids=["one thread", "thread pool"])
+def test_ingest_copies_tests_finiteness_and_finds_the_positive_boxes(pool, monkeypatch):
     """The compiled backend's one pass over each view: the copy is exact, the boxes are those of the
     pixels > 0 found by numpy, "tiny" says whether a logit lies in (0, SAFE_POSITIVE), and the first view
-    holding a NaN or an infinity is named, wherever in the image it lies."""
+    holding a NaN or an infinity is named, wherever in the image it lies; on one thread or with the
+    prompts shared out on the pool."""
     from fluorotwin._kernels import fusion_numba
     from fluorotwin._kernels.problem import SAFE_POSITIVE
+
+    monkeypatch.setattr(fusion_numba, "PARALLEL_MIN_PIXELS", 0 if pool else 2**62)
 
     rng = np.random.default_rng(11)
     images = [rng.normal(size=(4, h, w)).astype(np.float32) for h, w in ((17, 29), (1, 5), (33, 8))]
@@ -806,3 +817,39 @@ def test_lazy_values_equal_eager_values():
     copied = pickle.loads(pickle.dumps(fresh[0]))
     assert type(copied) is Reconstruction and torch.equal(copied.values, eager[0].values)
     assert torch.equal(copy.deepcopy(fresh[1]).values, eager[1].values)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("outcome", ["compiled", "no interpreter", "stopped by a signal"])
+def test_cold_cache_compiles_in_a_child_python_then_loads(outcome, monkeypatch):
+    """With a cold cache the kernels are compiled by a child Python (numba's compiler, on a thread of
+    this process, held the GIL and swapped the process-wide warning filters under the caller's
+    `catch_warnings`), then loaded here; where no child can start they are compiled here; a child
+    stopped by a signal leaves them alone. The child's command runs this package's `warm_up`."""
+    import subprocess
+    import sys
+
+    from fluorotwin._kernels import fusion_numba
+
+    children, loads = [], []
+
+    def run(command, **kwargs):
+        children.append(command)
+        if outcome == "no interpreter":
+            raise FileNotFoundError(command[0])
+        return subprocess.CompletedProcess(command, -2 if outcome == "stopped by a signal" else 0)
+
+    monkeypatch.setattr(fusion_numba.subprocess, "run", run)
+    monkeypatch.setattr(fusion_numba, "warm_up", lambda: loads.append("here"))
+    monkeypatch.setattr(fusion_numba, "_warming", False)
+    fusion_numba.warm_up_in_background()
+    assert fusion_numba._warming  # the parallel builds are not used before they are loaded
+    (command,) = children
+    assert command[:2] == [sys.executable, "-c"]
+    assert loads == ([] if outcome == "stopped by a signal" else ["here"])
+    # The child's program imports this very package and runs its warm-up.
+    loads.clear()
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the program puts the package's folder first
+    exec(command[2], {})
+    assert sys.path[0] == str(Path(fusion_numba.__file__).resolve().parents[2])
+    assert loads == ["here"]

@@ -4,27 +4,31 @@ The same two stages as `fusion_torch`, as scalar loops. `_classify` bounds block
 first (view 0 first, so a block outside its frustum costs one test), then sub-blocks of 2^3 cells of
 the blocks that are not settled for every prompt, then only the cells of unsettled sub-blocks,
 re-bounding only their unsettled prompts, with summed-area tables cropped to each prompt's box of
-positive pixels. `_fuse_voxels` runs one slab (cell layer along i) per task: each cell with unsettled
-prompts is projected once for all its prompts (`_project_cell`), each of those prompts tested on its
-voxels (`_test_cell`; `_test_cell_mean` for the mean rule, whose test computes the q its values reuse),
-and the kept voxels' values computed there, as are the values of the cell's
-accepted prompts (the projections exist); then the slab is walked in C order, row by row, visiting only
-its active cells, so the kept voxels come out sorted, straight into the slab's region of the output
-buffers: nothing of grid size is ever allocated. Only the values of cells accepted for every prompt
-that is not rejected there (no projection was made) are left to `_values`, called on first use
-(docs/method.md, "Deferred values"). Every float32 operation of the per-voxel test is the one
-`problem.py` specifies (numba, like LLVM without fast-math, neither reorders nor fuses them).
-Post-processing (`fluorotwin.estimators`) reads the kept voxels through the same module: the views'
-samples at them (`sample_views`), their world points (`voxel_points`) and the moments of the subsets
-each pair of views agrees on (`masked_moments`).
+positive pixels; one column of blocks per task. `_fuse_voxels` runs one slab (cell layer along i) per
+task: each cell with unsettled prompts is projected once for all its prompts (`_project_cell`), each of
+those prompts tested on its voxels (`_test_cell`; `_test_cell_mean` for the mean rule, whose test
+computes the q its values reuse), and the kept voxels' values computed there, as are the values of the
+cell's accepted prompts (the projections exist); then the slab is walked in C order, row by row,
+visiting only its active cells, so the kept voxels come out sorted, straight into the slab's region of
+the output buffers: nothing of grid size is ever allocated. Large calls run both stages, and the
+per-prompt passes over each view's logits (`ingest`, the tables), on numba's thread pool. Only the
+values of cells accepted for every prompt that is not rejected there (no projection was made) are left
+to `_values`, called on first use (docs/method.md, "Deferred values"). Every float32 operation of the
+per-voxel test is the one `problem.py` specifies (numba, like LLVM without fast-math, neither reorders
+nor fuses them). Post-processing (`fluorotwin.estimators`) reads the kept voxels through the same
+module: the views' samples at them (`sample_views`), their world points (`voxel_points`) and the
+moments of the subsets each pair of views agrees on (`masked_moments`).
 """
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import threading
 import types
 from collections.abc import Callable
+from pathlib import Path
 
 import numba as nb
 import numpy as np
@@ -50,6 +54,8 @@ from .problem import (
 CELL = 4  # voxels per cell side (the unit of the per-voxel stage)
 BLOCK = 4  # cells per block side (the first, coarse classification)
 PARALLEL_MIN_VOXELS = 1 << 18  # voxel-prompt pairs to evaluate before the voxel stage goes parallel
+PARALLEL_MIN_CELL_TESTS = 1 << 20  # cell-prompt-view triples before the classification goes parallel
+PARALLEL_MIN_PIXELS = 1 << 18  # pixel-prompt pairs of a view before its per-prompt passes go parallel
 
 _F = np.float32
 _ZERO, _HALF, _ONE = _F(0.0), _F(0.5), _F(1.0)
@@ -267,18 +273,20 @@ def _box(lo, hi, scene, scratch, prior, prior_irrelevant, st_out, skip_out):  # 
 
 
 @nb.njit(cache=True, nogil=True)
-def _classify(shape, cell, factor, scene, status, skip, col_ptr, active_ck, cap):  # pragma: no cover
-    """Statuses of the cells of `cell` voxels, settled first on blocks of `factor`^3 cells.
+def _classify_column(bi, bj, shape, cell, factor, scene, status, skip, active, cap):  # pragma: no cover
+    """Statuses of the cells of block column (bi, bj) (voxel corner; every block along k), settled
+    first on blocks of `factor`^3 cells.
 
     A block whose prompts are all settled (rejected or accepted) passes its status and view-skip flags to
     its cells (the bounds of a box hold on its sub-boxes); the cells of unsettled blocks are settled on
-    sub-blocks of 2^3 cells, then one by one. Then the active cells are listed per (ci, cj) column (CSR)
-    for `_fuse_slab`; `cap` (slab, prompt) counts the voxels of the cells active for each prompt.
+    sub-blocks of 2^3 cells, then one by one. `active` flags the cells some prompt does not reject;
+    `cap` (ci, cj, prompt) counts the voxels of the cells active for each prompt. A column writes only
+    its own cells' entries, so columns may run concurrently.
     """
     ni, nj, nk = shape[0], shape[1], shape[2]
     n = scene[0].shape[0]
     n_prompts = scene[8]
-    nci, ncj, nck = (ni + cell - 1) // cell, (nj + cell - 1) // cell, (nk + cell - 1) // cell
+    ncj, nck = (nj + cell - 1) // cell, (nk + cell - 1) // cell
     scratch = (
         np.zeros(n_prompts, np.int64),
         np.zeros(n_prompts, np.int64),
@@ -297,73 +305,78 @@ def _classify(shape, cell, factor, scene, status, skip, col_ptr, active_ck, cap)
     irr_block = np.zeros((n, n_prompts), np.bool_)
     irr_sub = np.zeros((n, n_prompts), np.bool_)
     unsettled = np.full(n_prompts, _BOUNDARY, np.int8)
-    active = np.zeros(nci * ncj * nck, np.bool_)
     big = cell * factor
     # Sub-blocks of 2^3 cells settle the cells of a boundary region in fewer tests.
     mid = 2 * cell if factor > 2 else big
-    for bi in range(0, ni, big):
-        for bj in range(0, nj, big):
-            for bk in range(0, nk, big):
-                hi = (min(bi + big, ni) - 1, min(bj + big, nj) - 1, min(bk + big, nk) - 1)
-                _box((bi, bj, bk), hi, scene, scratch, unsettled, irr_block, st_block, skip_block)
-                _copy(irr_block, irrelevant)
-                settled, alive = _settled_alive(st_block)
-                if not alive:
-                    continue
-                for si in range(bi, hi[0] + 1, mid):
-                    for sj in range(bj, hi[1] + 1, mid):
-                        for sk in range(bk, hi[2] + 1, mid):
-                            shi = (min(si + mid, ni) - 1, min(sj + mid, nj) - 1, min(sk + mid, nk) - 1)
-                            sub_settled = settled or factor == 1
-                            if sub_settled:
-                                _copy(st_sub, st_block)
-                                _copy(skip_sub, skip_block)
-                            else:
-                                _box((si, sj, sk), shi, scene, scratch, st_block, irr_block, st_sub, skip_sub)
-                                _copy(irr_sub, irrelevant)
-                                sub_settled, alive = _settled_alive(st_sub)
-                                if not alive:
-                                    continue
-                            for ci in range(si // cell, shi[0] // cell + 1):
-                                i0 = ci * cell
-                                i1 = min(i0 + cell, ni) - 1
-                                for cj in range(sj // cell, shi[1] // cell + 1):
-                                    j0 = cj * cell
-                                    j1 = min(j0 + cell, nj) - 1
-                                    for ck in range(sk // cell, shi[2] // cell + 1):
-                                        k0 = ck * cell
-                                        k1 = min(k0 + cell, nk) - 1
-                                        c_id = (ci * ncj + cj) * nck + ck
-                                        if sub_settled:
-                                            _copy(st_cell, st_sub)
-                                            _copy(skip_cell, skip_sub)
-                                        else:
-                                            _box(
-                                                (i0, j0, k0),
-                                                (i1, j1, k1),
-                                                scene,
-                                                scratch,
-                                                st_sub,
-                                                irr_sub,
-                                                st_cell,
-                                                skip_cell,
-                                            )
-                                        nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
-                                        for c in range(n_prompts):
-                                            status[c_id * n_prompts + c] = st_cell[c]
-                                            if st_cell[c] != _REJECT:
-                                                active[c_id] = True
-                                                cap[ci * n_prompts + c] += nvox
-                                        for v in range(n):
-                                            skip[c_id * n + v] = skip_cell[v]
+    for bk in range(0, nk, big):
+        hi = (min(bi + big, ni) - 1, min(bj + big, nj) - 1, min(bk + big, nk) - 1)
+        _box((bi, bj, bk), hi, scene, scratch, unsettled, irr_block, st_block, skip_block)
+        _copy(irr_block, irrelevant)
+        settled, alive = _settled_alive(st_block)
+        if not alive:
+            continue
+        for si in range(bi, hi[0] + 1, mid):
+            for sj in range(bj, hi[1] + 1, mid):
+                for sk in range(bk, hi[2] + 1, mid):
+                    shi = (min(si + mid, ni) - 1, min(sj + mid, nj) - 1, min(sk + mid, nk) - 1)
+                    sub_settled = settled or factor == 1
+                    if sub_settled:
+                        _copy(st_sub, st_block)
+                        _copy(skip_sub, skip_block)
+                    else:
+                        _box((si, sj, sk), shi, scene, scratch, st_block, irr_block, st_sub, skip_sub)
+                        _copy(irr_sub, irrelevant)
+                        sub_settled, alive = _settled_alive(st_sub)
+                        if not alive:
+                            continue
+                    for ci in range(si // cell, shi[0] // cell + 1):
+                        i0 = ci * cell
+                        i1 = min(i0 + cell, ni) - 1
+                        for cj in range(sj // cell, shi[1] // cell + 1):
+                            j0 = cj * cell
+                            j1 = min(j0 + cell, nj) - 1
+                            for ck in range(sk // cell, shi[2] // cell + 1):
+                                k0 = ck * cell
+                                k1 = min(k0 + cell, nk) - 1
+                                c_id = (ci * ncj + cj) * nck + ck
+                                if sub_settled:
+                                    _copy(st_cell, st_sub)
+                                    _copy(skip_cell, skip_sub)
+                                else:
+                                    _box((i0, j0, k0), (i1, j1, k1), scene, scratch, st_sub, irr_sub, st_cell,
+                                         skip_cell)
+                                nvox = (i1 - i0 + 1) * (j1 - j0 + 1) * (k1 - k0 + 1)
+                                for c in range(n_prompts):
+                                    status[c_id * n_prompts + c] = st_cell[c]
+                                    if st_cell[c] != _REJECT:
+                                        active[c_id] = True
+                                        cap[(ci * ncj + cj) * n_prompts + c] += nvox
+                                for v in range(n):
+                                    skip[c_id * n + v] = skip_cell[v]
+
+
+def _classify(shape, cell, factor, scene, status, skip, active, cap):  # pragma: no cover - compiled
+    """Every block column (`_classify_column`). Compiled twice (below), like `_fuse_voxels`: on a thread
+    pool, columns handed out one at a time (they are uneven: view 0's frustum crosses few of them), and
+    on one thread."""
+    big = cell * factor
+    nbj = (shape[1] + big - 1) // big
+    for b in nb.prange(((shape[0] + big - 1) // big) * nbj):
+        _classify_column((b // nbj) * big, (b % nbj) * big, shape, cell, factor, scene, status, skip, active,
+                         cap)
+
+
+@nb.njit(cache=True, nogil=True)
+def _active_cells(ncols, nck, active, col_ptr, active_ck):  # pragma: no cover - compiled
+    """The active cells listed per (ci, cj) column (CSR: col_ptr, active_ck) for `_fuse_slab`."""
     p = 0
-    for col in range(nci * ncj):
+    for col in range(ncols):
         col_ptr[col] = p
         for ck in range(nck):
             if active[col * nck + ck]:
                 active_ck[p] = ck
                 p += 1
-    col_ptr[nci * ncj] = p
+    col_ptr[ncols] = p
 
 
 @nb.njit(cache=True, nogil=True)
@@ -445,13 +458,13 @@ def _test_cell(  # pragma: no cover - compiled
     c, nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, accepted, cell_scratch, keep, vals
 ):
     """Decide prompt c for the nv voxels `_project_cell` projected (keep[t], uint8; every voxel where
-    the cell is `accepted` for c) and give each kept voxel its value (vals[t]): the mean over its
-    positive views of 1/2 + q, summed in view order, with the float32 operations of `_values`."""
-    seen, ok, t00, t01, t10, t11, wxs, wys, omxs, omys, kc, qs, ss = cell_scratch[3:]
+    the cell is `accepted` for c) under the paper or the vote rule (`_test_cell_mean` decides the mean
+    rule's unsettled cells), and give each kept voxel its value (vals[t]): the mean over its positive
+    views of 1/2 + q, summed in view order, with the float32 operations of `_values`."""
+    seen, ok, t00, t01, t10, t11, wxs, wys, omxs, omys, kc, _, ss = cell_scratch[3:]
     n = skip_cell.shape[0]
     for t in range(nv):
         kc[t] = _ZERO
-        qs[t] = _ZERO
     for v in range(n):
         if skip_cell[v]:
             continue
@@ -465,9 +478,6 @@ def _test_cell(  # pragma: no cover - compiled
             )
             sv[t] = s
             kc[t] += _ONE if okv[t] and s > _ZERO else _ZERO
-        if rule == _MEAN and not accepted:
-            for t in range(nv):
-                qs[t] += _half_tanh(sv[t]) if okv[t] else _ZERO
     ok0 = ok[0]
     fmin = _F(min_views)
     for t in range(nv):
@@ -476,8 +486,6 @@ def _test_cell(  # pragma: no cover - compiled
             kt = True
         elif rule == _VOTE:
             kt = kt and kc[t] >= _F(need[seen[t]])
-        elif rule == _MEAN:
-            kt = kt and qs[t] >= _ZERO
         keep[t] = kt
         if kt:
             psum = _ZERO
@@ -591,7 +599,7 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
         wf[v] = _F(ws[v])
     f32 = np.empty((3, nvc), np.float32)
     vf32 = np.empty((4, n, nvc), np.float32)
-    taps = np.empty((4, n, nvc), np.int32)
+    taps = np.empty((4, n, nvc), np.uint32)  # unsigned: numba adds no wrap-around test to the gathers
     counts_f = np.empty((2, nvc), np.float32)
     samples = np.empty((n, nvc), np.float32)
     halves = np.empty((n, nvc), np.float32)  # the mean rule's q per view and voxel
@@ -682,6 +690,24 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
                         counts[slot] = at - out_off[slot]
 
 
+@nb.njit(cache=True, nogil=True)
+def _gather(out_idx, out_val, out_off, counts, nci, n_prompts, kept_idx, kept_val,
+            starts):  # pragma: no cover - compiled
+    """The slabs' regions of the voxel stage's buffers, prompt by prompt, back to back into kept_idx and
+    kept_val (sized to the total count); prompt c's kept voxels are kept_*[starts[c]:starts[c + 1]]."""
+    p = 0
+    for c in range(n_prompts):
+        starts[c] = p
+        for ci in range(nci):
+            slot = ci * n_prompts + c
+            src = out_off[slot]
+            for t in range(counts[slot]):
+                kept_idx[p] = out_idx[src + t]
+                kept_val[p] = out_val[src + t]
+                p += 1
+    starts[n_prompts] = p
+
+
 def _fuse_voxels(shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
     """Every slab; each writes its own region of the output buffers. Compiled twice (below): on a thread
     pool, slabs handed out one at a time, and on one thread, where prange runs as range."""
@@ -701,9 +727,49 @@ def _compiled(fn: Callable, suffix: str, **flags: bool) -> Callable:
 _fuse_voxels_parallel = _compiled(_fuse_voxels, "_parallel", parallel=True)
 # Small grids: waking a thread pool costs more than it saves.
 _fuse_voxels_serial = _compiled(_fuse_voxels, "_serial", nogil=True)
+_classify_parallel = _compiled(_classify, "_parallel", parallel=True)
+_classify_serial = _compiled(_classify, "_serial", nogil=True)
 
 
 @nb.njit(cache=True, nogil=True)
+def _ingest_plane(src, dst, h, w, c, safe_positive, box):  # pragma: no cover - compiled
+    """`_ingest` for prompt c's (H, W) plane: copied, its box written to box[c], (finite, tiny)."""
+    finite = True
+    tiny = False
+    cols = np.zeros(w, np.bool_)
+    r_lo, r_hi = h, -1
+    for r in range(h):
+        at = (c * h + r) * w
+        # Row views indexed from 0: numba then knows the indices are not negative and drops its
+        # wrap-around test, which had kept LLVM from vectorizing the loop (3.5x slower).
+        s = src[at : at + w]
+        d = dst[at : at + w]
+        row = False
+        row_finite = True
+        row_tiny = False
+        for col in range(w):
+            x = s[col]
+            d[col] = x
+            # x - x is 0 for every finite x and NaN for NaN and +-inf: no branch, so it vectorizes.
+            row_finite &= (x - x) == 0
+            pos = x > 0
+            row |= pos
+            cols[col] |= pos
+            row_tiny |= pos & (x < safe_positive)
+        finite &= row_finite
+        tiny |= row_tiny
+        if row:
+            r_lo = min(r_lo, r)
+            r_hi = r
+    c_lo, c_hi = w, -1
+    for col in range(w):
+        if cols[col]:
+            c_lo = min(c_lo, col)
+            c_hi = col
+    box[c, 0], box[c, 1], box[c, 2], box[c, 3] = r_lo, r_hi, c_lo, c_hi
+    return finite, tiny
+
+
 def _ingest(src, dst, h, w, n_prompts, safe_positive, box):  # pragma: no cover - compiled
     """Copy one view's float32 logits (planar (C, H, W), flattened) from `src` to `dst`, and in the
     same pass find, per prompt, the bounding box (row lo, row hi, col lo, col hi) of the pixels with
@@ -712,38 +778,14 @@ def _ingest(src, dst, h, w, n_prompts, safe_positive, box):  # pragma: no cover 
     Returns (every logit is finite, a logit lies in (0, SAFE_POSITIVE): then the strict and the safe
     tables differ). One pass instead of numpy's finite test, a copy and a pass for the boxes: for 35
     prompts on three 256^2 views, about 11 ms become 6 (docs/benchmarks.md). The boxes are meaningless
-    when a logit is not finite (the caller refuses the call).
+    when a logit is not finite (the caller refuses the call). Compiled twice (below), prompts shared out
+    on a thread pool or run on one thread.
     """
-    finite = True
-    tiny = False
-    cols = np.zeros(w, np.bool_)
-    for c in range(n_prompts):
-        r_lo, r_hi = h, -1
-        cols[:] = False
-        for r in range(h):
-            at = (c * h + r) * w
-            row = False
-            row_finite = True
-            for col in range(w):
-                x = src[at + col]
-                dst[at + col] = x
-                # x - x is 0 for every finite x and NaN for NaN and +-inf: no branch, so it vectorizes.
-                row_finite &= (x - x) == 0
-                pos = x > 0
-                row |= pos
-                cols[col] |= pos
-                tiny |= pos and x < safe_positive
-            finite &= row_finite
-            if row:
-                r_lo = min(r_lo, r)
-                r_hi = r
-        c_lo, c_hi = w, -1
-        for col in range(w):
-            if cols[col]:
-                c_lo = min(c_lo, col)
-                c_hi = col
-        box[c, 0], box[c, 1], box[c, 2], box[c, 3] = r_lo, r_hi, c_lo, c_hi
-    return finite, tiny
+    finite = np.empty(n_prompts, np.bool_)
+    tiny = np.empty(n_prompts, np.bool_)
+    for c in nb.prange(n_prompts):
+        finite[c], tiny[c] = _ingest_plane(src, dst, h, w, c, safe_positive, box)
+    return finite.all(), tiny.any()
 
 
 def ingest(images: list[np.ndarray], n_prompts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
@@ -767,8 +809,9 @@ def ingest(images: list[np.ndarray], n_prompts: int) -> tuple[np.ndarray, np.nda
     start = 0
     for v, (image, (h, w)) in enumerate(zip(images, sizes)):
         length = n_prompts * h * w
-        finite, tiny[v] = _ingest(image.reshape(-1), flat[start : start + length], h, w, n_prompts,
-                                  SAFE_POSITIVE, boxes[v])
+        kernel = _ingest_parallel if _per_prompt_pool(n_prompts, h, w) else _ingest_serial
+        finite, tiny[v] = kernel(image.reshape(-1), flat[start : start + length], h, w, n_prompts,
+                                 SAFE_POSITIVE, boxes[v])
         if not finite:
             return flat, boxes, tiny, v
         start += length
@@ -776,40 +819,63 @@ def ingest(images: list[np.ndarray], n_prompts: int) -> tuple[np.ndarray, np.nda
 
 
 @nb.njit(cache=True, nogil=True)
+def _table_offsets(n_prompts, box, off):  # pragma: no cover - compiled
+    """Offsets `off` (C, 2) of each prompt's cropped tables (`_cropped_tables`) and their total size."""
+    total = 0
+    for c in range(n_prompts):
+        off[c, 0] = total
+        if box[c, 1] >= box[c, 0]:
+            total += (box[c, 1] - box[c, 0] + 2) * (box[c, 3] - box[c, 2] + 2)
+    for c in range(n_prompts):
+        off[c, 1] = off[c, 0]
+    return total
+
+
+@nb.njit(cache=True, nogil=True)
+def _table_of(logits, h, w, c, safe_positive, box, tiny, off, strict, safe):  # pragma: no cover - compiled
+    """Prompt c's cropped tables, written at its offsets in `strict` and `safe`."""
+    br0, br1, bc0, bc1 = box[c, 0], box[c, 1], box[c, 2], box[c, 3]
+    stride = bc1 - bc0 + 2
+    n_cols = bc1 - bc0 + 1
+    for r in range(br0, br1 + 1):
+        # Row views indexed from 0 (no wrap-around tests, as in `_ingest_plane`).
+        at = off[c, 0] + (r - br0 + 1) * stride + 1
+        x_row = logits[(c * h + r) * w + bc0 : (c * h + r) * w + bc0 + n_cols]
+        above, here = strict[at - stride : at - stride + n_cols], strict[at : at + n_cols]
+        run = 0
+        for col in range(n_cols):
+            run += x_row[col] > 0
+            here[col] = above[col] + run
+        if tiny:
+            above, here = safe[at - stride : at - stride + n_cols], safe[at : at + n_cols]
+            run = 0
+            for col in range(n_cols):
+                run += x_row[col] >= safe_positive
+                here[col] = above[col] + run
+
+
 def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # pragma: no cover - compiled
     """`problem.summed_area_tables` of one view, each prompt's cropped to its box of positive pixels.
 
     Prompt c's tables are (rows + 1, cols + 1) int32 over its box, C order, at offsets `off[c]` = (strict,
     safe) of the returned flat arrays; without logits in (0, SAFE_POSITIVE) the two tables are one.
     Cropping makes the tables of C prompts cost the area of their boxes, not C images: a pixel outside
-    the box is <= 0, which `_signs` uses directly.
+    the box is <= 0, which `_signs` uses directly. Compiled twice (below), like `_ingest`.
     """
-    total = 0
-    for c in range(n_prompts):
-        off[c, 0] = total
-        if box[c, 1] >= box[c, 0]:
-            total += (box[c, 1] - box[c, 0] + 2) * (box[c, 3] - box[c, 2] + 2)
+    total = _table_offsets(n_prompts, box, off)
     strict = np.zeros(max(total, 1), np.int32)
     safe = np.zeros(max(total, 1), np.int32) if tiny else strict
-    for c in range(n_prompts):
-        off[c, 1] = off[c, 0]
-    for c in range(n_prompts):
-        br0, br1, bc0, bc1 = box[c, 0], box[c, 1], box[c, 2], box[c, 3]
-        stride = bc1 - bc0 + 2
-        for r in range(br0, br1 + 1):
-            at = off[c, 0] + (r - br0 + 1) * stride + 1
-            src = (c * h + r) * w
-            run_strict = 0
-            run_safe = 0
-            for col in range(bc0, bc1 + 1):
-                x = logits[src + col]
-                run_strict += x > 0
-                strict[at] = strict[at - stride] + run_strict
-                if tiny:
-                    run_safe += x >= safe_positive
-                    safe[at] = safe[at - stride] + run_safe
-                at += 1
+    for c in nb.prange(n_prompts):
+        _table_of(logits, h, w, c, safe_positive, box, tiny, off, strict, safe)
     return strict, safe
+
+
+# Two builds each of the per-prompt passes over a view's logits: prompts shared out on numba's thread pool
+# (many prompts), or on one thread.
+_ingest_parallel = _compiled(_ingest, "_parallel", parallel=True)
+_ingest_serial = _compiled(_ingest, "_serial", nogil=True)
+_cropped_tables_parallel = _compiled(_cropped_tables, "_parallel", parallel=True)
+_cropped_tables_serial = _compiled(_cropped_tables, "_serial", nogil=True)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -981,9 +1047,9 @@ def half_tanh(s: torch.Tensor) -> torch.Tensor:
 
 # Compiling the kernels takes tens of seconds (numba's typing and LLVM, on 2 cores), loading them from
 # numba's on-disk cache a few: where the cache is cold, `fluorotwin.backproject.compile_numba` runs
-# `warm_up` on a background thread, and the "auto" backend uses torch until `ready` is set.
+# `warm_up_in_background` on a background thread, and the "auto" backend uses torch until `ready` is set.
 ready = threading.Event()  # the kernels of `fuse` (serial voxel stage) and of post-processing are usable
-_ready_parallel = threading.Event()  # and the parallel voxel stage
+_ready_parallel = threading.Event()  # and the parallel builds of the classification and the voxel stage
 _warming = False  # a warm-up has started: until it has compiled the parallel stage, `fuse` stays serial
 
 
@@ -991,12 +1057,38 @@ def cached() -> bool:
     """Whether numba's on-disk cache holds current builds of the kernels a call needs: then their first
     call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
     through its private API, so any failure reads as "not cached" (the caller then compiles)."""
-    kernels = (_ingest, _cropped_tables, _classify, _fuse_voxels_serial, _values, _samples,
-               _voxel_points, _masked_moments)
+    kernels = (_ingest_serial, _cropped_tables_serial, _classify_serial, _active_cells, _fuse_voxels_serial,
+               _gather, _values, _samples, _voxel_points, _masked_moments)
     try:
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
     except Exception:  # a private numba API: a change there must not break a call
         return False
+
+
+def warm_up_in_background() -> None:
+    """`warm_up` for a cold cache, run by `compile_numba` on its background thread: the kernels are
+    compiled into numba's on-disk cache by a child Python, then loaded here (seconds).
+
+    Why a child: numba's compiler holds the GIL for most of those tens of seconds, which slowed the
+    caller's own work, and it enters `warnings.catch_warnings` while it types a function. That context
+    manager swaps process-wide state, so a compilation on another thread swallowed the warnings the
+    caller's thread raised meanwhile, and broke its own `catch_warnings` or `pytest.warns`. Where no
+    child can run (no interpreter at `sys.executable`, a cache that cannot be written), the kernels are
+    compiled on this thread, as before; a child stopped by a signal (Ctrl-C) leaves torch in use.
+    """
+    global _warming
+    _warming = True
+    root = str(Path(__file__).resolve().parents[2])  # the folder `fluorotwin` is imported from
+    code = (f"import sys; sys.path.insert(0, {root!r}); from fluorotwin._kernels import fusion_numba; "
+            "fusion_numba.warm_up()")
+    try:
+        child = subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+    except OSError:  # no interpreter to start
+        child = None
+    if child is not None and child.returncode < 0:
+        return
+    warm_up()
 
 
 def warm_up() -> None:
@@ -1034,11 +1126,28 @@ def warm_up() -> None:
         points = voxel_points(voxels.numpy(), problem.shape, np.eye(4))
         masked_moments(points, np.ones((2, points.shape[0]), dtype=np.bool_))
     ready.set()
-    # The parallel voxel stage, for the same argument types: compiled, not run on the tiny problem (numba
+    # The parallel stages, for the same argument types: compiled, not run on the tiny problem (numba
     # starts its thread pool as it compiles or loads a parallel kernel, as on a first large call).
-    for signature in _fuse_voxels_serial.signatures:
-        _fuse_voxels_parallel.compile(signature)
+    builds = ((_ingest_serial, _ingest_parallel), (_cropped_tables_serial, _cropped_tables_parallel),
+              (_classify_serial, _classify_parallel), (_fuse_voxels_serial, _fuse_voxels_parallel))
+    for serial, parallel in builds:
+        for signature in serial.signatures:
+            parallel.compile(signature)
     _ready_parallel.set()
+
+
+def _use_pool(parallel: bool | None, work: int, threshold: int) -> bool:
+    """Whether a stage runs its parallel build: as `parallel` says, else when its `work` reaches
+    `threshold`, unless a `warm_up` under way has not compiled the parallel builds yet (waiting for it
+    would cost more than the serial build)."""
+    if parallel is not None:
+        return parallel
+    return work >= threshold and (not _warming or _ready_parallel.is_set())
+
+
+def _per_prompt_pool(n_prompts: int, h: int, w: int) -> bool:
+    """Whether a view's per-prompt passes (`_ingest`, `_cropped_tables`) share prompts out on the pool."""
+    return n_prompts > 1 and _use_pool(None, n_prompts * h * w, PARALLEL_MIN_PIXELS)
 
 
 def fuse(
@@ -1050,9 +1159,10 @@ def fuse(
     there) are left to the function (`_values`), for callers that need them.
 
     `cell` is the side of the cells of the per-voxel stage; the dense method culls cells of 2 * `cell`.
-    `parallel`: run the voxel stage on numba's thread pool; by default, when it has at least
-    `PARALLEL_MIN_VOXELS` voxel-prompt pairs to evaluate, unless a `warm_up` under way has not compiled
-    the parallel kernel yet (without a warm-up, it is compiled here).
+    `parallel`: run the classification and the voxel stage on numba's thread pool; by default each
+    stage does when its work is large (`PARALLEL_MIN_CELL_TESTS` cell-prompt-view triples, or
+    `PARALLEL_MIN_VOXELS` voxel-prompt pairs to evaluate), unless a `warm_up` under way has not compiled
+    the parallel kernels yet (without a warm-up, they are compiled here).
     """
     if not hierarchical:
         cell *= 2
@@ -1081,7 +1191,8 @@ def fuse(
         h, w = problem.sizes[v]
         flat_v = logits[l_off[v] : l_off[v] + lengths[v]]
         if hierarchical:
-            strict_v, safe_v = _cropped_tables(
+            tables = _cropped_tables_parallel if _per_prompt_pool(c_count, h, w) else _cropped_tables_serial
+            strict_v, safe_v = tables(
                 flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v], bool(problem.tiny[v]), sat_off[v]
             )
             sat_off[v] += base
@@ -1098,9 +1209,10 @@ def fuse(
     problem.require_bytes(ncells * (c_count + n + 9) + nci * c_count * 24, "the per-cell bookkeeping")
     status = np.zeros(ncells * c_count, dtype=np.int8)  # REJECT where no block reaches
     skip = np.zeros(ncells * n, dtype=np.bool_)
+    active = np.zeros(ncells, dtype=np.bool_)
     col_ptr = np.zeros(nci * ncj + 1, dtype=np.int64)
     active_ck = np.empty(ncells, dtype=np.int64)
-    cap = np.zeros(nci * c_count, dtype=np.int64)  # per (slab, prompt)
+    cap_columns = np.zeros(nci * ncj * c_count, dtype=np.int64)  # per (ci, cj, prompt)
     scene = (
         problem.pixel_from_index64.numpy(),
         problem.err.numpy(),
@@ -1116,7 +1228,11 @@ def fuse(
         need,
         hierarchical,
     )
-    _classify(shape, cell, BLOCK if hierarchical else 1, scene, status, skip, col_ptr, active_ck, cap)
+    pool = _use_pool(parallel, ncells * c_count * n, PARALLEL_MIN_CELL_TESTS)
+    classify = _classify_parallel if pool else _classify_serial
+    classify(shape, cell, BLOCK if hierarchical else 1, scene, status, skip, active, cap_columns)
+    _active_cells(nci * ncj, nck, active, col_ptr, active_ck)
+    cap = cap_columns.reshape(nci, ncj, c_count).sum(axis=1).reshape(-1)  # per (slab, prompt)
     # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
     cap_by_prompt = cap.reshape(nci, c_count).T.reshape(-1)
     out_off = np.zeros(nci * c_count, dtype=np.int64)
@@ -1130,19 +1246,18 @@ def fuse(
     m32 = problem.pixel_from_index32.numpy()
     voxel_scene = (m32, logits, l_off, hs, ws, c_count, problem.rule, problem.min_views, need)
     # Slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
-    if parallel is None:
-        parallel = total >= PARALLEL_MIN_VOXELS and (not _warming or _ready_parallel.is_set())
-    kernel = _fuse_voxels_parallel if parallel else _fuse_voxels_serial
+    kernel = _fuse_voxels_parallel if _use_pool(parallel, total, PARALLEL_MIN_VOXELS) else _fuse_voxels_serial
     with nb.parallel_chunksize(1):
         cells = (status, skip, col_ptr, active_ck)
         kernel(shape, cell, voxel_scene, cells, (out_idx, out_val, out_off, counts))
+    kept_idx = np.empty(int(counts.sum()), dtype=np.int64)
+    kept_val = np.empty(kept_idx.size, dtype=np.float32)
+    starts = np.empty(c_count + 1, dtype=np.int64)
+    _gather(out_idx, out_val, out_off, counts, nci, c_count, kept_idx, kept_val, starts)
     out = []
     for c in range(c_count):
-        slots = [ci * c_count + c for ci in range(nci) if counts[ci * c_count + c]]
-        idx = [out_idx[out_off[q] : out_off[q] + counts[q]] for q in slots]
-        voxels = np.concatenate(idx) if idx else np.zeros(0, np.int64)
-        val = [out_val[out_off[q] : out_off[q] + counts[q]] for q in slots]
-        known = np.concatenate(val) if val else np.zeros(0, np.float32)
+        voxels = kept_idx[starts[c] : starts[c + 1]]
+        known = kept_val[starts[c] : starts[c + 1]]
 
         def values(voxels=voxels, known=known, c=c) -> torch.Tensor:
             return torch.from_numpy(_values(voxels, known, shape, m32, logits, l_off, hs, ws, c_count, c))
