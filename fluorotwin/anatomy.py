@@ -4,7 +4,8 @@ A *structure* is one TotalSegmentator v2 class name (``vertebrae_L3``, ``femur_l
 ``lung_upper_lobe_right``, ...): the 117 classes of its ``total`` task (`STRUCTURES`) and the classes of
 its other CT tasks a surgeon would prompt (`TOTALSEGMENTATOR_V2_TASKS`: appendicular bones, tissue types,
 vertebral bodies, heart chambers, head glands and cavities, head and neck bones and vessels, lung and
-liver vessels, ...); `KNOWN_STRUCTURES` is their union. A *prompt* is free text naming one structure
+liver vessels, ...); `KNOWN_STRUCTURES` is their union with TotalSegmentator v1's classes (its ids in
+`TOTALSEGMENTATOR_V1_LABELS`). A *prompt* is free text naming one structure
 or a group of them ("lower lumbar vertebrae", "the left thigh bone", "L4", "rib 5", "kidneys").
 `resolve` turns a prompt into the frozenset of structure names it denotes.
 
@@ -31,7 +32,9 @@ Structures outside the vocabulary (a label map's own names, e.g. a phantom's): `
 structures=names)`` also takes each of ``names`` as a prompt for itself, exactly, in any case, or
 normalized ("Vertebrae" = ``vertebrae``, "Lung vessels" = ``lung_vessels``), so a name that a label
 table brings can always be prompted. A vocabulary name present in ``names`` is met only exactly
-("sacrum" is that class; "Sacrum" stays the group sacrum + S1, as the paper's tables mean it).
+("sacrum" is that class; "Sacrum" stays the group sacrum + S1, as the paper's tables mean it). Where
+``names`` holds another form of a whole (`WHOLE_PARTS`: v1's heart is its myocardium and chambers, an
+MR map's lungs are whole), the prompt's structures are given in that form.
 
 Group decisions (the paper's tables do not define them)
 -------------------------------------------------------
@@ -63,8 +66,10 @@ __all__ = [
     "KNOWN_STRUCTURES",
     "LATERAL_PAIRS",
     "STRUCTURES",
+    "TOTALSEGMENTATOR_V1_LABELS",
     "TOTALSEGMENTATOR_V2_LABELS",
     "TOTALSEGMENTATOR_V2_TASKS",
+    "WHOLE_PARTS",
     "UnknownPromptError",
     "Vocabulary",
     "canonical",
@@ -118,6 +123,40 @@ def _totalsegmentator_v2() -> dict[int, str]:
 TOTALSEGMENTATOR_V2_LABELS: Mapping[int, str] = _totalsegmentator_v2()
 """Label id -> structure name of TotalSegmentator v2's multi-label "total" output (ids 1..117)."""
 
+
+def _totalsegmentator_v1() -> dict[int, str]:
+    # The label order of TotalSegmentator v1's task (`class_map["total_v1"]` of its map_to_binary.py):
+    # ids 1..104. The heart is five classes there (myocardium, four chambers), the spine has no S1.
+    names = [
+        "spleen", "kidney_right", "kidney_left", "gallbladder", "liver", "stomach", "aorta",
+        "inferior_vena_cava", "portal_vein_and_splenic_vein", "pancreas", "adrenal_gland_right",
+        "adrenal_gland_left", "lung_upper_lobe_left", "lung_lower_lobe_left", "lung_upper_lobe_right",
+        "lung_middle_lobe_right", "lung_lower_lobe_right",
+    ]
+    names += [_v(f"L{n}") for n in range(5, 0, -1)]
+    names += [_v(f"T{n}") for n in range(12, 0, -1)]
+    names += [_v(f"C{n}") for n in range(7, 0, -1)]
+    names += [
+        "esophagus", "trachea", "heart_myocardium", "heart_atrium_left", "heart_ventricle_left",
+        "heart_atrium_right", "heart_ventricle_right", "pulmonary_artery", "brain", "iliac_artery_left",
+        "iliac_artery_right", "iliac_vena_left", "iliac_vena_right", "small_bowel", "duodenum", "colon",
+    ]
+    names += [f"rib_left_{n}" for n in range(1, 13)]
+    names += [f"rib_right_{n}" for n in range(1, 13)]
+    names += [
+        "humerus_left", "humerus_right", "scapula_left", "scapula_right", "clavicula_left",
+        "clavicula_right", "femur_left", "femur_right", "hip_left", "hip_right", "sacrum", "face",
+        "gluteus_maximus_left", "gluteus_maximus_right", "gluteus_medius_left", "gluteus_medius_right",
+        "gluteus_minimus_left", "gluteus_minimus_right", "autochthon_left", "autochthon_right",
+        "iliopsoas_left", "iliopsoas_right", "urinary_bladder",
+    ]
+    return {i + 1: name for i, name in enumerate(names)}
+
+
+TOTALSEGMENTATOR_V1_LABELS: Mapping[int, str] = _totalsegmentator_v1()
+"""Label id -> structure name of TotalSegmentator v1's multi-label output (ids 1..104). Its ids differ
+from v2's (v1's 7 is the aorta, v2's the pancreas): a v1 file must be read with this table."""
+
 STRUCTURES: frozenset[str] = frozenset(TOTALSEGMENTATOR_V2_LABELS.values())
 """The 117 TotalSegmentator v2 "total" classes (the names of `TOTALSEGMENTATOR_V2_LABELS`)."""
 
@@ -155,8 +194,21 @@ TOTALSEGMENTATOR_V2_TASKS: Mapping[str, tuple[str, ...]] = {
 }
 """TotalSegmentator v2 task -> its class names (left/right order within a pair may differ from the tool's)."""
 
-KNOWN_STRUCTURES: frozenset[str] = STRUCTURES.union(*TOTALSEGMENTATOR_V2_TASKS.values())
-"""Every structure name the vocabulary knows: `STRUCTURES` and the classes of `TOTALSEGMENTATOR_V2_TASKS`."""
+KNOWN_STRUCTURES: frozenset[str] = STRUCTURES.union(*TOTALSEGMENTATOR_V2_TASKS.values(),
+                                                   TOTALSEGMENTATOR_V1_LABELS.values())
+"""Every structure name the vocabulary knows: `STRUCTURES`, the classes of `TOTALSEGMENTATOR_V2_TASKS`
+and those of TotalSegmentator v1 (`TOTALSEGMENTATOR_V1_LABELS`)."""
+
+#: Whole structures that other label maps split into parts, or keep whole where v2 splits them: v1 and
+#: the heart-chambers task label the heart as its myocardium and four chambers, TotalSegmentator's MR
+#: task labels each lung whole (``lung_left``, ``lung_right``) where v2 labels its lobes. `resolve`
+#: with a label map's `structures` trades one form for the other when only that one is present.
+WHOLE_PARTS: Mapping[str, tuple[str, ...]] = {
+    "heart": ("heart_myocardium", "heart_atrium_left", "heart_ventricle_left", "heart_atrium_right",
+              "heart_ventricle_right"),
+    "lung_left": ("lung_upper_lobe_left", "lung_lower_lobe_left"),
+    "lung_right": ("lung_upper_lobe_right", "lung_middle_lobe_right", "lung_lower_lobe_right"),
+}
 
 LATERAL_PAIRS: Mapping[str, str] = {
     name: name[: -len(side)] + other
@@ -623,7 +675,9 @@ class Vocabulary:
             (ignoring case and surrounding spaces for a name outside `KNOWN_STRUCTURES`); such a name
             is also a prompt for itself after normalization
             ("Lung vessels" for ``lung_vessels``, "carpal and liver") where no vocabulary prompt has its
-            words.
+            words. A whole of `WHOLE_PARTS` that they lack is given as its parts they hold ("heart" on
+            a TotalSegmentator v1 map: its myocardium and chambers), and parts they lack, all of one
+            whole they hold, as that whole ("left lung" on an MR map: ``lung_left``).
 
         Returns
         -------
@@ -658,7 +712,7 @@ class Vocabulary:
         out: frozenset[str] = frozenset()
         for phrase in self._canonical_parts(prompt, own):
             out |= self._groups[phrase] if phrase in self._groups else {phrase}
-        return out
+        return _present_form(out, frozenset(names)) if names else out
 
     def canonical(self, prompt: str) -> str:
         """The canonical (lower-case) phrase of a prompt.
@@ -784,6 +838,21 @@ class Vocabulary:
 
 
 _DEFAULT = Vocabulary()
+
+
+def _present_form(wanted: frozenset[str], present: frozenset[str]) -> frozenset[str]:
+    """`wanted` with each `WHOLE_PARTS` whole that `present` lacks replaced by its present parts, and
+    each complete set of parts that `present` lacks replaced by their present whole."""
+    out = set(wanted)
+    for whole, parts in WHOLE_PARTS.items():
+        held = [p for p in parts if p in present]
+        if whole in out and whole not in present and held:
+            out.discard(whole)
+            out.update(held)
+        elif whole in present and set(parts) <= out and not held:
+            out.difference_update(parts)
+            out.add(whole)
+    return frozenset(out)
 
 
 def default_vocabulary() -> Vocabulary:

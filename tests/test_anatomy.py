@@ -101,6 +101,28 @@ def test_structures_are_the_117_totalsegmentator_classes():
     assert TOTALSEGMENTATOR_V2_LABELS[117] == "costal_cartilages"
 
 
+def test_a_whole_or_its_parts_is_what_the_label_map_holds():
+    """A prompt for a whole a label map splits (the heart of TotalSegmentator v1: myocardium and four
+    chambers) gives its parts there, and parts a map keeps whole (the MR task's lungs) give the whole;
+    where the map has the prompt's own form, or only part of the parts, nothing is traded."""
+    v1 = set(anatomy.TOTALSEGMENTATOR_V1_LABELS.values())
+    chambers = {"heart_myocardium", "heart_atrium_left", "heart_atrium_right", "heart_ventricle_left",
+                "heart_ventricle_right"}
+    assert anatomy.resolve("heart", v1) == chambers
+    assert anatomy.resolve("heart and aorta", v1) == chambers | {"aorta"}
+    assert anatomy.resolve("heart", STRUCTURES) == {"heart"}
+    assert anatomy.resolve("heart") == {"heart"}
+    assert anatomy.resolve("heart", {"heart_atrium_left", "liver"}) == {"heart_atrium_left"}
+    mr = {"lung_left", "lung_right", "heart", "liver", "vertebrae"}
+    assert anatomy.resolve("left lung", mr) == {"lung_left"}
+    assert anatomy.resolve("lungs", mr) == {"lung_left", "lung_right"}
+    assert anatomy.resolve("left upper lobe", mr) == {"lung_upper_lobe_left"}  # not the whole lung
+    assert anatomy.resolve("lungs", v1) == anatomy.resolve("lungs")
+    # v1's ids are not v2's: the same id names another structure.
+    assert anatomy.TOTALSEGMENTATOR_V1_LABELS[7] == "aorta" != TOTALSEGMENTATOR_V2_LABELS[7]
+    assert v1 <= anatomy.KNOWN_STRUCTURES
+
+
 def test_every_structure_name_is_its_own_prompt():
     for name in STRUCTURES:
         assert anatomy.resolve(name) >= {name}

@@ -9,12 +9,15 @@ reoriented: the affine carries the orientation.
 Label maps, in the two layouts TotalSegmentator writes:
 
 * a **multi-label file** (``--ml``): integer label ids, with the id -> name table taken from, in order,
-  the ``names`` argument (a dict, the string ``"total"`` for TotalSegmentator v2's ``total`` task, or a
-  sidecar file path: JSON ``{"1": "spleen", ...}`` (or ``{"spleen": 1, ...}``) or text lines
-  ``<id> <name> [anything]`` as in a 3D Slicer colour table, ``#`` comments), else the label table
-  TotalSegmentator stores in the NIfTI header extension (a CaretExtension XML ``LabelTable``), else
-  none: the ids stay unnamed (`Phantom` calls them ``label_<id>``). Any names load, TotalSegmentator's
-  other tasks and a user's own alike (`fluorotwin.phantom.phantom`);
+  the ``names`` argument (a dict, the string ``"total"`` for TotalSegmentator v2's ``total`` task or
+  ``"total_v1"`` for TotalSegmentator v1's, or a sidecar file path: JSON ``{"1": "spleen", ...}`` (or
+  ``{"spleen": 1, ...}``) or text lines ``<id> <name> [anything]`` as in a 3D Slicer colour table,
+  ``#`` comments), else the label table TotalSegmentator stores in the NIfTI header extension (a
+  CaretExtension XML ``LabelTable``), else none: the ids stay unnamed (`Phantom` calls them
+  ``label_<id>``). Any names load, TotalSegmentator's other tasks and a user's own alike
+  (`fluorotwin.phantom.phantom`). The two versions number their classes differently (v1's 7 is the
+  aorta, v2's the pancreas), so a named version that the file contradicts is refused: an id its table
+  lacks, or a name that differs from the table in the file's header;
 * a **folder** of one binary NIfTI per structure, ``<structure>.nii.gz`` (or ``.nii``): ids are given
   1, 2, ... in sorted name order, or by ``names`` (id -> structure, selecting those files).
 
@@ -37,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..anatomy import TOTALSEGMENTATOR_V2_LABELS
+from ..anatomy import TOTALSEGMENTATOR_V1_LABELS, TOTALSEGMENTATOR_V2_LABELS
 from .phantom import check_names
 
 #: diag(-1, -1, 1, 1): LPS <-> RAS (its own inverse).
@@ -47,6 +50,11 @@ LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 #: `fluorotwin.anatomy.TOTALSEGMENTATOR_V2_LABELS`; totalsegmentator/map_to_binary.py, ``class_map["total"]``,
 #: github.com/wasserth/TotalSegmentator, Apache-2.0).
 TOTALSEGMENTATOR_TOTAL: dict[int, str] = dict(TOTALSEGMENTATOR_V2_LABELS)
+
+#: The name tables `names` may name: TotalSegmentator v2's ``total`` task and v1's (``class_map["total_v1"]``,
+#: ids 1..104; `fluorotwin.anatomy.TOTALSEGMENTATOR_V1_LABELS`).
+NAMED_TABLES: dict[str, dict[int, str]] = {"total": TOTALSEGMENTATOR_TOTAL,
+                                           "total_v1": dict(TOTALSEGMENTATOR_V1_LABELS)}
 
 _GRID_TOL_MM = 1e-3
 
@@ -95,7 +103,8 @@ def load_ct_and_labels(
     ----------
     ct_path : path to a 3D NIfTI CT (``.nii`` / ``.nii.gz``), values in HU (scale/offset applied).
     labels_path : path to a multi-label NIfTI, or to a folder of ``<structure>.nii.gz`` binary masks.
-    names : dict id -> structure name, ``"total"``, a sidecar path (JSON or text), or None
+    names : dict id -> structure name, ``"total"`` (TotalSegmentator v2) or ``"total_v1"`` (v1), a
+        sidecar path (JSON or text), or None
         The name table (module docstring). None reads it from the label file's header extension (or,
         for a folder, from the file names).
     resample : bool
@@ -130,8 +139,10 @@ def load_ct_and_labels(
     else:
         img, shape, affine = _load(labels_path, "labels_path")
         labels = _integer_array(img, shape, labels_path)
-        labels = _on_ct_grid(labels, shape, affine, ct_shape, ct_affine, resample, labels_path)
         table = _name_table(names, img, labels_path)
+        if isinstance(names, str) and names in NAMED_TABLES:
+            _check_named_table(names, np.unique(labels), img, labels_path)
+        labels = _on_ct_grid(labels, shape, affine, ct_shape, ct_affine, resample, labels_path)
     return (torch.from_numpy(np.ascontiguousarray(ct)), torch.from_numpy(np.ascontiguousarray(labels)),
             torch.from_numpy(ct_affine), table)
 
@@ -180,11 +191,38 @@ def _name_table(names, img, path: Path) -> dict[int, str]:
     if names is None:
         table = _header_label_table(img)
         return {} if table is None else table
-    if isinstance(names, str) and names == "total":
-        return dict(TOTALSEGMENTATOR_TOTAL)
+    if isinstance(names, str) and names in NAMED_TABLES:
+        return dict(NAMED_TABLES[names])
     if isinstance(names, str | Path):
         return _read_sidecar(Path(names))
     return _check_table(names)
+
+
+def _check_named_table(names: str, ids: np.ndarray, img, path: Path) -> None:
+    """Refuse a TotalSegmentator version that the file contradicts: an id its table lacks, or a name
+    that differs from the label table the file carries (v1 and v2 number their classes differently, so
+    the wrong one names every structure wrongly, silently)."""
+    table = NAMED_TABLES[names]
+    other = next(k for k in NAMED_TABLES if k != names)
+    unknown = [int(i) for i in ids if i > 0 and int(i) not in table]
+    if unknown:
+        raise ValueError(f"labels_path: ids {_clip_ids(unknown)} of {path} are not in TotalSegmentator's "
+                         f"{names!r} table (ids 1..{max(table)}): a file of the other version? try "
+                         f"names={other!r}, or names=None to read the file's own table")
+    own = _header_label_table(img)
+    if own:
+        differ = [i for i in sorted(own) if i in table and own[i] != table[i]]
+        if differ:
+            i = differ[0]
+            raise ValueError(f"labels_path: the label table of {path} names id {i} {own[i]!r}, where "
+                             f"names={names!r} says {table[i]!r} ({len(differ)} ids differ): pass "
+                             "names=None to use the file's own table")
+
+
+def _clip_ids(ids: list[int], shown: int = 8) -> str:
+    """Label ids for a message: the first `shown`, then how many more."""
+    head = ", ".join(str(i) for i in ids[:shown])
+    return f"[{head}{f', ... ({len(ids) - shown} more)' if len(ids) > shown else ''}]"
 
 
 def _check_table(names: object) -> dict[int, str]:
@@ -196,7 +234,8 @@ def _check_table(names: object) -> dict[int, str]:
 
 def _read_sidecar(path: Path) -> dict[int, str]:
     if not path.is_file():
-        raise FileNotFoundError(f"names: no such name table file: {path}")
+        raise FileNotFoundError(f"names: no such name table file: {path} (the named tables are "
+                                f"{', '.join(repr(k) for k in NAMED_TABLES)})")
     text = path.read_text(encoding="utf-8")
     if path.suffix.lower() == ".json":
         data = json.loads(text)
@@ -242,10 +281,10 @@ def _folder_table(folder: Path, names) -> dict[int, str]:
         if not found:
             raise ValueError(f"labels_path: no <structure>.nii.gz files in folder {folder}")
         return {i + 1: name for i, name in enumerate(found)}
-    if isinstance(names, str) and names == "total":
-        table = {k: v for k, v in TOTALSEGMENTATOR_TOTAL.items() if _has_structure_file(folder, v)}
+    if isinstance(names, str) and names in NAMED_TABLES:
+        table = {k: v for k, v in NAMED_TABLES[names].items() if _has_structure_file(folder, v)}
         if not table:
-            raise ValueError(f"labels_path: no TotalSegmentator 'total' structure files in {folder}")
+            raise ValueError(f"labels_path: no TotalSegmentator {names!r} structure files in {folder}")
         return table
     table = _read_sidecar(Path(names)) if isinstance(names, str | Path) else _check_table(names)
     for structure in table.values():

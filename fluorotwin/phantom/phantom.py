@@ -199,7 +199,8 @@ class Phantom:
         ct_path : path to a 3D NIfTI CT in HU.
         labels_path : path to a multi-label NIfTI, or a folder of ``<structure>.nii.gz`` binary masks
             (TotalSegmentator's two output layouts).
-        names : dict id -> name, ``"total"`` (TotalSegmentator v2 ids), a JSON/text sidecar path, or None
+        names : dict id -> name, ``"total"`` (TotalSegmentator v2 ids), ``"total_v1"`` (v1 ids), a JSON/text
+            sidecar path, or None
             (the table in the label file's header, or the folder's file names).
         resample : bool
             Bring labels on another grid onto the CT's by nearest neighbour (else raise).

@@ -592,6 +592,7 @@ def test_loopx_writer_labels_the_patient_orientation_of_its_camera(tmp_path, mir
     assert column == "F"
 
 
+@pytest.mark.filterwarnings("ignore:Invalid value for VR DA")  # pydicom warns as the test writes its bad date
 def test_a_session_crossing_midnight_stays_in_order(tmp_path):
     """With the date known the timestamp counts from 1970-01-01, so 23:59 comes before 00:01 of the next
     day for the twin too (it orders views by timestamp); without a date it is the second of the day."""

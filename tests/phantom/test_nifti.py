@@ -213,6 +213,59 @@ def test_totalsegmentator_total_class_map():
     assert {k: TOTALSEGMENTATOR_TOTAL[k] for k in expected} == expected
 
 
+def test_totalsegmentator_v1_class_map():
+    # Spot checks against TotalSegmentator v1's class_map["total_v1"] (map_to_binary.py), one per run of
+    # its order (organs, lobes, spine from L5 up, heart parts, vessels, bowel, ribs, limbs, muscles).
+    from fluorotwin.phantom.nifti import NAMED_TABLES
+
+    table = NAMED_TABLES["total_v1"]
+    assert len(table) == 104 and sorted(table) == list(range(1, 105))
+    expected = {1: "spleen", 7: "aorta", 8: "inferior_vena_cava", 10: "pancreas", 12: "adrenal_gland_left",
+                13: "lung_upper_lobe_left", 17: "lung_lower_lobe_right", 18: "vertebrae_L5",
+                22: "vertebrae_L1", 23: "vertebrae_T12", 34: "vertebrae_T1", 35: "vertebrae_C7",
+                41: "vertebrae_C1", 42: "esophagus", 44: "heart_myocardium", 48: "heart_ventricle_right",
+                49: "pulmonary_artery", 50: "brain", 54: "iliac_vena_right", 55: "small_bowel", 57: "colon",
+                58: "rib_left_1", 69: "rib_left_12", 70: "rib_right_1", 81: "rib_right_12",
+                82: "humerus_left", 88: "femur_left", 91: "hip_right", 92: "sacrum", 93: "face",
+                94: "gluteus_maximus_left", 99: "gluteus_minimus_right", 100: "autochthon_left",
+                103: "iliopsoas_right", 104: "urinary_bladder"}
+    assert {k: table[k] for k in expected} == expected
+
+
+def test_a_totalsegmentator_version_the_file_contradicts_is_refused(tmp_path):
+    """v1 and v2 number their classes differently: names="total_v1" on a file with v2-only ids, or a
+    named version whose names differ from the file's own header table, is refused by name; the version
+    that fits loads, and a v1 map's heart is its myocardium and chambers for a "heart" prompt."""
+    from fluorotwin.phantom import Phantom
+
+    ct, _ = ct_and_labels()
+    labels = np.zeros(SHAPE, dtype=np.uint8)
+    labels[2:5, 3:6, 4:7] = 7  # v1: aorta; v2: pancreas
+    labels[7:10, 1:4, 1:3] = 44  # v1: heart_myocardium; v2: vertebrae_C7
+    labels[7:10, 6:9, 1:3] = 47  # v1: heart_atrium_right; v2: vertebrae_C4
+    write(tmp_path / "ct.nii.gz", ct)
+    v1_header = {7: "aorta", 44: "heart_myocardium", 47: "heart_atrium_right"}
+    write(tmp_path / "v1.nii.gz", labels, extension=caret_xml(v1_header))
+    ct_path, v1 = tmp_path / "ct.nii.gz", tmp_path / "v1.nii.gz"
+    assert load_ct_and_labels(ct_path, v1, "total_v1")[3][44] == "heart_myocardium"
+    assert load_ct_and_labels(ct_path, v1)[3] == v1_header
+    with pytest.raises(ValueError, match=r"names id 7 'aorta', where names='total' says 'pancreas' \(3 ids "
+                                         r"differ\)"):
+        load_ct_and_labels(ct_path, v1, "total")
+    v2_only = labels.copy()
+    v2_only[0, 0, 0], v2_only[0, 0, 1] = 116, 117  # sternum, costal cartilages: no v1 ids
+    write(tmp_path / "v2.nii.gz", v2_only)
+    with pytest.raises(ValueError, match=r"ids \[116, 117\] of .* are not in TotalSegmentator's 'total_v1' "
+                                         r"table \(ids 1\.\.104\).* try names='total'"):
+        load_ct_and_labels(ct_path, tmp_path / "v2.nii.gz", "total_v1")
+    assert load_ct_and_labels(ct_path, tmp_path / "v2.nii.gz", "total")[3][116] == "sternum"
+    with pytest.raises(FileNotFoundError, match="the named tables are 'total', 'total_v1'"):
+        load_ct_and_labels(ct_path, v1, "total_mr")
+    phantom = Phantom.from_nifti(ct_path, v1, names="total_v1")
+    assert sorted(phantom.label_ids("heart")) == [44, 47]
+    assert phantom.label_ids("aorta") == (7,)
+
+
 def test_a_volume_without_spatial_information_is_refused(tmp_path):
     """sform_code = qform_code = 0: nibabel would make up an affine from the voxel sizes, and the labels
     resampled onto it would all but vanish; the file is refused by name instead. One code set is enough."""
