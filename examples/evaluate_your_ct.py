@@ -4,8 +4,9 @@ Run TotalSegmentator on your CT (``TotalSegmentator -i ct.nii.gz -o labels.nii.g
 
     python examples/evaluate_your_ct.py --ct ct.nii.gz --labels labels.nii.gz --names total
 
-`--names` is TotalSegmentator's id table ("total" for v2's `total` task, "total_v1" for v1's), a JSON/text sidecar, or left out
-when the label file carries its table in the header or is a folder of ``<structure>.nii.gz`` masks.
+`--names` is TotalSegmentator's id table ("total" for v2's `total` task, "total_v1" for v1's), a JSON/text
+sidecar, or left out when the label file carries its table in the header or is a folder of
+``<structure>.nii.gz`` masks.
 The CT becomes a `Phantom` (RAS -> LPS handled), random C-arm views of it are simulated, an oracle
 calibrated to the paper's per-prompt segmentation quality segments them, and the paper's protocol
 (every view the current one, 2-5 views per subset) reports per prompt the 3D centroid error and the
@@ -43,7 +44,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ct", type=Path, help="NIfTI CT in HU")
     parser.add_argument("--labels", type=Path, help="multi-label NIfTI or a folder of per-structure masks")
-    parser.add_argument("--names", help="'total' (v2), 'total_v1' (v1), a sidecar path, or nothing (header / file names)")
+    parser.add_argument("--names", help="'total' (v2), 'total_v1' (v1), a sidecar path, or nothing "
+                        "(header / file names)")
     parser.add_argument("--write-example-data", type=Path, metavar="DIR",
                         help="write the synthetic torso as ct.nii.gz, labels.nii.gz, labels.json; use it")
     parser.add_argument("--prompts", nargs="+", help="default: the paper's prompts your labels contain")
