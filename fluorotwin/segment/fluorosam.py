@@ -54,7 +54,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .._checks import check_image_size
+from .._checks import check_image_size, clip_text
 from ..views import View
 from ._cache import LRUCache, array_key
 from .protocol import check_view_and_prompts, is_finite_number, validate_logits
@@ -277,10 +277,19 @@ class FluoroSAMSegmenter:
         (top, left), side = _square_offsets((h, w))
         embedding = self.embed(view) if prompts else None
         maps, ious = [], []
-        for prompt in prompts:
+        for i, prompt in enumerate(prompts):
             with self._model_lock, torch.no_grad():
-                returned = self.model.predict_mask(embedding, prompt, original_size=(side, side),
-                                                   **self.predict_kwargs)
+                try:
+                    returned = self.model.predict_mask(embedding, prompt, original_size=(side, side),
+                                                       **self.predict_kwargs)
+                except RuntimeError as error:
+                    # FluoroSAM tokenizes each prompt with CLIP (`clip.tokenize`, without truncation),
+                    # which raises this for more than 77 tokens.
+                    if "too long for context length" not in str(error):
+                        raise
+                    raise ValueError(f"prompts[{i}]: expected a prompt FluoroSAM's text encoder can read "
+                                     f"(CLIP, 77 tokens at most), got {clip_text(prompt)!r} (shorten it, "
+                                     "e.g. to the structure's name)") from error
             mask, iou = _read_prediction(returned, prompt, (side, side), (h, w))
             ious.append(iou)
             if mask is None:

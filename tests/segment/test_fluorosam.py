@@ -383,3 +383,21 @@ def test_an_overshooting_iou_is_clipped_to_one():
     seg = FluoroSAMSegmenter(Returns((mask, 1.03, np.stack([mask] * 3))))
     _, confidence = seg.segment_with_confidence(make_view(), ["liver"])
     assert confidence.tolist() == [1.0]
+
+
+class Tokenizes(StandIn):
+    """The released `predict_mask` tokenizes with `clip.tokenize([text_prompt])`, which raises for more
+    than CLIP's 77 tokens (its own message); a word a token here, as a stand-in for the BPE count."""
+
+    def predict_mask(self, image_embedding, text_prompt, **kwargs):
+        if len(text_prompt.split()) + 2 > 77:  # start and end tokens
+            raise RuntimeError(f"Input {text_prompt} is too long for context length 77")
+        return super().predict_mask(image_embedding, text_prompt, **kwargs)
+
+
+def test_a_prompt_longer_than_clips_context_is_refused_by_name():
+    long = "the " * 80 + "liver"
+    with pytest.raises(ValueError, match=r"prompts\[1\]: expected a prompt FluoroSAM's text encoder can "
+                                         r"read \(CLIP, 77 tokens at most\), got 'the the"):
+        FluoroSAMSegmenter(Tokenizes())(make_view(), ["liver", long])
+    assert FluoroSAMSegmenter(Tokenizes())(make_view(), ["liver"]).shape[0] == 1
