@@ -96,10 +96,13 @@ class Uncertainty:
 
     @property
     def covariance(self) -> torch.Tensor | None:
-        """(3, 3) float64, mm^2; None when a direction is unknown."""
+        """(3, 3) float64, mm^2, exactly symmetric; None when a direction is unknown."""
         if not self.depth_known:
             return None
-        return self.axes @ torch.diag(self.sigmas**2) @ self.axes.T
+        product = self.axes @ torch.diag(self.sigmas**2) @ self.axes.T
+        # The product is symmetric only to rounding (2e-15 relative): a consumer's Cholesky or symmetry
+        # check (scipy's multivariate_normal, numpy's eigh on the lower half) must see the same matrix.
+        return (product + product.T) / 2
 
     def radii(self, level: float = 0.9) -> torch.Tensor:
         """(3,) mm: semi-axes of the region holding the point with probability `level` (chi-square with

@@ -656,6 +656,10 @@ def test_uncertainty_grows_along_the_depth_of_narrow_views(phantom):
     ratio = float(b.sigmas[2] / a.sigmas[2])
     assert 1.6 < ratio < 2.4
     assert a.depth_known and a.covariance is not None and a.radii(0.9)[2] > a.sigmas[2]
+    # The covariance is exactly symmetric and has the sigmas' squares as eigenvalues.
+    cov = a.covariance
+    assert torch.equal(cov, cov.T)
+    assert torch.allclose(torch.linalg.eigvalsh(cov), torch.sort(a.sigmas**2).values, rtol=1e-12)
 
 
 def test_the_2d_fallback_reports_an_unknown_depth(phantom):
