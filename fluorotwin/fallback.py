@@ -40,6 +40,15 @@ class Fallback2D:
 
     def __init__(self, rect: Rect, count: int, centroid_uv: torch.Tensor | None, point: torch.Tensor | None,
                  camera: Camera, isocenter: torch.Tensor) -> None:
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ValueError(f"count: expected an int >= 0, got {count!r}")
+        # An empty mask has no centroid and no point; a non-empty one has both (`fallback_2d` builds
+        # them so): a mixed pair would answer `point` for a mask that found nothing.
+        if (centroid_uv is None) != (count == 0) or (point is None) != (count == 0):
+            raise ValueError(f"count: {count} positive pixels needs centroid_uv and point "
+                             f"{'None' if count == 0 else 'given'}, got centroid_uv "
+                             f"{'None' if centroid_uv is None else 'given'} and point "
+                             f"{'None' if point is None else 'given'}")
         self.rect = rect
         self.count = count
         self._centroid_uv = centroid_uv

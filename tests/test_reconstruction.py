@@ -591,6 +591,16 @@ def test_localize_2d_empty_mask():
         _ = out.centroid_uv
     with pytest.raises(EmptyReconstructionError, match="point: the mask has no positive pixel"):
         _ = out.point
+    # Built by hand, an empty result cannot carry a point, nor a non-empty one lack it.
+    from fluorotwin.reconstruction import Fallback2D
+
+    point, uv = torch.zeros(3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    for count, centroid, at in ((0, uv, point), (0, None, point), (5, None, None), (5, uv, None)):
+        with pytest.raises(ValueError, match=f"count: {count} positive pixels needs centroid_uv and point"):
+            Fallback2D(Rect.empty(), count, centroid, at, camera, out.isocenter)
+    for count in (-1, True, 2.0):
+        with pytest.raises(ValueError, match="count: expected an int >= 0"):
+            Fallback2D(Rect.empty(), count, None, None, camera, out.isocenter)
 
 
 def test_localize_2d_validation():
