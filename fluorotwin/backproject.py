@@ -91,7 +91,8 @@ def compile_numba(wait: bool = True) -> bool:
     if wait:
         if _compiling is not None:
             _compiling.join()
-        else:
+        # Loaded from the cache here; or compiled here where the background child was stopped (Ctrl-C).
+        if _compiling is None or not fusion_numba.ready.is_set():
             fusion_numba.warm_up()
     return fusion_numba.ready.is_set()
 

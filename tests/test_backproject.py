@@ -14,7 +14,6 @@ import copy
 import importlib
 import math
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -820,36 +819,84 @@ def test_lazy_values_equal_eager_values():
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")
-@pytest.mark.parametrize("outcome", ["compiled", "no interpreter", "stopped by a signal"])
+@pytest.mark.parametrize("outcome", ["compiled", "no interpreter", "killed", "Ctrl-C", "Ctrl-C on Windows",
+                                     "frozen app"])
 def test_cold_cache_compiles_in_a_child_python_then_loads(outcome, monkeypatch):
     """With a cold cache the kernels are compiled by a child Python (numba's compiler, on a thread of
     this process, held the GIL and swapped the process-wide warning filters under the caller's
-    `catch_warnings`), then loaded here; where no child can start they are compiled here; a child
-    stopped by a signal leaves them alone. The child's command runs this package's `warm_up`."""
+    `catch_warnings`), then loaded here; where no child can start or it fails they are compiled here; a
+    child stopped by Ctrl-C leaves them alone. The child imports the package from this process's path."""
+    import os
     import subprocess
     import sys
 
     from fluorotwin._kernels import fusion_numba
 
     children, loads = [], []
+    codes = {"killed": -9, "Ctrl-C": -2, "Ctrl-C on Windows": 0xC000013A}
 
-    def run(command, **kwargs):
-        children.append(command)
+    def run(command, env, **kwargs):
+        children.append((command, env))
         if outcome == "no interpreter":
             raise FileNotFoundError(command[0])
-        return subprocess.CompletedProcess(command, -2 if outcome == "stopped by a signal" else 0)
+        return subprocess.CompletedProcess(command, codes.get(outcome, 0))
 
     monkeypatch.setattr(fusion_numba.subprocess, "run", run)
     monkeypatch.setattr(fusion_numba, "warm_up", lambda: loads.append("here"))
     monkeypatch.setattr(fusion_numba, "_warming", False)
+    if outcome == "frozen app":
+        monkeypatch.setattr(sys, "frozen", True, raising=False)
     fusion_numba.warm_up_in_background()
-    assert fusion_numba._warming  # the parallel builds are not used before they are loaded
-    (command,) = children
+    stopped = outcome.startswith("Ctrl-C")
+    assert loads == ([] if stopped else ["here"])
+    assert fusion_numba._warming is not stopped  # no parallel build is awaited after a stop
+    if outcome == "frozen app":  # its sys.executable is the application itself
+        assert children == []
+        return
+    ((command, env),) = children
     assert command[:2] == [sys.executable, "-c"]
-    assert loads == ([] if outcome == "stopped by a signal" else ["here"])
-    # The child's program imports this very package and runs its warm-up.
+    assert env["PYTHONPATH"].split(os.pathsep) == [p for p in sys.path if p]
+    # The child's program imports the package and runs its warm-up.
     loads.clear()
-    monkeypatch.setattr(sys, "path", list(sys.path))  # the program puts the package's folder first
     exec(command[2], {})
-    assert sys.path[0] == str(Path(fusion_numba.__file__).resolve().parents[2])
     assert loads == ["here"]
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_waiting_compiles_here_after_a_stopped_background_compile(monkeypatch):
+    """`compile_numba(wait=True)` returns with the kernels ready even when the background compile gave up
+    (its child stopped by Ctrl-C): it compiles them itself."""
+    import threading
+
+    from fluorotwin._kernels import fusion_numba
+
+    bp = importlib.import_module("fluorotwin.backproject")  # the package's `backproject` is the function
+
+    done = threading.Thread(target=lambda: None)
+    done.start()
+    done.join()
+    ready = threading.Event()
+    monkeypatch.setattr(bp, "_compiling", done)
+    monkeypatch.setattr(fusion_numba, "ready", ready)
+    monkeypatch.setattr(fusion_numba, "warm_up", ready.set)
+    assert bp.compile_numba(wait=True) and ready.is_set()
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.parametrize(("layer", "locked"), [("workqueue", True), ("omp", False), ("tbb", False),
+                                                (None, True)])
+def test_parallel_builds_launch_one_at_a_time_under_the_workqueue_layer(layer, locked, monkeypatch):
+    """numba's fallback threading layer (workqueue) aborts the process when two threads launch parallel
+    kernels at once: launches then take a lock (and before any has run, when the layer is unknown)."""
+    from fluorotwin._kernels import fusion_numba
+
+    def threading_layer():
+        if layer is None:
+            raise ValueError("Threading layer is not initialized.")
+        return layer
+
+    monkeypatch.setattr(fusion_numba.nb, "threading_layer", threading_layer)
+    seen = []
+    assert fusion_numba._launch(lambda x: seen.append(fusion_numba._pool_lock.locked()) or x, True, 7) == 7
+    assert fusion_numba._launch(lambda x: seen.append(fusion_numba._pool_lock.locked()) or x, False, 8) == 8
+    assert seen == [locked, False]

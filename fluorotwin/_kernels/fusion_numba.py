@@ -23,12 +23,13 @@ moments of the subsets each pair of views agrees on (`masked_moments`).
 from __future__ import annotations
 
 import math
+import os
+import signal
 import subprocess
 import sys
 import threading
 import types
 from collections.abc import Callable
-from pathlib import Path
 
 import numba as nb
 import numpy as np
@@ -551,8 +552,8 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
        voxels come out sorted, into the slab's regions of the output buffers.
 
     voxel_scene = (float32 matrices, planar logits, their per-view offsets, heights, widths, C, rule,
-    min_views, need); cells = (status, skip, col_ptr, active_ck) from `_classify`; out = (out_idx,
-    out_off, counts).
+    min_views, need); cells = (status, skip) from `_classify`, (col_ptr, active_ck) from `_active_cells`;
+    out = (out_idx, out_val, out_off, counts).
     """
     m, logits, l_off, hs, ws, n_prompts, rule, min_views, need = voxel_scene
     status, skip, col_ptr, active_ck = cells
@@ -809,9 +810,9 @@ def ingest(images: list[np.ndarray], n_prompts: int) -> tuple[np.ndarray, np.nda
     start = 0
     for v, (image, (h, w)) in enumerate(zip(images, sizes)):
         length = n_prompts * h * w
-        kernel = _ingest_parallel if _per_prompt_pool(n_prompts, h, w) else _ingest_serial
-        finite, tiny[v] = kernel(image.reshape(-1), flat[start : start + length], h, w, n_prompts,
-                                 SAFE_POSITIVE, boxes[v])
+        pool = _per_prompt_pool(None, n_prompts, h, w)
+        finite, tiny[v] = _launch(_ingest_parallel if pool else _ingest_serial, pool, image.reshape(-1),
+                                  flat[start : start + length], h, w, n_prompts, SAFE_POSITIVE, boxes[v])
         if not finite:
             return flat, boxes, tiny, v
         start += length
@@ -1058,11 +1059,16 @@ def cached() -> bool:
     call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
     through its private API, so any failure reads as "not cached" (the caller then compiles)."""
     kernels = (_ingest_serial, _cropped_tables_serial, _classify_serial, _active_cells, _fuse_voxels_serial,
-               _gather, _values, _samples, _voxel_points, _masked_moments)
+               _gather, _values, _samples, _voxel_points, _masked_moments, _ingest_parallel,
+               _cropped_tables_parallel, _classify_parallel, _fuse_voxels_parallel)
     try:
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
     except Exception:  # a private numba API: a change there must not break a call
         return False
+
+
+#: Exit statuses of a child stopped by the user's Ctrl-C: SIGINT on POSIX, STATUS_CONTROL_C_EXIT on Windows.
+_INTERRUPTED = (-signal.SIGINT, 0xC000013A)
 
 
 def warm_up_in_background() -> None:
@@ -1072,21 +1078,25 @@ def warm_up_in_background() -> None:
     Why a child: numba's compiler holds the GIL for most of those tens of seconds, which slowed the
     caller's own work, and it enters `warnings.catch_warnings` while it types a function. That context
     manager swaps process-wide state, so a compilation on another thread swallowed the warnings the
-    caller's thread raised meanwhile, and broke its own `catch_warnings` or `pytest.warns`. Where no
-    child can run (no interpreter at `sys.executable`, a cache that cannot be written), the kernels are
-    compiled on this thread, as before; a child stopped by a signal (Ctrl-C) leaves torch in use.
+    caller's thread raised meanwhile, and broke its own `catch_warnings` or `pytest.warns`. The child
+    imports this package from the caller's own `sys.path` (numba's cache is keyed by the source path,
+    symbolic links included). Where no child can run or it fails (a frozen application, no interpreter,
+    a cache it cannot write or one this process cannot read), the kernels are compiled on this thread,
+    as before. A child stopped by Ctrl-C leaves torch in use; `compile_numba(wait=True)` compiles then.
     """
     global _warming
     _warming = True
-    root = str(Path(__file__).resolve().parents[2])  # the folder `fluorotwin` is imported from
-    code = (f"import sys; sys.path.insert(0, {root!r}); from fluorotwin._kernels import fusion_numba; "
-            "fusion_numba.warm_up()")
-    try:
-        child = subprocess.run([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
-    except OSError:  # no interpreter to start
-        child = None
-    if child is not None and child.returncode < 0:
+    child = None
+    if not getattr(sys, "frozen", False):  # a frozen app's sys.executable is the app itself
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        try:
+            child = subprocess.run([sys.executable, "-c", "from fluorotwin._kernels import fusion_numba; "
+                                    "fusion_numba.warm_up()"], env=env, stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+        except OSError:  # no interpreter to start
+            child = None
+    if child is not None and child.returncode in _INTERRUPTED:
+        _warming = False  # no parallel build is on its way: later calls decide without waiting for one
         return
     warm_up()
 
@@ -1145,9 +1155,28 @@ def _use_pool(parallel: bool | None, work: int, threshold: int) -> bool:
     return work >= threshold and (not _warming or _ready_parallel.is_set())
 
 
-def _per_prompt_pool(n_prompts: int, h: int, w: int) -> bool:
+def _per_prompt_pool(parallel: bool | None, n_prompts: int, h: int, w: int) -> bool:
     """Whether a view's per-prompt passes (`_ingest`, `_cropped_tables`) share prompts out on the pool."""
-    return n_prompts > 1 and _use_pool(None, n_prompts * h * w, PARALLEL_MIN_PIXELS)
+    return n_prompts > 1 and _use_pool(parallel, n_prompts * h * w, PARALLEL_MIN_PIXELS)
+
+
+_pool_lock = threading.Lock()
+
+
+def _launch(kernel: Callable, pool: bool, *args):
+    """`kernel(*args)`; a parallel build (`pool`) one at a time unless numba's threading layer is OpenMP
+    or TBB: its fallback layer, workqueue, aborts the process when two threads launch at once (the layer
+    is known once a parallel build has run, so the first launches take the lock too)."""
+    if not pool:
+        return kernel(*args)
+    try:
+        safe = nb.threading_layer() in ("omp", "tbb")
+    except ValueError:  # no parallel build has run yet
+        safe = False
+    if safe:
+        return kernel(*args)
+    with _pool_lock:
+        return kernel(*args)
 
 
 def fuse(
@@ -1191,8 +1220,9 @@ def fuse(
         h, w = problem.sizes[v]
         flat_v = logits[l_off[v] : l_off[v] + lengths[v]]
         if hierarchical:
-            tables = _cropped_tables_parallel if _per_prompt_pool(c_count, h, w) else _cropped_tables_serial
-            strict_v, safe_v = tables(
+            pool = _per_prompt_pool(parallel, c_count, h, w)
+            strict_v, safe_v = _launch(
+                _cropped_tables_parallel if pool else _cropped_tables_serial, pool,
                 flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v], bool(problem.tiny[v]), sat_off[v]
             )
             sat_off[v] += base
@@ -1206,7 +1236,8 @@ def fuse(
         sat_strict = sat_safe = np.zeros(1, dtype=np.int32)
     # Per cell: status (C bytes), view-skip flags (n), active flag and CSR entry (9); per slab and prompt:
     # capacity, offset and count (24).
-    problem.require_bytes(ncells * (c_count + n + 9) + nci * c_count * 24, "the per-cell bookkeeping")
+    problem.require_bytes(ncells * (c_count + n + 9) + nci * ncj * c_count * 8 + nci * c_count * 24,
+                          "the per-cell bookkeeping")
     status = np.zeros(ncells * c_count, dtype=np.int8)  # REJECT where no block reaches
     skip = np.zeros(ncells * n, dtype=np.bool_)
     active = np.zeros(ncells, dtype=np.bool_)
@@ -1229,8 +1260,10 @@ def fuse(
         hierarchical,
     )
     pool = _use_pool(parallel, ncells * c_count * n, PARALLEL_MIN_CELL_TESTS)
-    classify = _classify_parallel if pool else _classify_serial
-    classify(shape, cell, BLOCK if hierarchical else 1, scene, status, skip, active, cap_columns)
+    # Columns and slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
+    with nb.parallel_chunksize(1):
+        _launch(_classify_parallel if pool else _classify_serial, pool, shape, cell,
+                BLOCK if hierarchical else 1, scene, status, skip, active, cap_columns)
     _active_cells(nci * ncj, nck, active, col_ptr, active_ck)
     cap = cap_columns.reshape(nci, ncj, c_count).sum(axis=1).reshape(-1)  # per (slab, prompt)
     # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
@@ -1245,11 +1278,11 @@ def fuse(
     counts = np.zeros(nci * c_count, dtype=np.int64)
     m32 = problem.pixel_from_index32.numpy()
     voxel_scene = (m32, logits, l_off, hs, ws, c_count, problem.rule, problem.min_views, need)
-    # Slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
-    kernel = _fuse_voxels_parallel if _use_pool(parallel, total, PARALLEL_MIN_VOXELS) else _fuse_voxels_serial
+    pool = _use_pool(parallel, total, PARALLEL_MIN_VOXELS)
     with nb.parallel_chunksize(1):
         cells = (status, skip, col_ptr, active_ck)
-        kernel(shape, cell, voxel_scene, cells, (out_idx, out_val, out_off, counts))
+        _launch(_fuse_voxels_parallel if pool else _fuse_voxels_serial, pool, shape, cell, voxel_scene, cells,
+                (out_idx, out_val, out_off, counts))
     kept_idx = np.empty(int(counts.sum()), dtype=np.int64)
     kept_val = np.empty(kept_idx.size, dtype=np.float32)
     starts = np.empty(c_count + 1, dtype=np.int64)

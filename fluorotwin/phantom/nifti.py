@@ -16,8 +16,9 @@ Label maps, in the two layouts TotalSegmentator writes:
   CaretExtension XML ``LabelTable``), else none: the ids stay unnamed (`Phantom` calls them
   ``label_<id>``). Any names load, TotalSegmentator's other tasks and a user's own alike
   (`fluorotwin.phantom.phantom`). The two versions number their classes differently (v1's 7 is the
-  aorta, v2's the pancreas), so a named version that the file contradicts is refused: an id its table
-  lacks, or a name that differs from the table in the file's header;
+  aorta, v2's the pancreas), so a named version that the file contradicts is refused: ids only the
+  other version has, or a name that differs from the table in the file's header (a v1 file without
+  that table, read as v2, cannot be told apart);
 * a **folder** of one binary NIfTI per structure, ``<structure>.nii.gz`` (or ``.nii``): ids are given
   1, 2, ... in sorted name order, or by ``names`` (id -> structure, selecting those files).
 
@@ -199,17 +200,22 @@ def _name_table(names, img, path: Path) -> dict[int, str]:
 
 
 def _check_named_table(names: str, ids: np.ndarray, img, path: Path) -> None:
-    """Refuse a TotalSegmentator version that the file contradicts: an id its table lacks, or a name
-    that differs from the label table the file carries (v1 and v2 number their classes differently, so
-    the wrong one names every structure wrongly, silently)."""
+    """Refuse a TotalSegmentator version that the file contradicts (v1 and v2 number their classes
+    differently, so the wrong one names every structure wrongly, silently): ids that only the other
+    version has, or names that differ from the label table the file carries. Other ids outside the table
+    stay unnamed (a user's own labels), as with any table. A v1 file without a header table read as v2
+    cannot be told apart (v1's ids are all v2 ids)."""
     table = NAMED_TABLES[names]
     other = next(k for k in NAMED_TABLES if k != names)
-    unknown = [int(i) for i in ids if i > 0 and int(i) not in table]
-    if unknown:
-        raise ValueError(f"labels_path: ids {_clip_ids(unknown)} of {path} are not in TotalSegmentator's "
-                         f"{names!r} table (ids 1..{max(table)}): a file of the other version? try "
-                         f"names={other!r}, or names=None to read the file's own table")
-    own = _header_label_table(img)
+    theirs = [int(i) for i in ids if i > 0 and int(i) not in table and int(i) in NAMED_TABLES[other]]
+    if theirs:
+        raise ValueError(f"labels_path: ids {_clip_ids(theirs)} of {path} are not in TotalSegmentator's "
+                         f"{names!r} table (ids 1..{max(table)}) but are in its {other!r} table: a file of "
+                         f"that version? try names={other!r}, or names=None to read the file's own table")
+    try:
+        own = _header_label_table(img)
+    except (ET.ParseError, ValueError, TypeError):  # a malformed header: the table asked for is used
+        own = None
     if own:
         differ = [i for i in sorted(own) if i in table and own[i] != table[i]]
         if differ:

@@ -253,12 +253,22 @@ def test_a_totalsegmentator_version_the_file_contradicts_is_refused(tmp_path):
                                          r"differ\)"):
         load_ct_and_labels(ct_path, v1, "total")
     v2_only = labels.copy()
-    v2_only[0, 0, 0], v2_only[0, 0, 1] = 116, 117  # sternum, costal cartilages: no v1 ids
+    v2_only[0, 0, 0], v2_only[0, 0, 1], v2_only[0, 0, 2] = 116, 117, 200  # sternum, costal cartilages, own
     write(tmp_path / "v2.nii.gz", v2_only)
     with pytest.raises(ValueError, match=r"ids \[116, 117\] of .* are not in TotalSegmentator's 'total_v1' "
-                                         r"table \(ids 1\.\.104\).* try names='total'"):
+                                         r"table \(ids 1\.\.104\) but are in its 'total' table.* try "
+                                         r"names='total'"):
         load_ct_and_labels(ct_path, tmp_path / "v2.nii.gz", "total_v1")
-    assert load_ct_and_labels(ct_path, tmp_path / "v2.nii.gz", "total")[3][116] == "sternum"
+    # A user's own extra id (200) stays unnamed under either table, as with any table.
+    _, lab, _, table = load_ct_and_labels(ct_path, tmp_path / "v2.nii.gz", "total")
+    assert table[116] == "sternum" and 200 not in table and int((lab == 200).sum()) == 1
+    own = labels.copy()
+    own[0, 0, 0] = 200
+    write(tmp_path / "v1_own.nii.gz", own)
+    assert 200 not in load_ct_and_labels(ct_path, tmp_path / "v1_own.nii.gz", "total_v1")[3]
+    # A malformed header table does not stop a load that names its table.
+    write(tmp_path / "bad_header.nii.gz", labels, extension=caret_xml({"x": "aorta"}))
+    assert load_ct_and_labels(ct_path, tmp_path / "bad_header.nii.gz", "total_v1")[3][7] == "aorta"
     with pytest.raises(FileNotFoundError, match="the named tables are 'total', 'total_v1'"):
         load_ct_and_labels(ct_path, v1, "total_mr")
     phantom = Phantom.from_nifti(ct_path, v1, names="total_v1")
