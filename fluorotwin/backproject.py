@@ -97,6 +97,14 @@ def compile_numba(wait: bool = True) -> bool:
     return fusion_numba.ready.is_set()
 
 
+def _await_compile() -> None:
+    """An explicit ``backend="numba"`` call while the background compile runs waits for it (the child
+    Python's compile, then the load) instead of compiling the same kernels beside it on this thread."""
+    thread = _compiling
+    if thread is not None and thread.is_alive() and thread is not threading.current_thread():
+        thread.join()
+
+
 def backproject(
     logits: Sequence[torch.Tensor],
     cameras: Sequence[Camera],
@@ -264,6 +272,7 @@ def sample_views(
     if backend == "numba":
         if not numba_available():
             raise ImportError("backend 'numba' needs numba: pip install 'fluorotwin[fast]' (or use 'torch')")
+        _await_compile()
         from ._kernels import fusion_numba
 
         m32 = torch.stack([pixel_from_index(cam, grid) for cam in cameras]).to(torch.float32)
@@ -323,6 +332,7 @@ def _prepare(
             raise ValueError(f"backend: 'numba' runs on CPU only, got device {dev}; use 'torch'")
         if not numba_available():
             raise ImportError("backend 'numba' needs numba: pip install 'fluorotwin[fast]' (or use 'torch')")
+        _await_compile()
     batched = logits[0].ndim == 3
     n_prompts = logits[0].shape[0] if batched else 1
     prepared, sizes, converted = [], [], []

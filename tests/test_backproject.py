@@ -900,3 +900,22 @@ def test_parallel_builds_launch_one_at_a_time_under_the_workqueue_layer(layer, l
     assert fusion_numba._launch(lambda x: seen.append(fusion_numba._pool_lock.locked()) or x, True, 7) == 7
     assert fusion_numba._launch(lambda x: seen.append(fusion_numba._pool_lock.locked()) or x, False, 8) == 8
     assert seen == [locked, False]
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_an_explicit_numba_call_waits_for_the_background_compile(monkeypatch):
+    """backend="numba" while the background compile runs joins it instead of compiling the same
+    kernels beside it (the "auto" backend answers with torch meanwhile)."""
+    import threading
+    import time
+
+    bp = importlib.import_module("fluorotwin.backproject")
+    assert compile_numba(wait=True)
+    finished = []
+    worker = threading.Thread(target=lambda: (time.sleep(0.3), finished.append(True)))
+    worker.start()
+    monkeypatch.setattr(bp, "_compiling", worker)
+    lg, cams, g = scene(5, n_views=2, n_prompts=1)
+    backproject(lg, cams, g, backend="numba")
+    assert finished == [True]
+    worker.join()
