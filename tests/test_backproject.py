@@ -911,11 +911,12 @@ def test_an_explicit_numba_call_waits_for_the_background_compile(monkeypatch):
 
     bp = importlib.import_module("fluorotwin.backproject")
     assert compile_numba(wait=True)
+    lg, cams, g = scene(5, n_views=2, n_prompts=1)
+    backproject(lg, cams, g, backend="numba")  # loaded: the timed call below is milliseconds
     finished = []
-    worker = threading.Thread(target=lambda: (time.sleep(0.3), finished.append(True)))
+    worker = threading.Thread(target=lambda: (time.sleep(0.5), finished.append(True)))
     worker.start()
     monkeypatch.setattr(bp, "_compiling", worker)
-    lg, cams, g = scene(5, n_views=2, n_prompts=1)
     backproject(lg, cams, g, backend="numba")
     assert finished == [True]
     worker.join()
