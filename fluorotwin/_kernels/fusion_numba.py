@@ -1104,7 +1104,7 @@ def warm_up_in_background() -> None:
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel, by running each once on a tiny problem with the
     argument types of real calls: 8^3 voxels seen by two 8 x 8 views (u = i + 1/2, v = j + 1/2, depth 1),
-    all-positive logits. Sets `ready` once the serial kernels are usable, then compiles the parallel one.
+    all-positive logits. Sets `ready` once the serial kernels are usable, then compiles the parallel builds.
     """
     global _warming
     _warming = True
