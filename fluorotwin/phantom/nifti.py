@@ -142,7 +142,7 @@ def load_ct_and_labels(
         labels = _integer_array(img, shape, labels_path)
         table = _name_table(names, img, labels_path)
         if isinstance(names, str) and names in NAMED_TABLES:
-            _check_named_table(names, np.unique(labels), img, labels_path)
+            _check_named_table(names, labels, img, labels_path)
         labels = _on_ct_grid(labels, shape, affine, ct_shape, ct_affine, resample, labels_path)
     return (torch.from_numpy(np.ascontiguousarray(ct)), torch.from_numpy(np.ascontiguousarray(labels)),
             torch.from_numpy(ct_affine), table)
@@ -199,19 +199,23 @@ def _name_table(names, img, path: Path) -> dict[int, str]:
     return _check_table(names)
 
 
-def _check_named_table(names: str, ids: np.ndarray, img, path: Path) -> None:
+def _check_named_table(names: str, labels: np.ndarray, img, path: Path) -> None:
     """Refuse a TotalSegmentator version that the file contradicts (v1 and v2 number their classes
     differently, so the wrong one names every structure wrongly, silently): ids that only the other
     version has, or names that differ from the label table the file carries. Other ids outside the table
     stay unnamed (a user's own labels), as with any table. A v1 file without a header table read as v2
     cannot be told apart (v1's ids are all v2 ids)."""
     table = NAMED_TABLES[names]
-    other = next(k for k in NAMED_TABLES if k != names)
-    theirs = [int(i) for i in ids if i > 0 and int(i) not in table and int(i) in NAMED_TABLES[other]]
-    if theirs:
-        raise ValueError(f"labels_path: ids {_clip_ids(theirs)} of {path} are not in TotalSegmentator's "
-                         f"{names!r} table (ids 1..{max(table)}) but are in its {other!r} table: a file of "
-                         f"that version? try names={other!r}, or names=None to read the file's own table")
+    # The tables number 1..N: the ids a table lacks are the ones above N, a few voxels to sort (np.unique
+    # of a whole CT's labels takes seconds).
+    above = np.unique(labels[labels > max(table)]).tolist()
+    for other, other_table in NAMED_TABLES.items():
+        theirs = [i for i in above if i in other_table]
+        if other != names and theirs:
+            raise ValueError(f"labels_path: ids {_clip_ids(theirs)} of {path} are not in TotalSegmentator's "
+                             f"{names!r} table (ids 1..{max(table)}) but are in its {other!r} table: a file "
+                             f"of that version? try names={other!r}, or names=None to read the file's own "
+                             "table")
     try:
         own = _header_label_table(img)
     except (ET.ParseError, ValueError, TypeError):  # a malformed header: the table asked for is used
