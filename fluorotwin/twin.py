@@ -297,7 +297,7 @@ class DigitalTwin:
                     if old is view or old.view_id != view.view_id:
                         continue
                     if not (camera_key(old.camera) == camera_key(view.camera)
-                            and old.image.shape == view.image.shape and torch.equal(old.image, view.image)):
+                            and _same_image(old.image, view.image)):
                         raise ValueError(
                             f"view: view_id {clip_text(repr(view.view_id))} is already in the history with "
                             "another camera or image; give each distinct image its own view_id")
@@ -455,7 +455,8 @@ class DigitalTwin:
                 reason = (f"{len(views)} views >= {self.min_separation:g}° apart, the rule "
                           f"{cfg.name!r} needs min_views = {cfg.min_views}")
         else:
-            # Found once: the default grid and the post-processing's depth prior both use it.
+            # Found once for the parallel-views check and the post-processing's depth prior (the default
+            # grid, when not cached, finds it again).
             fused_iso = self.isocenter(views[0], views)
             if self.grid is None and fused_iso is None:
                 # Views without poses whose principal rays are parallel (min_separation = 0 lets them
@@ -470,11 +471,10 @@ class DigitalTwin:
         recs = backproject(list(logits), cameras, grid, min_views=cfg.min_views, rule=cfg.rule,
                            quorum=cfg.quorum, device=self.device)
         t2 = time.perf_counter()
-        ids = tuple(v.view_id for v in views)
-        t3 = time.perf_counter()
         estimates = postprocess_many(recs, cfg, logits, cameras, fused_iso,
                                      confidences=[conf for _, conf in segmented])
         t4 = time.perf_counter()
+        ids = tuple(v.view_id for v in views)
         out = []
         alone: list[torch.Tensor | None] = []  # the current view's own isocentre for 2D answers, found once
         for i, (prompt, est) in enumerate(zip(prompts, estimates)):
@@ -490,7 +490,7 @@ class DigitalTwin:
             # the shared times.
             out.append(Localization(prompt, "3d", ids, cfg, est.reconstruction, est.centroid, est.bbox,
                                     est.bbox.project(views[0].camera),
-                                    timings={"segment": t1 - t0, "fuse": t2 - t1, "postprocess": t4 - t3,
+                                    timings={"segment": t1 - t0, "fuse": t2 - t1, "postprocess": t4 - t2,
                                              "total": t4 - t0},
                                     uncertainty=est.uncertainty, box_confidence=confidence, current=views[0]))
         return out

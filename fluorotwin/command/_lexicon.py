@@ -6,8 +6,9 @@
 every word of the CMU pronouncing dictionary (the one `pocketsphinx` ships, ``cmudict-en-us.dict``;
 letters only, 5 or more) that such a correction would change; those words are kept as said.
 
-It depends on the vocabulary: `near_vocabulary` recomputes it from a dictionary file, and a test (marked
-slow, skipped without pocketsphinx) checks that the list below is complete for the current vocabulary.
+It depends on the vocabulary: `near_vocabulary` recomputes it from a dictionary file, and a test
+(skipped without pocketsphinx; every 20th dictionary word) checks that the list below is complete for
+the current vocabulary.
 Regenerate with ``python -m fluorotwin.command._lexicon > words.txt`` and paste.
 """
 

@@ -200,7 +200,7 @@ def describe_motion(what: str, start: CArmPose, target: CArmPose, home: CArmPose
     Returns
     -------
     str
-        E.g. "Lateral view: rotating from RAO 40 to LAO 90; isocentre 91 mm toward the head."
+        E.g. "Lateral view: rotating 130° from RAO 40 to LAO 90; isocentre 91 mm toward the head."
     """
     parts = []
     if abs(target.alpha - start.alpha) > 1e-6:

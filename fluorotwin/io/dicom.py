@@ -617,11 +617,12 @@ def _oriented(dataset: Any, camera: Camera, frame: int, where: str) -> tuple[Cam
         raise ValueError(f"{where}: PatientOrientation (0020,0020): expected two values of the letters "
                          f"L, R, A, P, H, F, got {clip_text(repr(value))}")
     text = "\\".join(letters)
-    expected = "\\".join(_orientation_letters(camera))
+    given = camera
     for axis, (part, direction) in enumerate(zip(letters, _pixel_directions(camera))):
         vector = np.sum([_ORIENTATION_LETTERS[c] for c in part], axis=0)
         cos = float(vector @ direction) / float(np.linalg.norm(vector))
         if abs(cos) < _ORIENTATION_MIN_COS:
+            expected = "\\".join(_orientation_letters(given))  # only for the message: it projects again
             raise ValueError(f"{where}: PatientOrientation (0020,0020) = {text!r} does not describe the "
                              f"image of its positioner geometry, whose rows and columns run {expected!r} (as "
                              "seen from the source)")

@@ -53,10 +53,9 @@ def reconstruction_mesh(source: Any, grid: VoxelGrid | None = None, *, level: fl
         raise ValueError(f"source: empty at level {level} (no voxel above it): there is no surface to mesh")
     # Only the voxels above the level and their neighbours shape the surface: mesh their box (one voxel
     # of margin), so the cost follows the structure, not the grid.
-    lo = [max(int(np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != d))).min()) - 1, 0)
-          for d in range(3)]
-    hi = [min(int(np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != d))).max()) + 2, n)
-          for d, n in enumerate(volume.shape)]
+    occupied = [np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != d))) for d in range(3)]
+    lo = [max(int(o.min()) - 1, 0) for o in occupied]
+    hi = [min(int(o.max()) + 2, n) for o, n in zip(occupied, volume.shape)]
     crop = volume[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     padded = np.pad(crop.astype(np.float32), 1, constant_values=min(0.0, float(level) - 1.0))
     vertices, faces, _, _ = marching_cubes(padded, level=float(level))
