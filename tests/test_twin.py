@@ -727,23 +727,58 @@ def test_a_current_view_with_another_image_under_a_cached_id_is_refused(phantom,
     assert torch.equal(twin.segment(history[1], ["liver"]), twin.segment(same, ["liver"]))
 
 
-def test_collimation_viewfinder_and_box_hold_the_twin_lock(phantom, views):
-    """Each action localizes and then reads the current view: under the lock, so a view added by another
-    thread in between cannot pair one view's rectangle with another's camera."""
+def test_collimation_viewfinder_and_box_hold_the_twin_lock(phantom, views, monkeypatch):
+    """Each action localizes and reads the current view (the viewfinder before localizing, collimation
+    after): under one hold of the lock, so a view added by another thread in between cannot pair one
+    view's rectangle with another's camera. `localize` and `current` take the lock themselves, so the test
+    asks another thread whether the lock is held as the action calls them and as `localize` returns to it
+    (the action's own code, between the two)."""
     import threading
 
     twin = DigitalTwin(OracleSegmenter(phantom))
     for view in views[:3]:
         twin.add(view)
-    for action in (lambda: twin.collimation("liver"), lambda: twin.collimation_box("liver"),
-                   lambda: twin.viewfinder("liver")):
-        with twin._lock:
-            worker = threading.Thread(target=action)
-            worker.start()
-            worker.join(timeout=0.3)
-            assert worker.is_alive()  # waiting for the lock
-        worker.join(timeout=30)
-        assert not worker.is_alive()
+
+    def held() -> bool:
+        """Whether a thread holds the twin's lock: a probe thread cannot take it then."""
+        took: list[bool] = []
+
+        def probe() -> None:
+            took.append(twin._lock.acquire(blocking=False))
+            if took[0]:
+                twin._lock.release()
+
+        thread = threading.Thread(target=probe)
+        thread.start()
+        thread.join()
+        return not took[0]
+
+    checks: list[tuple[str, bool]] = []
+    localize, current = twin.localize, DigitalTwin.current.fget
+
+    def checked_localize(*args, **kwargs):
+        checks.append(("localize called", held()))
+        result = localize(*args, **kwargs)
+        checks.append(("localize returned", held()))
+        return result
+
+    def checked_current(self):
+        checks.append(("current read", held()))
+        return current(self)
+
+    monkeypatch.setattr(twin, "localize", checked_localize)
+    monkeypatch.setattr(DigitalTwin, "current", property(checked_current))
+    assert not held()  # the probe sees a free lock as free
+    # Per action, the checks that must come in this order (localize reads `current` too, in between).
+    for name, action, order in (
+            ("collimation", lambda: twin.collimation("liver"), ("localize returned", "current read")),
+            ("collimation_box", lambda: twin.collimation_box("liver"), ("localize returned",)),
+            ("viewfinder", lambda: twin.viewfinder("liver"), ("current read", "localize called"))):
+        checks.clear()
+        action()
+        remaining = iter(what for what, _ in checks)
+        assert all(what in remaining for what in order), (name, checks)
+        assert all(is_held for _, is_held in checks), (name, checks)
 
 
 def test_a_view_without_a_timestamp_cannot_join_a_timed_history(phantom, views):
@@ -844,17 +879,42 @@ def test_window_box_covers_the_positive_pixels_on_any_grid(phantom, spacing):
 
 
 def test_post_processing_reads_float32_cameras_as_fusion_does():
-    """Fusion forms P in the camera's own dtype: post-processing samples the cameras as given, so every
-    kept voxel is read as seen by the views that kept it (float64-converted cameras misread a few)."""
-    from fluorotwin.estimators import _Views, view_statistics
+    """Fusion forms P in the camera's own dtype: `postprocess` samples the cameras as given, so every kept
+    voxel is read as seen by the views that kept it (float64-converted cameras misread a few).
 
-    views = make_views(3, 64)[::2]
-    cams32 = [v.camera.to(dtype=torch.float32) for v in views]
-    grid = VoxelGrid.around((0.0, 0.0, 0.0), 240.0, 1.0)
-    logits = [torch.ones(64, 64) for _ in views]
-    rec = backproject(logits, cams32, grid, rule="paper", min_views=2)
-    _, seen = view_statistics(rec, logits, _Views.of(cams32, grid).given)
-    assert rec.count > 10**6 and bool(seen.all())
+    Two float32 views of an isocentre a metre or two from the world origin (patient frames often are:
+    float32 rounding grows with the coordinates), all-positive logits, the paper's rule: every kept voxel
+    is positive in both views, so the pairwise centroid (no prior) is, by hand, the least-squares point of
+    the current view's ray through its 2D centroid (the image centre: every pixel weighs the same),
+    weighted `current_weight`, and the ray from the other source through the mean of all kept voxels.
+    Post-processing that re-read float64-converted cameras would drop the voxels they misread from that
+    mean and move the centroid by about 1e-5 mm, far above the float64 rounding of the reference."""
+    from fluorotwin.estimators import view_statistics
+    from fluorotwin.geometry.carm import MOBILE_CARM
+
+    iso = (800.0, -1500.0, 1200.0)
+    pose = MOBILE_CARM.replace(pixels=(64, 64), isocenter=iso)
+    cams32 = [pose.replace(alpha=a, beta=b).camera(dtype=torch.float32) for a, b in ((-60.0, -15.0),
+                                                                                      (60.0, 15.0))]
+    cams64 = [c.to(dtype=torch.float64) for c in cams32]
+    logits = [torch.ones(64, 64) for _ in cams32]
+    rec = backproject(logits, cams32, VoxelGrid.around(iso, 240.0, 1.0), rule="paper", min_views=2)
+    assert rec.count > 10**6 and bool(view_statistics(rec, logits, cams32)[1].all())
+    # The case tells the readings apart: float64-converted cameras do miss some of the kept voxels.
+    assert not bool(view_statistics(rec, logits, cams64)[1].all())
+
+    config = FusionConfig("pairwise, no prior", rule="paper", centroid="pairwise", prior_weight=0.0)
+    origin, direction = cams64[0].rays(torch.tensor([[32.0, 32.0]], dtype=torch.float64))
+    mean = rec.points.to(torch.float64).mean(0).numpy()
+    source = cams64[1].center.numpy()
+    a, b = np.zeros((3, 3)), np.zeros(3)
+    for weight, o, d in ((config.current_weight, origin[0].numpy(), direction[0].numpy()),
+                         (1.0, source, (mean - source) / np.linalg.norm(mean - source))):
+        across = weight * (np.eye(3) - np.outer(d, d))  # the squared distance to the ray, weighted
+        a, b = a + across, b + across @ o
+    expected = np.linalg.solve(a, b)
+    estimate = postprocess(rec, config, logits, cams32)
+    assert np.abs(estimate.centroid.numpy() - expected).max() < 1e-9
 
 
 def test_uncertainty_regions_of_an_unknown_depth_and_bad_levels():

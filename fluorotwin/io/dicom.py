@@ -189,42 +189,55 @@ def _seconds_of_day(value: Any, where: str, keyword: str = "AcquisitionTime") ->
     return 3600.0 * hours + 60.0 * minutes + seconds
 
 
-def _acquired(dataset: Any, where: str, frame: int = 0) -> tuple[str, float] | None:
-    """(date 'YYYYMMDD' or '', seconds of the day) of `frame` of an image: Acquisition Date and Time
+#: An image's acquisition: (day, None when undated; seconds of the day, the frame's offset included).
+_Acquired = tuple[datetime.date | None, float]
+
+
+def _calendar_date(text: str) -> datetime.date | None:
+    """The day of DICOM DA 'YYYYMMDD' (PS3.5 6.2), None when `text` is not a valid one."""
+    if len(text) != 8 or not text.isdigit():
+        return None
+    try:
+        return datetime.date(int(text[:4]), int(text[4:6]), int(text[6:]))
+    except ValueError:  # month 13, February 30, ...
+        return None
+
+
+def _acquired(dataset: Any, where: str, frame: int = 0) -> _Acquired | None:
+    """(day or None, seconds of the day) of `frame` of an image: Acquisition Date and Time
     (0008,0022 and 0008,0032), else Acquisition DateTime (0008,002A), each plus the frame's offset
     (`_frame_offset`); else the frame's own Frame Acquisition DateTime (0018,9074, Enhanced XA). None
-    when none is there. A DT's time zone offset is not applied: the images of one session share it."""
+    when none is there. A DT's time zone offset is not applied: the images of one session share it. A
+    malformed value is refused naming the attribute it was read from."""
     time = _seconds_of_day(getattr(dataset, "AcquisitionTime", None), where)
     if time is not None:
-        return str(getattr(dataset, "AcquisitionDate", "") or "").strip(), time + _frame_offset(
-            dataset, frame, where)
+        date = str(getattr(dataset, "AcquisitionDate", "") or "").strip()
+        day = _calendar_date(date)
+        if date and day is None:
+            raise ValueError(f"{where}: AcquisitionDate {_TAGS['AcquisitionDate']}: expected YYYYMMDD, got "
+                             f"{date[:200]!r}")
+        return day, time + _frame_offset(dataset, frame, where)
     for keyword in ("AcquisitionDateTime", "FrameAcquisitionDateTime"):
         value = str(_find_attribute(dataset, keyword, frame) or "").strip()
         if value:
             stamp = value.split("+")[0].split("-")[0]
-            if len(stamp) < 10 or not stamp[:8].isdigit():
-                raise ValueError(f"{where}: {keyword} {_TAGS.get(keyword, '')}: expected "
-                                 f"YYYYMMDDHH[MM[SS[.FFFFFF]]], got {value[:200]!r}")
+            day = _calendar_date(stamp[:8])
+            if len(stamp) < 10 or day is None:
+                raise ValueError(f"{where}: {keyword} {_TAGS[keyword]}: expected "
+                                 f"YYYYMMDDHH[MM[SS[.FFFFFF]]] (a valid date), got {value[:200]!r}")
             seconds = _seconds_of_day(stamp[8:], where, keyword)
             offset = _frame_offset(dataset, frame, where) if keyword == "AcquisitionDateTime" else 0.0
-            return stamp[:8], seconds + offset
+            return day, seconds + offset
     return None
 
 
-def _timestamp(acquired: tuple[str, float] | None, where: str) -> float | None:
+def _timestamp(acquired: _Acquired | None) -> float | None:
     """A view's timestamp from `_acquired`: seconds since 1970-01-01 (naive) with a date, else seconds
     of the day."""
     if acquired is None:
         return None
-    date, seconds = acquired
-    if not date:
-        return seconds
-    try:
-        day = datetime.date(int(date[:4]), int(date[4:6]), int(date[6:8]))
-    except ValueError as error:
-        raise ValueError(f"{where}: AcquisitionDate (0008,0022): expected YYYYMMDD, got "
-                         f"{date[:200]!r}") from error
-    return (day - datetime.date(1970, 1, 1)).days * 86400.0 + seconds
+    day, seconds = acquired
+    return seconds if day is None else (day - datetime.date(1970, 1, 1)).days * 86400.0 + seconds
 
 
 def _frame_offset(dataset: Any, frame: int, where: str) -> float:
@@ -432,7 +445,8 @@ def _size_and_spacing(dataset: Any, where: str) -> tuple[int, int, float, float]
     return int(rows), int(columns), dv, du
 
 
-def _loopx_view(dataset: Any, where: str, block: int, view_id: str | int | None, dtype: torch.dtype) -> View:
+def _loopx_view(dataset: Any, where: str, block: int, view_id: str | int | None, dtype: torch.dtype,
+                acquired: _Acquired | None) -> View:
     from ..geometry.interop import from_projection
 
     frames = _frames(dataset, where)
@@ -487,7 +501,7 @@ def _loopx_view(dataset: Any, where: str, block: int, view_id: str | int | None,
         "loopx_encodings_gap_px": gap,
         **_loopx_descriptive(dataset, block, where),
     }
-    timestamp = _timestamp(_acquired(dataset, where), where)
+    timestamp = _timestamp(acquired if acquired is not None else _acquired(dataset, where))
     return View(image, camera, timestamp, uid if view_id is None else view_id, None, metadata)
 
 
@@ -564,13 +578,22 @@ def view_from_dicom(
     """
     _check_reader_options(sid, isocenter, dtype)
     dataset, where = _read(source)
+    return _view(dataset, where, sid=sid, isocenter=isocenter, frame=frame, view_id=view_id, dtype=dtype,
+                 acquired=None)
+
+
+def _view(dataset: Any, where: str, *, sid: float | None, isocenter: Sequence[float], frame: int,
+          view_id: str | int | None, dtype: torch.dtype, acquired: _Acquired | None) -> View:
+    """`view_from_dicom` of a dataset read and options checked. `acquired` is `_acquired`'s value for
+    `frame` when the caller has it already (`views_from_dicom` reads it to order the session), None to
+    read it here (after the geometry, so that a bad frame index is refused as such first)."""
     block = _loopx_block(dataset)
     if block is not None:
         if frame != 0:
             raise ValueError(f"frame: a Loop-X file has one frame, got {frame!r}")
-        return _loopx_view(dataset, where, block, view_id, dtype)
+        return _loopx_view(dataset, where, block, view_id, dtype, acquired)
     return _positioner_view(dataset, where, sid=sid, isocenter=isocenter, frame=frame, view_id=view_id,
-                            dtype=dtype)
+                            dtype=dtype, acquired=acquired)
 
 
 #: Patient Orientation letters (PS3.3 C.7.6.1.1.1) as LPS unit vectors.
@@ -652,7 +675,8 @@ def _check_reader_options(sid: object, isocenter: object, dtype: object) -> None
 
 
 def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: Sequence[float], frame: int,
-                     view_id: str | int | None, dtype: torch.dtype) -> View:
+                     view_id: str | int | None, dtype: torch.dtype,
+                     acquired: _Acquired | None) -> View:
     frames = _frames(dataset, where)
     if not (isinstance(frame, int) and not isinstance(frame, bool) and 0 <= frame < frames):
         raise ValueError(f"frame: expected an index in [0, {frames}), got {frame!r}")
@@ -726,7 +750,7 @@ def _positioner_view(dataset: Any, where: str, *, sid: float | None, isocenter: 
         "patient_orientation": orientation,
         "patient_orientation_mirrored": mirrored,
     }
-    timestamp = _timestamp(_acquired(dataset, where, frame), where)
+    timestamp = _timestamp(acquired if acquired is not None else _acquired(dataset, where, frame))
     return View(image, camera, timestamp, view_id,
                 pose if rotation % 360 == 0 and not flipped and not mirrored else None, metadata)
 
@@ -838,7 +862,9 @@ def views_from_dicom(
                              f"{str(frame_of_reference)[:200]!r}")
         datasets = [(d, w) for d, w in datasets if str(getattr(d, "FrameOfReferenceUID", "") or "")
                     == frame_of_reference]
-    untimed = [where for dataset, where in datasets if _acquired(dataset, where) is None]
+    # Each image's time is read once: frame 0's here, the later frames' of a cine file below.
+    firsts = [_acquired(dataset, where) for dataset, where in datasets]
+    untimed = [where for (_, where), first in zip(datasets, firsts) if first is None]
     if untimed:
         raise ValueError(f"sources: no AcquisitionTime (0008,0032) or AcquisitionDateTime (0008,002A) in "
                          f"{', '.join(untimed[:10])}: the "
@@ -850,21 +876,28 @@ def views_from_dicom(
             raise ValueError(f"sources: {where} and {seen[uid]} are one image (SOP Instance UID {uid})")
         seen[uid] = where
     entries = []
-    for dataset, where in datasets:
+    for (dataset, where), first in zip(datasets, firsts):
         is_loopx = _loopx_block(dataset) is not None
         for frame in range(1 if is_loopx else _frames(dataset, where)):
-            date, time = _acquired(dataset, where, frame)
-            entries.append(((date, time, where, frame), dataset))
-    dated = {bool(key[0]) for key, _ in entries}
+            acquired = first if frame == 0 else _acquired(dataset, where, frame)
+            if acquired is None:  # frame 0 timed by its own Frame Acquisition DateTime, this frame not
+                raise ValueError(f"sources: frame {frame} of {where} has no FrameAcquisitionDateTime "
+                                 "(0018,9074) and the file no AcquisitionTime (0008,0032) or "
+                                 "AcquisitionDateTime (0008,002A): the session's order cannot be known")
+            entries.append(((*acquired, where, frame), dataset))
+    dated = {key[0] is not None for key, _ in entries}
     if len(dated) > 1:
         # An undated image would sort before every dated one, and could become the current image unseen.
-        undated = sorted({key[2] for key, _ in entries if not key[0]})
-        raise ValueError(f"sources: some images have an AcquisitionDate (0008,0022) and "
+        undated = sorted({key[2] for key, _ in entries if key[0] is None})
+        raise ValueError(f"sources: some images are dated (by AcquisitionDate (0008,0022), "
+                         f"AcquisitionDateTime (0008,002A) or FrameAcquisitionDateTime (0018,9074)) and "
                          f"{', '.join(undated[:10])} have none: the session's order (which image is current) "
                          "cannot be known")
+    # Mixed dated and undated images are refused above, so the days compare with their own kind only.
     entries.sort(key=lambda entry: entry[0])
-    return [view_from_dicom(dataset, sid=sid, isocenter=isocenter, frame=key[3], dtype=dtype)
-            for key, dataset in entries]
+    return [_view(dataset, where, sid=sid, isocenter=isocenter, frame=frame, view_id=None, dtype=dtype,
+                  acquired=(day, time))
+            for (day, time, where, frame), dataset in entries]
 
 
 # ---------------------------------------------------------------------------------------------- writer

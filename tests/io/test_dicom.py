@@ -607,3 +607,77 @@ def test_a_session_crossing_midnight_stays_in_order(tmp_path):
     bad, _ = _dicom(tmp_path, "bad.dcm", AcquisitionDate="20261341")
     with pytest.raises(ValueError, match=r"AcquisitionDate \(0008,0022\): expected YYYYMMDD"):
         io.view_from_dicom(bad, sid=600.0)
+
+
+
+def _datetime_file(tmp_path, keyword, value):
+    """A standard file timed only by `keyword` = `value`: Acquisition DateTime (0008,002A) at the top
+    level, or Frame Acquisition DateTime (0018,9074) in frame 0's Frame Content Sequence (Enhanced XA)."""
+    pydicom = pytest.importorskip("pydicom")
+    path, _ = _dicom(tmp_path, "dt.dcm", drop=("AcquisitionTime",))
+    ds = pydicom.dcmread(path)
+    if keyword == "AcquisitionDateTime":
+        ds.AcquisitionDateTime = value
+    else:
+        content = pydicom.Dataset()
+        content.FrameAcquisitionDateTime = value
+        frame = pydicom.Dataset()
+        frame.FrameContentSequence = pydicom.sequence.Sequence([content])
+        ds.PerFrameFunctionalGroupsSequence = pydicom.sequence.Sequence([frame])
+    ds.save_as(path)
+    return path
+
+
+@pytest.mark.filterwarnings("ignore:Invalid value for VR DT")  # the malformed dates written on purpose
+@pytest.mark.parametrize("keyword, tag", [("AcquisitionDateTime", "(0008,002A)"),
+                                          ("FrameAcquisitionDateTime", "(0018,9074)")])
+def test_a_bad_date_is_reported_under_the_attribute_it_came_from(tmp_path, keyword, tag):
+    """A DateTime's date part (month 13 here; its time is fine) is refused under that DateTime's own
+    keyword and tag, not under Acquisition Date (0008,0022), which the file does not hold."""
+    path = _datetime_file(tmp_path, keyword, "20261317101600.5")
+    for read in (io.view_from_dicom, lambda p, **options: io.views_from_dicom([p], **options)):
+        with pytest.raises(ValueError) as caught:
+            read(path, sid=600.0)
+        message = str(caught.value)
+        assert f"dt.dcm: {keyword} {tag}: expected YYYYMMDDHH" in message and "'20261317101600.5'" in message
+        assert "(0008,0022)" not in message and "AcquisitionDate " not in message
+    day = 20804 * 86400.0  # 2026-12-17, days after 1970-01-01
+    good = _datetime_file(tmp_path, keyword, "20261217101600.5")
+    assert io.view_from_dicom(good, sid=600.0).timestamp == day + 10 * 3600 + 16 * 60 + 0.5
+
+
+def test_a_cine_frame_without_its_own_time_is_refused_by_name(tmp_path):
+    """Enhanced XA: frame 0 timed by its own Frame Acquisition DateTime, frame 1 by nothing. The session's
+    order cannot be known, and the refusal names the frame and the file (not an unpacking error)."""
+    pydicom = pytest.importorskip("pydicom")
+    path, pixels = _dicom(tmp_path, "cine.dcm", drop=("AcquisitionTime",))
+    ds = pydicom.dcmread(path)
+    ds.NumberOfFrames = 2
+    ds.PixelData = np.stack([pixels, pixels]).tobytes()
+    content = pydicom.Dataset()
+    content.FrameAcquisitionDateTime = "20261217101600"
+    timed, untimed = pydicom.Dataset(), pydicom.Dataset()
+    timed.FrameContentSequence = pydicom.sequence.Sequence([content])
+    ds.PerFrameFunctionalGroupsSequence = pydicom.sequence.Sequence([timed, untimed])
+    ds.save_as(path)
+    with pytest.raises(ValueError, match=r"frame 1 of .*cine\.dcm has no FrameAcquisitionDateTime "
+                                         r"\(0018,9074\)"):
+        io.views_from_dicom(path, sid=600.0)
+    content = pydicom.Dataset()
+    content.FrameAcquisitionDateTime = "20261217101500"  # frame 1 acquired first: it sorts first
+    untimed.FrameContentSequence = pydicom.sequence.Sequence([content])
+    ds.save_as(path)
+    day = 20804 * 86400.0  # 2026-12-17, days after 1970-01-01
+    views = io.views_from_dicom(path, sid=600.0)
+    assert [(v.metadata["frame"], v.timestamp - day) for v in views] == [(1, 36900.0), (0, 36960.0)]
+
+
+@pytest.mark.filterwarnings("ignore:Invalid value for VR DA")  # the malformed dates written on purpose
+@pytest.mark.parametrize("date", ["2026121", "202612170", "2026-12-17"])
+def test_an_acquisition_date_that_is_not_eight_digits_is_refused(tmp_path, date):
+    """DA is exactly YYYYMMDD (PS3.5 6.2): a date with a digit missing ("2026121", once read as 2026-12-01)
+    or one too many is refused, not read as some day."""
+    path, _ = _dicom(tmp_path, "date.dcm", AcquisitionDate=date)
+    with pytest.raises(ValueError, match=rf"date\.dcm: AcquisitionDate \(0008,0022\): expected YYYYMMDD, got "
+                                         rf"'{date}'"):
+        io.view_from_dicom(path, sid=600.0)
