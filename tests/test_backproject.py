@@ -227,6 +227,13 @@ def test_compiled_probability_matches_torch_bitwise():
     ).float()
     ours = half_tanh(s)
     assert torch.equal(fusion_numba.half_tanh(s), ours)
+    # The voxel stage's vectorized form (2^k built from its exponent bits), bit for bit, signed zeros too.
+    values = s.numpy()
+    bits = np.empty(values.size, np.int32)
+    vectorized = np.empty_like(values)
+    fusion_numba._half_tanh_into(values, values.size, (np.empty_like(values), bits, bits.view(np.float32)),
+                                 vectorized)
+    assert np.array_equal(vectorized.view(np.int32), ours.numpy().view(np.int32))
     exact = torch.sigmoid(s.double()) - 0.5
     assert float((ours.double() - exact).abs().max()) < 1e-7
     # q never has the wrong sign (the hierarchical accept tests rely on it); it is 0 only for |s| ~< 6e-8.
@@ -726,23 +733,32 @@ def test_cropped_tables_count_like_full_tables():
     planes[4] = np.where(planes[4] > 0, np.float32(2.0**-60), 0.0)  # exactly SAFE_POSITIVE or zero
     flat, boxes, tinies, bad = fusion_numba.ingest([planes], 5)
     box, tiny = boxes[0], bool(tinies[0])
-    off = np.zeros((5, 2), np.int64)
     assert tiny and bad == -1
     assert tuple(box[0]) == (h, -1, w, -1) and tuple(box[1]) == (0, h - 1, 0, w - 1)
-    strict, safe = fusion_numba._cropped_tables_serial(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off)
-    assert strict.size < 5 * (h + 1) * (w + 1)
-    # The thread-pool build (prompts shared out) writes the same tables at the same offsets.
-    off_pool = np.zeros((5, 2), np.int64)
-    pool = fusion_numba._cropped_tables_parallel(flat, h, w, 5, SAFE_POSITIVE, box, tiny, off_pool)
-    assert np.array_equal(off_pool, off) and all(np.array_equal(a, b) for a, b in zip(pool, (strict, safe)))
-    for _ in range(400):
-        r0, r1 = sorted(rng.integers(0, h, 2))
-        c0, c1 = sorted(rng.integers(0, w, 2))
-        for c in range(5):
-            patch = planes[c, r0 : r1 + 1, c0 : c1 + 1]
-            got = fusion_numba._signs(strict, safe, box[c], off[c], r0, r1, c0, c1)
-            expected = (bool((patch >= SAFE_POSITIVE).all()), bool((patch <= 0).all()))
-            assert got == expected, (c, r0, r1, c0, c1)
+    # Two views: the second is the first again, so its tables are the first's at other offsets.
+    flat2 = np.concatenate([flat, flat])
+    sizes = np.array([h, h], np.int64), np.array([w, w], np.int64)
+    l_off = np.array([0, flat.size], np.int64)
+    boxes2 = np.stack([box, box])
+    off2 = np.zeros((2, 5, 2), np.int64)
+    tables = fusion_numba._cropped_tables_serial
+    strict, safe = tables(flat2, l_off, *sizes, SAFE_POSITIVE, boxes2, tiny, off2, 1)
+    assert strict.size < 2 * 5 * (h + 1) * (w + 1)
+    # The thread-pool build (tables claimed by 3 workers) writes the same tables at the same offsets.
+    off_pool = np.zeros((2, 5, 2), np.int64)
+    tables = fusion_numba._cropped_tables_parallel
+    pool = tables(flat2, l_off, *sizes, SAFE_POSITIVE, boxes2, tiny, off_pool, 3)
+    assert np.array_equal(off_pool, off2) and all(np.array_equal(a, b) for a, b in zip(pool, (strict, safe)))
+    for v in range(2):
+        off = off2[v]
+        for _ in range(200):
+            r0, r1 = sorted(rng.integers(0, h, 2))
+            c0, c1 = sorted(rng.integers(0, w, 2))
+            for c in range(5):
+                patch = planes[c, r0 : r1 + 1, c0 : c1 + 1]
+                got = fusion_numba._signs(strict, safe, box[c], off[c], r0, r1, c0, c1)
+                expected = (bool((patch >= SAFE_POSITIVE).all()), bool((patch <= 0).all()))
+                assert got == expected, (v, c, r0, r1, c0, c1)
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")

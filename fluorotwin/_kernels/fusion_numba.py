@@ -6,9 +6,9 @@ the blocks that are not settled for every prompt, then only the cells of unsettl
 re-bounding only their unsettled prompts, with summed-area tables cropped to each prompt's box of
 positive pixels; one column of blocks per task. `_fuse_voxels` runs one slab (cell layer along i) per
 task: each cell with unsettled prompts is projected once for all its prompts (`_project_cell`), each of
-those prompts tested on its voxels (`_test_cell`; `_test_cell_mean` for the mean rule, whose test
-computes the q its values reuse), and the kept voxels' values computed there, as are the values of the
-cell's accepted prompts (the projections exist); then the slab is walked in C order, row by row,
+those prompts tested on its voxels (`_test_cell`, which computes every sample's q and value term in
+loops without branches), and the kept voxels' values computed there, as are the values of the cell's
+accepted prompts (the projections exist); then the slab is walked in C order, row by row,
 visiting only its active cells, so the kept voxels come out sorted, straight into the slab's region of
 the output buffers: nothing of grid size is ever allocated. Large calls run both stages, and the
 per-prompt passes over each view's logits (`ingest`, the tables), on numba's thread pool. Only the
@@ -34,6 +34,7 @@ from collections.abc import Callable
 import numba as nb
 import numpy as np
 import torch
+from numba.extending import intrinsic
 
 from .problem import (
     ACCEPT,
@@ -91,6 +92,42 @@ def _half_tanh_array(s):  # pragma: no cover - compiled
     for i in range(s.shape[0]):
         out[i] = _half_tanh(s[i])
     return out
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _half_tanh_into(s, nv, exp_scratch, out):  # pragma: no cover - compiled
+    """out[t] = _half_tanh(s[t]) for t < nv, bit for bit, in two loops without branches that LLVM
+    vectorizes: 2^k is built from its exponent bits (k is in [-126, 0], so 2^k is a normal float32)
+    in `bits` (int32) and read through `scale`, its float32 view, instead of gathered from _POW2."""
+    poly, bits, scale = exp_scratch
+    for t in range(nv):
+        x = max(-abs(s[t]), _EXP_MIN)
+        k = np.floor(x * _LOG2E + _HALF)
+        r = (x - k * _LN2_HI) - k * _LN2_LO
+        z = r * r
+        poly[t] = (((((r * _P0 + _P1) * r + _P2) * r + _P3) * r + _P4) * r + _P5) * z + r + _ONE
+        bits[t] = (np.int32(k) + np.int32(127)) << np.int32(23)
+    for t in range(nv):
+        e = min(poly[t] * scale[t], _ONE)
+        q = _HALF * (_ONE - e) / (_ONE + e)
+        out[t] = q if s[t] > _ZERO else -q
+
+
+@intrinsic
+def _claim(typingctx, counter):  # pragma: no cover - compiled
+    """The next task number of a pool: atomically counter[0] += 1 (int64 (1,) array), returning the value
+    before. numba's prange splits its range into equal contiguous parts, one per thread, under the OpenMP
+    and workqueue layers (whatever `parallel_chunksize` says): uneven tasks are instead claimed one at a
+    time by a loop over the threads."""
+    if not (isinstance(counter, nb.types.Array) and counter.dtype == nb.types.int64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array = context.make_array(signature.args[0])(context, builder, args[0])
+        one = context.get_constant(nb.types.int64, 1)
+        return builder.atomic_rmw("add", array.data, one, "seq_cst")
+
+    return nb.types.int64(counter), codegen
 
 
 @nb.njit(cache=True, nogil=True)
@@ -356,15 +393,20 @@ def _classify_column(bi, bj, shape, cell, factor, scene, status, skip, active, c
                                     skip[c_id * n + v] = skip_cell[v]
 
 
-def _classify(shape, cell, factor, scene, status, skip, active, cap):  # pragma: no cover - compiled
+def _classify(shape, cell, factor, scene, status, skip, active, cap, workers):  # pragma: no cover - compiled
     """Every block column (`_classify_column`). Compiled twice (below), like `_fuse_voxels`: on a thread
-    pool, columns handed out one at a time (they are uneven: view 0's frustum crosses few of them), and
-    on one thread."""
+    pool, whose `workers` threads claim the columns one at a time (`_claim`; they are uneven: view 0's
+    frustum crosses few of them), and on one thread (`workers` 1)."""
     big = cell * factor
     nbj = (shape[1] + big - 1) // big
-    for b in nb.prange(((shape[0] + big - 1) // big) * nbj):
-        _classify_column((b // nbj) * big, (b % nbj) * big, shape, cell, factor, scene, status, skip, active,
-                         cap)
+    n_columns = ((shape[0] + big - 1) // big) * nbj
+    next_column = np.zeros(1, np.int64)
+    for _ in nb.prange(workers):
+        b = _claim(next_column)
+        while b < n_columns:
+            _classify_column((b // nbj) * big, (b % nbj) * big, shape, cell, factor, scene, status, skip,
+                             active, cap)
+            b = _claim(next_column)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -401,7 +443,7 @@ def _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch):  # prag
     view that `skip_cell` does not skip: visibility `ok` (n, V) and bilinear taps and weights, with the
     float32 operations of problem.py. Loops run along the cell's voxels, so that LLVM vectorizes them;
     an unseen voxel gets pixel (0, 0) (its samples are read, then ignored) rather than a branch."""
-    fi, fj, fk, seen, ok, t00, t01, t10, t11, wxs, wys, omxs, omys = cell_scratch[:13]
+    fi, fj, fk, seen, ok, taps, weights = cell_scratch[:7]
     nv = dims[0] * dims[1] * dims[2]
     t = 0
     for i in range(lo[0], lo[0] + dims[0]):
@@ -420,8 +462,8 @@ def _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch):  # prag
         m20, m21, m22, m23 = m[v, 2, 0], m[v, 2, 1], m[v, 2, 2], m[v, 2, 3]
         hh, ww, w_int, h_int = hf[v], wf[v], ws[v], hs[v]
         xmax, ymax = ww - _ONE, hh - _ONE
-        okv, a00, a01, a10, a11 = ok[v], t00[v], t01[v], t10[v], t11[v]
-        wxv, wyv, omxv, omyv = wxs[v], wys[v], omxs[v], omys[v]
+        okv, a00, a01, a10, a11 = ok[v], taps[0, v], taps[1, v], taps[2, v], taps[3, v]
+        wxv, wyv = weights[0, v], weights[1, v]
         for t in range(nv):
             h0 = ((fi[t] * m00 + m03) + fj[t] * m01) + fk[t] * m02
             h1 = ((fi[t] * m10 + m13) + fj[t] * m11) + fk[t] * m12
@@ -449,96 +491,63 @@ def _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch):  # prag
             a11[t] = r1 * np.int32(w_int) + c1
             wxv[t] = wx
             wyv[t] = wy
-            omxv[t] = _ONE - wx
-            omyv[t] = _ONE - wy
     return nv
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _test_cell(  # pragma: no cover - compiled
-    c, nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, accepted, cell_scratch, keep, vals
+    c, nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, accepted, cell_scratch, exp_scratch, keep,
+    vals
 ):
     """Decide prompt c for the nv voxels `_project_cell` projected (keep[t], uint8; every voxel where
-    the cell is `accepted` for c) under the paper or the vote rule (`_test_cell_mean` decides the mean
-    rule's unsettled cells), and give each kept voxel its value (vals[t]): the mean over its positive
-    views of 1/2 + q, summed in view order, with the float32 operations of `_values`."""
-    seen, ok, t00, t01, t10, t11, wxs, wys, omxs, omys, kc, _, ss = cell_scratch[3:]
-    n = skip_cell.shape[0]
-    for t in range(nv):
-        kc[t] = _ZERO
-    for v in range(n):
-        if skip_cell[v]:
-            continue
-        plane = logits[l_off[v] + c * hs[v] * ws[v] : l_off[v] + (c + 1) * hs[v] * ws[v]]
-        okv, a00, a01, a10, a11 = ok[v], t00[v], t01[v], t10[v], t11[v]
-        wxv, wyv, omxv, omyv, sv = wxs[v], wys[v], omxs[v], omys[v], ss[v]
-        for t in range(nv):
-            wx, omx = wxv[t], omxv[t]
-            s = omyv[t] * (omx * plane[a00[t]] + wx * plane[a01[t]]) + wyv[t] * (
-                omx * plane[a10[t]] + wx * plane[a11[t]]
-            )
-            sv[t] = s
-            kc[t] += _ONE if okv[t] and s > _ZERO else _ZERO
-    ok0 = ok[0]
-    fmin = _F(min_views)
-    for t in range(nv):
-        kt = ok0[t] and kc[t] >= fmin
-        if accepted:
-            kt = True
-        elif rule == _VOTE:
-            kt = kt and kc[t] >= _F(need[seen[t]])
-        keep[t] = kt
-        if kt:
-            psum = _ZERO
-            for v in range(n):
-                if not skip_cell[v] and ok[v, t] and ss[v, t] > _ZERO:
-                    psum += _HALF + _half_tanh(ss[v, t])
-            vals[t] = psum / kc[t]
+    the cell is `accepted` for c) under `rule`, and give each kept voxel its value (vals[t]): the mean
+    over its positive views of 1/2 + q, summed in view order, with the float32 operations of `_values`.
 
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _test_cell_mean(  # pragma: no cover - compiled
-    c, nv, logits, l_off, hs, ws, skip_cell, min_views, cell_scratch, qv, keep, vals
-):
-    """`_test_cell` for the mean rule where c is unsettled: the same keep flags and values, bit for bit.
-
-    The test needs every seen sample's q, so it is computed once per sample, for every voxel (a loop
-    without branches, which LLVM vectorizes), kept in qv (V, nv), and the kept voxels' values are summed
-    from it. A function of its own: the same code inside `_test_cell` slowed the other rules by 8%.
+    Every sample's q and value term are computed, kept or not, in loops without branches that LLVM
+    vectorizes (`_half_tanh_into`); a term is 0 where the view is not positive, and adding 0 leaves the
+    sum in view order bit for bit the one over the positive views only. The mean rule sums q over the
+    views that see the voxel the same way.
     """
-    ok, t00, t01, t10, t11, wxs, wys, omxs, omys, kc, qs, ss = cell_scratch[4:]
+    seen, ok, taps, weights, sums, ss = cell_scratch[3:]
+    kc, psum, qs = sums[0], sums[1], sums[2]
     n = skip_cell.shape[0]
+    q = ss[n]  # a spare row: one view's q
     for t in range(nv):
         kc[t] = _ZERO
+        psum[t] = _ZERO
         qs[t] = _ZERO
     for v in range(n):
         if skip_cell[v]:
             continue
         plane = logits[l_off[v] + c * hs[v] * ws[v] : l_off[v] + (c + 1) * hs[v] * ws[v]]
-        okv, a00, a01, a10, a11 = ok[v], t00[v], t01[v], t10[v], t11[v]
-        wxv, wyv, omxv, omyv, sv, qvv = wxs[v], wys[v], omxs[v], omys[v], ss[v], qv[v]
+        okv, b00, b01, b10, b11 = ok[v], taps[0, v], taps[1, v], taps[2, v], taps[3, v]
+        wxv, wyv, sv = weights[0, v], weights[1, v], ss[v]
         for t in range(nv):
-            wx, omx = wxv[t], omxv[t]
-            s = omyv[t] * (omx * plane[a00[t]] + wx * plane[a01[t]]) + wyv[t] * (
-                omx * plane[a10[t]] + wx * plane[a11[t]]
+            wx, wy = wxv[t], wyv[t]
+            omx = _ONE - wx
+            s = (_ONE - wy) * (omx * plane[b00[t]] + wx * plane[b01[t]]) + wy * (
+                omx * plane[b10[t]] + wx * plane[b11[t]]
             )
             sv[t] = s
-            kc[t] += _ONE if okv[t] and s > _ZERO else _ZERO
+            kc[t] += _ONE if okv[t] & (s > _ZERO) else _ZERO
+        _half_tanh_into(sv, nv, exp_scratch, q)
+        if rule == _MEAN:
+            for t in range(nv):
+                qs[t] += q[t] if okv[t] else _ZERO
         for t in range(nv):
-            q = _half_tanh(sv[t])
-            qvv[t] = q
-            qs[t] += q if okv[t] else _ZERO
+            psum[t] += _HALF + q[t] if okv[t] & (sv[t] > _ZERO) else _ZERO
     ok0 = ok[0]
     fmin = _F(min_views)
     for t in range(nv):
-        kt = ok0[t] and kc[t] >= fmin and qs[t] >= _ZERO
+        kt = ok0[t] & (kc[t] >= fmin)
+        if accepted:
+            kt = True
+        elif rule == _VOTE:
+            kt = kt & (kc[t] >= _F(need[seen[t]]))
+        elif rule == _MEAN:
+            kt = kt & (qs[t] >= _ZERO)
         keep[t] = kt
-        if kt:
-            psum = _ZERO
-            for v in range(n):
-                if not skip_cell[v] and ok[v, t] and ss[v, t] > _ZERO:
-                    psum += _HALF + qv[v, t]
-            vals[t] = psum / kc[t]
+        vals[t] = psum[t] / kc[t]  # read only where kept
 
 
 @nb.njit(cache=True, nogil=True)
@@ -599,14 +608,14 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
         hf[v] = _F(hs[v])
         wf[v] = _F(ws[v])
     f32 = np.empty((3, nvc), np.float32)
-    vf32 = np.empty((4, n, nvc), np.float32)
     taps = np.empty((4, n, nvc), np.uint32)  # unsigned: numba adds no wrap-around test to the gathers
-    counts_f = np.empty((2, nvc), np.float32)
-    samples = np.empty((n, nvc), np.float32)
-    halves = np.empty((n, nvc), np.float32)  # the mean rule's q per view and voxel
+    weights = np.empty((2, n, nvc), np.float32)  # wx, wy
+    sums = np.empty((3, nvc), np.float32)  # per voxel: positive views, value terms, q (mean rule)
+    samples = np.empty((n + 1, nvc), np.float32)  # the last row: `_test_cell`'s q of one view
+    exponent_bits = np.empty(nvc, np.int32)
+    exp_scratch = (np.empty(nvc, np.float32), exponent_bits, exponent_bits.view(np.float32))
     cell_scratch = (
-        f32[0], f32[1], f32[2], np.empty(nvc, np.int32), np.empty((n, nvc), np.bool_),
-        taps[0], taps[1], taps[2], taps[3], vf32[0], vf32[1], vf32[2], vf32[3], counts_f[0], counts_f[1],
+        f32[0], f32[1], f32[2], np.empty(nvc, np.int32), np.empty((n, nvc), np.bool_), taps, weights, sums,
         samples,
     )
     lo = np.empty(3, np.int64)
@@ -641,21 +650,15 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
             skip_cell = skip[c_id * n : c_id * n + n]
             nv = _project_cell(m, hf, wf, hs, ws, lo, dims, skip_cell, cell_scratch)
             for pair in range(first[q], b):
-                keep_q, vals_q = keep[pair * nvc : pair * nvc + nv], vals[pair * nvc : pair * nvc + nv]
-                if rule == _MEAN:
-                    _test_cell_mean(
-                        pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, min_views, cell_scratch,
-                        halves, keep_q, vals_q,
-                    )
-                else:
-                    _test_cell(
-                        pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, False,
-                        cell_scratch, keep_q, vals_q,
-                    )
+                _test_cell(
+                    pair_prompt[pair], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, False,
+                    cell_scratch, exp_scratch, keep[pair * nvc : pair * nvc + nv],
+                    vals[pair * nvc : pair * nvc + nv],
+                )
             for e in range(acc_first[q], a):
                 _test_cell(
                     acc_prompt[e], nv, logits, l_off, hs, ws, skip_cell, rule, min_views, need, True,
-                    cell_scratch, acc_keep, acc_vals[e * nvc : e * nvc + nv],
+                    cell_scratch, exp_scratch, acc_keep, acc_vals[e * nvc : e * nvc + nv],
                 )
     # Pass 2: the kept voxels in C order.
     for i in range(i0, i1):
@@ -692,29 +695,38 @@ def _fuse_slab(ci, shape, cell, voxel_scene, cells, out):  # pragma: no cover - 
 
 
 @nb.njit(cache=True, nogil=True)
-def _gather(out_idx, out_val, out_off, counts, nci, n_prompts, kept_idx, kept_val,
-            starts):  # pragma: no cover - compiled
+def _gather(out_idx, out_val, out_off, counts, nci, n_prompts, kept_idx, kept_val, starts,
+            deferred):  # pragma: no cover - compiled
     """The slabs' regions of the voxel stage's buffers, prompt by prompt, back to back into kept_idx and
-    kept_val (sized to the total count); prompt c's kept voxels are kept_*[starts[c]:starts[c + 1]]."""
+    kept_val (sized to the total count); prompt c's kept voxels are kept_*[starts[c]:starts[c + 1]], and
+    deferred[c] says whether a value of them is left to `_values` (NaN)."""
     p = 0
     for c in range(n_prompts):
         starts[c] = p
+        unknown = False
         for ci in range(nci):
             slot = ci * n_prompts + c
             src = out_off[slot]
             for t in range(counts[slot]):
                 kept_idx[p] = out_idx[src + t]
-                kept_val[p] = out_val[src + t]
+                value = out_val[src + t]
+                kept_val[p] = value
+                unknown |= np.isnan(value)
                 p += 1
+        deferred[c] = unknown
     starts[n_prompts] = p
 
 
-def _fuse_voxels(shape, cell, voxel_scene, cells, out):  # pragma: no cover - compiled
-    """Every slab; each writes its own region of the output buffers. Compiled twice (below): on a thread
-    pool, slabs handed out one at a time, and on one thread, where prange runs as range."""
-    nci = (shape[0] + cell - 1) // cell
-    for ci in nb.prange(nci):
-        _fuse_slab(ci, shape, cell, voxel_scene, cells, out)
+def _fuse_voxels(shape, cell, voxel_scene, cells, out, slabs, workers):  # pragma: no cover - compiled
+    """Every slab, in the order `slabs` lists them (int64); each writes its own region of the output
+    buffers, so the order changes no result. Compiled twice (below): on a thread pool, whose `workers`
+    threads claim the slabs one at a time (`_claim`), and on one thread (`workers` 1)."""
+    next_slab = np.zeros(1, np.int64)
+    for _ in nb.prange(workers):
+        x = _claim(next_slab)
+        while x < slabs.shape[0]:
+            _fuse_slab(slabs[x], shape, cell, voxel_scene, cells, out)
+            x = _claim(next_slab)
 
 
 def _compiled(fn: Callable, suffix: str, **flags: bool) -> Callable:
@@ -820,21 +832,23 @@ def ingest(images: list[np.ndarray], n_prompts: int) -> tuple[np.ndarray, np.nda
 
 
 @nb.njit(cache=True, nogil=True)
-def _table_offsets(n_prompts, box, off):  # pragma: no cover - compiled
-    """Offsets `off` (C, 2) of each prompt's cropped tables (`_cropped_tables`) and their total size."""
+def _table_offsets(box, off):  # pragma: no cover - compiled
+    """Offsets `off` (n, C, 2) of each view's and prompt's cropped tables (`_cropped_tables`), back to back,
+    and their total size."""
     total = 0
-    for c in range(n_prompts):
-        off[c, 0] = total
-        if box[c, 1] >= box[c, 0]:
-            total += (box[c, 1] - box[c, 0] + 2) * (box[c, 3] - box[c, 2] + 2)
-    for c in range(n_prompts):
-        off[c, 1] = off[c, 0]
+    for v in range(box.shape[0]):
+        for c in range(box.shape[1]):
+            off[v, c, 0] = total
+            off[v, c, 1] = total
+            if box[v, c, 1] >= box[v, c, 0]:
+                total += (box[v, c, 1] - box[v, c, 0] + 2) * (box[v, c, 3] - box[v, c, 2] + 2)
     return total
 
 
 @nb.njit(cache=True, nogil=True)
 def _table_of(logits, h, w, c, safe_positive, box, tiny, off, strict, safe):  # pragma: no cover - compiled
-    """Prompt c's cropped tables, written at its offsets in `strict` and `safe`."""
+    """Prompt c's cropped tables of one view (planar logits (C, H, W), flattened; its boxes (C, 4) and
+    offsets (C, 2)), written at its offsets in `strict` and, if `tiny`, `safe`."""
     br0, br1, bc0, bc1 = box[c, 0], box[c, 1], box[c, 2], box[c, 3]
     stride = bc1 - bc0 + 2
     n_cols = bc1 - bc0 + 1
@@ -855,24 +869,35 @@ def _table_of(logits, h, w, c, safe_positive, box, tiny, off, strict, safe):  # 
                 here[col] = above[col] + run
 
 
-def _cropped_tables(logits, h, w, n_prompts, safe_positive, box, tiny, off):  # pragma: no cover - compiled
-    """`problem.summed_area_tables` of one view, each prompt's cropped to its box of positive pixels.
+def _cropped_tables(logits, l_off, hs, ws, safe_positive, box, tiny, off, workers):  # pragma: no cover
+    """`problem.summed_area_tables` of every view, each prompt's cropped to its box of positive pixels.
 
-    Prompt c's tables are (rows + 1, cols + 1) int32 over its box, C order, at offsets `off[c]` = (strict,
-    safe) of the returned flat arrays; without logits in (0, SAFE_POSITIVE) the two tables are one.
-    Cropping makes the tables of C prompts cost the area of their boxes, not C images: a pixel outside
-    the box is <= 0, which `_signs` uses directly. Compiled twice (below), like `_ingest`.
+    `logits`: every view's planar (C, H, W) logits, flattened, back to back (view v's at l_off[v]); `box`
+    (n, C, 4) their boxes (`ingest`). View v's prompt c's tables are (rows + 1, cols + 1) int32 over its
+    box, C order, at offsets `off[v, c]` = (strict, safe) of the two returned flat arrays. Without a logit
+    in (0, SAFE_POSITIVE) in any view (`tiny` False) the two arrays are one: in a view without one, the
+    safe count (>= SAFE_POSITIVE) is the strict one (> 0). Cropping makes the tables of C prompts cost the
+    area of their boxes, not C images: a pixel outside the box is <= 0, which `_signs` uses directly.
+    Compiled twice (below): the boxes differ in size, so the `workers` threads of the pool claim the
+    (view, prompt) tables one at a time (`_claim`); on one thread, `workers` is 1.
     """
-    total = _table_offsets(n_prompts, box, off)
+    n, n_prompts = box.shape[0], box.shape[1]
+    total = _table_offsets(box, off)
     strict = np.zeros(max(total, 1), np.int32)
     safe = np.zeros(max(total, 1), np.int32) if tiny else strict
-    for c in nb.prange(n_prompts):
-        _table_of(logits, h, w, c, safe_positive, box, tiny, off, strict, safe)
+    next_table = np.zeros(1, np.int64)
+    for _ in nb.prange(workers):
+        task = _claim(next_table)
+        while task < n * n_prompts:
+            v, c = task // n_prompts, task % n_prompts
+            plane = logits[l_off[v] : l_off[v] + n_prompts * hs[v] * ws[v]]
+            _table_of(plane, hs[v], ws[v], c, safe_positive, box[v], tiny, off[v], strict, safe)
+            task = _claim(next_table)
     return strict, safe
 
 
-# Two builds each of the per-prompt passes over a view's logits: prompts shared out on numba's thread pool
-# (many prompts), or on one thread.
+# Two builds each of the passes over the logits (`_ingest`: one view, by prompt; `_cropped_tables`: every
+# view, by view and prompt): on numba's thread pool (many prompts), or on one thread.
 _ingest_parallel = _compiled(_ingest, "_parallel", parallel=True)
 _ingest_serial = _compiled(_ingest, "_serial", nogil=True)
 _cropped_tables_parallel = _compiled(_cropped_tables, "_parallel", parallel=True)
@@ -924,22 +949,21 @@ def _samples(voxels, shape, m, logits, l_off, hs, ws, out, seen):  # pragma: no 
 
 
 @nb.njit(cache=True, nogil=True)
-def _values(voxels, known, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pragma: no cover - compiled
-    """Values of kept voxels (flat indices) for prompt c: `known` where it is not NaN (the voxel stage
-    gave the voxels it tested their value), else the mean over the views where the voxel is positive of
-    1/2 + q, with exactly the float32 operations of `_project_cell` and `_test_cell` (h as ((M3 + M0 i)
-    + M1 j) + M2 k, the same test, sample and q), so the value is the one the voxel stage would give.
+def _fill_values(voxels, values, shape, m, logits, l_off, hs, ws, c):  # pragma: no cover - compiled
+    """The values of prompt c's kept voxels (flat indices) that the voxel stage left NaN, in place: the
+    mean over the views where the voxel is positive of 1/2 + q, with exactly the float32 operations of
+    `_project_cell` and `_test_cell` (h as ((M3 + M0 i) + M1 j) + M2 k, the same test, sample and q), so
+    the value is the one the voxel stage would give.
 
     Every view is evaluated (`_samples`, summed in view order): the ones `_classify` lets the voxel stage
     skip see nothing of the cell or are non-positive over it, so they add neither a count nor a term.
     """
     n = m.shape[0]
-    unknown = np.flatnonzero(np.isnan(known))
+    unknown = np.flatnonzero(np.isnan(values))
     s = np.empty((n, unknown.size), np.float32)
     seen = np.empty((n, unknown.size), np.bool_)
     # Prompt c's image of view v starts c planes after the view's first.
     _samples(voxels[unknown], shape, m, logits, l_off + c * hs * ws, hs, ws, s, seen)
-    out = known.copy()
     for q in range(unknown.size):
         psum = _ZERO
         kc = 0
@@ -947,7 +971,18 @@ def _values(voxels, known, shape, m, logits, l_off, hs, ws, n_prompts, c):  # pr
             if seen[v, q] and s[v, q] > _ZERO:
                 psum += _HALF + _half_tanh(s[v, q])
                 kc += 1
-        out[unknown[q]] = psum / _F(kc)
+        values[unknown[q]] = psum / _F(kc)
+
+
+@nb.njit(cache=True, nogil=True)
+def _values(kept_idx, kept_val, starts, deferred, shape, m, logits, l_off, hs, ws):  # pragma: no cover
+    """Every prompt's values (a copy of kept_val, `_gather`'s layout): those left NaN by the voxel stage
+    computed (`_fill_values`) for the prompts `deferred` flags. One call for all prompts."""
+    out = kept_val.copy()
+    for c in range(deferred.shape[0]):
+        if deferred[c]:
+            a, b = starts[c], starts[c + 1]
+            _fill_values(kept_idx[a:b], out[a:b], shape, m, logits, l_off, hs, ws, c)
     return out
 
 
@@ -1156,7 +1191,7 @@ def _use_pool(parallel: bool | None, work: int, threshold: int) -> bool:
 
 
 def _per_prompt_pool(parallel: bool | None, n_prompts: int, h: int, w: int) -> bool:
-    """Whether a view's per-prompt passes (`_ingest`, `_cropped_tables`) share prompts out on the pool."""
+    """Whether a view's per-prompt pass (`_ingest`) shares prompts out on the pool."""
     return n_prompts > 1 and _use_pool(parallel, n_prompts * h * w, PARALLEL_MIN_PIXELS)
 
 
@@ -1214,24 +1249,12 @@ def fuse(
     # For the hierarchical bounds, the summed-area tables cropped to the boxes (offsets sat_off into the
     # flat strict / safe arrays).
     sat_off = np.zeros((n, c_count, 2), dtype=np.int64)
-    strict_parts, safe_parts = [], []
-    base = 0
-    for v in range(n):
-        h, w = problem.sizes[v]
-        flat_v = logits[l_off[v] : l_off[v] + lengths[v]]
-        if hierarchical:
-            pool = _per_prompt_pool(parallel, c_count, h, w)
-            strict_v, safe_v = _launch(
-                _cropped_tables_parallel if pool else _cropped_tables_serial, pool,
-                flat_v, h, w, c_count, SAFE_POSITIVE, pbox[v], bool(problem.tiny[v]), sat_off[v]
-            )
-            sat_off[v] += base
-            base += strict_v.size
-            strict_parts.append(strict_v)
-            safe_parts.append(safe_v)
     if hierarchical:
-        sat_strict = np.concatenate(strict_parts)
-        sat_safe = np.concatenate(safe_parts)
+        pool = n * c_count > 1 and _use_pool(parallel, sum(lengths), PARALLEL_MIN_PIXELS)
+        sat_strict, sat_safe = _launch(
+            _cropped_tables_parallel if pool else _cropped_tables_serial, pool, logits, l_off, hs, ws,
+            SAFE_POSITIVE, pbox, bool(problem.tiny.any()), sat_off, nb.get_num_threads() if pool else 1
+        )
     else:
         sat_strict = sat_safe = np.zeros(1, dtype=np.int32)
     # Per cell: status (C bytes), view-skip flags (n), active flag and CSR entry (9); per slab and prompt:
@@ -1260,10 +1283,8 @@ def fuse(
         hierarchical,
     )
     pool = _use_pool(parallel, ncells * c_count * n, PARALLEL_MIN_CELL_TESTS)
-    # Columns and slabs are uneven (view 0's frustum crosses few of them): hand them out one at a time.
-    with nb.parallel_chunksize(1):
-        _launch(_classify_parallel if pool else _classify_serial, pool, shape, cell,
-                BLOCK if hierarchical else 1, scene, status, skip, active, cap_columns)
+    _launch(_classify_parallel if pool else _classify_serial, pool, shape, cell, BLOCK if hierarchical else 1,
+            scene, status, skip, active, cap_columns, nb.get_num_threads() if pool else 1)
     _active_cells(nci * ncj, nck, active, col_ptr, active_ck)
     cap = cap_columns.reshape(nci, ncj, c_count).sum(axis=1).reshape(-1)  # per (slab, prompt)
     # Output regions ordered by prompt, then slab: each prompt's kept voxels are its slabs' in order.
@@ -1279,21 +1300,32 @@ def fuse(
     m32 = problem.pixel_from_index32.numpy()
     voxel_scene = (m32, logits, l_off, hs, ws, c_count, problem.rule, problem.min_views, need)
     pool = _use_pool(parallel, total, PARALLEL_MIN_VOXELS)
-    with nb.parallel_chunksize(1):
-        cells = (status, skip, col_ptr, active_ck)
-        _launch(_fuse_voxels_parallel if pool else _fuse_voxels_serial, pool, shape, cell, voxel_scene, cells,
-                (out_idx, out_val, out_off, counts))
+    # The largest slabs first (by the voxel-prompt pairs of their active cells): claimed one at a time,
+    # the last one to finish is then a small one.
+    slabs = np.argsort(-cap.reshape(nci, c_count).sum(axis=1), kind="stable") if pool else np.arange(nci)
+    cells = (status, skip, col_ptr, active_ck)
+    _launch(_fuse_voxels_parallel if pool else _fuse_voxels_serial, pool, shape, cell, voxel_scene, cells,
+            (out_idx, out_val, out_off, counts), slabs, nb.get_num_threads() if pool else 1)
     kept_idx = np.empty(int(counts.sum()), dtype=np.int64)
     kept_val = np.empty(kept_idx.size, dtype=np.float32)
     starts = np.empty(c_count + 1, dtype=np.int64)
-    _gather(out_idx, out_val, out_off, counts, nci, c_count, kept_idx, kept_val, starts)
+    deferred = np.empty(c_count, dtype=np.bool_)
+    _gather(out_idx, out_val, out_off, counts, nci, c_count, kept_idx, kept_val, starts, deferred)
     out = []
+    computed: list[np.ndarray] = []  # every prompt's values, computed together when one is first asked for
+
+    def every_value() -> np.ndarray:
+        if not computed:
+            computed.append(_values(kept_idx, kept_val, starts, deferred, shape, m32, logits, l_off, hs, ws))
+        return computed[0]
+
     for c in range(c_count):
         voxels = kept_idx[starts[c] : starts[c + 1]]
-        known = kept_val[starts[c] : starts[c + 1]]
 
-        def values(voxels=voxels, known=known, c=c) -> torch.Tensor:
-            return torch.from_numpy(_values(voxels, known, shape, m32, logits, l_off, hs, ws, c_count, c))
+        def values(c=c) -> torch.Tensor:
+            if not deferred[c]:  # the voxel stage gave every value
+                return torch.from_numpy(kept_val[starts[c] : starts[c + 1]])
+            return torch.from_numpy(every_value()[starts[c] : starts[c + 1]])
 
         out.append((torch.from_numpy(voxels), values))
     return out
