@@ -163,7 +163,8 @@ def run_seed(seed, args, configs):
                         **_score(loc, mask, centre, phantom.grid),
                     }
                 )
-    advice = _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, args.advice)
+    advice = _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, args.advice,
+                     args.advice_pool)
     print(
         f"seed {seed}: {len(subsets)} subsets, {len(prompts)} prompts, {time.perf_counter() - t0:.0f} s",
         file=sys.stderr,
@@ -171,8 +172,14 @@ def run_seed(seed, args, configs):
     return records, advice, {k: v for k, v in latency.items()}
 
 
-def _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, count):
-    """Suggested vs random reachable third view after two views, on the twin's default."""
+def _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, count, pool=0):
+    """Suggested vs random reachable third view after two views, on the twin's default.
+
+    With `pool` > 0, also `pool` more reachable third views per question, drawn without replacement from
+    a generator of their own (so the questions and the single random draw stay those of `pool` 0): the
+    mean error over the random draw and them estimates a random choice's expected error, and their
+    minimum what the best of them in hindsight would give (a bound no advice from the same pool beats).
+    """
     out = []
     pairs = [s for s in _draw_subsets(views, visible, rng, count * 3) if len(s[0]) == 2][:count]
     for subset, common in pairs:
@@ -199,9 +206,14 @@ def _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, count):
                     float(ft.angle_between(cam, v.camera.to(dtype=torch.float64))) >= 30 for v in twin.history
                 ):
                     candidates.append(pose)
-        random_pose = candidates[int(rng.integers(len(candidates)))]
-        errors = {}
-        for name, pose in (("suggested", suggestion.pose), ("random", random_pose)):
+        pick = int(rng.integers(len(candidates)))
+        random_pose = candidates[pick]
+        others = [c for i, c in enumerate(candidates) if i != pick]
+        extra = np.random.default_rng([seed, len(out), 17]).permutation(len(others))[:pool]
+        trials = [("suggested", suggestion.pose), ("random", random_pose)]
+        trials += [(f"pool{i}", others[int(j)]) for i, j in enumerate(extra)]
+        errors, geometry = {}, []
+        for name, pose in trials:
             trial = ft.DigitalTwin(oracle, rule=BEST)
             for v in twin.history:
                 trial.add(v)
@@ -217,12 +229,22 @@ def _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, count):
             # The current view stays the one the question was asked in.
             (after,) = trial.localize_many([prompts[p]], current=twin.current)
             errors[name] = float(torch.linalg.norm(after.centroid - centre)) if after.found else math.nan
+            cam = pose.camera(dtype=torch.float64)
+            geometry.append({
+                "view": name, "alpha": pose.alpha, "beta": pose.beta, "error": errors[name],
+                # angles (degrees) to the current view and to the other view of the pair
+                "to_current": float(ft.angle_between(cam, twin.current.camera.to(dtype=torch.float64))),
+                "to_other": float(min(ft.angle_between(cam, v.camera.to(dtype=torch.float64))
+                                      for v in twin.history if v is not twin.current)),
+            })
+        pooled = [errors.pop(f"pool{i}") for i in range(len(extra))]
         out.append(
             {
                 "seed": seed,
                 "prompt": prompts[p],
                 "before": float(torch.linalg.norm(loc.centroid - centre)),
                 **errors,
+                **({"pool": [errors["random"], *pooled], "trials": geometry} if pool else {}),
                 "predicted_improvement": suggestion.improvement,
             }
         )
@@ -282,6 +304,8 @@ def main(argv=None):
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--subsets", type=int, default=120)
     parser.add_argument("--advice", type=int, default=40)
+    parser.add_argument("--advice-pool", type=int, default=0,
+                        help="more random reachable third views per advice question (mean and best of them)")
     parser.add_argument("--spacing", type=float, default=4.0)
     parser.add_argument("--logits", type=int, default=128)
     parser.add_argument("--configs", nargs="+", default=["paper", "best"])
@@ -317,6 +341,17 @@ def main(argv=None):
             "random_median": float(np.nanmedian(rnd)),
             "before_mean": float(np.nanmean([a["before"] for a in advice])),
         }
+        if args.advice_pool:
+            pools = [np.array(a["pool"]) for a in advice]
+            summary["advice"].update(
+                pool_size=1 + args.advice_pool,
+                pool_mean=float(np.nanmean([np.nanmean(x) for x in pools])),
+                pool_best_mean=float(np.nanmean([np.nanmin(x) for x in pools])),
+                pool_best_median=float(np.nanmedian([np.nanmin(x) for x in pools])),
+                # How often the suggestion beats each drawn view, over every (question, view) pair.
+                suggested_beats=float(np.mean(np.concatenate(
+                    [a["suggested"] < x for a, x in zip(advice, pools)]))),
+            )
     for scope, rows in [
         ("pooled", summary["pooled"]),
         *[(f"seed {s}", v) for s, v in summary["per_seed"].items()],

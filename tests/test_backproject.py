@@ -272,6 +272,23 @@ def test_sample_views_reads_the_views_as_the_kernels_do(seed, kind, ordered):
     assert not bool(samples[~seen].any())
 
 
+def test_sample_views_reads_whole_rows_and_repeated_voxels_as_single_ones():
+    """The compiled sampler shares the work of a run of voxels in one row (sorted input): two whole rows,
+    and one voxel repeated three rows' worth of times (a run longer than a row), give the torch
+    backend's bits, the repeats all alike."""
+    logits, cams, grid = scene(7, n_views=3)
+    nj, nk = grid.shape[1], grid.shape[2]
+    row = (grid.shape[0] // 2 * nj + nj // 2) * nk
+    flat = np.concatenate([np.arange(row, row + 2 * nk), np.full(3 * nk, row + nk // 2)])
+    voxels = torch.from_numpy(flat)
+    got = {b: sample_views(logits, cams, grid, voxels, backend=b) for b in BACKENDS}
+    samples, seen = got["torch"]
+    assert bool(seen.any())
+    for b, (s, v) in got.items():
+        assert torch.equal(s, samples) and torch.equal(v, seen), b
+        assert bool((s[:, 2 * nk :] == s[:, 2 * nk : 2 * nk + 1]).all()), b
+
+
 def test_sample_views_refuses_bad_input_naming_the_argument():
     logits, cams, grid = scene(3, n_views=2)
     voxels = torch.arange(5)

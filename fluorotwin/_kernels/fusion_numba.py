@@ -904,48 +904,61 @@ _cropped_tables_parallel = _compiled(_cropped_tables, "_parallel", parallel=True
 _cropped_tables_serial = _compiled(_cropped_tables, "_serial", nogil=True)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _samples(voxels, shape, m, logits, l_off, hs, ws, out, seen):  # pragma: no cover - compiled
-    """Every view's bilinear logit at voxels (flat indices; sorted runs share their row's partial sums):
-    out[v, t] (float32, 0 where unseen) and seen[v, t], with the float32 operations of `_project_cell`
-    and `_test_cell` (h as ((M3 + M0 i) + M1 j) + M2 k, the same test and taps), which
-    `fluorotwin.pixels.sample_voxels` repeats in torch. View v's (H, W) image starts at logits[l_off[v]]."""
+    """Every view's bilinear logit at voxels (flat indices): out[v, t] (float32, 0 where unseen) and
+    seen[v, t], with the float32 operations of `_project_cell` and `_test_cell` (h as ((M3 + M0 i) +
+    M1 j) + M2 k, the same test and taps), which `fluorotwin.pixels.sample_voxels` repeats in torch.
+    View v's (H, W) image starts at logits[l_off[v]].
+
+    The voxels are taken in runs that share a row (i, j): sorted input comes in long runs, whose
+    partial sums are shared and whose loop over k has no branch (an unseen voxel reads pixel (0, 0),
+    then gets 0), so that LLVM vectorizes all of it but the four reads.
+    """
     nj, nk = shape[1], shape[2]
     n = m.shape[0]
-    b = np.empty((n, 3), np.float32)
-    row = -1
-    for t in range(voxels.shape[0]):
-        flat = voxels[t]
-        ij = flat // nk
-        fk = _F(flat - ij * nk)
-        if ij != row:
-            row = ij
-            i = ij // nj
-            fi = _F(i)
-            fj = _F(ij - i * nj)
-            for v in range(n):
-                for r in range(3):
-                    b[v, r] = (fi * m[v, r, 0] + m[v, r, 3]) + fj * m[v, r, 1]
+    total = voxels.shape[0]
+    fk = np.empty(min(nk, max(total, 1)), np.float32)
+    hf = np.empty(n, np.float32)
+    wf = np.empty(n, np.float32)
+    for v in range(n):
+        hf[v] = _F(hs[v])
+        wf[v] = _F(ws[v])
+    t = 0
+    while t < total:
+        ij = voxels[t] // nk
+        row_start = ij * nk
+        end = t + 1
+        while end < total and end - t < fk.shape[0] and row_start <= voxels[end] < row_start + nk:
+            end += 1
+        length = end - t
+        i = ij // nj
+        fi = _F(i)
+        fj = _F(ij - i * nj)
+        for x in range(length):
+            fk[x] = _F(voxels[t + x] - row_start)
         for v in range(n):
-            out[v, t] = _ZERO
-            seen[v, t] = False
-            h2 = b[v, 2] + fk * m[v, 2, 2]
-            if not h2 > _ZERO:
-                continue
-            u = (b[v, 0] + fk * m[v, 0, 2]) / h2
-            y_ = (b[v, 1] + fk * m[v, 1, 2]) / h2
-            hh, ww = _F(hs[v]), _F(ws[v])
-            if not (u >= _ZERO and u < ww and y_ >= _ZERO and y_ < hh):
-                continue
-            w_int = ws[v]
-            wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u, y_, hh, ww, hs[v], w_int)
-            base = l_off[v]
-            l00 = logits[base + r0 * w_int + c0]
-            l01 = logits[base + r0 * w_int + c1]
-            l10 = logits[base + r1 * w_int + c0]
-            l11 = logits[base + r1 * w_int + c1]
-            out[v, t] = omy * (omx * l00 + wx * l01) + wy * (omx * l10 + wx * l11)
-            seen[v, t] = True
+            b0 = (fi * m[v, 0, 0] + m[v, 0, 3]) + fj * m[v, 0, 1]
+            b1 = (fi * m[v, 1, 0] + m[v, 1, 3]) + fj * m[v, 1, 1]
+            b2 = (fi * m[v, 2, 0] + m[v, 2, 3]) + fj * m[v, 2, 1]
+            m02, m12, m22 = m[v, 0, 2], m[v, 1, 2], m[v, 2, 2]
+            hh, ww, w_int, h_int = hf[v], wf[v], ws[v], hs[v]
+            plane = logits[l_off[v] : l_off[v] + h_int * w_int]
+            out_v = out[v, t:end]
+            seen_v = seen[v, t:end]
+            for x in range(length):
+                h2 = b2 + fk[x] * m22
+                u = (b0 + fk[x] * m02) / h2
+                y_ = (b1 + fk[x] * m12) / h2
+                vis = (h2 > _ZERO) & (u >= _ZERO) & (u < ww) & (y_ >= _ZERO) & (y_ < hh)
+                wx, wy, omx, omy, c0, c1, r0, r1 = _taps_of(u if vis else _ZERO, y_ if vis else _ZERO, hh, ww,
+                                                            h_int, w_int)
+                s = omy * (omx * plane[r0 * w_int + c0] + wx * plane[r0 * w_int + c1]) + wy * (
+                    omx * plane[r1 * w_int + c0] + wx * plane[r1 * w_int + c1]
+                )
+                out_v[x] = s if vis else _ZERO
+                seen_v[x] = vis
+        t = end
 
 
 @nb.njit(cache=True, nogil=True)
