@@ -295,9 +295,8 @@ def _cmd_command(args: argparse.Namespace) -> int:
         # The interpreter reads the variable itself, so that its https-only rule for keys applies.
         interpreter = OpenAIInterpreter(args.llm_url, args.model or "gpt-4o",
                                         key_variables=[args.api_key_env] if args.api_key_env else [])
-    assistant = simulated_assistant(interpreter, seed=args.seed, severity=args.severity,
-                                    image_size=(args.image_size, args.image_size))
     if args.speech:
+        # Checked before the simulated C-arm is built: a missing microphone is said at once.
         from .command.speech import check_microphone, listen
 
         sources = None if args.speech == ["mic"] else args.speech
@@ -310,6 +309,9 @@ def _cmd_command(args: argparse.Namespace) -> int:
         missing = [s for s in sources or [] if not Path(s).is_file()]
         if missing:
             raise CliError(f"--speech: no such WAV file: {', '.join(missing[:3])} ('mic' for the microphone)")
+    assistant = simulated_assistant(interpreter, seed=args.seed, severity=args.severity,
+                                    image_size=(args.image_size, args.image_size))
+    if args.speech:
         # Transcripts are re-scored in the assistant's own context, so "collimate to it" reads right.
         lines = listen(sources, assistant.interpreter, assistant.context, seconds=args.listen_seconds)
     if lines is None:
@@ -461,7 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     command.add_argument("--script", metavar="FILE", help="read commands from FILE instead of the terminal")
     command.add_argument("--speech", nargs="+", metavar="WAV",
                          help="spoken commands: WAV files (one command each), or 'mic' for the microphone "
-                              "(needs sounddevice); offline PocketSphinx, extra 'speech'")
+                              "(extra 'microphone'); offline PocketSphinx, extra 'speech'")
     command.add_argument("--listen-seconds", type=float, default=4.0, metavar="S",
                          help="with --speech mic: seconds recorded per command (default: 4)")
     command.add_argument("--severity", type=float, default=0.0, metavar="S",

@@ -610,7 +610,8 @@ def check_microphone() -> None:
     try:
         import sounddevice
     except (ImportError, OSError) as error:  # OSError: the package is there, PortAudio is not
-        raise ImportError(f"the microphone needs sounddevice and PortAudio: pip install sounddevice ({error})"
+        raise ImportError("the microphone needs sounddevice and the PortAudio library: pip install "
+                          f"'fluorotwin[microphone]' (Debian: apt-get install libportaudio2) ({error})"
                           ) from None
     try:
         sounddevice.query_devices(kind="input")

@@ -68,3 +68,50 @@ def test_transcriber_checks_its_input(transcriber):
 def test_spoken_commands_end_to_end(transcriber, recordings, text, expected):
     heard = transcriber.transcribe_file(recordings / f"{slug(text)}.wav")
     assert RuleInterpreter()(heard) == parse_actions(expected), heard
+
+
+def _fake_sounddevice(devices: bool) -> object:
+    """A stand-in for the `sounddevice` module: an input device or none, 16-bit silence recorded."""
+    import types
+
+    module = types.ModuleType("sounddevice")
+
+    class PortAudioError(Exception):
+        pass
+
+    def query_devices(kind=None):
+        if not devices:
+            raise ValueError("No input device matching")
+        return {"name": "test microphone", "max_input_channels": 1}
+
+    module.PortAudioError = PortAudioError
+    module.query_devices = query_devices
+    module.rec = lambda frames, samplerate, channels, dtype: np.zeros((frames, channels), dtype=dtype)
+    module.wait = lambda: None
+    return module
+
+
+def test_speech_from_the_microphone_says_clearly_when_there_is_none(tmp_path, monkeypatch, capsys):
+    """`fluorotwin command --speech mic` stops with one line naming what is missing: the sounddevice
+    package (or PortAudio), or an audio input device; the advice is to pass WAV files."""
+    from fluorotwin import cli
+
+    monkeypatch.setitem(sys.modules, "sounddevice", None)  # not installed: importing it fails
+    assert cli.main(["command", "--speech", "mic", "--output", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "--speech mic" in err and "fluorotwin[microphone]" in err and "WAV files" in err
+    monkeypatch.setitem(sys.modules, "sounddevice", _fake_sounddevice(devices=False))
+    assert cli.main(["command", "--speech", "mic", "--output", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "no microphone" in err and "no audio input device" in err and "WAV files" in err
+
+
+def test_microphone_records_the_asked_seconds_at_16_khz(monkeypatch):
+    from fluorotwin.command.speech import record_microphone
+
+    monkeypatch.setitem(sys.modules, "sounddevice", _fake_sounddevice(devices=True))
+    audio = record_microphone(0.5)
+    assert audio.shape == (SAMPLE_RATE // 2,) and audio.dtype == np.int16
+    for bad in (0, -1.0, 61, float("nan"), "2"):
+        with pytest.raises(ValueError, match="seconds"):
+            record_microphone(bad)
