@@ -236,6 +236,10 @@ def _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, count, p
                 "to_current": float(ft.angle_between(cam, twin.current.camera.to(dtype=torch.float64))),
                 "to_other": float(min(ft.angle_between(cam, v.camera.to(dtype=torch.float64))
                                       for v in twin.history if v is not twin.current)),
+                # the two-view box's image in this view, as a fraction of the image
+                "box_fraction": math.nan if loc.bbox is None else float(
+                    loc.bbox.project(cam).clip(cam.image_size).area / (cam.image_size[0] * cam.image_size[1])
+                ),
             })
         pooled = [errors.pop(f"pool{i}") for i in range(len(extra))]
         out.append(
