@@ -108,6 +108,24 @@ def intrinsic_matrix(
     return torch.tensor(rows, dtype=dtype, device=device)
 
 
+def check_intrinsic(k: torch.Tensor, name: str) -> None:
+    """Refuse, naming `name`, a (..., 3, 3) finite float K that is not a pinhole intrinsic matrix: last row
+    (0, 0, 1), K[1, 0] = 0 and non-zero focal lengths, each to the dtype's tolerance (scaled by the focal
+    lengths)."""
+    tol = orthonormality_tol(k.dtype)
+    last = k[..., 2, :]
+    scale = k[..., :2, :2].abs().amax(dim=(-2, -1), keepdim=False).clamp_min(1.0)
+    bad = ((last[..., :2].abs() / scale.unsqueeze(-1)) >= tol).any(-1) | ((last[..., 2] - 1).abs() >= tol)
+    if bool(bad.any()):
+        raise ValueError(f"{name}: expected last row (0, 0, 1), got {_first_bad(bad, last)}")
+    if not bool((k[..., 1, 0].abs() / scale < tol).all()):
+        raise ValueError(f"{name}: expected an upper-triangular K (K[1, 0] = 0)")
+    focal = torch.stack([k[..., 0, 0], k[..., 1, 1]], dim=-1).abs()
+    bad = (focal <= tol * scale.unsqueeze(-1)).any(-1)
+    if bool(bad.any()):
+        raise ValueError(f"{name}: singular K (a zero focal length), got diagonal {_first_bad(bad, focal)}")
+
+
 def _first_bad(bad: torch.Tensor, values: torch.Tensor) -> str:
     """The values at the first True of a batch's `bad` flags, with its index and the count (an error
     message about one camera of 10,000 quotes that one, not all of them)."""
@@ -160,19 +178,7 @@ class Camera:
         # Own copies: a caller editing its tensor in place later must not change this immutable camera.
         k = k.expand(*batch, 3, 3).clone()
         e = e.expand(*batch, 4, 4).clone()
-        tol = orthonormality_tol(dtype)
-        last = k[..., 2, :]
-        scale = k[..., :2, :2].abs().amax(dim=(-2, -1), keepdim=False).clamp_min(1.0)
-        bad = ((last[..., :2].abs() / scale.unsqueeze(-1)) >= tol).any(-1) | ((last[..., 2] - 1).abs() >= tol)
-        if bool(bad.any()):
-            raise ValueError(f"intrinsic: expected last row (0, 0, 1), got {_first_bad(bad, last)}")
-        if not bool((k[..., 1, 0].abs() / scale < tol).all()):
-            raise ValueError("intrinsic: expected an upper-triangular K (K[1, 0] = 0)")
-        focal = torch.stack([k[..., 0, 0], k[..., 1, 1]], dim=-1).abs()
-        bad = (focal <= tol * scale.unsqueeze(-1)).any(-1)
-        if bool(bad.any()):
-            raise ValueError(f"intrinsic: singular K (a zero focal length), got diagonal "
-                             f"{_first_bad(bad, focal)}")
+        check_intrinsic(k, "intrinsic")
         check_rigid(e, "camera_from_world")
         object.__setattr__(self, "intrinsic", k)
         object.__setattr__(self, "camera_from_world", e)

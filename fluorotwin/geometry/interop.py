@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .._checks import as_tensor, check_finite, check_image_size, check_rigid, check_shape, det3
-from .camera import Camera
+from .camera import Camera, check_intrinsic
 from .transforms import invert_rigid
 
 PixelCenters = Literal["half", "integer"]
@@ -133,6 +133,7 @@ def from_opencv(
     tt = as_tensor(t, "t", dtype=dtype)
     check_shape(k, "K", (3, 3), "(OpenCV's camera matrix)")
     check_finite(k, "K")
+    check_intrinsic(k, "K")  # named after the caller's argument, not Camera's intrinsic
     check_shape(r, "R", (3, 3), "(a rotation matrix; convert an rvec with cv2.Rodrigues)")
     if tt.ndim >= 2 and tt.shape[-1] == 1 and tt.shape[-2] == 3:
         tt = tt[..., 0]

@@ -382,6 +382,12 @@ def test_converters_reject_bad_input() -> None:
         interop.from_opencv(np.eye(3), np.eye(3), [0.0, float("nan"), 0.0], (30, 40))
     with pytest.raises(ValueError, match="K: expected finite"):
         interop.from_opencv(np.full((3, 3), np.inf), np.eye(3), np.zeros(3), (30, 40))
+    # ... and K, not Camera's intrinsic, for a matrix that is no camera matrix.
+    for k, expected in ((np.diag([1.0, 1.0, 2.0]), r"K: expected last row \(0, 0, 1\)"),
+                        (np.array([[1.0, 0, 0], [0.5, 1, 0], [0, 0, 1]]), "K: expected an upper-triangular"),
+                        (np.diag([0.0, 1.0, 1.0]), "K: singular K")):
+        with pytest.raises(ValueError, match=expected):
+            interop.from_opencv(k, np.eye(3), np.zeros(3), (30, 40))
     with pytest.raises(ValueError, match="extrinsic: expected a rotation"):
         interop.from_deepdrr(np.eye(3), 2 * np.eye(4), (10, 10))
     with pytest.raises(ValueError, match="extrinsic: expected shape"):
