@@ -866,8 +866,8 @@ def views_from_dicom(
     firsts = [_acquired(dataset, where) for dataset, where in datasets]
     untimed = [where for (_, where), first in zip(datasets, firsts) if first is None]
     if untimed:
-        raise ValueError(f"sources: no AcquisitionTime (0008,0032) or AcquisitionDateTime (0008,002A) in "
-                         f"{', '.join(untimed[:10])}: the "
+        raise ValueError(f"sources: no AcquisitionTime (0008,0032), AcquisitionDateTime (0008,002A) or "
+                         f"FrameAcquisitionDateTime (0018,9074) in {', '.join(untimed[:10])}: the "
                          "session's order (which image is current) cannot be known")
     seen: dict[str, str] = {}
     for dataset, where in datasets:
@@ -893,8 +893,9 @@ def views_from_dicom(
                          f"AcquisitionDateTime (0008,002A) or FrameAcquisitionDateTime (0018,9074)) and "
                          f"{', '.join(undated[:10])} have none: the session's order (which image is current) "
                          "cannot be known")
-    # Mixed dated and undated images are refused above, so the days compare with their own kind only.
-    entries.sort(key=lambda entry: entry[0])
+    # By timestamp (mixed dated and undated images are refused above), so that a cine frame whose offset
+    # carries it past midnight sorts after the next day's earlier images.
+    entries.sort(key=lambda entry: (_timestamp(entry[0][:2]), *entry[0][2:]))
     return [_view(dataset, where, sid=sid, isocenter=isocenter, frame=frame, view_id=None, dtype=dtype,
                   acquired=(day, time))
             for (day, time, where, frame), dataset in entries]

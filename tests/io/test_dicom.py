@@ -369,8 +369,9 @@ def test_views_from_dicom_cine_gives_a_view_per_frame_and_needs_times(tmp_path):
     assert [v.timestamp for v in views] == pytest.approx([start, start + 0.1, start + 0.2])
     assert [v.view_id for v in views] == [f"{ds.SOPInstanceUID}#{k}" for k in range(3)]
     untimed, _ = _dicom(tmp_path, "untimed.dcm", drop=("AcquisitionTime",))
-    with pytest.raises(ValueError, match=r"no AcquisitionTime \(0008,0032\) or AcquisitionDateTime "
-                                         r"\(0008,002A\) in .*untimed\.dcm"):
+    with pytest.raises(ValueError, match=r"no AcquisitionTime \(0008,0032\), AcquisitionDateTime "
+                                         r"\(0008,002A\) or FrameAcquisitionDateTime \(0018,9074\) in "
+                                         r".*untimed\.dcm"):
         io.views_from_dicom([path, untimed], sid=600.0)
 
 
@@ -681,3 +682,21 @@ def test_an_acquisition_date_that_is_not_eight_digits_is_refused(tmp_path, date)
     with pytest.raises(ValueError, match=rf"date\.dcm: AcquisitionDate \(0008,0022\): expected YYYYMMDD, got "
                                          rf"'{date}'"):
         io.view_from_dicom(path, sid=600.0)
+
+
+def test_a_cine_run_past_midnight_sorts_by_its_frames_times(tmp_path):
+    """A cine frame whose offset carries it into the next day comes after that day's earlier images:
+    the session is ordered by timestamp, not by (date, seconds of the acquisition's day)."""
+    pydicom = pytest.importorskip("pydicom")
+    path, pixels = _dicom(tmp_path, "cine.dcm", AcquisitionDate="20261217", AcquisitionTime="235959.5")
+    ds = pydicom.dcmread(path)
+    ds.NumberOfFrames = 3
+    ds.FrameTime = 1000.0  # ms: the frames at 23:59:59.5, 00:00:00.5 and 00:00:01.5
+    ds.PositionerPrimaryAngleIncrement = [0.0, 5.0, 10.0]
+    ds.PixelData = np.stack([pixels, pixels + 1, pixels + 2]).tobytes()
+    ds.save_as(path)
+    single, _ = _dicom(tmp_path, "next_day.dcm", AcquisitionDate="20261218", AcquisitionTime="000001")
+    views = io.views_from_dicom([path, single], sid=600.0)
+    assert [v.pose.alpha for v in views] == [30.0, 35.0, 30.0, 40.0]  # the single image is at 00:00:01
+    stamps = [v.timestamp for v in views]
+    assert stamps == sorted(stamps) and stamps[2] - stamps[0] == pytest.approx(1.5)
