@@ -58,6 +58,7 @@ BLOCK = 4  # cells per block side (the first, coarse classification)
 PARALLEL_MIN_VOXELS = 1 << 18  # voxel-prompt pairs to evaluate before the voxel stage goes parallel
 PARALLEL_MIN_CELL_TESTS = 1 << 20  # cell-prompt-view triples before the classification goes parallel
 PARALLEL_MIN_PIXELS = 1 << 18  # pixel-prompt pairs of a view before its per-prompt passes go parallel
+VALUE_CHUNK = 1 << 13  # kept voxels of one prompt per task of the deferred values
 
 _F = np.float32
 _ZERO, _HALF, _ONE = _F(0.0), _F(0.5), _F(1.0)
@@ -699,11 +700,11 @@ def _gather(out_idx, out_val, out_off, counts, nci, n_prompts, kept_idx, kept_va
             deferred):  # pragma: no cover - compiled
     """The slabs' regions of the voxel stage's buffers, prompt by prompt, back to back into kept_idx and
     kept_val (sized to the total count); prompt c's kept voxels are kept_*[starts[c]:starts[c + 1]], and
-    deferred[c] says whether a value of them is left to `_values` (NaN)."""
+    deferred[c] (int64) counts the values of them left to `_values` (NaN)."""
     p = 0
     for c in range(n_prompts):
         starts[c] = p
-        unknown = False
+        unknown = 0
         for ci in range(nci):
             slot = ci * n_prompts + c
             src = out_off[slot]
@@ -711,7 +712,7 @@ def _gather(out_idx, out_val, out_off, counts, nci, n_prompts, kept_idx, kept_va
                 kept_idx[p] = out_idx[src + t]
                 value = out_val[src + t]
                 kept_val[p] = value
-                unknown |= np.isnan(value)
+                unknown += np.isnan(value)
                 p += 1
         deferred[c] = unknown
     starts[n_prompts] = p
@@ -987,16 +988,42 @@ def _fill_values(voxels, values, shape, m, logits, l_off, hs, ws, c):  # pragma:
         values[unknown[q]] = psum / _F(kc)
 
 
-@nb.njit(cache=True, nogil=True)
-def _values(kept_idx, kept_val, starts, deferred, shape, m, logits, l_off, hs, ws):  # pragma: no cover
+def _values(kept_idx, kept_val, starts, deferred, shape, m, logits, l_off, hs, ws,
+            workers):  # pragma: no cover - compiled
     """Every prompt's values (a copy of kept_val, `_gather`'s layout): those left NaN by the voxel stage
-    computed (`_fill_values`) for the prompts `deferred` flags. One call for all prompts."""
+    computed (`_fill_values`) for the prompts `deferred` counts them in, one call for all prompts.
+
+    The work is cut into chunks of VALUE_CHUNK kept voxels of one prompt, which the `workers` threads
+    of the pool claim one at a time (`_claim`). Compiled twice (below), like `_fuse_voxels`.
+    """
     out = kept_val.copy()
+    n_tasks = 0
     for c in range(deferred.shape[0]):
         if deferred[c]:
-            a, b = starts[c], starts[c + 1]
+            n_tasks += (starts[c + 1] - starts[c] + VALUE_CHUNK - 1) // VALUE_CHUNK
+    task_prompt = np.empty(n_tasks, np.int64)
+    task_start = np.empty(n_tasks, np.int64)
+    k = 0
+    for c in range(deferred.shape[0]):
+        if deferred[c]:
+            for a in range(starts[c], starts[c + 1], VALUE_CHUNK):
+                task_prompt[k] = c
+                task_start[k] = a
+                k += 1
+    next_task = np.zeros(1, np.int64)
+    for _ in nb.prange(workers):
+        x = _claim(next_task)
+        while x < n_tasks:
+            c = task_prompt[x]
+            a = task_start[x]
+            b = min(a + VALUE_CHUNK, starts[c + 1])
             _fill_values(kept_idx[a:b], out[a:b], shape, m, logits, l_off, hs, ws, c)
+            x = _claim(next_task)
     return out
+
+
+_values_parallel = _compiled(_values, "_parallel", parallel=True)
+_values_serial = _compiled(_values, "_serial", nogil=True)
 
 
 def sample_views(voxels: np.ndarray, shape: tuple[int, int, int], m32: np.ndarray,
@@ -1107,8 +1134,8 @@ def cached() -> bool:
     call loads them (seconds) instead of compiling them (tens of seconds). Reads numba's cache index
     through its private API, so any failure reads as "not cached" (the caller then compiles)."""
     kernels = (_ingest_serial, _cropped_tables_serial, _classify_serial, _active_cells, _fuse_voxels_serial,
-               _gather, _values, _samples, _voxel_points, _masked_moments, _ingest_parallel,
-               _cropped_tables_parallel, _classify_parallel, _fuse_voxels_parallel)
+               _gather, _values_serial, _samples, _voxel_points, _masked_moments, _ingest_parallel,
+               _cropped_tables_parallel, _classify_parallel, _fuse_voxels_parallel, _values_parallel)
     try:
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
     except Exception:  # a private numba API: a change there must not break a call
@@ -1183,11 +1210,18 @@ def warm_up() -> None:
                      [flat[:64].reshape(8, 8), flat[64:].reshape(8, 8)])
         points = voxel_points(voxels.numpy(), problem.shape, np.eye(4))
         masked_moments(points, np.ones((2, points.shape[0]), dtype=np.bool_))
+    # The deferred values' kernel, with `fuse`'s argument types, whether or not the tiny problem defers one.
+    sizes = np.full(2, 8, np.int64)
+    none = np.zeros(0, np.int64)
+    _values_serial(none, np.zeros(0, np.float32), np.zeros(2, np.int64), np.zeros(1, np.int64),
+                   np.array(problem.shape, dtype=np.int64), problem.pixel_from_index32.numpy(), flat,
+                   np.array([0, 64], np.int64), sizes, sizes, 1)
     ready.set()
     # The parallel stages, for the same argument types: compiled, not run on the tiny problem (numba
     # starts its thread pool as it compiles or loads a parallel kernel, as on a first large call).
     builds = ((_ingest_serial, _ingest_parallel), (_cropped_tables_serial, _cropped_tables_parallel),
-              (_classify_serial, _classify_parallel), (_fuse_voxels_serial, _fuse_voxels_parallel))
+              (_classify_serial, _classify_parallel), (_fuse_voxels_serial, _fuse_voxels_parallel),
+              (_values_serial, _values_parallel))
     for serial, parallel in builds:
         for signature in serial.signatures:
             parallel.compile(signature)
@@ -1322,14 +1356,17 @@ def fuse(
     kept_idx = np.empty(int(counts.sum()), dtype=np.int64)
     kept_val = np.empty(kept_idx.size, dtype=np.float32)
     starts = np.empty(c_count + 1, dtype=np.int64)
-    deferred = np.empty(c_count, dtype=np.bool_)
+    deferred = np.empty(c_count, dtype=np.int64)
     _gather(out_idx, out_val, out_off, counts, nci, c_count, kept_idx, kept_val, starts, deferred)
     out = []
     computed: list[np.ndarray] = []  # every prompt's values, computed together when one is first asked for
 
     def every_value() -> np.ndarray:
         if not computed:
-            computed.append(_values(kept_idx, kept_val, starts, deferred, shape, m32, logits, l_off, hs, ws))
+            pool = _use_pool(parallel, int(deferred.sum()) * n, PARALLEL_MIN_VOXELS)
+            computed.append(_launch(_values_parallel if pool else _values_serial, pool, kept_idx, kept_val,
+                                    starts, deferred, shape, m32, logits, l_off, hs, ws,
+                                    nb.get_num_threads() if pool else 1))
         return computed[0]
 
     for c in range(c_count):
