@@ -621,7 +621,8 @@ def check_microphone() -> None:
 
 def record_microphone(seconds: float) -> np.ndarray:
     """(N,) int16 samples of `seconds` of the default microphone at 16 kHz (see `check_microphone`)."""
-    if not (isinstance(seconds, int | float) and math.isfinite(seconds) and 0 < seconds <= 60):
+    if isinstance(seconds, bool) or not (isinstance(seconds, int | float) and math.isfinite(seconds)
+                                         and 0 < seconds <= 60):
         raise ValueError(f"seconds: expected a duration in (0, 60] s, got {seconds!r}")
     check_microphone()
     import sounddevice

@@ -112,6 +112,6 @@ def test_microphone_records_the_asked_seconds_at_16_khz(monkeypatch):
     monkeypatch.setitem(sys.modules, "sounddevice", _fake_sounddevice(devices=True))
     audio = record_microphone(0.5)
     assert audio.shape == (SAMPLE_RATE // 2,) and audio.dtype == np.int16
-    for bad in (0, -1.0, 61, float("nan"), "2"):
+    for bad in (0, -1.0, 61, float("nan"), "2", True):
         with pytest.raises(ValueError, match="seconds"):
             record_microphone(bad)
