@@ -229,6 +229,8 @@ def _advice(seed, phantom, views, oracle, prompts, visible, truth, rng, count, p
             # The current view stays the one the question was asked in.
             (after,) = trial.localize_many([prompts[p]], current=twin.current)
             errors[name] = float(torch.linalg.norm(after.centroid - centre)) if after.found else math.nan
+            if not pool:
+                continue
             cam = pose.camera(dtype=torch.float64)
             geometry.append({
                 "view": name, "alpha": pose.alpha, "beta": pose.beta, "error": errors[name],
@@ -348,7 +350,7 @@ def main(argv=None):
         if args.advice_pool:
             pools = [np.array(a["pool"]) for a in advice]
             summary["advice"].update(
-                pool_size=1 + args.advice_pool,
+                pool_size=max(len(x) for x in pools),  # fewer where a question has fewer reachable views
                 pool_mean=float(np.nanmean([np.nanmean(x) for x in pools])),
                 pool_best_mean=float(np.nanmean([np.nanmin(x) for x in pools])),
                 pool_best_median=float(np.nanmedian([np.nanmin(x) for x in pools])),

@@ -1270,10 +1270,11 @@ def fuse(
     there) are left to the function (`_values`), for callers that need them.
 
     `cell` is the side of the cells of the per-voxel stage; the dense method culls cells of 2 * `cell`.
-    `parallel`: run the classification and the voxel stage on numba's thread pool; by default each
-    stage does when its work is large (`PARALLEL_MIN_CELL_TESTS` cell-prompt-view triples, or
-    `PARALLEL_MIN_VOXELS` voxel-prompt pairs to evaluate), unless a `warm_up` under way has not compiled
-    the parallel kernels yet (without a warm-up, they are compiled here).
+    `parallel`: run the cropped tables, the classification, the voxel stage and the deferred values on
+    numba's thread pool; by default each does when its work is large (`PARALLEL_MIN_PIXELS`
+    pixel-prompt pairs, `PARALLEL_MIN_CELL_TESTS` cell-prompt-view triples, or `PARALLEL_MIN_VOXELS`
+    voxel-prompt (or voxel-view) pairs to evaluate), unless a `warm_up` under way has not compiled the
+    parallel kernels yet (without a warm-up, they are compiled here).
     """
     if not hierarchical:
         cell *= 2
